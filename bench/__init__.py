@@ -1,0 +1,1 @@
+"""Benchmarks behind `kites bench ...` and `kites stress`: measured accuracy, stability and capacity."""

@@ -1,0 +1,1 @@
+"""Running the piece across hosts: remote workers, service units, router configurations."""

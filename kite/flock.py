@@ -1,0 +1,260 @@
+"""A flock: K kites of one spec in one batched state, stepped by one integrator, under a guard.
+
+    flock = Flock(KiteSpec(), heads=[(0, 0, 2), (0, 1, 2)], integrator="verlet", dt="auto")
+    flock.set_wind((3.0, 0.0, 0.0))
+    flock.step(30)          # 30 steps of dt, all kites, in one compiled call
+    flock.x                 # (K, N, 3) positions, m
+
+The guard: after every call it checks each kite for non-finite values and over-stretched
+springs. A kite that failed is put back to its state before the call and redone with the step
+halved, then quartered, ... (``MAX_SUBDIVISIONS`` times); if it still fails it is frozen at
+that last good state with its velocity zeroed. Every event is counted per kite. Either way no
+non-finite number ever leaves the flock.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from kite import kernels
+from kite.spec import KiteSpec
+from kite.stability import INTEGRATORS, auto_dt
+from kite.topology import build_topology
+
+METHOD_CODES = {name: code for code, name in enumerate(INTEGRATORS)}
+assert METHOD_CODES["implicit_euler"] == kernels.IMPLICIT_EULER and METHOD_CODES["rk4"] == kernels.RK4
+
+MAX_SUBDIVISIONS = 4  # the guard retries down to dt / 16
+CG_MAX_ITER = 300
+CG_TOL = {np.dtype(np.float32): 1e-5, np.dtype(np.float64): 1e-8}
+
+
+def heading_rotation(heading: float) -> np.ndarray:
+    """(3, 3) rotation about z taking the kite frame's +x (its tail) to ``heading`` radians."""
+    c, s = math.cos(heading), math.sin(heading)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+@dataclass
+class GuardCounts:
+    """Per-kite counters; arrays of shape (K,)."""
+
+    events: np.ndarray  # calls in which the kite failed the check at full dt
+    subdivisions: np.ndarray  # retries at a smaller dt
+    unrecovered: np.ndarray  # calls after which the kite was frozen at its last good state
+    cg_iterations: np.ndarray = field(default=None)  # implicit_euler: CG iterations so far
+
+
+class Flock:
+    """K kites of one spec; see the module docstring."""
+
+    def __init__(
+        self,
+        spec: KiteSpec,
+        heads,
+        headings=None,
+        integrator: str = "verlet",
+        dt: float | str = "auto",
+        dtype=np.float32,
+        wind=(0.0, 0.0, 0.0),
+        guard: bool = True,
+    ):
+        if integrator not in METHOD_CODES:
+            raise ValueError(f"integrator: must be one of {', '.join(INTEGRATORS)}, got {integrator!r}")
+        self.spec = spec
+        self.topology = topo = build_topology(spec)
+        self.integrator = integrator
+        self.dtype = np.dtype(dtype)
+        if self.dtype not in CG_TOL:
+            raise ValueError(f"dtype: must be float32 or float64, got {self.dtype}")
+        self.dt = auto_dt(spec, integrator) if dt == "auto" else float(dt)
+        if not (math.isfinite(self.dt) and self.dt > 0):
+            raise ValueError(f"dt: must be 'auto' or a number of seconds > 0, got {dt!r}")
+        self.guard = guard
+        self.time = 0.0
+        self._wind = np.zeros(3)
+        self._params: dict[float, np.ndarray] = {}
+        t = self.dtype
+        self._si = np.ascontiguousarray(topo.springs[:, 0])
+        self._sj = np.ascontiguousarray(topo.springs[:, 1])
+        self._rest = topo.rest_length.astype(t)
+        self._pinned = topo.pinned
+        tris = np.ascontiguousarray(topo.triangles)
+        # The geometry tuple the kernels take, laid out by kernels.G_*.
+        self._g = (
+            self._si, self._sj, self._rest, topo.stiffness.astype(t), np.full(len(self._si), spec.spring_damping, t),
+            tris, topo.mass.astype(t), topo.inv_mass.astype(t), kernels.runs(topo.springs), kernels.runs(tris),
+            self._pinned,
+        )  # fmt: skip
+        n = topo.n_points
+        # Positions and velocities are stored one plane per coordinate, (K, 3, N), for the
+        # kernels; ``x`` and ``v`` are (K, N, 3) views of them.
+        self._x = np.zeros((0, 3, n), t)
+        self._v = np.zeros((0, 3, n), t)
+        self.anchors = np.zeros((0, len(self._pinned), 3), t)
+        self.headings = np.zeros(0)
+        self.counts = GuardCounts(*(np.zeros(0, np.int64) for _ in range(4)))
+        heads = np.asarray(heads, float).reshape(-1, 3)
+        headings = np.zeros(len(heads)) if headings is None else np.asarray(headings, float).reshape(-1)
+        for head, heading in zip(heads, headings, strict=True):
+            self.add_kite(head, heading)
+        self.set_wind(wind)
+
+    # -- the kites -----------------------------------------------------------------------
+
+    @property
+    def n_kites(self) -> int:
+        return self._x.shape[0]
+
+    @property
+    def x(self) -> np.ndarray:
+        """(K, N, 3) positions, m: a view, writable."""
+        return self._x.transpose(0, 2, 1)
+
+    @property
+    def v(self) -> np.ndarray:
+        """(K, N, 3) velocities, m/s: a view, writable."""
+        return self._v.transpose(0, 2, 1)
+
+    def add_kite(self, head, heading: float = 0.0) -> int:
+        """Add a kite released flat and at rest, its head centre at ``head``; returns its index."""
+        head = np.asarray(head, float)
+        if head.shape != (3,) or not np.all(np.isfinite(head)):
+            raise ValueError(f"head: must be 3 finite numbers, got {head!r}")
+        if not math.isfinite(heading):
+            raise ValueError(f"heading: must be a finite angle in radians, got {heading!r}")
+        rest = self.topology.rest_positions @ heading_rotation(heading).T + head
+        self._x = np.concatenate([self._x, rest.T[None].astype(self.dtype)])
+        self._v = np.concatenate([self._v, np.zeros((1, *rest.T.shape), self.dtype)])
+        self.anchors = np.concatenate([self.anchors, rest[None, self._pinned].astype(self.dtype)])
+        self.headings = np.append(self.headings, heading)
+        for name in ("events", "subdivisions", "unrecovered", "cg_iterations"):
+            setattr(self.counts, name, np.append(getattr(self.counts, name), 0))
+        return self.n_kites - 1
+
+    def remove_kite(self, index: int) -> None:
+        keep = np.arange(self.n_kites) != index
+        if keep.all():
+            raise IndexError(f"kite index {index} out of range 0..{self.n_kites - 1}")
+        self._x, self._v, self.anchors = self._x[keep], self._v[keep], self.anchors[keep]
+        self.headings = self.headings[keep]
+        for name in ("events", "subdivisions", "unrecovered", "cg_iterations"):
+            setattr(self.counts, name, getattr(self.counts, name)[keep])
+
+    def move_head(self, index: int, head, heading: float | None = None) -> None:
+        """Grab a kite: its pinned points travel to ``head`` (and ``heading``) during the next step call."""
+        head = np.asarray(head, float)
+        if head.shape != (3,) or not np.all(np.isfinite(head)):
+            raise ValueError(f"head: must be 3 finite numbers, got {head!r}")
+        if heading is not None:
+            self.headings[index] = heading
+        rot = heading_rotation(self.headings[index])
+        self.anchors[index] = (self.topology.rest_positions[self._pinned] @ rot.T + head).astype(self.dtype)
+
+    # -- the world ---------------------------------------------------------------------
+
+    @property
+    def wind(self) -> np.ndarray:
+        return self._wind.copy()
+
+    def set_wind(self, wind) -> None:
+        w = np.asarray(wind, float)
+        if w.shape != (3,) or not np.all(np.isfinite(w)):
+            raise ValueError(f"wind: must be 3 finite numbers (m/s), got {wind!r}")
+        self._wind = w
+        self._params.clear()
+
+    def params(self, dt: float) -> np.ndarray:
+        p = self._params.get(dt)
+        if p is None:
+            p = np.zeros(kernels.N_PARAMS)
+            p[kernels.P_H] = dt
+            p[kernels.P_HALF_H] = dt / 2
+            p[kernels.P_SIXTH_H] = dt / 6
+            p[kernels.P_HALF_H2] = dt * dt / 2
+            p[kernels.P_WIND_K] = self.spec.wind_coefficient / 6
+            p[kernels.P_MU_W] = self.spec.wind_coefficient
+            p[kernels.P_MU_D] = self.spec.mu_drag
+            p[kernels.P_G : kernels.P_G + 3] = (0.0, 0.0, -self.spec.gravity)
+            p[kernels.P_WIND : kernels.P_WIND + 3] = self._wind
+            p[kernels.P_ONE], p[kernels.P_THIRD], p[kernels.P_TWO] = 1.0, 1.0 / 3.0, 2.0
+            p[kernels.P_CG_TOL] = CG_TOL[self.dtype]
+            p[kernels.P_DAMPED] = float(self.spec.spring_damping > 0)
+            p = self._params[dt] = p.astype(self.dtype)
+        return p
+
+    # -- stepping ----------------------------------------------------------------------
+
+    def _advance(self, which: np.ndarray, dt: float, n_steps: int) -> None:
+        kernels.advance(
+            self._x, self._v, which, METHOD_CODES[self.integrator], n_steps, self.anchors, self._g,
+            self.params(dt), CG_MAX_ITER, self.counts.cg_iterations,
+        )  # fmt: skip
+
+    def _check(self, which: np.ndarray) -> np.ndarray:
+        ok = np.zeros(len(which), np.bool_)
+        kernels.check_kites(
+            self._x, self._v, which, self._si, self._sj, self._rest, float(self.spec.blowup_stretch), ok
+        )
+        return ok
+
+    def step(self, n_steps: int = 1) -> int:
+        """Advance every kite by ``n_steps`` steps of dt; returns how many kites the guard caught."""
+        if n_steps < 1 or self.n_kites == 0:
+            return 0
+        which = np.arange(self.n_kites)
+        x0, v0 = self._x.copy(), self._v.copy()
+        self._advance(which, self.dt, n_steps)
+        bad = which[~self._check(which)]
+        caught = len(bad)
+        if caught:
+            self.counts.events[bad] += 1
+            if self.guard:
+                for depth in range(1, MAX_SUBDIVISIONS + 1):
+                    self._x[bad], self._v[bad] = x0[bad], v0[bad]
+                    self.counts.subdivisions[bad] += 1
+                    self._advance(bad, self.dt / 2**depth, n_steps * 2**depth)
+                    bad = bad[~self._check(bad)]
+                    if not len(bad):
+                        break
+            if len(bad):
+                self._x[bad], self._v[bad] = x0[bad], 0
+                self.counts.unrecovered[bad] += 1
+        self.time += n_steps * self.dt
+        return caught
+
+    # -- measurements ------------------------------------------------------------------
+
+    def forces(self) -> np.ndarray:
+        """(K, N, 3) total force on every point, N, pinned points included, at the current state."""
+        out = np.empty_like(self._x)
+        g = list(self._g)
+        g[kernels.G_INV_MASS] = np.ones_like(g[kernels.G_INV_MASS])
+        g = tuple(g)
+        tmp = np.empty((3, max(len(self._si), len(g[kernels.G_TRIS]))), self.dtype)
+        p = self.params(self.dt)
+        for k in range(self.n_kites):
+            kernels.accelerations(self._x[k], self._v[k], out[k], tmp, g, p)
+        return out.transpose(0, 2, 1)
+
+    def anchor_reactions(self) -> np.ndarray:
+        """(K, 3) force the anchors exert on each kite, N (what holds it up)."""
+        return -self.forces()[:, self._pinned].astype(float).sum(axis=1)
+
+    def stretch(self) -> np.ndarray:
+        """(K,) the largest spring length over rest length of each kite."""
+        d = self.x[:, self._sj] - self.x[:, self._si]
+        return (np.linalg.norm(d.astype(float), axis=2) / self.topology.rest_length).max(axis=1)
+
+    def energy(self) -> np.ndarray:
+        """(K,) kinetic + gravitational + spring energy, J (what drag and wind change)."""
+        x, v = self.x.astype(float), self.v.astype(float)
+        m = self.topology.mass
+        kinetic = 0.5 * np.einsum("n,knd,knd->k", m, v, v)
+        gravity = self.spec.gravity * np.einsum("n,kn->k", m, x[:, :, 2])
+        length = np.linalg.norm(x[:, self._sj] - x[:, self._si], axis=2)
+        springs = 0.5 * np.sum(self.topology.stiffness * (length - self.topology.rest_length) ** 2, axis=1)
+        return kinetic + gravity + springs

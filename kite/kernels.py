@@ -1,0 +1,526 @@
+"""Compiled kernels: forces, the six integrators and the blow-up check, over batched kites.
+
+Everything here is numba-compiled and works on float32 or float64 arrays alike. Arrays:
+
+    X, V: (K, 3, N)  positions (m) and velocities (m/s) of K kites of N points, one plane
+                     per coordinate (structure of arrays, so that loops over points vectorize)
+    which: (W,) int64 the kites to advance in this call
+    anchors: (K, P, 3) where each kite's P pinned points must be at the end of the call
+    params: (N_PARAMS,) scalars in the batch's dtype, laid out by the P_* indices below
+    g: the kite's geometry, the tuple built by ``Flock``: see ``G_*`` below
+
+Scalars travel in ``params`` (the batch's own dtype) so that float32 arithmetic stays
+float32: a Python float literal would promote every expression it touches to float64.
+
+Springs and triangles are index arrays, but a grid's springs come in runs where both ends
+advance by one point at a time (a row of structural springs, say). The force loops walk
+those runs (``spring_runs``: start spring, first i, first j, length), so that the compiler
+sees unit-stride loads and vectorizes them; accumulation into the points is a separate pass
+per end, which has no conflicts within a run.
+
+Pinned points are kinematic: at the start of a call each gets the constant velocity that
+carries it to its anchor by the call's end, and zero acceleration (inverse mass 0), so every
+integrator moves it along the same straight line; at the end it is snapped onto the anchor.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+# The kernels' own compile options. ``fastmath`` lets LLVM vectorize and reassociate; it also
+# assumes no NaN, which is why the blow-up check below is compiled without it.
+_FAST = dict(cache=True, fastmath=True, error_model="numpy", nogil=True)
+
+EULER, SYMPLECTIC_EULER, MIDPOINT, VERLET, RK4, IMPLICIT_EULER = range(6)
+
+# Layout of ``params``.
+P_H = 0  # dt, s
+P_HALF_H = 1  # dt / 2
+P_SIXTH_H = 2  # dt / 6
+P_WIND_K = 3  # mu_w / 6: per-vertex wind factor on a raw (2 x area) triangle normal
+P_MU_D = 4  # viscous drag per point, N s/m
+P_G = 5  # gravity vector, 3 entries, m/s^2
+P_WIND = 8  # wind velocity, 3 entries, m/s
+P_ONE = 11
+P_THIRD = 12
+P_TWO = 13
+P_MU_W = 14  # mu_w, N s/m^3
+P_CG_TOL = 15  # implicit_euler: relative residual at which CG stops
+P_HALF_H2 = 16  # dt^2 / 2
+P_DAMPED = 17  # 1 if any spring has damping
+N_PARAMS = 18
+
+# Layout of the geometry tuple ``g``.
+G_SI, G_SJ, G_REST, G_K, G_C, G_TRIS, G_MASS, G_INV_MASS, G_SPRING_RUNS, G_TRI_RUNS, G_PINNED = range(11)
+
+WORKSPACE = 10  # (3, N) scratch planes per kite
+
+
+def runs(index_columns: np.ndarray) -> np.ndarray:
+    """Maximal runs over rows where every column advances by one: (R, 1 + C + 1) int64.
+
+    Each row is (first row, first value of each column, length).
+    """
+    cols = np.asarray(index_columns, np.int64)
+    if len(cols) == 0:
+        return np.zeros((0, cols.shape[1] + 2), np.int64)
+    step = np.all(np.diff(cols, axis=0) == 1, axis=1)
+    starts = np.concatenate([[0], np.nonzero(~step)[0] + 1])
+    lengths = np.diff(np.concatenate([starts, [len(cols)]]))
+    return np.column_stack([starts, cols[starts], lengths]).astype(np.int64)
+
+
+@njit(**_FAST)
+def _accumulate(out, f, sign):
+    for q in range(out.shape[0]):
+        out[q] += sign * f[q]
+
+
+@njit(**_FAST)
+def accelerations(x, v, a, tmp, g, p):
+    """a = F(x, v) / m for one kite: springs, gravity, viscous drag, wind per triangle.
+
+    x, v, a: (3, N); tmp: (3, max(S, T)) scratch for per-spring and per-triangle forces.
+    """
+    rest, ks, cs, mass, inv_mass = g[G_REST], g[G_K], g[G_C], g[G_MASS], g[G_INV_MASS]
+    sr, tr = g[G_SPRING_RUNS], g[G_TRI_RUNS]
+    n = x.shape[1]
+    mu_d = p[P_MU_D]
+    gx, gy, gz = p[P_G], p[P_G + 1], p[P_G + 2]
+    x0, x1, x2 = x[0], x[1], x[2]
+    v0, v1, v2 = v[0], v[1], v[2]
+    a0, a1, a2 = a[0], a[1], a[2]
+    t0, t1, t2 = tmp[0], tmp[1], tmp[2]
+    for i in range(n):
+        m = mass[i]
+        a0[i] = m * gx - mu_d * v0[i]
+        a1[i] = m * gy - mu_d * v1[i]
+        a2[i] = m * gz - mu_d * v2[i]
+    one = p[P_ONE]
+    damped = p[P_DAMPED] != 0
+    # Springs: force on i along u = (x_j - x_i) / L, minus on j. Each run is sliced into
+    # views indexed from 0, which lets the compiler drop negative-index checks and vectorize.
+    for r in range(sr.shape[0]):
+        s0, i0, j0, ln = sr[r, 0], sr[r, 1], sr[r, 2], sr[r, 3]
+        xi0, xi1, xi2 = x0[i0 : i0 + ln], x1[i0 : i0 + ln], x2[i0 : i0 + ln]
+        xj0, xj1, xj2 = x0[j0 : j0 + ln], x1[j0 : j0 + ln], x2[j0 : j0 + ln]
+        k_r, rest_r = ks[s0 : s0 + ln], rest[s0 : s0 + ln]
+        o0, o1, o2 = t0[s0 : s0 + ln], t1[s0 : s0 + ln], t2[s0 : s0 + ln]
+        for q in range(ln):
+            dx = xj0[q] - xi0[q]
+            dy = xj1[q] - xi1[q]
+            dz = xj2[q] - xi2[q]
+            length = np.sqrt(dx * dx + dy * dy + dz * dz)
+            f = k_r[q] * (length - rest_r[q]) / length
+            o0[q] = f * dx
+            o1[q] = f * dy
+            o2[q] = f * dz
+        if damped:
+            c_r = cs[s0 : s0 + ln]
+            vi0, vi1, vi2 = v0[i0 : i0 + ln], v1[i0 : i0 + ln], v2[i0 : i0 + ln]
+            vj0, vj1, vj2 = v0[j0 : j0 + ln], v1[j0 : j0 + ln], v2[j0 : j0 + ln]
+            for q in range(ln):
+                dx = xj0[q] - xi0[q]
+                dy = xj1[q] - xi1[q]
+                dz = xj2[q] - xi2[q]
+                f = c_r[q] * ((vj0[q] - vi0[q]) * dx + (vj1[q] - vi1[q]) * dy + (vj2[q] - vi2[q]) * dz)
+                f /= dx * dx + dy * dy + dz * dz
+                o0[q] += f * dx
+                o1[q] += f * dy
+                o2[q] += f * dz
+    for end in range(1, 3):
+        sign = one if end == 1 else -one
+        for r in range(sr.shape[0]):
+            s0, i0, ln = sr[r, 0], sr[r, end], sr[r, 3]
+            _accumulate(a0[i0 : i0 + ln], t0[s0 : s0 + ln], sign)
+            _accumulate(a1[i0 : i0 + ln], t1[s0 : s0 + ln], sign)
+            _accumulate(a2[i0 : i0 + ln], t2[s0 : s0 + ln], sign)
+    # Wind on each triangle: mu_w * area * (n_hat . v_rel) n_hat, a third to each corner.
+    wk = p[P_WIND_K]
+    if wk != 0:
+        third = p[P_THIRD]
+        wx, wy, wz = p[P_WIND], p[P_WIND + 1], p[P_WIND + 2]
+        for r in range(tr.shape[0]):
+            k0, ia, ib, ic, ln = tr[r, 0], tr[r, 1], tr[r, 2], tr[r, 3], tr[r, 4]
+            xa0, xa1, xa2 = x0[ia : ia + ln], x1[ia : ia + ln], x2[ia : ia + ln]
+            xb0, xb1, xb2 = x0[ib : ib + ln], x1[ib : ib + ln], x2[ib : ib + ln]
+            xc0, xc1, xc2 = x0[ic : ic + ln], x1[ic : ic + ln], x2[ic : ic + ln]
+            va0, va1, va2 = v0[ia : ia + ln], v1[ia : ia + ln], v2[ia : ia + ln]
+            vb0, vb1, vb2 = v0[ib : ib + ln], v1[ib : ib + ln], v2[ib : ib + ln]
+            vc0, vc1, vc2 = v0[ic : ic + ln], v1[ic : ic + ln], v2[ic : ic + ln]
+            o0, o1, o2 = t0[k0 : k0 + ln], t1[k0 : k0 + ln], t2[k0 : k0 + ln]
+            for q in range(ln):
+                e1x, e1y, e1z = xb0[q] - xa0[q], xb1[q] - xa1[q], xb2[q] - xa2[q]
+                e2x, e2y, e2z = xc0[q] - xa0[q], xc1[q] - xa1[q], xc2[q] - xa2[q]
+                nx = e1y * e2z - e1z * e2y
+                ny = e1z * e2x - e1x * e2z
+                nz = e1x * e2y - e1y * e2x
+                nn = np.sqrt(nx * nx + ny * ny + nz * nz)
+                rx = wx - (va0[q] + vb0[q] + vc0[q]) * third
+                ry = wy - (va1[q] + vb1[q] + vc1[q]) * third
+                rz = wz - (va2[q] + vb2[q] + vc2[q]) * third
+                # area = nn / 2 and n_hat = n / nn; a degenerate triangle feels no wind
+                s_w = wk * (nx * rx + ny * ry + nz * rz) / nn if nn > 0 else nn
+                o0[q] = s_w * nx
+                o1[q] = s_w * ny
+                o2[q] = s_w * nz
+        for corner in range(1, 4):
+            for r in range(tr.shape[0]):
+                k0, i0, ln = tr[r, 0], tr[r, corner], tr[r, 4]
+                _accumulate(a0[i0 : i0 + ln], t0[k0 : k0 + ln], one)
+                _accumulate(a1[i0 : i0 + ln], t1[k0 : k0 + ln], one)
+                _accumulate(a2[i0 : i0 + ln], t2[k0 : k0 + ln], one)
+    for i in range(n):
+        w = inv_mass[i]
+        a0[i] *= w
+        a1[i] *= w
+        a2[i] *= w
+
+
+@njit(**_FAST)
+def _axpy(out, x, h, y):
+    """out = x + h * y over (3, N) planes."""
+    for d in range(3):
+        od, xd, yd = out[d], x[d], y[d]
+        for i in range(xd.shape[0]):
+            od[i] = xd[i] + h * yd[i]
+
+
+@njit(**_FAST)
+def _step_euler(x, v, ws, tmp, g, p):
+    a = ws[0]
+    h = p[P_H]
+    accelerations(x, v, a, tmp, g, p)
+    _axpy(x, x, h, v)
+    _axpy(v, v, h, a)
+
+
+@njit(**_FAST)
+def _step_symplectic_euler(x, v, ws, tmp, g, p):
+    """The paper's equations: v' = v + dt a(x, v), then x' = x + dt v'."""
+    a = ws[0]
+    h = p[P_H]
+    accelerations(x, v, a, tmp, g, p)
+    _axpy(v, v, h, a)
+    _axpy(x, x, h, v)
+
+
+@njit(**_FAST)
+def _step_midpoint(x, v, ws, tmp, g, p):
+    a, xm, vm = ws[0], ws[1], ws[2]
+    h, hh = p[P_H], p[P_HALF_H]
+    accelerations(x, v, a, tmp, g, p)
+    _axpy(xm, x, hh, v)
+    _axpy(vm, v, hh, a)
+    accelerations(xm, vm, a, tmp, g, p)
+    _axpy(x, x, h, vm)
+    _axpy(v, v, h, a)
+
+
+@njit(**_FAST)
+def _step_verlet(x, v, ws, tmp, g, p):
+    """Velocity Verlet; ws[0] carries a(x, v) from the previous step.
+
+    Drag, wind and spring damping depend on velocity, which velocity Verlet does not know at
+    the new position yet. Evaluating them at the half-step velocity would cost an order, so
+    the force is evaluated at the Euler-predicted velocity v + dt a, which keeps the method
+    second order with one force evaluation per step (and is exactly velocity Verlet when the
+    forces do not depend on velocity).
+    """
+    a, a_new, vp = ws[0], ws[1], ws[2]
+    h, hh, hh2 = p[P_H], p[P_HALF_H], p[P_HALF_H2]
+    for d in range(3):
+        xd, vd, ad, vpd = x[d], v[d], a[d], vp[d]
+        for i in range(xd.shape[0]):
+            vpd[i] = vd[i] + h * ad[i]
+            xd[i] += h * vd[i] + hh2 * ad[i]
+    accelerations(x, vp, a_new, tmp, g, p)
+    for d in range(3):
+        vd, ad, and_ = v[d], a[d], a_new[d]
+        for i in range(vd.shape[0]):
+            vd[i] += hh * (ad[i] + and_[i])
+            ad[i] = and_[i]
+
+
+@njit(**_FAST)
+def _step_rk4(x, v, ws, tmp, g, p):
+    a, xs, vs, sx, sv = ws[0], ws[1], ws[2], ws[3], ws[4]
+    h, hh, h6, two = p[P_H], p[P_HALF_H], p[P_SIXTH_H], p[P_TWO]
+    n = x.shape[1]
+    accelerations(x, v, a, tmp, g, p)  # k1
+    for d in range(3):
+        for i in range(n):
+            sx[d, i] = v[d, i]
+            sv[d, i] = a[d, i]
+            xs[d, i] = x[d, i] + hh * v[d, i]
+            vs[d, i] = v[d, i] + hh * a[d, i]
+    accelerations(xs, vs, a, tmp, g, p)  # k2
+    for d in range(3):
+        for i in range(n):
+            sx[d, i] += two * vs[d, i]
+            sv[d, i] += two * a[d, i]
+            xs[d, i] = x[d, i] + hh * vs[d, i]
+            vs[d, i] = v[d, i] + hh * a[d, i]
+    accelerations(xs, vs, a, tmp, g, p)  # k3
+    for d in range(3):
+        for i in range(n):
+            sx[d, i] += two * vs[d, i]
+            sv[d, i] += two * a[d, i]
+            xs[d, i] = x[d, i] + h * vs[d, i]
+            vs[d, i] = v[d, i] + h * a[d, i]
+    accelerations(xs, vs, a, tmp, g, p)  # k4
+    for d in range(3):
+        for i in range(n):
+            x[d, i] += h6 * (sx[d, i] + vs[d, i])
+            v[d, i] += h6 * (sv[d, i] + a[d, i])
+
+
+@njit(**_FAST)
+def _implicit_operator(q, out, h, g, mu_d, c_iso, c_dir, u, nw):
+    """out = (M - h dF/dv - h^2 dF/dx) q, with the pinned rows filtered out.
+
+    Per spring, the Jacobians contribute c_iso I + c_dir u u^T (already multiplied by h^2 or
+    h), per triangle the wind's velocity derivative nw nw^T, as in Baraff and Witkin.
+    """
+    si, sj, tris, mass, pinned = g[G_SI], g[G_SJ], g[G_TRIS], g[G_MASS], g[G_PINNED]
+    n = q.shape[1]
+    for d in range(3):
+        for i in range(n):
+            out[d, i] = (mass[i] + h * mu_d) * q[d, i]
+    for s in range(si.shape[0]):
+        i = si[s]
+        j = sj[s]
+        dx = q[0, j] - q[0, i]
+        dy = q[1, j] - q[1, i]
+        dz = q[2, j] - q[2, i]
+        ud = c_dir[s] * (u[0, s] * dx + u[1, s] * dy + u[2, s] * dz)
+        ci = c_iso[s]
+        ex = ci * dx + ud * u[0, s]
+        ey = ci * dy + ud * u[1, s]
+        ez = ci * dz + ud * u[2, s]
+        out[0, i] -= ex
+        out[1, i] -= ey
+        out[2, i] -= ez
+        out[0, j] += ex
+        out[1, j] += ey
+        out[2, j] += ez
+    for t in range(tris.shape[0]):
+        ia, ib, ic = tris[t, 0], tris[t, 1], tris[t, 2]
+        sw = h * (
+            nw[0, t] * (q[0, ia] + q[0, ib] + q[0, ic])
+            + nw[1, t] * (q[1, ia] + q[1, ib] + q[1, ic])
+            + nw[2, t] * (q[2, ia] + q[2, ib] + q[2, ic])
+        )
+        for d in range(3):
+            e = sw * nw[d, t]
+            out[d, ia] += e
+            out[d, ib] += e
+            out[d, ic] += e
+    for k in range(pinned.shape[0]):
+        for d in range(3):
+            out[d, pinned[k]] = 0
+
+
+@njit(**_FAST)
+def _dot(a, b):
+    acc = 0.0
+    for d in range(3):
+        for i in range(a.shape[1]):
+            acc += a[d, i] * b[d, i]
+    return acc
+
+
+@njit(**_FAST)
+def _step_implicit_euler(x, v, ws, tmp, g, p, sw, max_iter):
+    """Backward Euler, one Newton step, solved by Jacobi-preconditioned CG (Baraff and Witkin 1998).
+
+    (M - h dF/dv - h^2 dF/dx) dv = h (F0 + h dF/dx v0);  v' = v0 + dv;  x' = x0 + h v'.
+    Compressed springs drop their negative transverse stiffness so the matrix stays positive
+    definite. ``sw`` is per-spring (c_iso, c_dir, u) and per-triangle nw scratch; ws[5]
+    carries dv from the previous step as CG's first guess. Returns the CG iterations.
+    """
+    si, sj, rest, ks, cs, tris, mass, pinned = (
+        g[G_SI], g[G_SJ], g[G_REST], g[G_K], g[G_C], g[G_TRIS], g[G_MASS], g[G_PINNED]
+    )  # fmt: skip
+    f0, b, r, z, d, dv, q, diag = ws[0], ws[1], ws[2], ws[3], ws[4], ws[5], ws[6], ws[7]
+    h, one = p[P_H], p[P_ONE]
+    hsq = h * h
+    n = x.shape[1]
+    ns = si.shape[0]
+    c_iso, c_dir = sw[0, 0, :ns], sw[0, 1, :ns]
+    u = sw[1, :, :ns]
+    nw = sw[2, :, : tris.shape[0]]
+    mu_d = p[P_MU_D]
+    accelerations(x, v, f0, tmp, g, p)
+    for dd in range(3):
+        for i in range(n):
+            f0[dd, i] *= mass[i]  # back to forces; pinned rows are filtered below
+            diag[dd, i] = mass[i] + h * mu_d
+            b[dd, i] = 0
+    # Spring Jacobians, and b = h (F0 + h dF/dx v0) built from them.
+    for s in range(ns):
+        i = si[s]
+        j = sj[s]
+        dx = x[0, j] - x[0, i]
+        dy = x[1, j] - x[1, i]
+        dz = x[2, j] - x[2, i]
+        length = np.sqrt(dx * dx + dy * dy + dz * dz)
+        inv = one / length
+        u[0, s], u[1, s], u[2, s] = dx * inv, dy * inv, dz * inv
+        alpha = one - rest[s] * inv
+        if alpha < 0:
+            alpha = 0
+        k = ks[s]
+        ki = k * alpha
+        kd = k * (one - alpha)
+        c_iso[s] = hsq * ki
+        c_dir[s] = hsq * kd + h * cs[s]
+        ud = kd * (u[0, s] * (v[0, j] - v[0, i]) + u[1, s] * (v[1, j] - v[1, i]) + u[2, s] * (v[2, j] - v[2, i]))
+        for dd in range(3):
+            e = ki * (v[dd, j] - v[dd, i]) + ud * u[dd, s]
+            b[dd, i] += h * e
+            b[dd, j] -= h * e
+            w = c_iso[s] + c_dir[s] * u[dd, s] * u[dd, s]
+            diag[dd, i] += w
+            diag[dd, j] += w
+    mu_w = p[P_MU_W]
+    for t in range(tris.shape[0]):
+        ia, ib, ic = tris[t, 0], tris[t, 1], tris[t, 2]
+        e1x, e1y, e1z = x[0, ib] - x[0, ia], x[1, ib] - x[1, ia], x[2, ib] - x[2, ia]
+        e2x, e2y, e2z = x[0, ic] - x[0, ia], x[1, ic] - x[1, ia], x[2, ic] - x[2, ia]
+        nx = e1y * e2z - e1z * e2y
+        ny = e1z * e2x - e1x * e2z
+        nz = e1x * e2y - e1y * e2x
+        nn = np.sqrt(nx * nx + ny * ny + nz * nz)
+        if nn == 0 or mu_w == 0:
+            nw[0, t] = 0
+            nw[1, t] = 0
+            nw[2, t] = 0
+            continue
+        # mu_w A / 9 n_hat n_hat^T = (sqrt(mu_w nn / 18) n_hat)(...)^T with A = nn / 2
+        scale = np.sqrt(mu_w * nn / 18) / nn
+        nw[0, t], nw[1, t], nw[2, t] = nx * scale, ny * scale, nz * scale
+        for dd in range(3):
+            w = h * nw[dd, t] * nw[dd, t]
+            diag[dd, ia] += w
+            diag[dd, ib] += w
+            diag[dd, ic] += w
+    for dd in range(3):
+        for i in range(n):
+            b[dd, i] = h * (f0[dd, i] + b[dd, i])
+    for k in range(pinned.shape[0]):
+        for dd in range(3):
+            b[dd, pinned[k]] = 0
+            dv[dd, pinned[k]] = 0
+    # Preconditioned conjugate gradients on the filtered system.
+    _implicit_operator(dv, q, h, g, mu_d, c_iso, c_dir, u, nw)
+    for dd in range(3):
+        for i in range(n):
+            r[dd, i] = b[dd, i] - q[dd, i]
+            z[dd, i] = r[dd, i] / diag[dd, i]
+            d[dd, i] = z[dd, i]
+    rz = _dot(r, z)
+    bb = _dot(b, b)
+    tol2 = p[P_CG_TOL] * p[P_CG_TOL] * bb
+    iters = 0
+    if _dot(r, r) > tol2 and bb > 0:
+        for it in range(max_iter):
+            iters = it + 1
+            _implicit_operator(d, q, h, g, mu_d, c_iso, c_dir, u, nw)
+            dq = _dot(d, q)
+            if dq <= 0:
+                break
+            alpha = rz / dq
+            for dd in range(3):
+                for i in range(n):
+                    dv[dd, i] += alpha * d[dd, i]
+                    r[dd, i] -= alpha * q[dd, i]
+            if _dot(r, r) <= tol2:
+                break
+            for dd in range(3):
+                for i in range(n):
+                    z[dd, i] = r[dd, i] / diag[dd, i]
+            rz_new = _dot(r, z)
+            beta = rz_new / rz
+            rz = rz_new
+            for dd in range(3):
+                for i in range(n):
+                    d[dd, i] = z[dd, i] + beta * d[dd, i]
+    _axpy(v, v, one, dv)
+    _axpy(x, x, h, v)
+    return iters
+
+
+@njit(parallel=True, **_FAST)
+def advance(X, V, which, method, n_steps, anchors, g, p, max_iter, cg_iters):
+    """Advance the kites ``which`` by ``n_steps`` steps of ``method``; in place, in parallel over kites."""
+    pinned = g[G_PINNED]
+    n = X.shape[2]
+    nst = max(g[G_SI].shape[0], g[G_TRIS].shape[0])
+    span = p[P_H] * n_steps
+    for w in prange(which.shape[0]):
+        k = which[w]
+        x = X[k]
+        v = V[k]
+        for q in range(pinned.shape[0]):
+            i = pinned[q]
+            for d in range(3):
+                v[d, i] = (anchors[k, q, d] - x[d, i]) / span
+        ws = np.zeros((WORKSPACE, 3, n), X.dtype)
+        tmp = np.zeros((3, nst), X.dtype)
+        iters = 0
+        if method == EULER:
+            for _ in range(n_steps):
+                _step_euler(x, v, ws, tmp, g, p)
+        elif method == SYMPLECTIC_EULER:
+            for _ in range(n_steps):
+                _step_symplectic_euler(x, v, ws, tmp, g, p)
+        elif method == MIDPOINT:
+            for _ in range(n_steps):
+                _step_midpoint(x, v, ws, tmp, g, p)
+        elif method == VERLET:
+            accelerations(x, v, ws[0], tmp, g, p)
+            for _ in range(n_steps):
+                _step_verlet(x, v, ws, tmp, g, p)
+        elif method == RK4:
+            for _ in range(n_steps):
+                _step_rk4(x, v, ws, tmp, g, p)
+        else:
+            sw = np.zeros((3, 3, nst), X.dtype)
+            for _ in range(n_steps):
+                iters += _step_implicit_euler(x, v, ws, tmp, g, p, sw, max_iter)
+        cg_iters[k] += iters
+        for q in range(pinned.shape[0]):
+            i = pinned[q]
+            for d in range(3):
+                x[d, i] = anchors[k, q, d]
+                v[d, i] = 0
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def check_kites(X, V, which, si, sj, rest, stretch_limit, ok):
+    """ok[w] = kite which[w] is finite everywhere and no spring exceeds stretch_limit rest lengths.
+
+    Compiled without fastmath, which would let the compiler assume that NaN never occurs.
+    """
+    n = X.shape[2]
+    for w in prange(which.shape[0]):
+        k = which[w]
+        good = True
+        for d in range(3):
+            for i in range(n):
+                if not (np.isfinite(X[k, d, i]) and np.isfinite(V[k, d, i])):
+                    good = False
+        if good:
+            for s in range(si.shape[0]):
+                i = si[s]
+                j = sj[s]
+                dx = X[k, 0, j] - X[k, 0, i]
+                dy = X[k, 1, j] - X[k, 1, i]
+                dz = X[k, 2, j] - X[k, 2, i]
+                lim = stretch_limit * rest[s]
+                if dx * dx + dy * dy + dz * dz > lim * lim:
+                    good = False
+                    break
+        ok[w] = good

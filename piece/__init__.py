@@ -1,0 +1,1 @@
+"""The piece as a whole: the `kites` command and its subcommands."""

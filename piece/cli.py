@@ -1,0 +1,77 @@
+"""The `kites` command: one entry point, a subcommand per role.
+
+Each subcommand lives in the module that owns its meaning and exposes two functions,
+``add_arguments(parser)`` and ``run(args) -> int`` (the exit status); this file only wires
+them up, so a new subcommand is one line in ``COMMANDS``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# (name, module, one-line help, example); nested commands name their parent with a space.
+# fmt: off
+COMMANDS = [
+    ("run", "piece.headless", "fly a scene headless and report what the kites did",
+     "kites run --scene scenes/default.toml --seconds 10"),
+    ("bench accuracy", "bench.accuracy", "error and cost of every integrator over a sweep of dt",
+     "kites bench accuracy --quick --json out/accuracy.json --plot out/frontier.png"),
+    ("bench capacity", "bench.capacity", "steps per second for 1 to 1000 kites, and how many fly in real time",
+     "kites bench capacity --quick --json out/capacity.json"),
+    ("stress", "bench.stress", "which stiffness, dt, wind and mass settings stay stable, with and without the guard",
+     "kites stress --quick --json out/stress.json"),
+]
+# fmt: on
+
+DESCRIPTION = """\
+Kites: cloth-like kite tails simulated by worker processes, streamed over Eclipse Zenoh and
+flown in a browser scene standing in for a CAVE (after "Kites flying in and out of space",
+iGrid 2002)."""
+
+
+def _formatter(prog):
+    return argparse.RawDescriptionHelpFormatter(prog, max_help_position=32)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    examples = "\n".join(f"  {example}" for _, _, _, example in COMMANDS)
+    parser = argparse.ArgumentParser(
+        prog="kites", description=DESCRIPTION, epilog=f"examples:\n{examples}", formatter_class=_formatter
+    )
+    top = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    groups: dict[str, argparse._SubParsersAction] = {}
+    for name, module_name, help_text, example in COMMANDS:
+        module = importlib.import_module(module_name)
+        words = name.split()
+        subparsers = top
+        if len(words) == 2:
+            if words[0] not in groups:
+                group = top.add_parser(words[0], help=f"{words[0]} commands", formatter_class=_formatter)
+                groups[words[0]] = group.add_subparsers(dest="subcommand", metavar="WHAT", required=True)
+            subparsers = groups[words[0]]
+        sub = subparsers.add_parser(
+            words[-1],
+            help=help_text,
+            description=f"{help_text[0].upper()}{help_text[1:]}.",
+            epilog=f"example:\n  {example}",
+            formatter_class=_formatter,
+        )
+        module.add_arguments(sub)
+        sub.set_defaults(_run=module.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args._run(args) or 0)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

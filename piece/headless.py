@@ -1,0 +1,92 @@
+"""`kites run`: fly a scene headless, as fast as the machine allows, and report what the kites did."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+from rich.table import Table
+
+from kite.scene import SceneError, load_scene, scene_flocks
+from kite.stability import INTEGRATORS
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--scene", required=True, type=Path, help="scene file (TOML)")
+    parser.add_argument("--seconds", type=float, default=10.0, help="simulated seconds to fly (default 10)")
+    parser.add_argument("--integrator", choices=INTEGRATORS, help="override the scene's integrator")
+    parser.add_argument("--dt", help='override the scene\'s step: seconds or "auto"')
+    parser.add_argument("--json", type=Path, metavar="PATH", help="write the report as JSON")
+
+
+def run(args: argparse.Namespace) -> int:
+    console = Console()
+    try:
+        scene = load_scene(args.scene)
+    except SceneError as error:
+        console.print(f"[red]error:[/red] {error}")
+        return 2
+    if not (args.seconds > 0 and np.isfinite(args.seconds)):
+        console.print(f"[red]error:[/red] --seconds: must be a number > 0, got {args.seconds}")
+        return 2
+    overrides = {}
+    if args.integrator:
+        overrides["integrator"] = args.integrator
+    if args.dt:
+        try:
+            overrides["dt"] = args.dt if args.dt == "auto" else float(args.dt)
+        except ValueError:
+            console.print(f'[red]error:[/red] --dt: must be seconds or "auto", got {args.dt!r}')
+            return 2
+    if overrides:
+        scene = dataclasses.replace(scene, **overrides)
+    flocks = scene_flocks(scene)
+    frame = 1.0 / scene.fps
+    frames = int(np.ceil(args.seconds / frame))
+    wall0, cpu0 = time.perf_counter(), time.process_time()
+    with Progress(TextColumn("flying"), BarColumn(), TextColumn("{task.completed:.1f}/{task.total:.1f} s"),
+                  TimeRemainingColumn(), console=console, transient=True) as progress:  # fmt: skip
+        task = progress.add_task("fly", total=frames * frame)
+        for _ in range(frames):
+            for flock, _names in flocks:
+                # as many whole steps as fit in a display frame, at least one
+                flock.step(max(1, round(frame / flock.dt)))
+            progress.advance(task, frame)
+    wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
+    kites = []
+    for flock, names in flocks:
+        stretch = flock.stretch()
+        for k, name in enumerate(names):
+            kites.append(
+                {
+                    "name": name,
+                    "integrator": flock.integrator,
+                    "dt": flock.dt,
+                    "head": flock.anchors[k].mean(axis=0).tolist(),
+                    "tail_tip": flock.x[k, flock.topology.cols - 1].tolist(),
+                    "max_stretch": float(stretch[k]),
+                    "guard_events": int(flock.counts.events[k]),
+                    "unrecovered": int(flock.counts.unrecovered[k]),
+                }
+            )
+    sim_time = frames * frame
+    report = {"scene": scene.name, "seconds": sim_time, "wall_s": wall, "cpu_s": cpu,
+              "realtime_factor": sim_time / wall, "kites": kites}  # fmt: skip
+    table = Table(title=f"{scene.name}: {sim_time:.1f} s flown in {wall:.2f} s ({sim_time / wall:.1f}x real time)")
+    for column in ("kite", "integrator", "dt (ms)", "tail tip (m)", "max stretch", "guard events"):
+        table.add_column(column)
+    for k in kites:
+        tip = ", ".join(f"{c:+.2f}" for c in k["tail_tip"])
+        table.add_row(k["name"], k["integrator"], f"{k['dt'] * 1e3:.3f}", tip, f"{k['max_stretch']:.3f}",
+                      str(k["guard_events"]))  # fmt: skip
+    console.print(table)
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(report, indent=2))
+    return 0

@@ -1,0 +1,1 @@
+"""kiteDisplay: the viser browser scene standing in for the CAVE."""
