@@ -49,16 +49,14 @@ from pathlib import Path
 from typing import Literal
 
 from kite.flock import Flock
-from kite.spec import PIN_LAYOUTS, SPEC_FIELDS, KiteSpec, SpecError, preset
+from kite.keys import NAME_PATTERN
+from kite.spec import PIN_LAYOUTS, SPEC_FIELDS, WIND_MAX, KiteSpec, SpecError, preset
 from kite.stability import INTEGRATORS
 
 DT_MIN, DT_MAX = 1e-6, 0.05  # s
 FPS_MIN, FPS_MAX = 1, 240  # frames/s
-WIND_MAX = 100.0  # m/s: the bound on each velocity component, and on speed
 MAX_KITES = 10_000
 DTYPES = ("float32", "float64")
-# Kite and scene names become parts of network keys: no '/', '*', '$', spaces or dots.
-NAME_PATTERN = re.compile(r"[A-Za-z0-9_-]{1,64}")
 
 TOP_KEYS = ("scene", "wind", "kite", "kites")
 SCENE_KEYS = ("name", "integrator", "dt", "dtype", "fps")

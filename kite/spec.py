@@ -34,6 +34,8 @@ SPRING_KINDS = ("structural", "shear", "bend")
 
 # Anchor layouts a scene can name instead of listing points.
 PIN_LAYOUTS = ("head_corners", "head_edge", "none")
+# The strongest wind anything accepts (scene files, the wire), m/s per component and in speed.
+WIND_MAX = 100.0
 PINS_ALLOWED = f"must be one of {', '.join(PIN_LAYOUTS)} or a list of [row, col]"
 
 

@@ -23,6 +23,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--integrator", choices=INTEGRATORS, help="override the scene's integrator")
     parser.add_argument("--dt", help='override the scene\'s step: seconds or "auto"')
     parser.add_argument("--json", type=Path, metavar="PATH", help="write the report as JSON")
+    parser.add_argument("--snapshot", type=Path, metavar="PNG", help="draw the kites at the end of the flight")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -89,4 +90,55 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(report, indent=2))
+    if args.snapshot:
+        draw_snapshot(scene, flocks, args.snapshot)
+        console.print(f"snapshot: {args.snapshot}")
     return 0
+
+
+# Colour bands per imagery name, after Matisse's cut-outs; the viewer's imagery supersedes this.
+PALETTES = {
+    "matisse-bands": ["#1d3f8f", "#f2c230", "#d9412b", "#f4efe1"],
+    "matisse-confetti": ["#e2366f", "#24a4b8", "#f6a51c", "#2a2a72"],
+    "matisse-waves": ["#0f6e8c", "#8fd3e8", "#f4efe1", "#103a5c"],
+    "matisse-leaves": ["#2f7d32", "#f0d43a", "#c8442c", "#1b4d2a"],
+}
+
+
+def draw_snapshot(scene, flocks, path: Path) -> None:
+    """A still of the kites in the CAVE (a 3.05 m cube), drawn with matplotlib."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+    imagery = {k.name: k.spec.imagery for k in scene.kites}
+    fig = plt.figure(figsize=(8, 6), dpi=120)
+    ax = fig.add_subplot(projection="3d")
+    for flock, names in flocks:
+        topo = flock.topology
+        band = (topo.uv[topo.triangles, 0].mean(axis=1) * 12).astype(int)
+        for k, name in enumerate(names):
+            palette = PALETTES.get(imagery[name], PALETTES["matisse-bands"])
+            polys = flock.x[k][topo.triangles]
+            colors = [palette[b % len(palette)] for b in band]
+            ax.add_collection3d(Poly3DCollection(polys, facecolors=colors, edgecolors="none", alpha=0.95))
+    half = 3.048 / 2
+    for a in (-half, half):
+        for b in (-half, half):
+            ax.plot([a, a], [b, b], [0, 2 * half], color="0.6", lw=0.6)
+            ax.plot([a, a], [-half, half], [b + half, b + half], color="0.6", lw=0.6)
+            ax.plot([-half, half], [a, a], [b + half, b + half], color="0.6", lw=0.6)
+    points = np.concatenate([f.x.reshape(-1, 3) for f, _ in flocks])
+    lo, hi = np.minimum(points.min(0), -half), np.maximum(points.max(0), half)
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_zlim(min(lo[2], 0), max(hi[2], 2 * half))
+    ax.set_box_aspect(hi - lo, zoom=1.8)
+    ax.set_axis_off()
+    ax.view_init(elev=28, azim=-60)
+    ax.set_title(f"{scene.name}: {sum(f.n_kites for f, _ in flocks)} kites", fontsize=10)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, bbox_inches="tight")
+    plt.close(fig)

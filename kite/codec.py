@@ -1,0 +1,385 @@
+"""The wire format: every payload Kites sends, as msgpack maps with a version field ``v``.
+
+Encoders take plain values and return bytes; decoders take bytes and return a frozen
+dataclass, or raise ``Rejected(reason)`` with a short reason code (``not-msgpack``,
+``version``, ``field:<name>``, ``non-finite:<name>``, ``range:<name>``, ``shape``, ...).
+A decoder validates type, shape, range and finiteness of every field it returns, so what
+it returns can go straight to the physics. ``Rejections`` counts the drops per key and
+reason and logs each (key, reason) once.
+
+Frames (``kites/sim/<worker>/<kite>/frame``) carry positions in one of two encodings:
+
+- ``f32``: ``pos`` is rows*cols*3 little-endian float32, point ``(r, c)`` at index
+  ``r*cols + c``, x y z per point.
+- ``dpcm8`` (the default, ~0.85 kB for a 5 x 50 kite instead of 3 kB): every coordinate is
+  quantized to the integer grid ``Q = round((p - origin) / q)`` (q = 1 mm, so the error is at
+  most q/2 = 0.5 mm per coordinate, 0.87 mm in 3D) and sent as a residual ``D`` against a
+  prediction from its already-sent neighbours, as an int8 per coordinate in ``res``
+  (rows*cols*3 bytes, same order as f32). A residual outside -127..127 is sent as the byte
+  -128 and its value as the next little-endian int32 of ``ext``. With ``Q[r, c]`` per axis:
+
+      D[0, 0] = Q[0, 0]                 D[0, 1] = Q[0, 1] - Q[0, 0]
+      D[0, c] = Q[0, c] - 2 Q[0, c-1] + Q[0, c-2]             (c >= 2, along the head row)
+      D[1, 0] = Q[1, 0] - Q[0, 0]
+      D[r, 0] = Q[r, 0] - 2 Q[r-1, 0] + Q[r-2, 0]             (r >= 2, down the head column)
+      D[r, c] = Q[r, c] - Q[r, c-1] - Q[r-1, c] + Q[r-1, c-1] (r, c >= 1)
+
+  so a decoder rebuilds row 0 and column 0 by two running sums each, and the rest by a 2D
+  running sum: ``Q[r, c] = Q[r, 0] + Q[0, c] - Q[0, 0] + sum(D[1..r, 1..c])``; then
+  ``p = origin + q * Q``. Each frame stands alone: a lost frame costs nothing later.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import Counter
+from dataclasses import dataclass
+
+import msgpack
+import numpy as np
+
+from kite.keys import NAME_PATTERN
+from kite.spec import WIND_MAX
+
+VERSION = 1
+MAX_PAYLOAD = 4 << 20  # bytes: nothing we send comes near this
+MAX_POINTS = 100_000
+POSITION_LIMIT = 1e4  # m: anything farther from the origin is a broken frame
+DEFAULT_QUANTUM = 0.001  # m
+ENCODINGS = ("dpcm8", "f32")
+ESCAPE = -128
+
+log = logging.getLogger("kites.codec")
+
+
+class Rejected(ValueError):
+    """A payload that must be dropped; ``reason`` is a short code for counting."""
+
+    def __init__(self, reason: str, detail: str = ""):
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+        self.reason = reason
+        self.detail = detail
+
+
+class Rejections:
+    """Counts dropped messages per (key, reason) and logs the first of each."""
+
+    def __init__(self, logger: logging.Logger = log):
+        self.counts: Counter[tuple[str, str]] = Counter()
+        self._log = logger
+
+    def add(self, key: str, error: Rejected) -> None:
+        first = (key, error.reason) not in self.counts
+        self.counts[(key, error.reason)] += 1
+        if first:
+            self._log.warning("dropped a message on %s: %s", key, error)
+
+    @property
+    def total(self) -> int:
+        return sum(self.counts.values())
+
+    def as_dict(self) -> dict[str, dict[str, int]]:
+        out: dict[str, dict[str, int]] = {}
+        for (key, reason), n in self.counts.items():
+            out.setdefault(key, {})[reason] = n
+        return out
+
+
+# -- primitives ----------------------------------------------------------------------------
+
+
+def _pack(fields: dict) -> bytes:
+    return msgpack.packb({"v": VERSION, **fields}, use_bin_type=True)
+
+
+def _unpack(payload) -> dict:
+    raw = bytes(payload)
+    if len(raw) > MAX_PAYLOAD:
+        raise Rejected("too-large", f"{len(raw)} bytes")
+    try:
+        data = msgpack.unpackb(raw, raw=False, strict_map_key=True)
+    except Exception as e:  # msgpack raises several unrelated types for garbage
+        raise Rejected("not-msgpack", type(e).__name__) from None
+    if not isinstance(data, dict):
+        raise Rejected("not-a-map", type(data).__name__)
+    if data.get("v") != VERSION:
+        raise Rejected("version", f"expected v={VERSION}, got {data.get('v')!r}")
+    return data
+
+
+def _field(data: dict, name: str, kinds, optional: bool = False):
+    if name not in data:
+        if optional:
+            return None
+        raise Rejected(f"field:{name}", "missing")
+    value = data[name]
+    if value is None and optional:
+        return None
+    if isinstance(value, bool) and bool not in (kinds if isinstance(kinds, tuple) else (kinds,)):
+        raise Rejected(f"field:{name}", "a boolean")
+    if not isinstance(value, kinds):
+        raise Rejected(f"field:{name}", f"type {type(value).__name__}")
+    return value
+
+
+def _number(data: dict, name: str, lo: float, hi: float, optional: bool = False) -> float | None:
+    value = _field(data, name, (int, float), optional)
+    if value is None:
+        return None
+    value = float(value)
+    if not math.isfinite(value):
+        raise Rejected(f"non-finite:{name}", repr(value))
+    if not lo <= value <= hi:
+        raise Rejected(f"range:{name}", f"{value!r} not in [{lo}, {hi}]")
+    return value
+
+
+def _vector(data: dict, name: str, n: int, limit: float, optional: bool = False) -> tuple[float, ...] | None:
+    value = _field(data, name, (list, tuple), optional)
+    if value is None:
+        return None
+    if len(value) != n:
+        raise Rejected("shape", f"{name} has {len(value)} entries, expected {n}")
+    out = []
+    for c in value:
+        if isinstance(c, bool) or not isinstance(c, (int, float)):
+            raise Rejected(f"field:{name}", f"entry of type {type(c).__name__}")
+        if not math.isfinite(c):
+            raise Rejected(f"non-finite:{name}", repr(c))
+        if abs(c) > limit:
+            raise Rejected(f"range:{name}", f"{c!r} beyond +-{limit:g}")
+        out.append(float(c))
+    return tuple(out)
+
+
+def _name(data: dict, name: str, optional: bool = False) -> str | None:
+    value = _field(data, name, str, optional)
+    if value is not None and not NAME_PATTERN.fullmatch(value):
+        raise Rejected(f"field:{name}", f"{value[:40]!r} is not [A-Za-z0-9_-]{{1,64}}")
+    return value
+
+
+def _text(data: dict, name: str, limit: int = 200) -> str:
+    value = _field(data, name, str, optional=True) or ""
+    if len(value) > limit:
+        raise Rejected(f"range:{name}", f"longer than {limit} characters")
+    return value
+
+
+# -- wind ------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Wind:
+    velocity: tuple[float, float, float]  # m/s
+    origin: str  # who set it (a display client, a tool)
+    time: float  # unix seconds at the sender
+
+
+def encode_wind(velocity, origin: str = "", time: float = 0.0) -> bytes:
+    return _pack({"velocity": [float(c) for c in velocity], "origin": origin, "time": float(time)})
+
+
+def decode_wind(payload) -> Wind:
+    d = _unpack(payload)
+    return Wind(_vector(d, "velocity", 3, WIND_MAX), _text(d, "origin"), _number(d, "time", 0, 1e11, True) or 0.0)
+
+
+# -- frames ----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Frame:
+    worker: str
+    kite: str
+    seq: int  # per kite, +1 a frame
+    t_sim: float  # s of simulated time
+    t_send: float  # unix seconds at the sender
+    rows: int
+    cols: int
+    positions: np.ndarray  # (rows * cols, 3) float32, m
+    encoding: str
+    nbytes: int  # size on the wire
+
+
+def _residuals(q: np.ndarray) -> np.ndarray:
+    """D from Q, both (R, C, 3) int64; see the module docstring."""
+    d = np.empty_like(q)
+    d[0, 0] = q[0, 0]
+    d[0, 1] = q[0, 1] - q[0, 0]
+    d[0, 2:] = q[0, 2:] - 2 * q[0, 1:-1] + q[0, :-2]
+    d[1, 0] = q[1, 0] - q[0, 0]
+    d[2:, 0] = q[2:, 0] - 2 * q[1:-1, 0] + q[:-2, 0]
+    d[1:, 1:] = q[1:, 1:] - q[1:, :-1] - q[:-1, 1:] + q[:-1, :-1]
+    return d
+
+
+def _integrate(d: np.ndarray) -> np.ndarray:
+    """Q from D: the inverse of ``_residuals``."""
+    q = np.empty_like(d)
+    q[0, 0] = d[0, 0]
+    q[0, 1:] = d[0, 0] + np.cumsum(np.cumsum(d[0, 1:], axis=0), axis=0)
+    q[1:, 0] = d[0, 0] + np.cumsum(np.cumsum(d[1:, 0], axis=0), axis=0)
+    q[1:, 1:] = q[1:, :1] + q[:1, 1:] - q[0, 0] + np.cumsum(np.cumsum(d[1:, 1:], axis=0), axis=1)
+    return q
+
+
+def encode_frame(
+    worker: str,
+    kite: str,
+    seq: int,
+    t_sim: float,
+    t_send: float,
+    rows: int,
+    cols: int,
+    positions: np.ndarray,
+    encoding: str = "dpcm8",
+    quantum: float = DEFAULT_QUANTUM,
+) -> bytes:
+    """positions: (rows * cols, 3), m."""
+    p = np.asarray(positions, np.float64).reshape(rows, cols, 3)
+    head = {"worker": worker, "kite": kite, "seq": int(seq), "t_sim": float(t_sim), "t_send": float(t_send),
+            "rows": int(rows), "cols": int(cols), "enc": encoding}  # fmt: skip
+    if encoding == "f32":
+        return _pack({**head, "pos": p.astype("<f4").tobytes()})
+    if encoding != "dpcm8":
+        raise ValueError(f"encoding: must be one of {', '.join(ENCODINGS)}, got {encoding!r}")
+    origin = p[0, 0].copy()
+    grid = np.rint((p - origin) / quantum).astype(np.int64)
+    d = _residuals(grid).reshape(-1)
+    wide = np.abs(d) > 127
+    res = np.where(wide, ESCAPE, d).astype(np.int8)
+    ext = d[wide].astype("<i4")
+    return _pack({**head, "q": float(quantum), "origin": origin.tolist(), "res": res.tobytes(), "ext": ext.tobytes()})
+
+
+def decode_frame(payload) -> Frame:
+    raw = bytes(payload)
+    d = _unpack(raw)
+    worker, kite = _name(d, "worker"), _name(d, "kite")
+    seq = _field(d, "seq", int)
+    if seq < 0:
+        raise Rejected("range:seq", repr(seq))
+    t_sim, t_send = _number(d, "t_sim", 0, 1e12), _number(d, "t_send", 0, 1e11)
+    rows, cols = _field(d, "rows", int), _field(d, "cols", int)
+    if rows < 2 or cols < 3 or rows * cols > MAX_POINTS:
+        raise Rejected("shape", f"{rows} x {cols} points")
+    n = rows * cols * 3
+    enc = _field(d, "enc", str)
+    if enc == "f32":
+        pos = _field(d, "pos", bytes)
+        if len(pos) != 4 * n:
+            raise Rejected("shape", f"pos has {len(pos)} bytes, expected {4 * n}")
+        positions = np.frombuffer(pos, "<f4").astype(np.float32).reshape(-1, 3)
+        if not np.all(np.isfinite(positions)):
+            raise Rejected("non-finite:pos")
+    elif enc == "dpcm8":
+        quantum = _number(d, "q", 1e-6, 1.0)
+        origin = np.array(_vector(d, "origin", 3, POSITION_LIMIT))
+        res, ext = _field(d, "res", bytes), _field(d, "ext", bytes)
+        if len(res) != n:
+            raise Rejected("shape", f"res has {len(res)} bytes, expected {n}")
+        r = np.frombuffer(res, np.int8).astype(np.int64)
+        escaped = np.flatnonzero(r == ESCAPE)
+        if len(ext) != 4 * len(escaped):
+            raise Rejected("shape", f"ext has {len(ext)} bytes for {len(escaped)} escapes")
+        r[escaped] = np.frombuffer(ext, "<i4")
+        grid = _integrate(r.reshape(rows, cols, 3))
+        positions = (origin + quantum * grid).reshape(-1, 3)
+        if np.abs(positions).max() > POSITION_LIMIT:
+            raise Rejected("range:pos", f"a point beyond {POSITION_LIMIT:g} m")
+        positions = positions.astype(np.float32)
+    else:
+        raise Rejected("field:enc", f"{str(enc)[:20]!r} is not one of {', '.join(ENCODINGS)}")
+    return Frame(worker, kite, seq, t_sim, t_send, rows, cols, positions, enc, len(raw))
+
+
+# -- commands to a worker ------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Anchor:
+    head: tuple[float, float, float]  # new head centre, m
+    heading: float | None  # radians, or None to keep it
+    origin: str
+    time: float
+
+
+def encode_anchor(head, heading: float | None = None, origin: str = "", time: float = 0.0) -> bytes:
+    fields = {"head": [float(c) for c in head], "origin": origin, "time": float(time)}
+    if heading is not None:
+        fields["heading"] = float(heading)
+    return _pack(fields)
+
+
+def decode_anchor(payload) -> Anchor:
+    d = _unpack(payload)
+    return Anchor(
+        _vector(d, "head", 3, 1000.0),
+        _number(d, "heading", -1e3, 1e3, optional=True),
+        _text(d, "origin"),
+        _number(d, "time", 0, 1e11, True) or 0.0,
+    )
+
+
+@dataclass(frozen=True)
+class Imagery:
+    imagery: str
+
+
+def encode_imagery(imagery: str) -> bytes:
+    return _pack({"imagery": imagery})
+
+
+def decode_imagery(payload) -> Imagery:
+    return Imagery(_name(_unpack(payload), "imagery"))
+
+
+# -- what a worker reports ----------------------------------------------------------------------
+
+
+def encode_status(**fields) -> bytes:
+    """A worker's status: a flat map; see the README's key space page for the fields."""
+    return _pack(fields)
+
+
+def decode_status(payload) -> dict:
+    d = _unpack(payload)
+    _name(d, "worker")
+    for name in ("steps_per_s", "realtime_factor", "step_cost_ms", "lag_s"):
+        _number(d, name, 0, 1e12, optional=True)
+    _field(d, "kites", list)
+    return d
+
+
+@dataclass(frozen=True)
+class Camera:
+    position: tuple[float, float, float]
+    wxyz: tuple[float, float, float, float]
+    fov: float  # radians
+    look_at: tuple[float, float, float]
+    time: float
+
+
+def encode_camera(position, wxyz, fov: float, look_at, time: float = 0.0) -> bytes:
+    return _pack({"position": [float(c) for c in position], "wxyz": [float(c) for c in wxyz], "fov": float(fov),
+                  "look_at": [float(c) for c in look_at], "time": float(time)})  # fmt: skip
+
+
+def decode_camera(payload) -> Camera:
+    d = _unpack(payload)
+    wxyz = _vector(d, "wxyz", 4, 1.01)
+    if abs(math.sqrt(sum(c * c for c in wxyz)) - 1) > 1e-3:
+        raise Rejected("range:wxyz", "not a unit quaternion")
+    return Camera(_vector(d, "position", 3, 1e4), wxyz, _number(d, "fov", 1e-3, math.pi),
+                  _vector(d, "look_at", 3, 1e4), _number(d, "time", 0, 1e11, True) or 0.0)  # fmt: skip
+
+
+def encode_map(fields: dict) -> bytes:
+    """A versioned map for the payloads that are plain records (scene entries, control, replies)."""
+    return _pack(fields)
+
+
+def decode_map(payload) -> dict:
+    return _unpack(payload)

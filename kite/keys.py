@@ -1,0 +1,143 @@
+"""The key space: every Zenoh key and key expression Kites uses, built in this one module.
+
+QUANTA, the 2002 system's middleware, kept binary values under keys shaped like Unix paths and
+reflected stored values to every client. Zenoh key expressions are the same idea, with
+wildcards (``*`` one chunk, ``**`` any number) and storages that answer ``get``.
+
+| key                                   | kind                   | payload (kite.codec)  |
+|---------------------------------------|------------------------|-----------------------|
+| ``kites/wind``                        | stored                 | Wind                  |
+| ``kites/scene/<kite>``                | stored                 | SceneEntry            |
+| ``kites/sim/<worker>/<kite>/frame``   | stream, best effort    | Frame                 |
+| ``kites/sim/<worker>/status``         | stream, 2 Hz           | Status                |
+| ``kites/sim/<worker>/<kite>/anchor``  | command (put)          | Anchor                |
+| ``kites/sim/<worker>/<kite>/imagery`` | command (put)          | Imagery               |
+| ``kites/sim/<worker>/control``        | queryable (get)        | Control -> Reply      |
+| ``kites/display/<client>/camera``     | stream, <= 10 Hz       | Camera                |
+| ``kites/alive/sim/<worker>``          | liveliness token       | (none)                |
+| ``kites/alive/display/<client>``      | liveliness token       | (none)                |
+
+Worker, kite and client names are one key chunk each: ``[A-Za-z0-9_-]{1,64}``.
+"""
+
+from __future__ import annotations
+
+import re
+
+ROOT = "kites"
+NAME_PATTERN = re.compile(r"[A-Za-z0-9_-]{1,64}")
+
+WIND = f"{ROOT}/wind"
+SCENE_ALL = f"{ROOT}/scene/**"
+# What the storage keeps (the router's own storage and zenohd's storage-manager alike).
+STORED = (WIND, SCENE_ALL)
+FRAMES_ALL = f"{ROOT}/sim/*/*/frame"
+STATUS_ALL = f"{ROOT}/sim/*/status"
+CAMERAS_ALL = f"{ROOT}/display/*/camera"
+ALIVE_SIMS = f"{ROOT}/alive/sim/*"
+ALIVE_DISPLAYS = f"{ROOT}/alive/display/*"
+
+
+class BadKey(ValueError):
+    """A name that cannot be one key chunk, or a key that is not of the expected shape."""
+
+
+def check_name(name: str, what: str = "name") -> str:
+    if not isinstance(name, str) or not NAME_PATTERN.fullmatch(name):
+        raise BadKey(f"{what}: must match [A-Za-z0-9_-]{{1,64}}, got {name!r}")
+    return name
+
+
+def scene(kite: str) -> str:
+    return f"{ROOT}/scene/{check_name(kite, 'kite')}"
+
+
+def frame(worker: str, kite: str) -> str:
+    return f"{ROOT}/sim/{check_name(worker, 'worker')}/{check_name(kite, 'kite')}/frame"
+
+
+def frames_of(worker: str) -> str:
+    return f"{ROOT}/sim/{check_name(worker, 'worker')}/*/frame"
+
+
+def status(worker: str) -> str:
+    return f"{ROOT}/sim/{check_name(worker, 'worker')}/status"
+
+
+def anchor(worker: str, kite: str) -> str:
+    return f"{ROOT}/sim/{check_name(worker, 'worker')}/{check_name(kite, 'kite')}/anchor"
+
+
+def anchors_of(worker: str) -> str:
+    return f"{ROOT}/sim/{check_name(worker, 'worker')}/*/anchor"
+
+
+def imagery(worker: str, kite: str) -> str:
+    return f"{ROOT}/sim/{check_name(worker, 'worker')}/{check_name(kite, 'kite')}/imagery"
+
+
+def imagery_of(worker: str) -> str:
+    return f"{ROOT}/sim/{check_name(worker, 'worker')}/*/imagery"
+
+
+def control(worker: str) -> str:
+    return f"{ROOT}/sim/{check_name(worker, 'worker')}/control"
+
+
+def camera(client: str) -> str:
+    return f"{ROOT}/display/{check_name(client, 'client')}/camera"
+
+
+def alive_sim(worker: str) -> str:
+    return f"{ROOT}/alive/sim/{check_name(worker, 'worker')}"
+
+
+def alive_display(client: str) -> str:
+    return f"{ROOT}/alive/display/{check_name(client, 'client')}"
+
+
+def _chunks(key: str, shape: tuple[str, ...]) -> list[str]:
+    """The named chunks of ``key`` if it has ``shape`` ('' marks a name chunk), else BadKey."""
+    parts = str(key).split("/")
+    if len(parts) != len(shape) or any(s and p != s for p, s in zip(parts, shape, strict=True)):
+        raise BadKey(f"not a {'/'.join(s or '<name>' for s in shape)} key: {key!r}")
+    names = [p for p, s in zip(parts, shape, strict=True) if not s]
+    for n in names:
+        check_name(n)
+    return names
+
+
+def parse_frame(key: str) -> tuple[str, str]:
+    """(worker, kite) of a frame key."""
+    worker, kite = _chunks(key, (ROOT, "sim", "", "", "frame"))
+    return worker, kite
+
+
+def parse_kite_command(key: str) -> tuple[str, str, str]:
+    """(worker, kite, command) of an anchor or imagery key."""
+    parts = str(key).split("/")
+    command = parts[-1] if parts else ""
+    if command not in ("anchor", "imagery"):
+        raise BadKey(f"not a kite command key: {key!r}")
+    worker, kite = _chunks(key, (ROOT, "sim", "", "", command))
+    return worker, kite, command
+
+
+def parse_status(key: str) -> str:
+    return _chunks(key, (ROOT, "sim", "", "status"))[0]
+
+
+def parse_scene(key: str) -> str:
+    return _chunks(key, (ROOT, "scene", ""))[0]
+
+
+def parse_camera(key: str) -> str:
+    return _chunks(key, (ROOT, "display", "", "camera"))[0]
+
+
+def parse_alive_sim(key: str) -> str:
+    return _chunks(key, (ROOT, "alive", "sim", ""))[0]
+
+
+def parse_alive_display(key: str) -> str:
+    return _chunks(key, (ROOT, "alive", "display", ""))[0]

@@ -1,0 +1,40 @@
+"""Opening a Zenoh session the Kites way: one place for the configuration every process uses.
+
+Keeping this in one place stops the router, the workers and the viewer from drifting apart
+on mode, endpoints, scouting and timeouts.
+"""
+
+from __future__ import annotations
+
+import json
+
+import zenoh
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+def config(mode: str, connect=(), listen=(), connect_timeout_ms: int | None = None) -> zenoh.Config:
+    """A zenoh.Config for ``mode`` ("router", "client" or "peer").
+
+    Multicast scouting is off: Kites processes find each other through the endpoints they
+    are given, never by chance on a shared network. ``connect_timeout_ms``: how long
+    ``zenoh.open`` waits for an endpoint (-1: for ever; None: zenoh's default, which fails at
+    once when nothing listens).
+    """
+    if mode not in ("router", "client", "peer"):
+        raise ValueError(f"mode: must be router, client or peer, got {mode!r}")
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if connect_timeout_ms is not None:
+        conf.insert_json5("connect/timeout_ms", json.dumps(int(connect_timeout_ms)))
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    return conf
+
+
+def open_session(mode: str, connect=(), listen=(), connect_timeout_ms: int | None = None) -> zenoh.Session:
+    """``zenoh.open`` on ``config(...)``; use it as a context manager (``with open_session(...) as s:``)."""
+    return zenoh.open(config(mode, connect, listen, connect_timeout_ms))
