@@ -13,7 +13,8 @@ Frames (``kites/sim/<worker>/<kite>/frame``) carry positions in one of two encod
   ``r*cols + c``, x y z per point.
 - ``dpcm8`` (the default, ~0.85 kB for a 5 x 50 kite instead of 3 kB): every coordinate is
   quantized to the integer grid ``Q = round((p - origin) / q)`` (q = 1 mm, so the error is at
-  most q/2 = 0.5 mm per coordinate, 0.87 mm in 3D) and sent as a residual ``D`` against a
+  most q/2 = 0.5 mm per coordinate, 0.87 mm in 3D, plus the float32 rounding of the decoded
+  point: half a float32 ulp, 0.5 um within 10 m) and sent as a residual ``D`` against a
   prediction from its already-sent neighbours, as an int8 per coordinate in ``res``
   (rows*cols*3 bytes, same order as f32). A residual outside -127..127 is sent as the byte
   -128 and its value as the next little-endian int32 of ``ext``. With ``Q[r, c]`` per axis:
@@ -103,8 +104,9 @@ def _unpack(payload) -> dict:
         raise Rejected("not-msgpack", type(e).__name__) from None
     if not isinstance(data, dict):
         raise Rejected("not-a-map", type(data).__name__)
-    if data.get("v") != VERSION:
-        raise Rejected("version", f"expected v={VERSION}, got {data.get('v')!r}")
+    version = data.get("v")
+    if type(version) is not int or version != VERSION:  # not True or 1.0, which equal 1
+        raise Rejected("version", f"expected v={VERSION}, got {version!r}")
     return data
 
 
@@ -246,7 +248,11 @@ def encode_frame(
     if encoding != "dpcm8":
         raise ValueError(f"encoding: must be one of {', '.join(ENCODINGS)}, got {encoding!r}")
     origin = p[0, 0].copy()
-    grid = np.rint((p - origin) / quantum).astype(np.int64)
+    steps = (p - origin) / quantum
+    # |Q| <= 2**28 keeps every residual (at most 4 |Q|) well inside ext's int32; False for NaN too.
+    if not np.all(np.abs(steps) < 2**28):
+        raise ValueError(f"positions: must be finite and within 2**28 quanta ({quantum:g} m) of point 0")
+    grid = np.rint(steps).astype(np.int64)
     d = _residuals(grid).reshape(-1)
     wide = np.abs(d) > 127
     res = np.where(wide, ESCAPE, d).astype(np.int8)
@@ -274,6 +280,8 @@ def decode_frame(payload) -> Frame:
         positions = np.frombuffer(pos, "<f4").astype(np.float32).reshape(-1, 3)
         if not np.all(np.isfinite(positions)):
             raise Rejected("non-finite:pos")
+        if np.abs(positions).max() > POSITION_LIMIT:
+            raise Rejected("range:pos", f"a point beyond {POSITION_LIMIT:g} m")
     elif enc == "dpcm8":
         quantum = _number(d, "q", 1e-6, 1.0)
         origin = np.array(_vector(d, "origin", 3, POSITION_LIMIT))

@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 from kite import kernels
@@ -45,7 +46,16 @@ class GuardCounts:
     events: np.ndarray  # calls in which the kite failed the check at full dt
     subdivisions: np.ndarray  # retries at a smaller dt
     unrecovered: np.ndarray  # calls after which the kite was frozen at its last good state
-    cg_iterations: np.ndarray = field(default=None)  # implicit_euler: CG iterations so far
+    cg: np.ndarray = field(default=None)  # (K, 2) implicit_euler: CG iterations, solves that hit the cap
+
+    @property
+    def cg_iterations(self) -> np.ndarray:
+        return self.cg[:, 0]
+
+    @property
+    def cg_unconverged(self) -> np.ndarray:
+        """Backward Euler steps whose CG solve stopped at CG_MAX_ITER before converging."""
+        return self.cg[:, 1]
 
 
 class Flock:
@@ -96,7 +106,7 @@ class Flock:
         self._v = np.zeros((0, 3, n), t)
         self.anchors = np.zeros((0, len(self._pinned), 3), t)
         self.headings = np.zeros(0)
-        self.counts = GuardCounts(*(np.zeros(0, np.int64) for _ in range(4)))
+        self.counts = GuardCounts(*(np.zeros(0, np.int64) for _ in range(3)), np.zeros((0, 2), np.int64))
         heads = np.asarray(heads, float).reshape(-1, 3)
         headings = np.zeros(len(heads)) if headings is None else np.asarray(headings, float).reshape(-1)
         for head, heading in zip(heads, headings, strict=True):
@@ -131,8 +141,9 @@ class Flock:
         self._v = np.concatenate([self._v, np.zeros((1, *rest.T.shape), self.dtype)])
         self.anchors = np.concatenate([self.anchors, rest[None, self._pinned].astype(self.dtype)])
         self.headings = np.append(self.headings, heading)
-        for name in ("events", "subdivisions", "unrecovered", "cg_iterations"):
+        for name in ("events", "subdivisions", "unrecovered"):
             setattr(self.counts, name, np.append(getattr(self.counts, name), 0))
+        self.counts.cg = np.concatenate([self.counts.cg, np.zeros((1, 2), np.int64)])
         return self.n_kites - 1
 
     def remove_kite(self, index: int) -> None:
@@ -141,7 +152,7 @@ class Flock:
             raise IndexError(f"kite index {index} out of range 0..{self.n_kites - 1}")
         self._x, self._v, self.anchors = self._x[keep], self._v[keep], self.anchors[keep]
         self.headings = self.headings[keep]
-        for name in ("events", "subdivisions", "unrecovered", "cg_iterations"):
+        for name in ("events", "subdivisions", "unrecovered", "cg"):
             setattr(self.counts, name, getattr(self.counts, name)[keep])
 
     def move_head(self, index: int, head, heading: float | None = None) -> None:
@@ -189,9 +200,10 @@ class Flock:
     # -- stepping ----------------------------------------------------------------------
 
     def _advance(self, which: np.ndarray, dt: float, n_steps: int) -> None:
-        kernels.advance(
+        run = kernels.advance if len(which) > 1 and numba.get_num_threads() > 1 else kernels.advance_serial
+        run(
             self._x, self._v, which, METHOD_CODES[self.integrator], n_steps, self.anchors, self._g,
-            self.params(dt), CG_MAX_ITER, self.counts.cg_iterations,
+            self.params(dt), CG_MAX_ITER, self.counts.cg,
         )  # fmt: skip
 
     def _check(self, which: np.ndarray) -> np.ndarray:

@@ -452,50 +452,70 @@ def _step_implicit_euler(x, v, ws, tmp, g, p, sw, max_iter):
     return iters
 
 
-@njit(parallel=True, **_FAST)
-def advance(X, V, which, method, n_steps, anchors, g, p, max_iter, cg_iters):
-    """Advance the kites ``which`` by ``n_steps`` steps of ``method``; in place, in parallel over kites."""
+@njit(**_FAST)
+def _advance_kite(x, v, anchors, method, n_steps, g, p, max_iter, cg):
+    """One kite (x, v: (3, N); anchors: (P, 3)) by ``n_steps`` steps of ``method``.
+
+    cg: (2,) int64, incremented by the CG iterations and the solves that hit ``max_iter``.
+    """
     pinned = g[G_PINNED]
-    n = X.shape[2]
+    n = x.shape[1]
     nst = max(g[G_SI].shape[0], g[G_TRIS].shape[0])
     span = p[P_H] * n_steps
+    for q in range(pinned.shape[0]):
+        i = pinned[q]
+        for d in range(3):
+            v[d, i] = (anchors[q, d] - x[d, i]) / span
+    ws = np.zeros((WORKSPACE, 3, n), x.dtype)
+    tmp = np.zeros((3, nst), x.dtype)
+    if method == EULER:
+        for _ in range(n_steps):
+            _step_euler(x, v, ws, tmp, g, p)
+    elif method == SYMPLECTIC_EULER:
+        for _ in range(n_steps):
+            _step_symplectic_euler(x, v, ws, tmp, g, p)
+    elif method == MIDPOINT:
+        for _ in range(n_steps):
+            _step_midpoint(x, v, ws, tmp, g, p)
+    elif method == VERLET:
+        accelerations(x, v, ws[0], tmp, g, p)
+        for _ in range(n_steps):
+            _step_verlet(x, v, ws, tmp, g, p)
+    elif method == RK4:
+        for _ in range(n_steps):
+            _step_rk4(x, v, ws, tmp, g, p)
+    else:
+        sw = np.zeros((3, 3, nst), x.dtype)
+        for _ in range(n_steps):
+            iters = _step_implicit_euler(x, v, ws, tmp, g, p, sw, max_iter)
+            cg[0] += iters
+            if iters >= max_iter:
+                cg[1] += 1
+    for q in range(pinned.shape[0]):
+        i = pinned[q]
+        for d in range(3):
+            x[d, i] = anchors[q, d]
+            v[d, i] = 0
+
+
+@njit(parallel=True, **_FAST)
+def advance(X, V, which, method, n_steps, anchors, g, p, max_iter, cg):
+    """Advance the kites ``which`` by ``n_steps`` steps of ``method``; in place, in parallel over kites.
+
+    cg: (K, 2) int64 per-kite CG counters (see ``_advance_kite``).
+    """
     for w in prange(which.shape[0]):
         k = which[w]
-        x = X[k]
-        v = V[k]
-        for q in range(pinned.shape[0]):
-            i = pinned[q]
-            for d in range(3):
-                v[d, i] = (anchors[k, q, d] - x[d, i]) / span
-        ws = np.zeros((WORKSPACE, 3, n), X.dtype)
-        tmp = np.zeros((3, nst), X.dtype)
-        iters = 0
-        if method == EULER:
-            for _ in range(n_steps):
-                _step_euler(x, v, ws, tmp, g, p)
-        elif method == SYMPLECTIC_EULER:
-            for _ in range(n_steps):
-                _step_symplectic_euler(x, v, ws, tmp, g, p)
-        elif method == MIDPOINT:
-            for _ in range(n_steps):
-                _step_midpoint(x, v, ws, tmp, g, p)
-        elif method == VERLET:
-            accelerations(x, v, ws[0], tmp, g, p)
-            for _ in range(n_steps):
-                _step_verlet(x, v, ws, tmp, g, p)
-        elif method == RK4:
-            for _ in range(n_steps):
-                _step_rk4(x, v, ws, tmp, g, p)
-        else:
-            sw = np.zeros((3, 3, nst), X.dtype)
-            for _ in range(n_steps):
-                iters += _step_implicit_euler(x, v, ws, tmp, g, p, sw, max_iter)
-        cg_iters[k] += iters
-        for q in range(pinned.shape[0]):
-            i = pinned[q]
-            for d in range(3):
-                x[d, i] = anchors[k, q, d]
-                v[d, i] = 0
+        _advance_kite(X[k], V[k], anchors[k], method, n_steps, g, p, max_iter, cg[k])
+
+
+@njit(**_FAST)
+def advance_serial(X, V, which, method, n_steps, anchors, g, p, max_iter, cg):
+    """``advance`` on the calling thread: for one kite, where starting a parallel region costs
+    more than the work (milliseconds on a loaded machine, against microseconds of stepping)."""
+    for w in range(which.shape[0]):
+        k = which[w]
+        _advance_kite(X[k], V[k], anchors[k], method, n_steps, g, p, max_iter, cg[k])
 
 
 @njit(cache=True, parallel=True, nogil=True)

@@ -120,16 +120,20 @@ def spectral_radius(method: str, h: float, omega: float, gamma: float) -> float:
 
 
 def predicted_stable_dt(method: str, omega: float, gamma: float) -> float | None:
-    """Largest dt at which ``method`` does not amplify the mode (omega, gamma); None if unlimited."""
+    """Largest dt at which ``method`` does not amplify the mode (omega, gamma).
+
+    None if there is no limit (A-stable); 0.0 if the method amplifies the mode at every step
+    (explicit Euler or midpoint on an undamped oscillator).
+    """
     if method == "implicit_euler":
         return None
 
     def stable(h):
         return spectral_radius(method, h, omega, gamma) <= 1 + 1e-12
 
-    lo = 1e-3 / omega
+    lo = 1e-6 / omega
     if not stable(lo):
-        lo = 1e-9
+        return 0.0  # unstable at any useful step: explicit Euler or midpoint without damping
     hi = lo
     while stable(hi):
         lo, hi = hi, hi * 1.5
@@ -145,4 +149,6 @@ def auto_dt(spec: KiteSpec, method: str) -> float:
     """The step `dt = "auto"` picks: a safe fraction of the predicted limit."""
     mode = stiffest_mode(spec)
     limit = predicted_stable_dt(method, mode.omega, mode.damping_rate)
+    if limit == 0.0:
+        raise ValueError(f"dt: {method} has no stable step for this kite without drag; pick another integrator")
     return AUTO_IMPLICIT_DT if limit is None else AUTO_SAFETY * limit

@@ -1,0 +1,706 @@
+"""The wire format: every payload round-trips, dpcm8 keeps its error bound and its size, every bad
+payload is rejected with its reason code, no garbage raises anything else, and docs/wire.md's
+reference decoder and example client agree with the code."""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import re
+import socket
+import subprocess
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+
+from kite import codec, keys
+from kite.codec import Rejected, Rejections
+from kite.flock import Flock
+from kite.spec import WIND_MAX, KiteSpec
+
+WIRE_MD = Path(__file__).resolve().parents[2] / "docs" / "wire.md"
+Q = codec.DEFAULT_QUANTUM
+FRAME_BUDGET = 0.5e6 / 8 / 60  # bytes: 0.5 Mbit/s at 60 frames/s, 1041.7
+
+
+@pytest.fixture(scope="module")
+def flown() -> np.ndarray:
+    """A default kite after 3 s of flight in a 5 m/s wind: (250, 3) float32, m."""
+    flock = Flock(KiteSpec(), heads=[(0, 0, 2.5)], wind=(0, 5, 2))
+    for _ in range(60):
+        flock.step(30)
+    return flock.x[0].copy()
+
+
+def smooth_kite(rng: np.random.Generator, rows: int = 5, cols: int = 50) -> np.ndarray:
+    """A random smooth tail: a centre line bent by a few low sines, a random width: (rows * cols, 3)."""
+    u = np.linspace(0.0, 1.0, cols)[:, None]
+    length, width = rng.uniform(1, 15), rng.uniform(0.1, 1.5)
+    head = rng.uniform([-100, -100, 0], [100, 100, 30])
+    k = np.arange(1, 4)[:, None, None]
+    bend = (rng.normal(0, 0.2, (3, 1, 3)) * length / k * np.sin(k * np.pi * u + rng.uniform(0, 6, (3, 1, 3)))).sum(0)
+    centre = head + u * length * rng.normal(size=3) / math.sqrt(3) + bend
+    side = rng.normal(size=3)
+    across = np.linspace(-0.5, 0.5, rows)[:, None, None] * width * side / np.linalg.norm(side)
+    return (centre[None] + across).reshape(rows * cols, 3)
+
+
+def wild_kite(rng: np.random.Generator, rows: int = 5, cols: int = 50) -> np.ndarray:
+    """Independent normal noise of std 3 m around a random head: residuals far beyond int8, escapes."""
+    return rng.uniform(-100, 100, 3) + rng.normal(0, 3, (rows * cols, 3))
+
+
+def frame_payload(positions, rows: int = 5, cols: int = 50, **kwargs) -> bytes:
+    return codec.encode_frame("w1", "k1", 7, 1.5, 1.7e9, rows, cols, positions, **kwargs)
+
+
+def fields(payload: bytes) -> dict:
+    return msgpack.unpackb(payload, raw=False)
+
+
+def repack(payload: bytes, **changes) -> bytes:
+    """``payload`` with fields changed; a value of ``...`` deletes the field."""
+    d = fields(payload)
+    for name, value in changes.items():
+        if value is ...:
+            del d[name]
+        else:
+            d[name] = value
+    return msgpack.packb(d, use_bin_type=True)
+
+
+def packed(**fields_) -> bytes:
+    return msgpack.packb({"v": 1, **fields_}, use_bin_type=True)
+
+
+def reason(decode, payload) -> str:
+    with pytest.raises(Rejected) as info:
+        decode(payload)
+    return info.value.reason
+
+
+def escapes(payload: bytes) -> int:
+    return int((np.frombuffer(fields(payload)["res"], np.int8) == codec.ESCAPE).sum())
+
+
+def float32_slack(p: np.ndarray, q: float) -> float:
+    """Half a float32 ulp at the largest coordinate: what returning float32 adds to the q/2 bound."""
+    return float(np.spacing(np.float32(np.abs(p).max() + q))) / 2
+
+
+def assert_within_half_quantum(decoded: np.ndarray, p: np.ndarray, q: float, slack: float = 0.0) -> None:
+    err = np.asarray(decoded, np.float64) - np.asarray(p, np.float64)
+    assert np.abs(err).max() <= q / 2 + slack + 1e-9
+    assert np.linalg.norm(err, axis=1).max() <= math.sqrt(3) * (q / 2 + slack) + 1e-9
+
+
+# -- round trips --------------------------------------------------------------------------------
+
+
+def test_wind_round_trips():
+    wind = codec.decode_wind(codec.encode_wind((1, -2.5, 0.25), "cave", 1.7e9))
+    assert wind == codec.Wind((1.0, -2.5, 0.25), "cave", 1.7e9)
+    assert codec.decode_wind(codec.encode_wind([0, 0, WIND_MAX])) == codec.Wind((0.0, 0.0, WIND_MAX), "", 0.0)
+
+
+def test_wind_time_and_origin_are_optional():
+    assert codec.decode_wind(packed(velocity=[1, 2, 3])) == codec.Wind((1.0, 2.0, 3.0), "", 0.0)
+    assert codec.decode_wind(packed(velocity=[1, 2, 3], time=None)).time == 0.0
+
+
+@pytest.mark.parametrize("encoding", codec.ENCODINGS)
+def test_frame_header_round_trips(flown, encoding):
+    payload = frame_payload(flown, encoding=encoding)
+    frame = codec.decode_frame(payload)
+    assert (frame.worker, frame.kite, frame.seq, frame.t_sim, frame.t_send) == ("w1", "k1", 7, 1.5, 1.7e9)
+    assert (frame.rows, frame.cols, frame.encoding, frame.nbytes) == (5, 50, encoding, len(payload))
+    assert frame.positions.shape == (250, 3) and frame.positions.dtype == np.float32
+    assert codec.decode_frame(memoryview(payload)).seq == 7
+
+
+def test_f32_frames_are_exact(flown):
+    assert np.array_equal(codec.decode_frame(frame_payload(flown, encoding="f32")).positions, flown)
+    rng = np.random.default_rng(1)
+    for rows, cols in ((2, 3), (5, 50), (9, 17)):
+        p = rng.normal(0, 50, (rows * cols, 3)).astype(np.float32)
+        assert np.array_equal(codec.decode_frame(frame_payload(p, rows, cols, encoding="f32")).positions, p)
+
+
+def test_dpcm8_is_the_default(flown):
+    assert codec.decode_frame(frame_payload(flown)).encoding == "dpcm8"
+
+
+def test_a_flying_kite_frame_fits_half_a_megabit_at_60_fps(flown):
+    payload = frame_payload(flown)
+    assert len(payload) < FRAME_BUDGET
+    assert_within_half_quantum(codec.decode_frame(payload).positions, flown, Q, float32_slack(flown, Q))
+
+
+@pytest.mark.parametrize("q", [1e-3, 1e-2, 1e-4])
+@pytest.mark.parametrize("shape", [(5, 50), (2, 3), (7, 11)])
+@pytest.mark.parametrize("kind", ["smooth", "wild"])
+def test_dpcm8_error_is_at_most_half_a_quantum(kind, shape, q):
+    rng = np.random.default_rng([kind == "wild", *shape, round(1 / q)])
+    make = smooth_kite if kind == "smooth" else wild_kite
+    escaped = 0
+    for _ in range(20):
+        p = make(rng, *shape)
+        payload = frame_payload(p, *shape, quantum=q)
+        escaped += escapes(payload)
+        assert_within_half_quantum(codec.decode_frame(payload).positions, p, q, float32_slack(p, q))
+    if kind == "wild":
+        assert escaped > 0, "std 3 m noise must force escapes"
+
+
+def test_dpcm8_residuals_do_not_accumulate_along_a_long_tail():
+    """A 2 x 50000 tail wound 20 times round a 5 m helix: the last point is as close as the first."""
+    rng = np.random.default_rng(2)
+    t = np.linspace(0, 40 * np.pi, 50_000)
+    p = np.stack([np.stack([5 * np.cos(t), 5 * np.sin(t), t / 16 + 0.3 * r], -1) for r in (0, 1)])
+    p = (p + rng.normal(0, 0.002, p.shape)).reshape(-1, 3)
+    assert_within_half_quantum(codec.decode_frame(frame_payload(p, 2, 50_000)).positions, p, Q, float32_slack(p, Q))
+
+
+def test_encode_refuses_positions_it_cannot_send():
+    p = np.zeros((10, 3))
+    with pytest.raises(ValueError, match="encoding: must be one of"):
+        frame_payload(p, 2, 5, encoding="png")
+    p[5, 0] = 3000.0  # 3e9 quanta of 1 um: beyond ext's int32
+    with pytest.raises(ValueError, match="positions"):
+        frame_payload(p, 2, 5, quantum=1e-6)
+    p[5, 0] = np.nan
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(ValueError, match="finite"):
+            frame_payload(p, 2, 5)
+
+
+def test_anchor_round_trips():
+    assert codec.decode_anchor(codec.encode_anchor((1, 2, 3), 0.5, "cave", 2.0)) == codec.Anchor(
+        (1.0, 2.0, 3.0), 0.5, "cave", 2.0
+    )
+    assert codec.decode_anchor(codec.encode_anchor([0, -1, 2.5])) == codec.Anchor((0.0, -1.0, 2.5), None, "", 0.0)
+
+
+def test_imagery_round_trips():
+    assert codec.decode_imagery(codec.encode_imagery("matisse-bands")) == codec.Imagery("matisse-bands")
+
+
+def test_status_round_trips():
+    sent = {
+        "worker": "w1",
+        "kites": ["a", "b"],
+        "steps_per_s": 1200.0,
+        "realtime_factor": 1.0,
+        "lag_s": 0,
+        "step_cost_ms": 0.8,
+        "extra": {"anything": [1, 2]},
+    }
+    assert codec.decode_status(codec.encode_status(**sent)) == {"v": 1, **sent}
+
+
+def test_camera_round_trips():
+    h = math.sqrt(0.5)
+    camera = codec.decode_camera(codec.encode_camera((1, 2, 3), (h, 0, 0, h), 0.9, (0, 0, 2), 5.0))
+    assert camera == codec.Camera((1.0, 2.0, 3.0), (h, 0.0, 0.0, h), 0.9, (0.0, 0.0, 2.0), 5.0)
+
+
+def test_map_round_trips():
+    sent = {"kite": "a", "head": [0.0, 1.0, 2.0], "blob": b"\x00\xff", "nested": {"n": 3}}
+    assert codec.decode_map(codec.encode_map(sent)) == {"v": 1, **sent}
+
+
+# -- rejections: each with its reason --------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "decode",
+    [
+        codec.decode_wind,
+        codec.decode_frame,
+        codec.decode_anchor,
+        codec.decode_imagery,
+        codec.decode_status,
+        codec.decode_camera,
+        codec.decode_map,
+    ],
+)
+def test_every_decoder_rejects_what_is_not_a_versioned_map(decode):
+    good = codec.encode_wind((1, 2, 3))
+    assert reason(decode, b"") == "not-msgpack"
+    assert reason(decode, b"\xc1") == "not-msgpack"  # a byte msgpack never uses
+    assert reason(decode, b"hello, kites") == "not-msgpack"
+    assert reason(decode, good[:-3]) == "not-msgpack"  # truncated
+    assert reason(decode, good + b"\x00") == "not-msgpack"  # trailing bytes
+    assert reason(decode, msgpack.packb({1: 2})) == "not-msgpack"  # a key that is not a string
+    assert reason(decode, msgpack.packb([1, 2, 3])) == "not-a-map"
+    assert reason(decode, msgpack.packb("v")) == "not-a-map"
+    for version in (2, 0, "1", True, 1.0, None):
+        assert reason(decode, msgpack.packb({"v": version, "velocity": [1, 2, 3]})) == "version"
+    assert reason(decode, msgpack.packb({"velocity": [1, 2, 3]})) == "version"
+    assert reason(decode, b"\x00" * (codec.MAX_PAYLOAD + 1)) == "too-large"
+
+
+@pytest.mark.parametrize(
+    ("velocity", "expected"),
+    [
+        ([math.nan, 0, 0], "non-finite:velocity"),
+        ([0, math.inf, 0], "non-finite:velocity"),
+        ([0, 0, -math.inf], "non-finite:velocity"),
+        ([1e6, 0, 0], "range:velocity"),
+        ([0, -(WIND_MAX + 0.1), 0], "range:velocity"),
+        ([1e300, 0, 0], "range:velocity"),
+        ([1, 2], "shape"),
+        ([1, 2, 3, 4], "shape"),
+        ([], "shape"),
+        (["1", 2, 3], "field:velocity"),
+        ([True, 0, 0], "field:velocity"),
+        ([None, 0, 0], "field:velocity"),
+        ([[1], 0, 0], "field:velocity"),
+        ("1, 2, 3", "field:velocity"),
+        (True, "field:velocity"),
+        (5.0, "field:velocity"),
+        ({"x": 1}, "field:velocity"),
+        (None, "field:velocity"),
+    ],
+    ids=repr,
+)
+def test_bad_wind_is_rejected(velocity, expected):
+    assert reason(codec.decode_wind, packed(velocity=velocity)) == expected
+
+
+def test_wind_other_fields_are_checked():
+    assert reason(codec.decode_wind, packed()) == "field:velocity"
+    assert reason(codec.decode_wind, packed(velocity=[1, 2, 3], origin=5)) == "field:origin"
+    assert reason(codec.decode_wind, packed(velocity=[1, 2, 3], origin="x" * 201)) == "range:origin"
+    assert reason(codec.decode_wind, packed(velocity=[1, 2, 3], time=-1.0)) == "range:time"
+    assert reason(codec.decode_wind, packed(velocity=[1, 2, 3], time=math.nan)) == "non-finite:time"
+    assert reason(codec.decode_wind, packed(velocity=[1, 2, 3], time="now")) == "field:time"
+    assert reason(codec.decode_wind, packed(velocity=[1, 2, 3], time=True)) == "field:time"
+
+
+FRAME_FIELDS = ("worker", "kite", "seq", "t_sim", "t_send", "rows", "cols", "enc")
+
+
+@pytest.mark.parametrize("encoding", codec.ENCODINGS)
+def test_frames_missing_a_field_are_rejected(flown, encoding):
+    payload = frame_payload(flown, encoding=encoding)
+    own = ("pos",) if encoding == "f32" else ("q", "origin", "res", "ext")
+    for name in FRAME_FIELDS + own:
+        assert reason(codec.decode_frame, repack(payload, **{name: ...})) == f"field:{name}", name
+
+
+@pytest.mark.parametrize(
+    ("changes", "expected"),
+    [
+        ({"worker": "a/b"}, "field:worker"),
+        ({"worker": ""}, "field:worker"),
+        ({"kite": "k*"}, "field:kite"),
+        ({"kite": "x" * 65}, "field:kite"),
+        ({"kite": 3}, "field:kite"),
+        ({"seq": -1}, "range:seq"),
+        ({"seq": 1.0}, "field:seq"),
+        ({"seq": True}, "field:seq"),
+        ({"t_sim": -1.0}, "range:t_sim"),
+        ({"t_sim": math.nan}, "non-finite:t_sim"),
+        ({"t_send": math.inf}, "non-finite:t_send"),
+        ({"t_send": 1e12}, "range:t_send"),
+        ({"rows": 1}, "shape"),
+        ({"rows": 0}, "shape"),
+        ({"rows": -5, "cols": -50}, "shape"),
+        ({"cols": 2}, "shape"),
+        ({"rows": 2, "cols": 50_001}, "shape"),
+        ({"rows": 2**40}, "shape"),
+        ({"rows": 5.0}, "field:rows"),
+        ({"cols": "50"}, "field:cols"),
+        ({"rows": 4}, "shape"),  # res no longer matches rows x cols
+        ({"enc": "png"}, "field:enc"),
+        ({"enc": 8}, "field:enc"),
+        ({"enc": b"dpcm8"}, "field:enc"),
+        ({"q": 0.0}, "range:q"),
+        ({"q": 2.0}, "range:q"),
+        ({"q": math.nan}, "non-finite:q"),
+        ({"origin": [0, 0]}, "shape"),
+        ({"origin": [0, 0, 2e4]}, "range:origin"),
+        ({"origin": [0, math.nan, 0]}, "non-finite:origin"),
+        ({"res": "text"}, "field:res"),
+        ({"res": b"\x00" * 749}, "shape"),
+        ({"res": b"\x00" * 751}, "shape"),
+        ({"ext": b""}, "shape"),
+        ({"ext": "text"}, "field:ext"),
+    ],
+    ids=repr,
+)
+def test_bad_dpcm8_frames_are_rejected(changes, expected):
+    p = wild_kite(np.random.default_rng(3))
+    payload = frame_payload(p)
+    assert escapes(payload) > 0
+    assert reason(codec.decode_frame, repack(payload, **changes)) == expected
+
+
+def test_dpcm8_ext_must_match_the_escapes(flown):
+    payload = frame_payload(wild_kite(np.random.default_rng(4)))
+    ext = fields(payload)["ext"]
+    assert reason(codec.decode_frame, repack(payload, ext=ext[:-4])) == "shape"
+    assert reason(codec.decode_frame, repack(payload, ext=ext + b"\0\0\0\0")) == "shape"
+    assert reason(codec.decode_frame, repack(payload, ext=ext[:-1])) == "shape"
+    smooth = frame_payload(flown)
+    res = bytearray(fields(smooth)["res"])
+    res[100] = 0x80  # one more escape byte, no int32 for it
+    assert reason(codec.decode_frame, repack(smooth, res=bytes(res))) == "shape"
+    assert codec.decode_frame(repack(smooth, res=bytes(res), ext=fields(smooth)["ext"] + b"\0\0\0\0"))
+
+
+def test_dpcm8_decoded_beyond_the_position_limit_is_rejected(flown):
+    payload = frame_payload(flown)
+    d = fields(payload)
+    res = bytearray(d["res"])
+    res[3 * 60] = 0x80  # point (1, 10), x
+    big = np.array([2**31 - 1], "<i4").tobytes()
+    assert reason(codec.decode_frame, repack(payload, res=bytes(res), ext=d["ext"] + big)) == "range:pos"
+    # every field in range, the points not: origin 9.9 km, q = 1 m, row 0 climbing 127 m a point
+    res = np.zeros((2, 3, 3), np.int8)
+    res[0, 1, 0] = 127
+    far = packed(
+        worker="w",
+        kite="k",
+        seq=0,
+        t_sim=0,
+        t_send=0,
+        rows=2,
+        cols=3,
+        enc="dpcm8",
+        q=1.0,
+        origin=[9.9e3, 0, 0],
+        res=res.tobytes(),
+        ext=b"",
+    )
+    assert reason(codec.decode_frame, far) == "range:pos"
+    assert codec.decode_frame(repack(far, origin=[9.0e3, 0, 0])).positions[2, 0] == 9254.0
+
+
+@pytest.mark.parametrize(
+    ("value", "expected"),
+    [
+        (math.nan, "non-finite:pos"),
+        (math.inf, "non-finite:pos"),
+        (-math.inf, "non-finite:pos"),
+        (2e4, "range:pos"),
+        (3e38, "range:pos"),
+    ],
+)
+def test_f32_frames_with_bad_points_are_rejected(flown, value, expected):
+    p = flown.copy()
+    p[123, 1] = value
+    assert reason(codec.decode_frame, frame_payload(p, encoding="f32")) == expected
+
+
+def test_f32_frames_of_the_wrong_length_are_rejected(flown):
+    payload = frame_payload(flown, encoding="f32")
+    pos = fields(payload)["pos"]
+    assert reason(codec.decode_frame, repack(payload, pos=pos[:-1])) == "shape"
+    assert reason(codec.decode_frame, repack(payload, pos=pos + b"\0" * 12)) == "shape"
+    assert reason(codec.decode_frame, repack(payload, pos=list(flown.ravel().tolist()))) == "field:pos"
+
+
+def test_bad_anchor_imagery_status_and_camera_are_rejected():
+    assert reason(codec.decode_anchor, packed(head=[0, 0])) == "shape"
+    assert reason(codec.decode_anchor, packed(head=[0, 0, 1001])) == "range:head"
+    assert reason(codec.decode_anchor, packed(head=[0, 0, 1], heading=math.inf)) == "non-finite:heading"
+    assert reason(codec.decode_anchor, packed(head=[0, 0, 1], heading="north")) == "field:heading"
+    assert reason(codec.decode_imagery, packed(imagery="../../etc/passwd")) == "field:imagery"
+    assert reason(codec.decode_imagery, packed(imagery="")) == "field:imagery"
+    assert reason(codec.decode_imagery, packed()) == "field:imagery"
+    assert reason(codec.decode_status, packed(kites=[])) == "field:worker"
+    assert reason(codec.decode_status, packed(worker="a b", kites=[])) == "field:worker"
+    assert reason(codec.decode_status, packed(worker="w")) == "field:kites"
+    assert reason(codec.decode_status, packed(worker="w", kites=[], lag_s=-1)) == "range:lag_s"
+    assert reason(codec.decode_status, packed(worker="w", kites=[], steps_per_s=math.nan)) == "non-finite:steps_per_s"
+
+
+@pytest.mark.parametrize(
+    ("changes", "expected"),
+    [
+        ({"wxyz": [1, 0, 0, 0.1]}, "range:wxyz"),  # norm 1.005
+        ({"wxyz": [0.5, 0.5, 0.5, 0.4]}, "range:wxyz"),
+        ({"wxyz": [0, 0, 0, 0]}, "range:wxyz"),
+        ({"wxyz": [2, 0, 0, 0]}, "range:wxyz"),
+        ({"wxyz": [1, 0, 0]}, "shape"),
+        ({"wxyz": [math.nan, 0, 0, 1]}, "non-finite:wxyz"),
+        ({"position": [0, 0, 2e4]}, "range:position"),
+        ({"fov": 0.0}, "range:fov"),
+        ({"fov": 4.0}, "range:fov"),
+        ({"look_at": [0, 0]}, "shape"),
+        ({"time": -5.0}, "range:time"),
+    ],
+    ids=repr,
+)
+def test_bad_cameras_are_rejected(changes, expected):
+    good = codec.encode_camera((1, 2, 3), (1, 0, 0, 0), 0.9, (0, 0, 2))
+    assert reason(codec.decode_camera, repack(good, **changes)) == expected
+
+
+def test_rejected_carries_reason_and_detail():
+    error = Rejected("range:q", "2.0 not in [1e-06, 1.0]")
+    assert (error.reason, error.detail, str(error)) == (
+        "range:q",
+        "2.0 not in [1e-06, 1.0]",
+        "range:q: 2.0 not in [1e-06, 1.0]",
+    )
+    assert str(Rejected("shape")) == "shape" and isinstance(error, ValueError)
+
+
+def test_rejections_count_per_key_and_reason_and_log_each_once(caplog):
+    drops = Rejections()
+    wind_key, frame_key = keys.WIND, keys.frame("w1", "k1")
+    arrivals = [(wind_key, b"\xc1")] * 3 + [(wind_key, packed(velocity=[1, 2]))] * 2 + [(frame_key, b"\xc1")] * 4
+    with caplog.at_level(logging.WARNING, logger="kites.codec"):
+        for key, payload in arrivals:
+            try:
+                codec.decode_wind(payload)
+            except Rejected as error:
+                drops.add(key, error)
+    assert drops.counts == {(wind_key, "not-msgpack"): 3, (wind_key, "shape"): 2, (frame_key, "not-msgpack"): 4}
+    assert drops.total == 9
+    assert drops.as_dict() == {wind_key: {"not-msgpack": 3, "shape": 2}, frame_key: {"not-msgpack": 4}}
+    logged = [r for r in caplog.records if r.name == "kites.codec"]
+    assert [r.levelno for r in logged] == [logging.WARNING] * 3
+    messages = [r.getMessage() for r in logged]
+    assert messages[0].startswith(f"dropped a message on {wind_key}: not-msgpack")
+    assert messages[1].startswith(f"dropped a message on {wind_key}: shape")
+    assert messages[2].startswith(f"dropped a message on {frame_key}: not-msgpack")
+
+
+def test_rejections_log_to_the_logger_given(caplog):
+    drops = Rejections(logging.getLogger("kites.test.drops"))
+    with caplog.at_level(logging.WARNING, logger="kites.test.drops"):
+        drops.add("k", Rejected("x"))
+        drops.add("k", Rejected("x"))
+    assert [r.name for r in caplog.records] == ["kites.test.drops"]
+    assert Rejections().total == 0 and Rejections().as_dict() == {}
+
+
+# -- fuzz --------------------------------------------------------------------------------------------
+
+
+def decode_or_reject(decode, payload: bytes, seen: set[str]) -> None:
+    """Decode; anything but Rejected (numpy warnings included) fails the test."""
+    try:
+        decode(payload)
+    except Rejected as error:
+        seen.add(error.reason)
+    else:
+        seen.add("accepted")
+
+
+JUNK = [
+    None,
+    True,
+    False,
+    -1,
+    0,
+    2**63,
+    -(2**63),
+    1.5,
+    math.nan,
+    math.inf,
+    "",
+    "x" * 300,
+    "dpcm8",
+    "f32",
+    b"",
+    b"\x80" * 750,
+    b"\x7f" * 750,
+    [],
+    [1, 2, 3],
+    [math.nan] * 3,
+    [1e30] * 3,
+    {},
+    {"v": 1},
+]
+
+
+def mutate(rng: np.random.Generator, payload: bytes) -> bytes:
+    b = bytearray(payload)
+    for _ in range(rng.integers(1, 5)):
+        op, i = rng.integers(6), int(rng.integers(len(b)))
+        if op == 0:
+            b[i] ^= 1 << int(rng.integers(8))
+        elif op == 1:
+            b[i] = int(rng.integers(256))
+        elif op == 2:
+            b[i:i] = rng.bytes(int(rng.integers(1, 9)))
+        elif op == 3:
+            del b[i : i + int(rng.integers(1, 9))]
+        elif op == 4:
+            b = b[:i]
+        else:
+            b[i] = int(rng.choice([0x80, 0x7F, 0xFF, 0x00, 0xC0, 0xCA, 0xCB, 0xDC, 0xDE]))
+        if not b:
+            b = bytearray(b"\x80")
+    return bytes(b)
+
+
+def test_random_bytes_and_mutated_frames_are_only_ever_rejected(flown):
+    rng = np.random.default_rng(2026)
+    valid = [
+        frame_payload(flown),
+        frame_payload(wild_kite(rng)),
+        frame_payload(flown, encoding="f32"),
+        codec.encode_wind((1, 2, 3), "fuzz", 5.0),
+    ]
+    seen: set[str] = set()
+    start = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for i in range(2000):
+            junk = rng.bytes(int(rng.integers(0, 300)))
+            if i % 4 == 0:  # start like a map so some get past msgpack
+                junk = b"\x8a\xa1v\x01" + junk
+            for decode in (codec.decode_frame, codec.decode_wind):
+                decode_or_reject(decode, junk, seen)
+        for i in range(2000):
+            mutant = mutate(rng, valid[i % len(valid)])
+            for decode in (codec.decode_frame, codec.decode_wind):
+                decode_or_reject(decode, mutant, seen)
+        for i in range(2000):  # well-formed msgpack, one field swapped for junk
+            d = fields(valid[i % 3])
+            name = list(d)[int(rng.integers(len(d)))]
+            d[name] = JUNK[int(rng.integers(len(JUNK)))]
+            decode_or_reject(codec.decode_frame, msgpack.packb(d, use_bin_type=True), seen)
+    assert time.perf_counter() - start < 5.0
+    # the fuzz reached past msgpack into the fields, the shapes and the positions
+    assert {"not-msgpack", "version", "shape", "accepted", "field:velocity"} <= seen
+    assert any(r.startswith("range:") for r in seen) and any(r.startswith("field:") for r in seen - {"field:velocity"})
+
+
+# -- docs/wire.md stays honest --------------------------------------------------------------------
+
+
+def doc_block(tag: str) -> str:
+    found = re.findall(rf"^```python {tag}\n(.*?)^```$", WIRE_MD.read_text(), re.DOTALL | re.MULTILINE)
+    assert len(found) == 1, f"docs/wire.md must hold exactly one ```python {tag} block"
+    return found[0]
+
+
+@pytest.fixture(scope="module")
+def reference_decoder():
+    code = doc_block("reference-decoder")
+    assert not re.search(r"^\s*(from|import)\s+kite", code, re.MULTILINE), "the reference stands alone"
+    assert len(code.strip().splitlines()) <= 25
+    namespace: dict = {}
+    exec(compile(code, str(WIRE_MD), "exec"), namespace)
+    return namespace["decode_positions"]
+
+
+@pytest.mark.parametrize("encoding", codec.ENCODINGS)
+def test_the_reference_decoder_decodes_like_the_codec(reference_decoder, flown, encoding):
+    rng = np.random.default_rng(5)
+    cases = [
+        (flown, 5, 50, Q),
+        (wild_kite(rng), 5, 50, Q),
+        (smooth_kite(rng, 3, 7), 3, 7, 1e-2),
+        (wild_kite(rng, 2, 3), 2, 3, 1e-4),
+    ]
+    for p, rows, cols, q in cases:
+        payload = frame_payload(p, rows, cols, encoding=encoding, quantum=q)
+        ours = codec.decode_frame(payload).positions
+        theirs = reference_decoder(msgpack.unpackb(payload, raw=False))
+        assert theirs.shape == (rows * cols, 3) and theirs.dtype == np.float64
+        assert np.array_equal(theirs.astype(np.float32), ours)
+        if encoding == "dpcm8":  # in float64 the bound is q/2 with no float32 rounding on top
+            assert_within_half_quantum(theirs, p, q)
+        else:
+            assert np.array_equal(theirs, np.asarray(p, np.float32))
+
+
+def test_the_example_client_carries_the_reference_decoder():
+    assert doc_block("reference-decoder").split("\n\n\n", 1)[1] in doc_block("example-client")
+
+
+def test_the_documented_key_space_is_the_code_s():
+    text = WIRE_MD.read_text()
+    documented = [
+        keys.WIND,
+        "kites/scene/<kite>",
+        "kites/sim/<worker>/<kite>/frame",
+        "kites/sim/<worker>/status",
+        "kites/sim/<worker>/<kite>/anchor",
+        "kites/sim/<worker>/<kite>/imagery",
+        "kites/sim/<worker>/control",
+        "kites/display/<client>/camera",
+        "kites/alive/sim/<worker>",
+        "kites/alive/display/<client>",
+    ]
+    for key in documented:
+        assert f"| `{key}` |" in text, key
+    assert keys.__doc__.count("``kites/") == len(documented), "a key in kite/keys.py is missing here and in wire.md"
+    for expr in (
+        keys.FRAMES_ALL,
+        keys.STATUS_ALL,
+        keys.CAMERAS_ALL,
+        keys.ALIVE_SIMS,
+        keys.ALIVE_DISPLAYS,
+        *keys.STORED,
+    ):
+        assert f"`{expr}`" in text, expr
+    assert f"`{keys.NAME_PATTERN.pattern}`" in text
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_the_example_client_reads_frames_and_sets_the_wind(tmp_path, flown):
+    """The doc's client against a real Zenoh router in this process, playing storage and worker."""
+    import zenoh
+
+    script = tmp_path / "kite_client.py"
+    script.write_text(doc_block("example-client"))
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"router"')
+    conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    winds = []
+    with (
+        zenoh.open(conf) as router,
+        router.declare_queryable(keys.WIND, lambda query: query.reply(keys.WIND, codec.encode_wind((1, 2, 3)))),
+        router.declare_subscriber(keys.WIND, lambda s: winds.append(codec.decode_wind(s.payload.to_bytes()))),
+    ):
+        client = subprocess.Popen(
+            [sys.executable, str(script), "--connect", endpoint, "--wind", "0", "5", "2", "--frames", "3"],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        try:
+            seq, deadline = 0, time.monotonic() + 30
+            while client.poll() is None and time.monotonic() < deadline:
+                router.put(keys.frame("w1", "k1"), codec.encode_frame("w1", "k1", seq, 0, 0, 5, 50, flown))
+                seq += 1
+                time.sleep(0.02)
+            out, err = client.communicate(timeout=10)
+        finally:
+            if client.poll() is None:
+                client.kill()
+                client.communicate()
+    assert client.returncode == 0, err
+    lines = out.splitlines()
+    assert lines[:2] == ["wind now [1.0, 2.0, 3.0]", "wind set [0.0, 5.0, 2.0]"], out
+    tip = flown.reshape(5, 50, 3)[:, -1].astype(np.float64).mean(axis=0)
+    frames = lines[2:]
+    assert len(frames) == 3, out
+    for line in frames:
+        match = re.fullmatch(r"w1/k1 seq (\d+) tip \[(.*)\]", line)
+        assert match, line
+        assert np.allclose([float(c) for c in match[2].split(",")], tip, atol=2e-3)
+    assert [w.velocity for w in winds] == [(0.0, 5.0, 2.0)] and winds[0].origin == "kite-client"
