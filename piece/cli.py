@@ -20,6 +20,14 @@ COMMANDS = [
      "kites bench accuracy --quick --json out/accuracy.json --plot out/frontier.png"),
     ("bench capacity", "bench.capacity", "steps per second for 1 to 1000 kites, and how many fly in real time",
      "kites bench capacity --quick --json out/capacity.json"),
+    ("router", "router.main", "the Zenoh router the others meet at, with the storage that keeps the wind and the scene",
+     "kites router --listen tcp/127.0.0.1:7447 --state ~/.local/state/kites/router.msgpack"),
+    ("sim", "sim.main", "a worker: fly a scene's kites in real time and stream their frames over a router",
+     "kites sim --connect tcp/127.0.0.1:7447 --scene scenes/default.toml --name w1"),
+    ("viewer", "viewer.main", "the browser scene standing in for the CAVE: kites, wind wand, tracked cameras, HUD",
+     "kites viewer --connect tcp/127.0.0.1:7447 --port 8080"),
+    ("bench viewer", "bench.viewer", "server CPU and bytes per second of the viewer for 12, 100 and 500 kites",
+     "kites bench viewer --quick --json out/viewer.json"),
     ("stress", "bench.stress", "which stiffness, dt, wind and mass settings stay stable, with and without the guard",
      "kites stress --quick --json out/stress.json"),
 ]
@@ -35,7 +43,23 @@ def _formatter(prog):
     return argparse.RawDescriptionHelpFormatter(prog, max_help_position=32)
 
 
-def build_parser() -> argparse.ArgumentParser:
+def _selected(argv: list[str]) -> str | None:
+    """The COMMANDS name that argv asks for (its first one or two words), if any."""
+    words = [a for a in argv if not a.startswith("-")][:2]
+    for n in (2, 1):
+        name = " ".join(words[:n])
+        if len(words) >= n and any(name == c[0] for c in COMMANDS):
+            return name
+    return None
+
+
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    """The whole command tree; only the chosen subcommand's module is imported.
+
+    Importing every module up front would make each process (a router, a worker) pay for
+    numba and viser, and make one broken module break every command.
+    """
+    selected = _selected(sys.argv[1:] if argv is None else argv)
     examples = "\n".join(f"  {example}" for _, _, _, example in COMMANDS)
     parser = argparse.ArgumentParser(
         prog="kites", description=DESCRIPTION, epilog=f"examples:\n{examples}", formatter_class=_formatter
@@ -43,7 +67,6 @@ def build_parser() -> argparse.ArgumentParser:
     top = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     groups: dict[str, argparse._SubParsersAction] = {}
     for name, module_name, help_text, example in COMMANDS:
-        module = importlib.import_module(module_name)
         words = name.split()
         subparsers = top
         if len(words) == 2:
@@ -58,13 +81,15 @@ def build_parser() -> argparse.ArgumentParser:
             epilog=f"example:\n  {example}",
             formatter_class=_formatter,
         )
-        module.add_arguments(sub)
-        sub.set_defaults(_run=module.run)
+        if name == selected:
+            module = importlib.import_module(module_name)
+            module.add_arguments(sub)
+            sub.set_defaults(_run=module.run)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    parser = build_parser(argv)
     args = parser.parse_args(argv)
     try:
         return int(args._run(args) or 0)

@@ -1,0 +1,143 @@
+"""Real Zenoh processes for tests: a free port, a `kites router` subprocess, waiting for it, stopping it.
+
+Every wait here is bounded; a router that does not come up raises with its stderr, and
+``stop`` kills what does not stop by itself. Loopback only.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import NamedTuple
+
+import zenoh
+
+from piece import fabric
+
+ROOT = Path(__file__).resolve().parents[1]
+ROUTER_COMMAND = (sys.executable, "-m", "piece.cli", "router")
+READY = "kites router: listening on "
+
+
+class Router(NamedTuple):
+    proc: subprocess.Popen
+    endpoint: str
+
+    @property
+    def port(self) -> int:
+        return int(self.endpoint.rsplit(":", 1)[1])
+
+
+def router_output(tmp_path: Path, port: int) -> tuple[str, str]:
+    """(stdout, stderr) so far of the router ``start_router(tmp_path, ...)`` started on ``port``."""
+    return (tmp_path / f"router-{port}.out").read_text(), (tmp_path / f"router-{port}.err").read_text()
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def endpoint_at(port: int) -> str:
+    return f"tcp/127.0.0.1:{port}"
+
+
+def client(endpoint: str) -> zenoh.Session:
+    """A client session on ``endpoint`` (use it in a ``with``); fails at once if nothing listens."""
+    return fabric.open_session("client", connect=[endpoint])
+
+
+def wait_for_router(endpoint: str, timeout: float = 10.0) -> None:
+    """Return once a client session can open on ``endpoint``; TimeoutError after ``timeout`` s."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            with client(endpoint):
+                return
+        except zenoh.ZError as error:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"no router at {endpoint} after {timeout} s: {error}") from None
+            time.sleep(0.05)
+
+
+def start_router(tmp_path: Path, state: Path | None = None, port: int | None = None, timeout: float = 20.0) -> Router:
+    """Start `kites router` listening on 127.0.0.1 with its state in ``state`` (default tmp_path/router.msgpack).
+
+    Returns once the router has printed its ready line (after its storage is declared) and a
+    client can connect. Its stdout and stderr go to ``tmp_path/router-<port>.out`` and ``.err``
+    (see ``router_output``; a restart on the same port overwrites them). With no ``port``,
+    a free one is picked (and another if that one was taken in the meantime).
+    """
+    state = state or tmp_path / "router.msgpack"
+    for attempt in range(3):
+        chosen = port or free_port()
+        endpoint = endpoint_at(chosen)
+        out, err = tmp_path / f"router-{chosen}.out", tmp_path / f"router-{chosen}.err"
+        with open(out, "wb") as stdout, open(err, "wb") as stderr:
+            proc = subprocess.Popen(
+                [*ROUTER_COMMAND, "--listen", endpoint, "--state", str(state)],
+                cwd=ROOT,
+                stdin=subprocess.DEVNULL,
+                stdout=stdout,
+                stderr=stderr,
+            )
+        deadline = time.monotonic() + timeout
+        try:
+            while READY not in out.read_text():
+                if proc.poll() is not None:
+                    break
+                if time.monotonic() > deadline:
+                    raise TimeoutError(f"kites router did not start within {timeout} s:\n{err.read_text()}")
+                time.sleep(0.05)
+            else:
+                wait_for_router(endpoint, max(1.0, deadline - time.monotonic()))
+                return Router(proc, endpoint)
+        except BaseException:
+            stop(proc)
+            raise
+        if port is None and "cannot listen" in err.read_text() and attempt < 2:
+            continue  # someone took the free port between our look and the router's bind
+        raise RuntimeError(f"kites router exited with {proc.returncode}:\n{err.read_text()}")
+    raise AssertionError("unreachable")
+
+
+def stop(proc: subprocess.Popen, timeout: float = 5.0, sig: int = signal.SIGTERM) -> int | None:
+    """Send ``sig`` and wait up to ``timeout`` s: the exit status, or None if it had to be killed."""
+    if proc.poll() is not None:
+        return proc.returncode
+    os.kill(proc.pid, sig)
+    try:
+        return proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(timeout)
+        return None
+
+
+def wait_until(predicate, timeout: float = 5.0, interval: float = 0.02):
+    """Poll ``predicate`` until it returns something truthy (returned), or raise TimeoutError."""
+    deadline = time.monotonic() + timeout
+    while True:
+        result = predicate()
+        if result:
+            return result
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"not true within {timeout} s: {predicate}")
+        time.sleep(interval)
+
+
+def get_all(session: zenoh.Session, selector: str, timeout: float = 2.0) -> dict[str, bytes]:
+    """Every value ``get`` returns for ``selector``, by key (errors raise)."""
+    values = {}
+    for reply in session.get(selector, timeout=timeout):
+        if reply.ok is None:
+            raise AssertionError(f"get {selector}: error reply {reply.err.payload.to_bytes()!r}")
+        values[str(reply.ok.key_expr)] = reply.ok.payload.to_bytes()
+    return values

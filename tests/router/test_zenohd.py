@@ -1,0 +1,88 @@
+"""router/zenohd.json5 and router/install-zenohd.sh: zenohd in the role of `kites router`.
+
+The config is checked with zenoh's own parser (the Python package embeds zenoh 1.10.2's), and
+against kite/keys.py; zenohd itself runs only where router/install-zenohd.sh has installed it.
+"""
+
+import json
+import os
+import subprocess
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from kite import codec, keys
+from piece import fabric as piece_fabric
+from tests import fabric
+
+ROUTER = Path(__file__).resolve().parents[2] / "router"
+CONFIG = ROUTER / "zenohd.json5"
+INSTALL = ROUTER / "install-zenohd.sh"
+DEFAULT_CACHE = "/var/cache/kites/zenohd"
+CACHE = Path(os.environ.get("KITES_ZENOHD_CACHE", DEFAULT_CACHE))
+PLUGIN = "libzenoh_plugin_storage_manager.so"
+
+
+def test_the_zenohd_config_holds_the_stored_keys_in_memory_on_the_default_endpoint():
+    config = zenoh.Config.from_file(str(CONFIG))
+
+    def get(key):  # zenoh returns JSON text
+        return json.loads(config.get_json(key))
+
+    assert get("mode") == "router"
+    assert get("listen/endpoints") == [piece_fabric.DEFAULT_ENDPOINT]
+    assert get("plugins_loading/enabled") is True
+    assert f"{DEFAULT_CACHE}/lib" in get("plugins_loading/search_dirs")
+    storages = get("plugins/storage_manager/storages").values()
+    assert sorted(s["key_expr"] for s in storages) == sorted(keys.STORED)
+    assert all(s["volume"] == "memory" for s in storages)
+
+
+def test_the_install_script_parses_and_shares_the_config_default_cache():
+    subprocess.run(["bash", "-n", str(INSTALL)], check=True, timeout=10)
+    assert f"KITES_ZENOHD_CACHE:-{DEFAULT_CACHE}}}" in INSTALL.read_text()
+
+
+def test_the_install_script_does_nothing_when_both_are_cached(tmp_path):
+    (tmp_path / "bin").mkdir()
+    (tmp_path / "lib").mkdir()
+    zenohd = tmp_path / "bin" / "zenohd"
+    zenohd.write_text("#!/bin/sh\necho zenohd v1.10.2\n")
+    zenohd.chmod(0o755)
+    (tmp_path / "lib" / PLUGIN).write_bytes(b"")
+    env = {**os.environ, "KITES_ZENOHD_CACHE": str(tmp_path), "PATH": "/usr/bin:/bin"}  # no cargo: it must not build
+    done = subprocess.run(["bash", str(INSTALL)], env=env, capture_output=True, text=True, timeout=10)
+    assert done.returncode == 0, done.stderr
+    assert "already in" in done.stderr
+
+
+@pytest.mark.skipif(
+    not (CACHE / "bin" / "zenohd").exists() or not (CACHE / "lib" / PLUGIN).exists(),
+    reason=f"zenohd is not installed in {CACHE}: run router/install-zenohd.sh (about 20 minutes)",
+)
+def test_zenohd_with_the_config_stores_the_wind_for_a_late_client(tmp_path):
+    port = fabric.free_port()
+    endpoint = fabric.endpoint_at(port)
+    command = [
+        str(CACHE / "bin" / "zenohd"),
+        "-c",
+        str(CONFIG),
+        "-l",
+        endpoint,
+        "--plugin-search-dir",
+        str(CACHE / "lib"),
+    ]
+    with open(tmp_path / "zenohd.log", "wb") as log:
+        proc = subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT)
+    try:
+        fabric.wait_for_router(endpoint, timeout=20)
+        wind = codec.encode_wind((1.0, 2.0, 0.0), "zenohd")
+        with fabric.client(endpoint) as session:
+            session.put(keys.WIND, wind)
+            fabric.wait_until(lambda: fabric.get_all(session, keys.WIND) == {keys.WIND: wind})
+        with fabric.client(endpoint) as session:  # a fresh client
+            assert fabric.get_all(session, keys.WIND) == {keys.WIND: wind}
+    finally:
+        status = fabric.stop(proc)
+    assert status is not None, "zenohd did not stop on SIGTERM"
