@@ -14,6 +14,8 @@ import sys
 # (name, module, one-line help, example); nested commands name their parent with a space.
 # fmt: off
 COMMANDS = [
+    ("up", "piece.up", "run the whole piece on this machine: router, a worker per site, the viewer",
+     "kites up --scene scenes/igrid2002.toml --port 8080"),
     ("run", "piece.headless", "fly a scene headless and report what the kites did",
      "kites run --scene scenes/default.toml --seconds 10"),
     ("bench accuracy", "bench.accuracy", "error and cost of every integrator over a sweep of dt",

@@ -15,6 +15,7 @@ from rich.table import Table
 
 from kite.scene import SceneError, load_scene, scene_flocks
 from kite.stability import INTEGRATORS
+from viewer.imagery import PALETTES
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -94,15 +95,6 @@ def run(args: argparse.Namespace) -> int:
         draw_snapshot(scene, flocks, args.snapshot)
         console.print(f"snapshot: {args.snapshot}")
     return 0
-
-
-# Colour bands per imagery name, after Matisse's cut-outs; the viewer's imagery supersedes this.
-PALETTES = {
-    "matisse-bands": ["#1d3f8f", "#f2c230", "#d9412b", "#f4efe1"],
-    "matisse-confetti": ["#e2366f", "#24a4b8", "#f6a51c", "#2a2a72"],
-    "matisse-waves": ["#0f6e8c", "#8fd3e8", "#f4efe1", "#103a5c"],
-    "matisse-leaves": ["#2f7d32", "#f0d43a", "#c8442c", "#1b4d2a"],
-}
 
 
 def draw_snapshot(scene, flocks, path: Path) -> None:

@@ -1,0 +1,128 @@
+"""`kites sim`: a worker process (kiteSim) flying a scene's kites over a Zenoh router.
+
+    kites sim --connect tcp/127.0.0.1:7447 --scene scenes/default.toml --name w1
+
+It prints one ``ready`` line on stdout once it flies (after the numba kernels are compiled
+or loaded, the stored wind fetched and the liveliness token declared), runs until SIGINT
+or SIGTERM, then closes its session and exits 0. A bad scene, name or endpoint is one line
+on stderr and exit status 2. A router that is not up yet is waited for.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import signal
+import sys
+import threading
+import tomllib
+from pathlib import Path
+
+import numba
+import zenoh
+
+from kite import codec, keys
+from kite.scene import MAX_KITES, Scene, SceneError, load_scene
+from piece import fabric
+from sim.worker import Worker
+
+log = logging.getLogger("kites.sim")
+
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+REPLICA_SPACING = 1.0  # m along y between the copies of --kites
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--connect",
+        default=fabric.DEFAULT_ENDPOINT,
+        metavar="ENDPOINT",
+        help=f"the router's Zenoh endpoint (default {fabric.DEFAULT_ENDPOINT})",
+    )
+    parser.add_argument("--scene", required=True, type=Path, metavar="FILE", help="scene file (TOML)")
+    parser.add_argument("--name", required=True, help="this worker's name, [A-Za-z0-9_-]{1,64}")
+    parser.add_argument("--site", default="", help="where the worker runs (free text, for the status)")
+    parser.add_argument("--fps", type=float, help="frames/s published per kite (default: the scene's, 60)")
+    parser.add_argument("--encoding", choices=codec.ENCODINGS, default="dpcm8", help="frame encoding (default dpcm8)")
+    parser.add_argument("--threads", type=int, default=1, help="numba threads for stepping (default 1)")
+    parser.add_argument(
+        "--kites",
+        type=int,
+        metavar="N",
+        help="fly N copies of the scene's first kite instead, 1 m apart along y (load tests)",
+    )
+
+
+def replicate(scene: Scene, n: int) -> Scene:
+    """``scene`` with its first kite flown ``n`` times, named ``<name>-<i>``, ``REPLICA_SPACING`` apart along y."""
+    first = scene.kites[0]
+    base = first.name[: 64 - len(str(n)) - 1]
+    x, y, z = first.head
+    kites = tuple(
+        dataclasses.replace(first, name=f"{base}-{i}", head=(x, y + i * REPLICA_SPACING, z)) for i in range(n)
+    )
+    return dataclasses.replace(scene, kites=kites)
+
+
+def run(args: argparse.Namespace) -> int:
+    if not logging.getLogger().handlers:
+        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    zenoh.init_log_from_env_or("error")
+    try:
+        scene = load_scene(args.scene)
+        kite_defaults = tomllib.loads(Path(args.scene).read_text("utf-8")).get("kite", {})
+    except SceneError as error:
+        return _usage(str(error))
+    try:
+        keys.check_name(args.name, "--name")
+    except keys.BadKey as error:
+        return _usage(str(error))
+    if args.fps is not None and not 0 < args.fps <= 1000:
+        return _usage(f"--fps: must be a number of frames/s in (0, 1000], got {args.fps:g}")
+    if not 1 <= args.threads <= numba.config.NUMBA_NUM_THREADS:
+        return _usage(
+            f"--threads: must be 1 to {numba.config.NUMBA_NUM_THREADS} (the cores numba sees), got {args.threads}"
+        )
+    if args.kites is not None:
+        if not 1 <= args.kites <= MAX_KITES:
+            return _usage(f"--kites: must be 1 to {MAX_KITES}, got {args.kites}")
+        scene = replicate(scene, args.kites)
+    try:
+        fabric.config("client", connect=[args.connect])
+    except zenoh.ZError as error:
+        return _usage(f"--connect: not a Zenoh endpoint (<protocol>/<address>): {args.connect!r} ({error})")
+    numba.set_num_threads(args.threads)
+    worker = Worker(
+        scene,
+        args.name,
+        site=args.site,
+        connect=args.connect,
+        fps=args.fps,
+        encoding=args.encoding,
+        kite_defaults=kite_defaults,
+    )
+    stop = threading.Event()
+    previous = {}
+
+    def on_signal(number, _frame) -> None:
+        log.info("%s: stopping", signal.Signals(number).name)
+        stop.set()
+        restore()  # a second signal acts as if we had not caught the first: a stuck stop can be interrupted
+
+    def restore() -> None:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+    previous.update({sig: signal.signal(sig, on_signal) for sig in STOP_SIGNALS})
+    try:
+        worker.run(stop)
+    finally:
+        restore()
+    return 0
+
+
+def _usage(message: str) -> int:
+    print(f"kites sim: {message}", file=sys.stderr)
+    return 2

@@ -1,0 +1,665 @@
+"""kiteSim: a worker that owns kites, steps them in real time and streams their frames over Zenoh.
+
+    worker = Worker(load_scene("scenes/default.toml"), name="w1", connect="tcp/127.0.0.1:7447")
+    worker.run(stop)   # stop: a threading.Event; returns once set, its session closed
+
+On the network (keys from kite.keys, payloads from kite.codec):
+
+| key                                     | the worker            | when                              |
+|-----------------------------------------|-----------------------|-----------------------------------|
+| ``kites/sim/<worker>/<kite>/frame``     | puts                  | every display frame, each kite    |
+| ``kites/sim/<worker>/status``           | puts                  | every 0.5 s                       |
+| ``kites/scene/<kite>``                  | puts, deletes         | at start, on changes; deleted on  |
+|                                         |                       | removal and on a clean stop       |
+| ``kites/wind``                          | gets, subscribes      | at start, on reconnection; always |
+| ``kites/sim/<worker>/*/anchor``         | subscribes            | a grab moves a kite's head        |
+| ``kites/sim/<worker>/*/imagery``        | subscribes            | a kite shows other imagery        |
+| ``kites/sim/<worker>/control``          | queryable             | add or remove a kite (sim.control)|
+| ``kites/alive/sim/<worker>``            | liveliness token      | from ready to stop                |
+
+Decisions:
+
+- **One thread.** Everything that touches the kites runs on the thread that calls ``run``.
+  Subscribers and the queryable use ring channels, not callbacks: Zenoh's threads only queue
+  samples, and the loop drains them between frames, so a command is applied whole between
+  two steps and never races the physics; no lock, and no callback left declared at exit (one
+  that is hangs the interpreter). A ring channel also bounds the work a flood of commands
+  can cause per frame (the oldest are dropped). One exception: a kite added with a spec no
+  flock has needs a new flock, whose stable dt takes 0.1 to 3 s to work out; that is built
+  on a helper thread and handed to the loop, and the control query is answered once the
+  kite flies, so the other kites do not stall meanwhile.
+- **Real time.** ``sim.clock.FrameClock``: each display frame advances every flock to the
+  worker's sim clock (``round((t - flock.time) / dt)`` steps, in one compiled call, so a
+  flock's time stays within dt/2 of the clock) and then publishes every kite's frame. A
+  frame simulates exactly one frame period, never more: when the machine cannot keep up,
+  the kites fly in slow motion (status ``behind: true``, ``realtime_factor`` < 1) and the
+  work per frame stays bounded, so lag cannot feed on itself.
+- **Frames** are published best effort with congestion control DROP (a stale frame is worth
+  nothing), at priority INTERACTIVE_HIGH: above bulk data (status, stored values at DATA),
+  below REAL_TIME, which stays free for the commands a person is waiting on (a grab). Not
+  express: measured on loopback through a router, express did not lower the latency
+  (median 0.12 to 0.2 ms either way) but made each put cost 60 us in the loop instead of
+  2 us, which 100 kites would feel. Status is reliable at the default priority.
+- **Wind.** The scene's wind until the storage says otherwise: at start the worker subscribes
+  to ``kites/wind`` and then gets it from the storage (so no change can fall between the
+  two), and applies what it gets before it reports ready. A live sample always wins over a
+  stored reply still in flight. Bad wind samples are counted per key and reason (status
+  ``rejected``) and the kites fly on in the last good wind, also while the router is away.
+- **Reconnection** (measured with zenoh 1.10.2): a client session whose router restarts
+  reconnects by itself (zenoh retries every 1 s, backing off to 4 s) and re-declares its
+  subscribers, queryable, publishers and liveliness token; nothing needs reopening. The
+  worker notices a router come back (``session.info.routers_zid()``, checked every frame,
+  0.4 us) and then puts its scene entries again (a router may have restarted empty) and
+  asks the storage for the wind again (it may have changed while the worker was away).
+  Until the first connection ``zenoh.open`` fails at once; the worker retries every second.
+- **Scene entries** (``kites/scene/<kite>``, a map: ``kite``, ``worker``, ``site``, ``head``
+  (m), ``heading`` (rad), ``imagery``, ``spec``: every KiteSpec field) describe the kites
+  that fly, so a viewer can build a kite's mesh before its first frame. A clean stop
+  deletes them, so stopped kites do not linger in the store; a killed worker cannot, which
+  is why an entry names its worker: a viewer pairs it with the worker's liveliness token.
+  Head moves are written at most every status period; imagery changes at once.
+
+Status (``codec.encode_status``, every 0.5 s; rates over that window):
+``worker``, ``site``; ``t`` (s of sim time), ``t_send`` (unix s); ``kites`` (names); ``dt``
+(s, the finest of the flocks), ``integrator``, ``fps``, ``encoding``; ``steps_per_s`` (flock
+steps), ``kite_steps_per_s``; ``realtime_factor`` (sim s per wall s); ``step_cost_ms`` and
+``publish_cost_ms`` (per frame, all kites) against ``frame_budget_ms``; ``load`` (busy
+fraction of the loop); ``lag_s`` (how late the last frame started, <= 0.1 s), ``lag_max_s``;
+``behind`` (time was given up in this window: slow motion), ``dropped_s`` (in total);
+``guard_events``, ``unrecovered`` (totals) and ``guard`` ({kite: {events, unrecovered}} for
+the kites caught); ``frames_sent``, ``anchors``, ``kites_added``, ``kites_removed``;
+``wind`` (m/s); ``connected``, ``reconnects``; ``rejected`` ({key: {reason: count}}),
+``rejected_total``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
+
+import zenoh
+
+from kite import codec, keys
+from kite.codec import Rejected, Rejections
+from kite.flock import Flock
+from kite.scene import MAX_KITES, Scene, SceneKite, scene_flocks
+from kite.spec import KiteSpec
+from piece import fabric
+from sim.clock import FrameClock
+from sim.control import AddKite, decode_control
+
+log = logging.getLogger("kites.sim")
+
+STATUS_PERIOD = 0.5  # s
+WIND_QUERY_TIMEOUT = 2.0  # s
+OPEN_RETRY = 1.0  # s between attempts to reach the router before the first connection
+OPEN_TIMEOUT_MS = 1000  # how long one attempt waits for the router
+FRAME_PRIORITY = zenoh.Priority.INTERACTIVE_HIGH
+COMMAND_QUEUE = 256  # samples per subscriber between two frames; older ones are dropped
+CONTROL_QUEUE = 64
+
+
+@dataclass
+class _Batch:
+    """One flock and its kites' names, in the flock's order."""
+
+    flock: Flock
+    names: list[str]
+
+
+@dataclass
+class _Kite:
+    name: str
+    site: str
+    imagery: str
+    head: tuple[float, float, float]  # m, as last commanded
+    heading: float  # rad
+    batch: _Batch
+    publisher: zenoh.Publisher | None = None
+
+
+@dataclass
+class _Window:
+    """What happened since the last status, to report rates over it."""
+
+    wall0: float
+    sim: float = 0.0  # s of sim time flown
+    frames: int = 0
+    steps: int = 0  # flock steps (each steps all of a flock's kites)
+    kite_steps: int = 0
+    step_s: float = 0.0  # wall time in Flock.step
+    publish_s: float = 0.0  # wall time encoding and putting frames
+    busy_s: float = 0.0  # wall time working (not waiting for the next frame)
+    dropped0: float = 0.0
+    lag_max: float = 0.0
+
+
+@dataclass
+class _Building:
+    """A kite waiting for a flock of its own, built on the builder thread; its query is answered when it flies."""
+
+    kite: SceneKite
+    query: zenoh.Query
+    flock: Future
+
+
+@dataclass
+class _WindQuery:
+    replies: zenoh.handlers.Handler
+    deadline: float
+
+
+@dataclass
+class Counters:
+    frames_sent: int = 0
+    guard_events: int = 0  # kites the guard caught, summed over step calls
+    unrecovered: int = 0  # kites frozen at their last good state, summed over step calls
+    reconnects: int = 0
+    kites_added: int = 0
+    kites_removed: int = 0
+    anchors: int = 0
+
+
+class Worker:
+    """Owns a scene's kites and flies them over one Zenoh client session; see the module docstring."""
+
+    def __init__(
+        self,
+        scene: Scene,
+        name: str,
+        site: str = "",
+        connect: str = fabric.DEFAULT_ENDPOINT,
+        fps: float | None = None,
+        encoding: str = "dpcm8",
+        kite_defaults: dict | None = None,
+        out=None,
+    ):
+        """``kite_defaults``: the scene file's raw ``[kite]`` table, for kites added at run time."""
+        self.name = keys.check_name(name, "worker")
+        if encoding not in codec.ENCODINGS:
+            raise ValueError(f"encoding: must be one of {', '.join(codec.ENCODINGS)}, got {encoding!r}")
+        self.scene = scene
+        self.site = site
+        self.connect = connect
+        self.fps = float(fps or scene.fps)
+        if not 0 < self.fps <= 1000:
+            raise ValueError(f"fps: must be a number of frames/s in (0, 1000], got {fps!r}")
+        self.period = 1.0 / self.fps
+        self.encoding = encoding
+        self.kite_defaults = dict(kite_defaults or {})
+        self.out = out or sys.stdout
+        self.wind: tuple[float, float, float] = tuple(scene.wind)
+        self.rejections = Rejections(log)
+        self.counts = Counters()
+        self.batches: list[_Batch] = []
+        self.kites: dict[str, _Kite] = {}
+        self.sim_time = 0.0  # s: the worker's sim clock; every flock is stepped to it
+        self.connected = False
+        self._seq: dict[str, int] = {}  # per kite name; survives a remove and re-add
+        self._session: zenoh.Session | None = None
+        self._pending_wind: tuple[float, float, float] | None = None
+        self._wind_query: _WindQuery | None = None
+        self._entries_dirty: set[str] = set()
+        self._building: list[_Building] = []
+        self._builder: ThreadPoolExecutor | None = None
+        by_name = {k.name: k for k in scene.kites}
+        for flock, names in scene_flocks(scene):
+            batch = _Batch(flock, list(names))
+            self.batches.append(batch)
+            for k, kite_name in enumerate(names):
+                sk = by_name[kite_name]
+                self.kites[kite_name] = _Kite(
+                    kite_name, sk.site or site, sk.spec.imagery, sk.head, float(flock.headings[k]), batch
+                )
+
+    # -- running ---------------------------------------------------------------------------
+
+    def warm_up(self) -> None:
+        """One step of every flock: compiles (or loads) the numba kernels before anything is announced."""
+        for batch in self.batches:
+            batch.flock.step(1)
+        self.sim_time = max((b.flock.time for b in self.batches), default=0.0)
+
+    def run(self, stop: threading.Event) -> None:
+        """Fly until ``stop`` is set; the session is closed when this returns."""
+        self.warm_up()
+        session = self._open(stop)
+        if session is None:
+            return
+        with session, ThreadPoolExecutor(1, thread_name_prefix=f"{self.name}-flocks") as self._builder:
+            self._session = session
+            try:
+                self._fly(session, stop)
+            finally:
+                for building in self._building:  # answered before the session closes
+                    building.flock.cancel()
+                    self._reply(building.query, "stopping: the worker is shutting down")
+                    building.query.drop()
+                self._building.clear()
+                self._session = None
+
+    def _open(self, stop: threading.Event) -> zenoh.Session | None:
+        said = False
+        while not stop.is_set():
+            try:
+                return fabric.open_session("client", connect=[self.connect], connect_timeout_ms=OPEN_TIMEOUT_MS)
+            except zenoh.ZError as e:
+                if not said:
+                    log.warning("no router at %s yet (%s); retrying every %g s", self.connect, e, OPEN_RETRY)
+                    said = True
+                stop.wait(OPEN_RETRY)
+        return None
+
+    def _fly(self, session: zenoh.Session, stop: threading.Event) -> None:
+        ring = zenoh.handlers.RingChannel
+        wind = session.declare_subscriber(keys.WIND, ring(COMMAND_QUEUE))
+        anchors = session.declare_subscriber(keys.anchors_of(self.name), ring(COMMAND_QUEUE))
+        imagery = session.declare_subscriber(keys.imagery_of(self.name), ring(COMMAND_QUEUE))
+        control = session.declare_queryable(keys.control(self.name), ring(CONTROL_QUEUE))
+        status = session.declare_publisher(keys.status(self.name))
+        for kite in self.kites.values():
+            kite.publisher = self._declare_frames(session, kite.name)
+        self.connected = bool(session.info.routers_zid())
+        self._fetch_stored_wind(session)
+        for name in self.kites:
+            self._put_entry(name)
+        token = session.liveliness().declare_token(keys.alive_sim(self.name))
+        kinds = ", ".join(
+            f"{len(b.names)} x {b.flock.spec.rows}x{b.flock.spec.cols} dt {b.flock.dt * 1e3:.3f} ms"
+            for b in self.batches
+        )
+        print(
+            f"kites sim {self.name}: ready, flying {len(self.kites)} kites ({kinds}) at {self.fps:g} fps "
+            f"via {self.connect}, wind {list(self.wind)} m/s",
+            file=self.out,
+            flush=True,
+        )
+        try:
+            self._loop(session, stop, wind, anchors, imagery, control, status)
+        finally:
+            if self.connected:
+                for name in self.kites:  # see "Scene entries" in the module docstring
+                    session.delete(keys.scene(name))
+            token.undeclare()
+            for entity in (wind, anchors, imagery, control, status):
+                entity.undeclare()
+            for kite in self.kites.values():
+                if kite.publisher is not None:
+                    kite.publisher.undeclare()
+                    kite.publisher = None
+            log.info("%s: stopped after %d frames", self.name, self.counts.frames_sent)
+
+    def _loop(self, session, stop, wind, anchors, imagery, control, status) -> None:
+        clock = FrameClock(self.period, time.perf_counter())
+        window = _Window(time.perf_counter())
+        while True:
+            pause = clock.wait(time.perf_counter())
+            if (pause > 0 and stop.wait(pause)) or stop.is_set():
+                return
+            lag = clock.begin(time.perf_counter())
+            t0 = time.perf_counter()
+            self._check_connection(session)
+            for sample in _drain(wind):
+                self._guarded(keys.WIND, self._on_wind, sample)
+            self._poll_wind_query()
+            if self._pending_wind is not None:
+                self._apply_wind(self._pending_wind)
+                self._pending_wind = None
+            for sample in _drain(anchors):
+                self._guarded(str(sample.key_expr), self._on_kite_command, sample)
+            for sample in _drain(imagery):
+                self._guarded(str(sample.key_expr), self._on_kite_command, sample)
+            for query in _drain(control):
+                if not self._on_control(query):
+                    query.drop()  # answered; a deferred one is dropped once its flock is built
+            self._finish_builds()
+            t1 = time.perf_counter()
+            self.sim_time += self.period
+            steps, kite_steps = self._step()
+            t2 = time.perf_counter()
+            self._publish_frames()
+            t3 = time.perf_counter()
+            window.sim += self.period
+            window.frames += 1
+            window.steps += steps
+            window.kite_steps += kite_steps
+            window.step_s += t2 - t1
+            window.publish_s += t3 - t2
+            window.busy_s += t3 - t0
+            window.lag_max = max(window.lag_max, lag)
+            if t3 - window.wall0 >= STATUS_PERIOD:
+                self._flush_entries()
+                status.put(self._status(window, clock, t3))
+                window = _Window(t3, dropped0=clock.dropped)
+
+    # -- physics -----------------------------------------------------------------------------
+
+    def _step(self) -> tuple[int, int]:
+        """Bring every flock to the worker's sim clock; returns (flock steps, kite steps)."""
+        steps = kite_steps = 0
+        for batch in self.batches:
+            flock = batch.flock
+            n = round((self.sim_time - flock.time) / flock.dt)
+            if n < 1 or flock.n_kites == 0:
+                continue
+            frozen = int(flock.counts.unrecovered.sum())
+            self.counts.guard_events += flock.step(n)
+            self.counts.unrecovered += int(flock.counts.unrecovered.sum()) - frozen
+            steps += n
+            kite_steps += n * flock.n_kites
+        return steps, kite_steps
+
+    def _apply_wind(self, velocity) -> None:
+        self.wind = tuple(float(c) for c in velocity)
+        for batch in self.batches:
+            batch.flock.set_wind(self.wind)
+
+    def _publish_frames(self) -> None:
+        now = time.time()
+        for batch in self.batches:
+            flock, spec = batch.flock, batch.flock.spec
+            x = flock.x
+            for k, name in enumerate(batch.names):
+                seq = self._seq.get(name, 0)
+                payload = codec.encode_frame(
+                    self.name, name, seq, flock.time, now, spec.rows, spec.cols, x[k], self.encoding
+                )
+                self.kites[name].publisher.put(payload)
+                self._seq[name] = seq + 1
+                self.counts.frames_sent += 1
+
+    # -- the wind ------------------------------------------------------------------------------
+
+    def _fetch_stored_wind(self, session: zenoh.Session) -> None:
+        """Ask the storage for the wind and wait for the answer (start-up only)."""
+        for reply in session.get(keys.WIND, timeout=WIND_QUERY_TIMEOUT):
+            self._on_stored_wind(reply)
+        if self._pending_wind is not None:
+            self._apply_wind(self._pending_wind)
+            self._pending_wind = None
+
+    def _on_stored_wind(self, reply: zenoh.Reply) -> None:
+        sample = reply.ok
+        if sample is not None:
+            self._guarded(keys.WIND, self._take_stored_wind, sample)
+
+    def _take_stored_wind(self, sample: zenoh.Sample) -> None:
+        self._pending_wind = codec.decode_wind(sample.payload.to_bytes()).velocity
+
+    def _poll_wind_query(self) -> None:
+        query = self._wind_query
+        if query is None:
+            return
+        try:
+            while (reply := query.replies.try_recv()) is not None:
+                self._on_stored_wind(reply)
+        except zenoh.ZError:  # "channel is empty and closed": every reply is in
+            self._wind_query = None
+            return
+        if time.perf_counter() > query.deadline:
+            self._wind_query = None
+
+    def _on_wind(self, sample: zenoh.Sample) -> None:
+        if sample.kind != zenoh.SampleKind.PUT:
+            return  # a deleted wind leaves the kites in the last one
+        self._pending_wind = codec.decode_wind(sample.payload.to_bytes()).velocity
+        self._wind_query = None  # a live wind is newer than whatever the storage answers
+
+    # -- the router ------------------------------------------------------------------------------
+
+    def _check_connection(self, session: zenoh.Session) -> None:
+        connected = bool(session.info.routers_zid())
+        if connected == self.connected:
+            return
+        self.connected = connected
+        if not connected:
+            log.warning("%s: lost the router at %s; flying on in wind %s", self.name, self.connect, list(self.wind))
+            return
+        self.counts.reconnects += 1
+        log.info("%s: reconnected to %s", self.name, self.connect)
+        for name in self.kites:
+            self._put_entry(name)
+        replies = session.get(keys.WIND, timeout=WIND_QUERY_TIMEOUT)
+        self._wind_query = _WindQuery(replies, time.perf_counter() + WIND_QUERY_TIMEOUT + 1)
+
+    # -- commands ------------------------------------------------------------------------------
+
+    def _guarded(self, key: str, handle, arg) -> None:
+        """Run one message's handler; a bad message is counted under ``key`` and dropped, never raised."""
+        try:
+            handle(arg)
+        except Rejected as e:
+            self.rejections.add(key, e)
+        except Exception as e:  # a bug must not stop the kites; count it and say where
+            log.exception("%s: handling a message on %s failed", self.name, key)
+            self.rejections.add(key, Rejected("internal", type(e).__name__))
+
+    def _on_kite_command(self, sample: zenoh.Sample) -> None:
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        try:
+            _, name, command = keys.parse_kite_command(str(sample.key_expr))
+        except keys.BadKey as e:
+            raise Rejected("key", str(e)) from None
+        kite = self.kites.get(name)
+        if kite is None:
+            raise Rejected("unknown-kite", name)
+        payload = sample.payload.to_bytes()
+        if command == "anchor":
+            anchor = codec.decode_anchor(payload)
+            kite.batch.flock.move_head(kite.batch.names.index(name), anchor.head, anchor.heading)
+            kite.head = anchor.head
+            if anchor.heading is not None:
+                kite.heading = anchor.heading
+            self.counts.anchors += 1
+            self._entries_dirty.add(name)
+        else:
+            kite.imagery = codec.decode_imagery(payload).imagery
+            self._put_entry(name)
+
+    def _on_control(self, query: zenoh.Query) -> bool:
+        """Answer one control query; True if the answer waits for a flock being built (``_finish_builds``)."""
+        key = keys.control(self.name)
+        error = None
+        try:
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            request = decode_control(payload, self.scene, self.kite_defaults)
+            if isinstance(request, AddKite):
+                if self._add_or_build(request.kite, query):
+                    return True
+            else:
+                self.remove_kite(request.name)
+        except Rejected as e:
+            self.rejections.add(key, e)
+            error = str(e)
+        except Exception as e:
+            log.exception("%s: a control request failed", self.name)
+            self.rejections.add(key, Rejected("internal", type(e).__name__))
+            error = f"internal: {type(e).__name__}"
+        self._reply(query, error)
+        return False
+
+    def _reply(self, query: zenoh.Query, error: str | None) -> None:
+        query.reply(keys.control(self.name), codec.encode_map({"ok": error is None, "error": error}))
+
+    def _check_new(self, sk: SceneKite) -> None:
+        if sk.name in self.kites or any(b.kite.name == sk.name for b in self._building):
+            raise Rejected("duplicate-kite", f"{sk.name} already flies here")
+        if len(self.kites) + len(self._building) >= MAX_KITES:
+            raise Rejected("too-many-kites", f"a worker flies at most {MAX_KITES}")
+
+    def _batch_for(self, spec: KiteSpec) -> _Batch | None:
+        """The flock that kites of ``spec`` join: imagery does not change how a kite moves."""
+        motion = spec.replace(imagery=KiteSpec.imagery)
+        return next((b for b in self.batches if b.flock.spec.replace(imagery=KiteSpec.imagery) == motion), None)
+
+    def _new_flock(self, sk: SceneKite) -> Flock:
+        """A flock for a new spec: its stable dt and topology take 0.1 to 3 s to work out (kite.stability)."""
+        return Flock(
+            sk.spec,
+            heads=[sk.head],
+            headings=[sk.heading],
+            integrator=self.scene.integrator,
+            dt=self.scene.dt,
+            dtype=self.scene.dtype,
+            wind=self.wind,
+        )
+
+    def add_kite(self, sk: SceneKite) -> None:
+        """Fly one more kite now: in the flock of its spec, or in a new flock built here (slow, see ``_new_flock``)."""
+        self._check_new(sk)
+        self._attach(sk, None if self._batch_for(sk.spec) else self._new_flock(sk))
+
+    def _add_or_build(self, sk: SceneKite, query: zenoh.Query) -> bool:
+        """Add ``sk`` at once if a flock of its spec flies; else build one off the loop thread (True)."""
+        self._check_new(sk)
+        if self._batch_for(sk.spec) is not None:
+            self._attach(sk, None)
+            return False
+        self._building.append(_Building(sk, query, self._builder.submit(self._new_flock, sk)))
+        return True
+
+    def _finish_builds(self) -> None:
+        for building in [b for b in self._building if b.flock.done()]:
+            self._building.remove(building)
+            error = None
+            try:
+                flock = building.flock.result()
+                self._attach(building.kite, None if self._batch_for(building.kite.spec) else flock)
+            except Exception as e:  # the spec passed the scene parser: a failure here is a bug
+                log.exception("%s: building a flock for %s failed", self.name, building.kite.name)
+                self.rejections.add(keys.control(self.name), Rejected("internal", type(e).__name__))
+                error = f"internal: {type(e).__name__}"
+            self._reply(building.query, error)
+            building.query.drop()
+
+    def _attach(self, sk: SceneKite, flock: Flock | None) -> None:
+        """Fly ``sk``: in ``flock`` (new, holding just this kite) or else in the existing flock of its spec."""
+        if flock is None:
+            batch = self._batch_for(sk.spec)
+            batch.flock.add_kite(sk.head, sk.heading)
+            batch.names.append(sk.name)
+        else:
+            flock.time = self.sim_time
+            flock.set_wind(self.wind)  # it may have changed while the flock was built
+            batch = _Batch(flock, [sk.name])
+            self.batches.append(batch)
+        kite = _Kite(sk.name, sk.site or self.site, sk.spec.imagery, sk.head, sk.heading, batch)
+        self.kites[sk.name] = kite
+        if self._session is not None:
+            kite.publisher = self._declare_frames(self._session, sk.name)
+            self._put_entry(sk.name)
+        self.counts.kites_added += 1
+        log.info("%s: added kite %s", self.name, sk.name)
+
+    def remove_kite(self, name: str) -> None:
+        kite = self.kites.get(name)
+        if kite is None:
+            raise Rejected("unknown-kite", f"{str(name)[:64]!r} does not fly here")
+        batch = kite.batch
+        index = batch.names.index(name)
+        batch.flock.remove_kite(index)
+        batch.names.pop(index)
+        if not batch.names:
+            self.batches.remove(batch)
+        del self.kites[name]
+        self._entries_dirty.discard(name)
+        if kite.publisher is not None:
+            kite.publisher.undeclare()
+        if self._session is not None:
+            self._session.delete(keys.scene(name))
+        self.counts.kites_removed += 1
+        log.info("%s: removed kite %s", self.name, name)
+
+    # -- what the worker tells ---------------------------------------------------------------
+
+    def _declare_frames(self, session: zenoh.Session, kite: str) -> zenoh.Publisher:
+        return session.declare_publisher(
+            keys.frame(self.name, kite),
+            congestion_control=zenoh.CongestionControl.DROP,
+            priority=FRAME_PRIORITY,
+            express=False,  # see "Frames" in the module docstring
+            reliability=zenoh.Reliability.BEST_EFFORT,
+        )
+
+    def scene_entry(self, name: str) -> dict:
+        kite = self.kites[name]
+        spec = dataclasses.asdict(kite.batch.flock.spec.replace(imagery=kite.imagery))
+        return {
+            "kite": name,
+            "worker": self.name,
+            "site": kite.site,
+            "head": list(kite.head),
+            "heading": kite.heading,
+            "imagery": kite.imagery,
+            "spec": spec,
+        }
+
+    def _put_entry(self, name: str) -> None:
+        self._entries_dirty.discard(name)
+        if self._session is not None:
+            self._session.put(keys.scene(name), codec.encode_map(self.scene_entry(name)))
+
+    def _flush_entries(self) -> None:
+        for name in list(self._entries_dirty):
+            self._put_entry(name)
+
+    def _status(self, w: _Window, clock: FrameClock, now: float) -> bytes:
+        wall = max(now - w.wall0, 1e-9)
+        frames = max(w.frames, 1)
+        dts = [b.flock.dt for b in self.batches]
+        return codec.encode_status(
+            worker=self.name,
+            site=self.site,
+            t=self.sim_time,
+            t_send=time.time(),
+            kites=list(self.kites),
+            dt=min(dts) if dts else 0.0,
+            integrator=self.scene.integrator,
+            fps=self.fps,
+            encoding=self.encoding,
+            steps_per_s=w.steps / wall,
+            kite_steps_per_s=w.kite_steps / wall,
+            realtime_factor=w.sim / wall,
+            step_cost_ms=1e3 * w.step_s / frames,  # per frame, all flocks
+            publish_cost_ms=1e3 * w.publish_s / frames,
+            frame_budget_ms=1e3 * self.period,
+            load=w.busy_s / wall,
+            lag_s=clock.lag,
+            lag_max_s=w.lag_max,
+            behind=clock.dropped > w.dropped0,
+            dropped_s=clock.dropped,
+            guard_events=self.counts.guard_events,
+            unrecovered=self.counts.unrecovered,
+            guard=self._guard_by_kite(),
+            frames_sent=self.counts.frames_sent,
+            anchors=self.counts.anchors,
+            kites_added=self.counts.kites_added,
+            kites_removed=self.counts.kites_removed,
+            wind=list(self.wind),
+            connected=self.connected,
+            reconnects=self.counts.reconnects,
+            rejected=self.rejections.as_dict(),
+            rejected_total=self.rejections.total,
+        )
+
+    def _guard_by_kite(self) -> dict[str, dict[str, int]]:
+        """The kites the guard ever caught, with their counts (Flock.counts), so a display can point at them."""
+        out = {}
+        for batch in self.batches:
+            counts = batch.flock.counts
+            for k in map(int, counts.events.nonzero()[0]):
+                out[batch.names[k]] = {"events": int(counts.events[k]), "unrecovered": int(counts.unrecovered[k])}
+        return out
+
+
+def _drain(handler) -> Iterator:
+    """What a channel holds now, without waiting."""
+    while (item := handler.try_recv()) is not None:
+        yield item

@@ -1,0 +1,115 @@
+"""The benchmark commands, run in-process through `kites` in their tiny --smoke configuration.
+
+These pin down what the JSON promises and that the numbers are sane; they never assert timings
+(the machine is shared, so only the fields and the physics are checked).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from bench import accuracy, release
+from piece.cli import main
+
+
+def _run(tmp_path, *command: str) -> dict:
+    out = tmp_path / "nested" / "result.json"  # the parent does not exist yet
+    assert main([*command, "--smoke", "--json", str(out)]) == 0
+    return json.loads(out.read_text())
+
+
+def test_accuracy_reports_error_cost_and_stability_per_integrator_and_dt(tmp_path):
+    png = tmp_path / "plots" / "frontier.png"
+    out = tmp_path / "accuracy.json"
+    assert main(["bench", "accuracy", "--smoke", "--json", str(out), "--plot", str(png)]) == 0
+    result = json.loads(out.read_text())
+
+    rows = result["rows"]
+    assert {r["integrator"] for r in rows} == {"euler", "rk4"}
+    for r in rows:
+        assert {"integrator", "dt", "rms_error_m", "cpu_s_per_sim_s", "stable"} <= set(r)
+        assert isinstance(r["stable"], bool)
+        assert r["dt"] > 0 and r["cpu_s_per_sim_s"] > 0
+        if r["stable"]:
+            assert 0 <= r["rms_error_m"] < 0.01
+    by = {(r["integrator"], r["dt"]): r for r in rows}
+    for dt in {r["dt"] for r in rows}:
+        assert by[("rk4", dt)]["rms_error_m"] < by[("euler", dt)]["rms_error_m"]
+    # Euler's error halves with the step: first order.
+    e_small, e_large = (by[("euler", dt)]["rms_error_m"] for dt in sorted({r["dt"] for r in rows}))
+    assert 1.6 < e_large / e_small < 2.5
+
+    assert set(result["summary"]) == {"euler", "rk4"}
+    for s in result["summary"].values():
+        assert {"order", "max_stable_dt", "predicted_stable_dt"} <= set(s)
+        assert s["predicted_stable_dt"] > 0
+    assert result["summary"]["euler"]["order"] == pytest.approx(1.0, abs=0.2)
+    assert result["reference"]["error_estimate_m"] < 1e-9
+    assert png.stat().st_size > 10_000
+
+
+def test_capacity_reports_steps_per_second_and_realtime_kites(tmp_path):
+    result = _run(tmp_path, "bench", "capacity")
+
+    assert {(r["kites"], r["threads"]) for r in result["rows"]} == {(1, 1), (1, 2), (4, 1), (4, 2)}
+    for r in result["rows"]:
+        assert r["steps_per_s"] > 0
+        assert r["kite_steps_per_s"] == pytest.approx(r["kites"] * r["steps_per_s"])
+    assert isinstance(result["realtime_kites"], int) and result["realtime_kites"] >= 1
+    assert 0 < result["realtime_rms_error_m"] < 1e-3
+    assert result["midpoint_steps_per_s_1_kite_1_thread"] > 0
+    assert set(result["midpoint_steps_per_s_1_kite_1_thread_by_dtype"]) == {"float32", "float64"}
+    assert result["integrator"] == "verlet" and result["dtype"] == "float32"
+
+
+def test_stress_reports_stability_with_and_without_guard_and_stable_dt(tmp_path):
+    result = _run(tmp_path, "stress")
+
+    fields = {
+        "integrator",
+        "k",
+        "dt",
+        "wind_m_s",
+        "point_mass_kg",
+        "stable_without_guard",
+        "stable_with_guard",
+        "guard_events",
+        "unrecovered",
+    }
+    for r in result["rows"]:
+        assert fields <= set(r)
+        assert isinstance(r["stable_without_guard"], bool) and isinstance(r["stable_with_guard"], bool)
+        # What is stable without the guard never trips it.
+        if r["stable_without_guard"]:
+            assert r["stable_with_guard"] and r["guard_events"] == 0
+    small = [r for r in result["rows"] if r["dt"] < 5e-4]
+    assert small and all(r["stable_without_guard"] for r in small)  # well inside verlet's ~0.63 ms
+
+    [limit] = result["stable_dt"]
+    assert {"integrator", "k", "point_mass_kg", "predicted_stable_dt", "observed_stable_dt", "ratio"} <= set(limit)
+    assert 0.5 < limit["ratio"] < 2
+
+
+def test_stress_rejects_unknown_integrators(tmp_path):
+    assert main(["stress", "--smoke", "--integrators", "leapfrog"]) == 2
+
+
+def test_write_json_creates_folders_and_writes_non_finite_numbers_as_null(tmp_path):
+    path = release.write_json(tmp_path / "a" / "b.json", {"x": math.nan, "y": np.float32(1.5), "z": [math.inf, 2]})
+    assert json.loads(path.read_text()) == {"x": None, "y": 1.5, "z": [None, 2]}
+
+
+def test_swept_steps_divide_the_flight_exactly():
+    for dt in release.log_dts(5e-7, 1e-2, 8):
+        n = release.T_END / dt
+        assert abs(n - round(n)) < 1e-6
+
+
+def test_observed_order_is_the_log_log_slope():
+    points = [(dt, 3.0 * dt**2) for dt in (1e-4, 2e-4, 4e-4)]
+    assert accuracy.observed_order(points) == pytest.approx(2.0)
+    assert accuracy.observed_order(points[:1]) is None

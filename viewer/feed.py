@@ -1,0 +1,298 @@
+"""What reaches the viewer from the key space: frames, scene entries, workers, cameras, wind, status.
+
+Zenoh runs the callbacks on its own threads, so they only store what arrived, under one lock;
+the render loop (``viewer.main``) takes it from there at its own pace and touches viser.
+
+- **Frames** (``kites/sim/*/*/frame``): the callback reads the frame's header (``seq``,
+  ``t_send``; ``codec.decode_map``, about 2 us), records the arrival in the kite's
+  ``LinkStats`` and keeps the payload as the kite's latest. The render loop decodes only
+  the latest payload of each kite (``codec.decode_frame``, about 50 to 80 us here), so a
+  frame that another frame overtook before it was drawn costs nothing more, the statistics
+  still count every arrival, and a viewer that cannot keep up draws less often instead of
+  falling behind. What is drawn is what arrived, when it arrived: no interpolation.
+- **Workers** (liveliness ``kites/alive/sim/*``, with history): a kite is shown while its
+  worker's token lives and it has sent a frame; when the token goes, its kites go.
+- **Scene entries** (``kites/scene/*``: subscribed, plus one ``get`` at start whose replies
+  never overwrite a newer live sample): site, imagery, head, spec. A DELETE removes one.
+- **Cameras** (``kites/display/*/camera`` and liveliness ``kites/alive/display/*``): other
+  clients' poses, shown as avatars while their token lives.
+- **Wind** (``kites/wind``: subscribed, and one ``get`` at start): the latest, for the wand.
+- **Status** (``kites/sim/*/status``): each worker's own report, for the HUD.
+
+Every bad payload is counted in ``rejections`` (per key and reason, logged once) and dropped.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+
+import zenoh
+
+from kite import codec, keys
+from kite.codec import Rejected, Rejections
+from viewer.link import LinkStats
+
+log = logging.getLogger("kites.viewer")
+
+QUERY_TIMEOUT = 3.0  # s to wait for the storage's answers at start
+
+
+@dataclass
+class Latest:
+    """A kite's newest frame, not yet decoded."""
+
+    worker: str
+    key: str
+    payload: bytes
+    arrival: float  # unix s
+    seq: int
+    fresh: bool = True  # not yet taken by the render loop
+
+
+@dataclass(frozen=True)
+class Entry:
+    """A kite's scene entry, validated enough to draw with."""
+
+    kite: str
+    worker: str
+    site: str
+    imagery: str
+    head: tuple[float, float, float] | None
+    rows: int | None
+    cols: int | None
+    raw: dict = field(compare=False, repr=False)
+
+
+def parse_entry(key: str, payload: bytes) -> Entry:
+    """A scene entry from its key and payload; raises Rejected."""
+    try:
+        kite = keys.parse_scene(key)
+    except keys.BadKey as e:
+        raise Rejected("key", str(e)) from None
+    d = codec.decode_map(payload)
+
+    def text(name: str, default: str = "") -> str:
+        value = d.get(name, default)
+        if not isinstance(value, str) or len(value) > 200:
+            raise Rejected(f"field:{name}", f"not a short string: {type(value).__name__}")
+        return value
+
+    worker = text("worker")
+    if worker and not keys.NAME_PATTERN.fullmatch(worker):
+        raise Rejected("field:worker", f"{worker[:40]!r} is not a name")
+    head = d.get("head")
+    if head is not None:
+        ok = isinstance(head, (list, tuple)) and len(head) == 3
+        ok = ok and all(isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c) for c in head)
+        if not ok:
+            raise Rejected("field:head", "not 3 finite numbers")
+        head = tuple(float(c) for c in head)
+    spec = d.get("spec") or {}
+    if not isinstance(spec, dict):
+        raise Rejected("field:spec", f"not a map: {type(spec).__name__}")
+    rows, cols = spec.get("rows"), spec.get("cols")
+    if rows is not None and (type(rows) is not int or type(cols) is not int):
+        raise Rejected("field:spec", "rows and cols must be integers")
+    imagery = text("imagery") or str(spec.get("imagery") or "")
+    return Entry(kite, worker, text("site"), imagery, head, rows, cols, d)
+
+
+class Feed:
+    """Subscriptions on ``session`` and what they stored; use it in a ``with`` block."""
+
+    def __init__(self, session: zenoh.Session, rejections: Rejections | None = None):
+        self.session = session
+        self.rejections = rejections or Rejections(log)
+        self.lock = threading.Lock()
+        self.latest: dict[str, Latest] = {}  # kite -> its newest frame
+        self.links: dict[str, LinkStats] = {}  # kite -> arrivals
+        self.entries: dict[str, Entry] = {}  # kite -> scene entry
+        self.workers: set[str] = set()  # alive
+        self.status: dict[str, dict] = {}  # worker -> its last status
+        self.cameras: dict[str, codec.Camera] = {}  # client -> its last pose
+        self.displays: set[str] = set()  # alive display clients
+        self.wind: codec.Wind | None = None
+        self.wind_fresh = False
+        self.changes = 0  # +1 whenever workers or entries change: the render loop rebuilds
+        self.frames_received = 0  # every frame whose header was good, ever
+        self._live_entries: set[str] = set()  # set by a live sample: stored replies must not override
+        self._declared: list = []
+
+    # -- lifetime ----------------------------------------------------------------------------
+
+    def __enter__(self) -> Feed:
+        s, alive = self.session, self.session.liveliness()
+        self._declared = [
+            alive.declare_subscriber(keys.ALIVE_SIMS, self._guard(keys.ALIVE_SIMS, self._on_worker), history=True),
+            alive.declare_subscriber(
+                keys.ALIVE_DISPLAYS, self._guard(keys.ALIVE_DISPLAYS, self._on_display), history=True
+            ),
+            s.declare_subscriber(keys.FRAMES_ALL, self._guard(keys.FRAMES_ALL, self._on_frame)),
+            s.declare_subscriber(keys.SCENE_ALL, self._guard(keys.SCENE_ALL, self._on_entry)),
+            s.declare_subscriber(keys.CAMERAS_ALL, self._guard(keys.CAMERAS_ALL, self._on_camera)),
+            s.declare_subscriber(keys.WIND, self._guard(keys.WIND, self._on_wind)),
+            s.declare_subscriber(keys.STATUS_ALL, self._guard(keys.STATUS_ALL, self._on_status)),
+        ]
+        s.get(keys.SCENE_ALL, self._guard(keys.SCENE_ALL, self._on_stored_entry), timeout=QUERY_TIMEOUT)
+        s.get(keys.WIND, self._guard(keys.WIND, self._on_stored_wind), timeout=QUERY_TIMEOUT)
+        return self
+
+    def __exit__(self, *_exc) -> None:
+        for entity in reversed(self._declared):
+            try:
+                entity.undeclare()
+            except zenoh.ZError:  # the session is already closing
+                pass
+        self._declared = []
+
+    def _guard(self, key: str, handle):
+        """A zenoh callback that counts a bad message under ``key`` and never raises."""
+
+        def callback(item) -> None:
+            try:
+                handle(item)
+            except Rejected as e:
+                self.rejections.add(key, e)
+            except Exception as e:  # a bug must not kill zenoh's thread; count it and say where
+                log.exception("viewer: handling a message on %s failed", key)
+                self.rejections.add(key, Rejected("internal", type(e).__name__))
+
+        return callback
+
+    # -- callbacks (zenoh threads) -----------------------------------------------------------
+
+    def _on_frame(self, sample: zenoh.Sample) -> None:
+        arrival = time.time()
+        key = str(sample.key_expr)
+        try:
+            worker, kite = keys.parse_frame(key)
+        except keys.BadKey as e:
+            raise Rejected("key", str(e)) from None
+        payload = sample.payload.to_bytes()
+        head = codec.decode_map(payload)
+        seq, t_send = head.get("seq"), head.get("t_send")
+        if type(seq) is not int or seq < 0:
+            raise Rejected("field:seq", repr(seq)[:40])
+        if not isinstance(t_send, (int, float)) or isinstance(t_send, bool) or not math.isfinite(t_send):
+            raise Rejected("field:t_send", repr(t_send)[:40])
+        with self.lock:
+            link = self.links.get(kite)
+            if link is None:
+                link = self.links[kite] = LinkStats()
+            link.record(seq, float(t_send), arrival)
+            self.frames_received += 1
+            self.latest[kite] = Latest(worker, key, payload, arrival, seq)
+
+    def _on_worker(self, sample: zenoh.Sample) -> None:
+        try:
+            worker = keys.parse_alive_sim(str(sample.key_expr))
+        except keys.BadKey as e:
+            raise Rejected("key", str(e)) from None
+        with self.lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.workers.add(worker)
+            else:
+                self.workers.discard(worker)
+                self.status.pop(worker, None)
+                for kite in [k for k, f in self.latest.items() if f.worker == worker]:
+                    del self.latest[kite]
+                    self.links.pop(kite, None)
+            self.changes += 1
+
+    def _on_entry(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        with self.lock:
+            if sample.kind == zenoh.SampleKind.DELETE:
+                try:
+                    kite = keys.parse_scene(key)
+                except keys.BadKey:
+                    return  # a delete of a whole subtree: forget nothing by guesswork
+                self.entries.pop(kite, None)
+                self._live_entries.add(kite)
+                self.changes += 1
+                return
+        entry = parse_entry(key, sample.payload.to_bytes())
+        with self.lock:
+            self.entries[entry.kite] = entry
+            self._live_entries.add(entry.kite)
+            self.changes += 1
+
+    def _on_stored_entry(self, reply: zenoh.Reply) -> None:
+        sample = reply.ok
+        if sample is None:
+            return
+        entry = parse_entry(str(sample.key_expr), sample.payload.to_bytes())
+        with self.lock:
+            if entry.kite not in self._live_entries:
+                self.entries[entry.kite] = entry
+                self.changes += 1
+
+    def _on_display(self, sample: zenoh.Sample) -> None:
+        try:
+            client = keys.parse_alive_display(str(sample.key_expr))
+        except keys.BadKey as e:
+            raise Rejected("key", str(e)) from None
+        with self.lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.displays.add(client)
+            else:
+                self.displays.discard(client)
+                self.cameras.pop(client, None)
+
+    def _on_camera(self, sample: zenoh.Sample) -> None:
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        try:
+            client = keys.parse_camera(str(sample.key_expr))
+        except keys.BadKey as e:
+            raise Rejected("key", str(e)) from None
+        camera = codec.decode_camera(sample.payload.to_bytes())
+        with self.lock:
+            self.cameras[client] = camera
+
+    def _on_wind(self, sample: zenoh.Sample) -> None:
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        wind = codec.decode_wind(sample.payload.to_bytes())
+        with self.lock:
+            self.wind, self.wind_fresh = wind, True
+
+    def _on_stored_wind(self, reply: zenoh.Reply) -> None:
+        sample = reply.ok
+        if sample is None:
+            return
+        wind = codec.decode_wind(sample.payload.to_bytes())
+        with self.lock:
+            if self.wind is None:  # a live sample is newer than the storage's answer
+                self.wind, self.wind_fresh = wind, True
+
+    def _on_status(self, sample: zenoh.Sample) -> None:
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        status = codec.decode_status(sample.payload.to_bytes())
+        with self.lock:
+            self.status[status["worker"]] = status
+
+    # -- for the render loop ------------------------------------------------------------------
+
+    def take_frames(self) -> dict[str, Latest]:
+        """The kites whose latest frame is new since the last call (alive workers only), marked taken."""
+        with self.lock:
+            out = {}
+            for kite, latest in self.latest.items():
+                if latest.fresh and latest.worker in self.workers:
+                    latest.fresh = False
+                    out[kite] = latest
+            return out
+
+    def take_wind(self) -> codec.Wind | None:
+        """The wind, if it changed since the last call."""
+        with self.lock:
+            if not self.wind_fresh:
+                return None
+            self.wind_fresh = False
+            return self.wind

@@ -1,0 +1,370 @@
+"""`kites viewer`: kiteDisplay, the viser browser scene that stands in for the CAVE.
+
+    kites viewer --connect tcp/127.0.0.1:7447 [--host 127.0.0.1] [--port 8080] [--viewer-id NAME]
+
+It prints ``viewer: http://HOST:PORT`` once it serves, and runs until SIGINT or SIGTERM; then
+it stops drawing, withdraws its tokens and subscriptions, stops the viser server and closes
+the Zenoh session, in that order, and exits 0.
+
+The parts, each in its own module: ``feed`` (what arrives), ``kites`` (merged meshes),
+``imagery`` (patterns), ``scene`` (the room), ``wand`` (wind and traces), ``avatars``
+(tracked cameras), ``grab`` (picking and moving a kite), ``hud`` (the network made visible).
+``Viewer`` wires them together and owns the render loop: one thread at ``FPS`` that takes
+the newest frames, decodes them, moves the meshes and paces everything else.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import re
+import signal
+import socket
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from kite import codec, keys
+from kite.codec import Rejected, Rejections
+from piece import fabric
+from viewer import imagery
+from viewer.avatars import Avatars
+from viewer.feed import Entry, Feed
+from viewer.grab import Grab, Target, nearest_kite
+from viewer.hud import PERIOD_S, Hud, KiteLine
+from viewer.kites import KiteMeshes, build_layout, look
+from viewer.scene import build_room
+from viewer.wand import Traces, Wand
+
+log = logging.getLogger("kites.viewer")
+
+FPS = 60.0  # render loop ticks per second
+TRACES_HZ = 30.0
+AVATARS_HZ = 10.0
+CONNECT_WAIT_S = 30.0  # how long to keep trying the router at start
+ID_MAX = 48  # characters: a client's name, "<id>-<n>", must stay one key chunk
+
+
+def default_viewer_id() -> str:
+    host = re.sub(r"[^A-Za-z0-9_-]", "-", socket.gethostname())[:32] or "viewer"
+    return f"{host}-{os.getpid()}"
+
+
+class Viewer:
+    """The whole scene for one viser server and one Zenoh session; use it in a ``with`` block.
+
+    For tests and tools: ``kites_shown()``, ``wind_velocity()``, ``wand_gizmo``, ``selected_kite``,
+    ``client_names()``, ``perf`` and ``rejections``.
+    """
+
+    def __init__(self, session: zenoh.Session, server, viewer_id: str, fps: float = FPS):
+        self.session = session
+        self.server = server
+        self.viewer_id = viewer_id
+        self.fps = fps
+        self.rejections = Rejections(log)
+        self.feed = Feed(session, self.rejections)
+        build_room(server)
+        self.meshes = KiteMeshes(server, on_click=self._on_mesh_click)
+        self.traces = Traces(server.scene)
+        self.avatars = Avatars(session, viewer_id, self.feed)
+        with server.gui.add_folder("Wind wand"):
+            self.wand = Wand(server, self._put_wind, self.avatars.client_name)
+        with server.gui.add_folder("Grab"):
+            self.grab = Grab(server, imagery.names(), self._locate, self._put_anchor, self._put_imagery,
+                             self.avatars.client_name)  # fmt: skip
+        self.hud = Hud(server)
+        server.on_client_connect(self.avatars.connect)
+        server.on_client_disconnect(self.avatars.disconnect)
+        self._positions: dict[str, np.ndarray] = {}  # kite -> (N, 3) float32, its latest decoded frame
+        self._shape: dict[str, tuple[str, int, int]] = {}  # kite -> (worker, rows, cols)
+        self._override: dict[str, tuple[str, Entry | None]] = {}  # kite -> (imagery, the entry it overrides)
+        self._sent_winds: set[tuple[str, float]] = set()  # (origin, time) of winds put here: their echoes
+        self._shown: tuple = ()
+        self.kites_seen: set[str] = set()  # every kite ever shown
+        self._stacked = np.zeros((0, 3), np.float32)
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.perf = {"ticks": 0, "decoded": 0, "decode_s": 0.0, "draw_s": 0.0, "started": time.monotonic()}
+
+    # -- lifetime ------------------------------------------------------------------------------
+
+    def __enter__(self) -> Viewer:
+        self.feed.__enter__()
+        self._thread = threading.Thread(target=self._loop, name="kites-viewer-render", daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *_exc) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+        self.avatars.close()
+        self.feed.__exit__()
+
+    # -- what tests and tools look at -----------------------------------------------------------
+
+    def kites_shown(self) -> list[str]:
+        layout = self.meshes.layout
+        return list(layout.names) if layout is not None else []
+
+    def wind_velocity(self) -> tuple[float, float, float]:
+        return self.wand.velocity
+
+    @property
+    def wand_gizmo(self):
+        return self.wand.gizmo
+
+    @property
+    def grab_gizmo(self):
+        return self.grab.gizmo
+
+    @property
+    def selected_kite(self) -> str | None:
+        return self.grab.selected.kite if self.grab.selected else None
+
+    def client_names(self) -> list[str]:
+        return self.avatars.names
+
+    def report(self) -> dict:
+        """What this viewer saw, for ``--report`` (``kites up`` checks it)."""
+        elapsed = max(time.monotonic() - self.perf["started"], 1e-9)
+        return {"viewer_id": self.viewer_id, "kites_seen": sorted(self.kites_seen), "kites_shown": self.kites_shown(),
+                "frames_received": self.feed.frames_received, "frames_decoded": self.perf["decoded"],
+                "ticks_per_s": self.perf["ticks"] / elapsed, "decode_fraction": self.perf["decode_s"] / elapsed,
+                "draw_fraction": self.perf["draw_s"] / elapsed, "rejected": self.rejections.as_dict(),
+                "seconds": elapsed}  # fmt: skip
+
+    def positions(self, kite: str) -> np.ndarray | None:
+        """(N, 3) the latest drawn frame of ``kite``."""
+        return self._positions.get(kite)
+
+    # -- the key space ---------------------------------------------------------------------------
+
+    def _put_wind(self, velocity, origin: str) -> None:
+        now = time.time()
+        self._sent_winds.add((origin, now))
+        if len(self._sent_winds) > 256:
+            self._sent_winds = set(sorted(self._sent_winds, key=lambda x: x[1])[-64:])
+        self.session.put(keys.WIND, codec.encode_wind(velocity, origin=origin, time=now))
+
+    def _put_anchor(self, target: Target, head, origin: str) -> None:
+        payload = codec.encode_anchor(head, origin=origin, time=time.time())
+        self.session.put(keys.anchor(target.worker, target.kite), payload)
+
+    def _put_imagery(self, target: Target, name: str) -> None:
+        with self.feed.lock:
+            entry = self.feed.entries.get(target.kite)
+        self._override[target.kite] = (name, entry)
+        self.session.put(keys.imagery(target.worker, target.kite), codec.encode_imagery(name))
+
+    # -- picking ----------------------------------------------------------------------------------
+
+    def _imagery_of(self, kite: str, entry: Entry | None) -> str:
+        override = self._override.get(kite)
+        if override is not None:
+            if override[1] is entry:
+                return override[0]
+            del self._override[kite]  # the worker's newer entry has the say
+        return entry.imagery if entry is not None and entry.imagery else imagery.DEFAULT
+
+    def _locate(self, kite: str) -> Target | None:
+        shape, positions = self._shape.get(kite), self._positions.get(kite)
+        if shape is None or positions is None:
+            return None
+        with self.feed.lock:
+            entry = self.feed.entries.get(kite)
+        worker, rows, cols = shape
+        if entry is not None and entry.head is not None:
+            head = entry.head
+        else:
+            head = tuple(float(c) for c in positions.reshape(rows, cols, 3)[:, 0].mean(axis=0))
+        return Target(kite, worker, head, self._imagery_of(kite, entry))
+
+    def _on_mesh_click(self, _mesh: int, event) -> None:
+        layout = self.meshes.layout
+        if layout is None:
+            return
+        k = nearest_kite(self._stacked, layout.offsets, event.ray_origin, event.ray_direction)
+        if k is not None:
+            self.grab.pick(layout.names[k])
+
+    # -- the render loop ---------------------------------------------------------------------------
+
+    def _loop(self) -> None:
+        period = 1.0 / self.fps
+        next_tick = time.monotonic()
+        last = {"traces": 0.0, "avatars": 0.0, "hud": 0.0}
+        while not self._stop.is_set():
+            now = time.monotonic()
+            try:
+                self.tick(now, last)
+            except Exception:  # keep drawing; a bug is logged with its traceback
+                log.exception("viewer: a render tick failed")
+            self.perf["ticks"] += 1
+            next_tick += period
+            delay = next_tick - time.monotonic()
+            if delay < -period:
+                next_tick = time.monotonic()  # fell behind: draw less often rather than in bursts
+            else:
+                self._stop.wait(max(delay, 0.0))
+
+    def tick(self, now: float, last: dict[str, float]) -> None:
+        c0 = time.thread_time()
+        fresh = self.feed.take_frames()
+        for kite, latest in fresh.items():
+            try:
+                frame = codec.decode_frame(latest.payload)
+            except Rejected as e:
+                self.rejections.add(latest.key, e)
+                continue
+            self._positions[kite] = frame.positions
+            self._shape[kite] = (latest.worker, frame.rows, frame.cols)
+        self.perf["decoded"] += len(fresh)
+        c1 = time.thread_time()
+        with self.feed.lock:
+            alive = set(self.feed.workers)
+            entries = dict(self.feed.entries)
+        wind = self.feed.take_wind()
+        for kite in [k for k, (worker, _, _) in self._shape.items() if worker not in alive]:
+            del self._shape[kite], self._positions[kite]
+        shown = tuple(
+            (kite, rows, cols, self._imagery_of(kite, entries.get(kite)))
+            for kite, (_, rows, cols) in sorted(self._shape.items())
+        )
+        if shown != self._shown:
+            self._rebuild(shown)
+        elif fresh and self.meshes.layout is not None:
+            layout = self.meshes.layout
+            for kite in fresh:
+                if kite in self._positions:
+                    k = layout.index(kite)
+                    self._stacked[layout.offsets[k] : layout.offsets[k + 1]] = self._positions[kite]
+            self.meshes.draw(self._stacked)
+        self.perf["decode_s"] += c1 - c0
+        self.perf["draw_s"] += time.thread_time() - c1
+        if wind is not None and (wind.origin, wind.time) not in self._sent_winds:
+            self.wand.follow(wind.velocity)
+        self.wand.poll(now)
+        self.grab.poll(now)
+        self.avatars.poll(now)
+        if now - last["traces"] >= 1.0 / TRACES_HZ:
+            self.traces.step(min(now - last["traces"], 0.1), self.wand.velocity)
+            last["traces"] = now
+        if now - last["avatars"] >= 1.0 / AVATARS_HZ:
+            self.avatars.draw()
+            last["avatars"] = now
+        if now - last["hud"] >= PERIOD_S:
+            self._update_hud(entries)
+            last["hud"] = now
+
+    def _rebuild(self, shown: tuple) -> None:
+        """New merged meshes for the kites ``shown`` ((kite, rows, cols, imagery), sorted)."""
+        looks = [look(kite, rows, cols, name) for kite, rows, cols, name in shown]
+        layout = build_layout(looks)
+        stacked = np.zeros((layout.n_points, 3), np.float32)
+        for k, (kite, *_rest) in enumerate(shown):
+            stacked[layout.offsets[k] : layout.offsets[k + 1]] = self._positions[kite]
+        self._stacked = stacked
+        if looks:
+            self.meshes.show(layout, stacked)
+        else:
+            self.meshes.clear()
+        self._shown = shown
+        self.kites_seen.update(kite for kite, *_rest in shown)
+        self.grab.set_kites([kite for kite, *_rest in shown])
+
+    def _update_hud(self, entries: dict[str, Entry]) -> None:
+        wall = time.time()
+        with self.feed.lock:
+            lines = [
+                KiteLine(kite, worker, entries[kite].site if kite in entries else "", link.summary(wall))
+                for kite, (worker, _, _) in sorted(self._shape.items())
+                if (link := self.feed.links.get(kite)) is not None
+            ]
+            status = {w: dict(s) for w, s in self.feed.status.items() if w in self.feed.workers}
+        elapsed = max(time.monotonic() - self.perf["started"], 1e-9)
+        layout = self.meshes.layout
+        meshes = len(layout.colours) if layout is not None else 0
+        line = (
+            f"viewer **{self.viewer_id}** · {len(lines)} kites in {meshes} meshes · drawing"
+            f" {self.perf['ticks'] / elapsed:.0f} Hz · decode {self.perf['decode_s'] / elapsed * 100:.1f} %"
+            f" and draw {self.perf['draw_s'] / elapsed * 100:.1f} % of a core · {self.rejections.total} rejected"
+            f" · {len(self.client_names())} browsers"
+        )
+        picked = self.selected_kite
+        self.hud.update(wall, lines, status, picked, line)
+
+
+# -- the command ----------------------------------------------------------------------------------
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--connect", default=fabric.DEFAULT_ENDPOINT, metavar="ENDPOINT",
+                        help=f"the router's Zenoh endpoint (default {fabric.DEFAULT_ENDPOINT})")  # fmt: skip
+    parser.add_argument("--host", default="127.0.0.1", help="address the web server binds (default 127.0.0.1)")
+    parser.add_argument("--port", type=int, default=8080, help="web server port; the next free one if taken (8080)")
+    parser.add_argument("--viewer-id", metavar="NAME", help="this viewer's name in the key space (default host-pid)")
+    parser.add_argument("--report", type=Path, metavar="PATH", help="at exit, write what this viewer saw as JSON")
+
+
+def _open(endpoint: str, stop: threading.Event) -> zenoh.Session | None:
+    """A client session on ``endpoint``, retrying every second for CONNECT_WAIT_S; None if stopped or given up."""
+    deadline = time.monotonic() + CONNECT_WAIT_S
+    while not stop.is_set():
+        try:
+            return fabric.open_session("client", connect=[endpoint])
+        except zenoh.ZError as error:
+            if time.monotonic() > deadline:
+                print(f"kites viewer: cannot reach the router at {endpoint}: {error}", file=sys.stderr)
+                return None
+            stop.wait(1.0)
+    return None
+
+
+def run(args: argparse.Namespace) -> int:
+    import viser
+
+    if not logging.getLogger().handlers:
+        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    zenoh.init_log_from_env_or("error")
+    viewer_id = args.viewer_id or default_viewer_id()
+    if not keys.NAME_PATTERN.fullmatch(viewer_id) or len(viewer_id) > ID_MAX:
+        print(f"kites viewer: --viewer-id: must match [A-Za-z0-9_-]{{1,{ID_MAX}}}, got {viewer_id!r}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        session = _open(args.connect, stop)
+        if session is None:
+            return 0 if stop.is_set() else 1
+        with session:
+            server = viser.ViserServer(host=args.host, port=args.port, label="Kites", verbose=False)
+            try:
+                with Viewer(session, server, viewer_id) as viewer:
+                    print(f"viewer: http://{args.host}:{server.get_port()}", flush=True)
+                    while not stop.wait(0.25):
+                        pass
+                    elapsed = max(time.monotonic() - viewer.perf["started"], 1e-9)
+                    print(
+                        f"kites viewer: stopping after {elapsed:.0f} s; {viewer.perf['ticks'] / elapsed:.1f} ticks/s, "
+                        f"{viewer.perf['decoded']} frames decoded, decode {viewer.perf['decode_s'] / elapsed:.2%} "
+                        f"and draw {viewer.perf['draw_s'] / elapsed:.2%} of a core",
+                        file=sys.stderr,
+                        flush=True,
+                    )
+                    if args.report:
+                        args.report.parent.mkdir(parents=True, exist_ok=True)
+                        args.report.write_text(json.dumps(viewer.report(), indent=2))
+            finally:
+                server.stop()
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return 0
