@@ -35,7 +35,11 @@ from kite.spec import KiteSpec
 
 HEAD = (0.0, 0.0, 3.0)  # m, the head centre
 HEADING = 0.0  # rad: the tail along +x
-WIND = (0.0, 2.0, 1.0)  # m/s, a crosswind with some lift
+# m/s, a crosswind. Not (0, 2, 1): a crosswind with lift holds the tail near a flutter
+# instability where a 1e-10 m disturbance grows 3,700-fold between t = 0.6 and 0.93 s, so the
+# error at t = 2 s measures that amplification (of round-off, at any dt), not the integrator.
+# In (0, 2, 0) float32 and float64 runs agree to 23 um at t = 2 s; in (0, 2, 1) to 7.7 mm.
+WIND = (0.0, 2.0, 0.0)
 T_END = 2.0  # s, simulated
 FRAME_S = 1 / 60  # s of simulated time per Flock.step call
 # A flight is stable while no spring is longer than this many rest lengths. The scene stretches

@@ -103,6 +103,7 @@ class Flock:
         # Positions and velocities are stored one plane per coordinate, (K, 3, N), for the
         # kernels; ``x`` and ``v`` are (K, N, 3) views of them.
         self._x = np.zeros((0, 3, n), t)
+        self._xl = np.zeros((0, 3, n), t)  # the positions' compensation terms (kernels.py)
         self._v = np.zeros((0, 3, n), t)
         self.anchors = np.zeros((0, len(self._pinned), 3), t)
         self.headings = np.zeros(0)
@@ -138,6 +139,7 @@ class Flock:
             raise ValueError(f"heading: must be a finite angle in radians, got {heading!r}")
         rest = self.topology.rest_positions @ heading_rotation(heading).T + head
         self._x = np.concatenate([self._x, rest.T[None].astype(self.dtype)])
+        self._xl = np.concatenate([self._xl, np.zeros((1, *rest.T.shape), self.dtype)])
         self._v = np.concatenate([self._v, np.zeros((1, *rest.T.shape), self.dtype)])
         self.anchors = np.concatenate([self.anchors, rest[None, self._pinned].astype(self.dtype)])
         self.headings = np.append(self.headings, heading)
@@ -150,7 +152,8 @@ class Flock:
         keep = np.arange(self.n_kites) != index
         if keep.all():
             raise IndexError(f"kite index {index} out of range 0..{self.n_kites - 1}")
-        self._x, self._v, self.anchors = self._x[keep], self._v[keep], self.anchors[keep]
+        self._x, self._xl, self._v = self._x[keep], self._xl[keep], self._v[keep]
+        self.anchors = self.anchors[keep]
         self.headings = self.headings[keep]
         for name in ("events", "subdivisions", "unrecovered", "cg"):
             setattr(self.counts, name, getattr(self.counts, name)[keep])
@@ -194,23 +197,21 @@ class Flock:
             p[kernels.P_ONE], p[kernels.P_THIRD], p[kernels.P_TWO] = 1.0, 1.0 / 3.0, 2.0
             p[kernels.P_CG_TOL] = CG_TOL[self.dtype]
             p[kernels.P_DAMPED] = float(self.spec.spring_damping > 0)
+            p[kernels.P_STRETCH] = self.spec.blowup_stretch
+            p[kernels.P_SPEED] = self.spec.blowup_speed
             p = self._params[dt] = p.astype(self.dtype)
         return p
 
     # -- stepping ----------------------------------------------------------------------
 
-    def _advance(self, which: np.ndarray, dt: float, n_steps: int) -> None:
+    def _advance(self, which: np.ndarray, dt: float, n_steps: int) -> np.ndarray:
+        """Step the kites ``which``; returns which of them pass the blow-up check."""
         run = kernels.advance if len(which) > 1 and numba.get_num_threads() > 1 else kernels.advance_serial
-        run(
-            self._x, self._v, which, METHOD_CODES[self.integrator], n_steps, self.anchors, self._g,
-            self.params(dt), CG_MAX_ITER, self.counts.cg,
-        )  # fmt: skip
-
-    def _check(self, which: np.ndarray) -> np.ndarray:
         ok = np.zeros(len(which), np.bool_)
-        kernels.check_kites(
-            self._x, self._v, which, self._si, self._sj, self._rest, float(self.spec.blowup_stretch), ok
-        )
+        run(
+            self._x, self._xl, self._v, which, METHOD_CODES[self.integrator], n_steps, self.anchors, self._g,
+            self.params(dt), CG_MAX_ITER, self.counts.cg, ok,
+        )  # fmt: skip
         return ok
 
     def step(self, n_steps: int = 1) -> int:
@@ -218,22 +219,20 @@ class Flock:
         if n_steps < 1 or self.n_kites == 0:
             return 0
         which = np.arange(self.n_kites)
-        x0, v0 = self._x.copy(), self._v.copy()
-        self._advance(which, self.dt, n_steps)
-        bad = which[~self._check(which)]
+        x0, xl0, v0 = self._x.copy(), self._xl.copy(), self._v.copy()
+        bad = which[~self._advance(which, self.dt, n_steps)]
         caught = len(bad)
         if caught:
             self.counts.events[bad] += 1
             if self.guard:
                 for depth in range(1, MAX_SUBDIVISIONS + 1):
-                    self._x[bad], self._v[bad] = x0[bad], v0[bad]
+                    self._x[bad], self._xl[bad], self._v[bad] = x0[bad], xl0[bad], v0[bad]
                     self.counts.subdivisions[bad] += 1
-                    self._advance(bad, self.dt / 2**depth, n_steps * 2**depth)
-                    bad = bad[~self._check(bad)]
+                    bad = bad[~self._advance(bad, self.dt / 2**depth, n_steps * 2**depth)]
                     if not len(bad):
                         break
             if len(bad):
-                self._x[bad], self._v[bad] = x0[bad], 0
+                self._x[bad], self._xl[bad], self._v[bad] = x0[bad], xl0[bad], 0
                 self.counts.unrecovered[bad] += 1
         self.time += n_steps * self.dt
         return caught

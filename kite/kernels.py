@@ -4,6 +4,12 @@ Everything here is numba-compiled and works on float32 or float64 arrays alike. 
 
     X, V: (K, 3, N)  positions (m) and velocities (m/s) of K kites of N points, one plane
                      per coordinate (structure of arrays, so that loops over points vectorize)
+    XL: (K, 3, N)    the rounding left over from each position update (compensated summation):
+                     a float32 position 9 m from the origin has a spacing of 1 um, coarser than
+                     a slow point's step; carrying the remainder makes float32 positions
+                     accumulate almost like float64 ones (measured, verlet at 0.55 ms, RMS
+                     distance at t = 2 s from the float64 run: a kite released in a 2 m/s
+                     crosswind 65 um without, 23 um with; a hanging kite 8.3 um, 1.3 um)
     which: (W,) int64 the kites to advance in this call
     anchors: (K, P, 3) where each kite's P pinned points must be at the end of the call
     params: (N_PARAMS,) scalars in the batch's dtype, laid out by the P_* indices below
@@ -28,9 +34,11 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-# The kernels' own compile options. ``fastmath`` lets LLVM vectorize and reassociate; it also
-# assumes no NaN, which is why the blow-up check below is compiled without it.
-_FAST = dict(cache=True, fastmath=True, error_model="numpy", nogil=True)
+# The kernels' own compile options: fast math without reassociation. The elementwise loops
+# vectorize without it, and it would fold away the compensated position sums (``_move``),
+# whose rounding terms are zero in exact arithmetic. "nnan" lets the compiler assume no NaN,
+# which is why the blow-up check (``_kite_ok``) is compiled without any of these flags.
+_FAST = dict(cache=True, fastmath={"nsz", "contract"}, error_model="numpy", nogil=True)
 
 EULER, SYMPLECTIC_EULER, MIDPOINT, VERLET, RK4, IMPLICIT_EULER = range(6)
 
@@ -49,7 +57,9 @@ P_MU_W = 14  # mu_w, N s/m^3
 P_CG_TOL = 15  # implicit_euler: relative residual at which CG stops
 P_HALF_H2 = 16  # dt^2 / 2
 P_DAMPED = 17  # 1 if any spring has damping
-N_PARAMS = 18
+P_STRETCH = 18  # a spring longer than this many rest lengths is a blow-up
+P_SPEED = 19  # a point faster than this (m/s) is a blow-up
+N_PARAMS = 20
 
 # Layout of the geometry tuple ``g``.
 G_SI, G_SJ, G_REST, G_K, G_C, G_TRIS, G_MASS, G_INV_MASS, G_SPRING_RUNS, G_TRI_RUNS, G_PINNED = range(11)
@@ -179,6 +189,23 @@ def accelerations(x, v, a, tmp, g, p):
 
 
 @njit(**_FAST)
+def _move(x, xl, d, i, step):
+    """x[d, i] += step, keeping the rounding error in xl (Fast2Sum: |x| >= |step + xl| here)."""
+    y = step + xl[d, i]
+    t = x[d, i] + y
+    xl[d, i] = y - (t - x[d, i])
+    x[d, i] = t
+
+
+@njit(**_FAST)
+def _move_all(x, xl, h, v):
+    """x += h * v with compensation, over (3, N) planes."""
+    for d in range(3):
+        for i in range(x.shape[1]):
+            _move(x, xl, d, i, h * v[d, i])
+
+
+@njit(**_FAST)
 def _axpy(out, x, h, y):
     """out = x + h * y over (3, N) planes."""
     for d in range(3):
@@ -188,38 +215,38 @@ def _axpy(out, x, h, y):
 
 
 @njit(**_FAST)
-def _step_euler(x, v, ws, tmp, g, p):
+def _step_euler(x, xl, v, ws, tmp, g, p):
     a = ws[0]
     h = p[P_H]
     accelerations(x, v, a, tmp, g, p)
-    _axpy(x, x, h, v)
+    _move_all(x, xl, h, v)
     _axpy(v, v, h, a)
 
 
 @njit(**_FAST)
-def _step_symplectic_euler(x, v, ws, tmp, g, p):
+def _step_symplectic_euler(x, xl, v, ws, tmp, g, p):
     """The paper's equations: v' = v + dt a(x, v), then x' = x + dt v'."""
     a = ws[0]
     h = p[P_H]
     accelerations(x, v, a, tmp, g, p)
     _axpy(v, v, h, a)
-    _axpy(x, x, h, v)
+    _move_all(x, xl, h, v)
 
 
 @njit(**_FAST)
-def _step_midpoint(x, v, ws, tmp, g, p):
+def _step_midpoint(x, xl, v, ws, tmp, g, p):
     a, xm, vm = ws[0], ws[1], ws[2]
     h, hh = p[P_H], p[P_HALF_H]
     accelerations(x, v, a, tmp, g, p)
     _axpy(xm, x, hh, v)
     _axpy(vm, v, hh, a)
     accelerations(xm, vm, a, tmp, g, p)
-    _axpy(x, x, h, vm)
+    _move_all(x, xl, h, vm)
     _axpy(v, v, h, a)
 
 
 @njit(**_FAST)
-def _step_verlet(x, v, ws, tmp, g, p):
+def _step_verlet(x, xl, v, ws, tmp, g, p):
     """Velocity Verlet; ws[0] carries a(x, v) from the previous step.
 
     Drag, wind and spring damping depend on velocity, which velocity Verlet does not know at
@@ -231,10 +258,10 @@ def _step_verlet(x, v, ws, tmp, g, p):
     a, a_new, vp = ws[0], ws[1], ws[2]
     h, hh, hh2 = p[P_H], p[P_HALF_H], p[P_HALF_H2]
     for d in range(3):
-        xd, vd, ad, vpd = x[d], v[d], a[d], vp[d]
-        for i in range(xd.shape[0]):
+        vd, ad, vpd = v[d], a[d], vp[d]
+        for i in range(vd.shape[0]):
             vpd[i] = vd[i] + h * ad[i]
-            xd[i] += h * vd[i] + hh2 * ad[i]
+            _move(x, xl, d, i, h * vd[i] + hh2 * ad[i])
     accelerations(x, vp, a_new, tmp, g, p)
     for d in range(3):
         vd, ad, and_ = v[d], a[d], a_new[d]
@@ -244,7 +271,7 @@ def _step_verlet(x, v, ws, tmp, g, p):
 
 
 @njit(**_FAST)
-def _step_rk4(x, v, ws, tmp, g, p):
+def _step_rk4(x, xl, v, ws, tmp, g, p):
     a, xs, vs, sx, sv = ws[0], ws[1], ws[2], ws[3], ws[4]
     h, hh, h6, two = p[P_H], p[P_HALF_H], p[P_SIXTH_H], p[P_TWO]
     n = x.shape[1]
@@ -272,7 +299,7 @@ def _step_rk4(x, v, ws, tmp, g, p):
     accelerations(xs, vs, a, tmp, g, p)  # k4
     for d in range(3):
         for i in range(n):
-            x[d, i] += h6 * (sx[d, i] + vs[d, i])
+            _move(x, xl, d, i, h6 * (sx[d, i] + vs[d, i]))
             v[d, i] += h6 * (sv[d, i] + a[d, i])
 
 
@@ -332,7 +359,7 @@ def _dot(a, b):
 
 
 @njit(**_FAST)
-def _step_implicit_euler(x, v, ws, tmp, g, p, sw, max_iter):
+def _step_implicit_euler(x, xl, v, ws, tmp, g, p, sw, max_iter):
     """Backward Euler, one Newton step, solved by Jacobi-preconditioned CG (Baraff and Witkin 1998).
 
     (M - h dF/dv - h^2 dF/dx) dv = h (F0 + h dF/dx v0);  v' = v0 + dv;  x' = x0 + h v'.
@@ -448,13 +475,40 @@ def _step_implicit_euler(x, v, ws, tmp, g, p, sw, max_iter):
                 for i in range(n):
                     d[dd, i] = z[dd, i] + beta * d[dd, i]
     _axpy(v, v, one, dv)
-    _axpy(x, x, h, v)
+    _move_all(x, xl, h, v)
     return iters
 
 
+@njit(cache=True, nogil=True)
+def _kite_ok(x, v, g, p):
+    """The kite is finite everywhere, no spring exceeds P_STRETCH rest lengths and no point
+    moves faster than P_SPEED. Compiled without fastmath, which would let the compiler assume
+    that NaN never occurs; inlined into the fast kernels, it keeps its own flags."""
+    si, sj, rest = g[G_SI], g[G_SJ], g[G_REST]
+    stretch, speed = p[P_STRETCH], p[P_SPEED]
+    speed2 = speed * speed
+    for i in range(x.shape[1]):
+        for d in range(3):
+            if not (np.isfinite(x[d, i]) and np.isfinite(v[d, i])):
+                return False
+        if v[0, i] * v[0, i] + v[1, i] * v[1, i] + v[2, i] * v[2, i] > speed2:
+            return False
+    for s in range(si.shape[0]):
+        i = si[s]
+        j = sj[s]
+        dx = x[0, j] - x[0, i]
+        dy = x[1, j] - x[1, i]
+        dz = x[2, j] - x[2, i]
+        lim = stretch * rest[s]
+        if dx * dx + dy * dy + dz * dz > lim * lim:
+            return False
+    return True
+
+
 @njit(**_FAST)
-def _advance_kite(x, v, anchors, method, n_steps, g, p, max_iter, cg):
-    """One kite (x, v: (3, N); anchors: (P, 3)) by ``n_steps`` steps of ``method``.
+def _advance_kite(x, xl, v, anchors, method, n_steps, g, p, max_iter, cg):
+    """One kite (x, xl, v: (3, N); anchors: (P, 3)) by ``n_steps`` steps of ``method``; True if
+    the kite passes the blow-up check afterwards.
 
     cg: (2,) int64, incremented by the CG iterations and the solves that hit ``max_iter``.
     """
@@ -470,24 +524,24 @@ def _advance_kite(x, v, anchors, method, n_steps, g, p, max_iter, cg):
     tmp = np.zeros((3, nst), x.dtype)
     if method == EULER:
         for _ in range(n_steps):
-            _step_euler(x, v, ws, tmp, g, p)
+            _step_euler(x, xl, v, ws, tmp, g, p)
     elif method == SYMPLECTIC_EULER:
         for _ in range(n_steps):
-            _step_symplectic_euler(x, v, ws, tmp, g, p)
+            _step_symplectic_euler(x, xl, v, ws, tmp, g, p)
     elif method == MIDPOINT:
         for _ in range(n_steps):
-            _step_midpoint(x, v, ws, tmp, g, p)
+            _step_midpoint(x, xl, v, ws, tmp, g, p)
     elif method == VERLET:
         accelerations(x, v, ws[0], tmp, g, p)
         for _ in range(n_steps):
-            _step_verlet(x, v, ws, tmp, g, p)
+            _step_verlet(x, xl, v, ws, tmp, g, p)
     elif method == RK4:
         for _ in range(n_steps):
-            _step_rk4(x, v, ws, tmp, g, p)
+            _step_rk4(x, xl, v, ws, tmp, g, p)
     else:
         sw = np.zeros((3, 3, nst), x.dtype)
         for _ in range(n_steps):
-            iters = _step_implicit_euler(x, v, ws, tmp, g, p, sw, max_iter)
+            iters = _step_implicit_euler(x, xl, v, ws, tmp, g, p, sw, max_iter)
             cg[0] += iters
             if iters >= max_iter:
                 cg[1] += 1
@@ -495,52 +549,29 @@ def _advance_kite(x, v, anchors, method, n_steps, g, p, max_iter, cg):
         i = pinned[q]
         for d in range(3):
             x[d, i] = anchors[q, d]
+            xl[d, i] = 0
             v[d, i] = 0
+    return _kite_ok(x, v, g, p)
 
 
 @njit(parallel=True, **_FAST)
-def advance(X, V, which, method, n_steps, anchors, g, p, max_iter, cg):
-    """Advance the kites ``which`` by ``n_steps`` steps of ``method``; in place, in parallel over kites.
+def advance(X, XL, V, which, method, n_steps, anchors, g, p, max_iter, cg, ok):
+    """Advance the kites ``which`` by ``n_steps`` steps of ``method``, in place, in parallel
+    over kites, and check each: ok[w] for kite which[w].
 
-    cg: (K, 2) int64 per-kite CG counters (see ``_advance_kite``).
+    cg: (K, 2) int64 per-kite CG counters (see ``_advance_kite``). The check runs inside the
+    same parallel region: a second region per call would make every call wait twice for the
+    other thread to be scheduled, which on a busy machine costs more than the stepping.
     """
     for w in prange(which.shape[0]):
         k = which[w]
-        _advance_kite(X[k], V[k], anchors[k], method, n_steps, g, p, max_iter, cg[k])
+        ok[w] = _advance_kite(X[k], XL[k], V[k], anchors[k], method, n_steps, g, p, max_iter, cg[k])
 
 
 @njit(**_FAST)
-def advance_serial(X, V, which, method, n_steps, anchors, g, p, max_iter, cg):
+def advance_serial(X, XL, V, which, method, n_steps, anchors, g, p, max_iter, cg, ok):
     """``advance`` on the calling thread: for one kite, where starting a parallel region costs
     more than the work (milliseconds on a loaded machine, against microseconds of stepping)."""
     for w in range(which.shape[0]):
         k = which[w]
-        _advance_kite(X[k], V[k], anchors[k], method, n_steps, g, p, max_iter, cg[k])
-
-
-@njit(cache=True, parallel=True, nogil=True)
-def check_kites(X, V, which, si, sj, rest, stretch_limit, ok):
-    """ok[w] = kite which[w] is finite everywhere and no spring exceeds stretch_limit rest lengths.
-
-    Compiled without fastmath, which would let the compiler assume that NaN never occurs.
-    """
-    n = X.shape[2]
-    for w in prange(which.shape[0]):
-        k = which[w]
-        good = True
-        for d in range(3):
-            for i in range(n):
-                if not (np.isfinite(X[k, d, i]) and np.isfinite(V[k, d, i])):
-                    good = False
-        if good:
-            for s in range(si.shape[0]):
-                i = si[s]
-                j = sj[s]
-                dx = X[k, 0, j] - X[k, 0, i]
-                dy = X[k, 1, j] - X[k, 1, i]
-                dz = X[k, 2, j] - X[k, 2, i]
-                lim = stretch_limit * rest[s]
-                if dx * dx + dy * dy + dz * dz > lim * lim:
-                    good = False
-                    break
-        ok[w] = good
+        ok[w] = _advance_kite(X[k], XL[k], V[k], anchors[k], method, n_steps, g, p, max_iter, cg[k])

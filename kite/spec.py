@@ -78,6 +78,7 @@ class KiteSpec:
     pinned: str | tuple[tuple[int, int], ...] = "head_corners"
     imagery: str = "matisse-bands"
     blowup_stretch: float = 10.0  # a spring longer than this many rest lengths is a blow-up
+    blowup_speed: float = 300.0  # m/s: a point faster than this is a blow-up (the wind tops out at 100)
 
     def __post_init__(self) -> None:
         for name in ("rows", "cols"):
@@ -98,6 +99,7 @@ class KiteSpec:
             _positive("point_mass", self.point_mass)
         if self.drag is not None:
             _non_negative("drag", self.drag)
+        _positive("blowup_speed", self.blowup_speed)
         if not (isinstance(self.blowup_stretch, (int, float)) and self.blowup_stretch > 1):
             raise SpecError("blowup_stretch", f"must be a number > 1, got {self.blowup_stretch!r}")
         if not isinstance(self.imagery, str) or not self.imagery:

@@ -136,7 +136,11 @@ def test_a_damped_point_follows_the_damped_oscillator(spring_damping, drag):
 
 # -- free fall -----------------------------------------------------------------------------
 
-FALLING = KiteSpec(rows=3, cols=8, pinned="none", drag=0.0, wind_coefficient=0.0)
+# Soft springs (1 N/m) keep every integrator's step far inside its stable range: a rigid fall
+# feels no spring force but round-off does, and the compensated position sums (kite/kernels.py)
+# pass that on, so at a step where the springs are unstable (k = 1000 N/m, dt = 1 ms) it grows.
+SOFT = {"k_structural": 1.0, "k_shear": 1.0, "k_bend": 1.0}
+FALLING = KiteSpec(rows=3, cols=8, pinned="none", drag=0.0, wind_coefficient=0.0, **SOFT)
 
 # Under constant gravity alone, after n steps of h (t = n h) from rest:
 #   verlet, midpoint, rk4 integrate a constant acceleration exactly:   z = z0 - g t^2 / 2;
@@ -177,7 +181,7 @@ def test_a_free_kite_under_drag_approaches_terminal_velocity_m_g_over_d(integrat
     # z(t) = z0 - v_t (t - tau (1 - exp(-t / tau))). Every point feels the same force, so the
     # kite falls rigidly and its springs never stretch.
     m, d = 0.002, 0.01  # kg, N s/m: v_t = 1.962 m/s, tau = 0.2 s
-    spec = KiteSpec(rows=3, cols=8, pinned="none", point_mass=m, drag=d, wind_coefficient=0.0)
+    spec = KiteSpec(rows=3, cols=8, pinned="none", point_mass=m, drag=d, wind_coefficient=0.0, **SOFT)
     v_t, tau = m * spec.gravity / d, m / d
     flock = Flock(spec, heads=[(0, 0, 10.0)], integrator=integrator, dt=1e-3, dtype=F64)
     z0 = flock.x[0, :, 2].copy()
@@ -215,7 +219,10 @@ def test_anchor_reactions_of_a_kite_at_rest_equal_the_weight_of_its_pinned_point
     # Released flat and at rest, only gravity acts: springs are at rest length, nothing moves.
     spec = KiteSpec(rows=3, cols=8, pinned="head_edge")
     flock = Flock(spec, heads=[(0, 0, 5.0)], integrator="verlet", dtype=F64)
-    np.testing.assert_allclose(flock.anchor_reactions()[0], [0, 0, 3 * spec.mass_per_point * spec.gravity], atol=1e-15)
+    # 1e-9 N of a 0.03 N load: the kernel's spring lengths (fused multiply-adds) and numpy's rest
+    # lengths round differently in the last bit, which k = 1000 N/m turns into ~1e-12 N.
+    weight = 3 * spec.mass_per_point * spec.gravity
+    np.testing.assert_allclose(flock.anchor_reactions()[0], [0, 0, weight], atol=1e-9)
 
 
 # -- wind ----------------------------------------------------------------------------------
