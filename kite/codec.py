@@ -39,6 +39,7 @@ from dataclasses import dataclass
 
 import msgpack
 import numpy as np
+from numba import njit
 
 from kite.keys import NAME_PATTERN
 from kite.spec import WIND_MAX
@@ -205,26 +206,96 @@ class Frame:
     nbytes: int  # size on the wire
 
 
-def _residuals(q: np.ndarray) -> np.ndarray:
-    """D from Q, both (R, C, 3) int64; see the module docstring."""
-    d = np.empty_like(q)
-    d[0, 0] = q[0, 0]
-    d[0, 1] = q[0, 1] - q[0, 0]
-    d[0, 2:] = q[0, 2:] - 2 * q[0, 1:-1] + q[0, :-2]
-    d[1, 0] = q[1, 0] - q[0, 0]
-    d[2:, 0] = q[2:, 0] - 2 * q[1:-1, 0] + q[:-2, 0]
-    d[1:, 1:] = q[1:, 1:] - q[1:, :-1] - q[:-1, 1:] + q[:-1, :-1]
-    return d
+@njit(cache=True, nogil=True)
+def _encode_dpcm8(p, origin, quantum, res, ext):
+    """Residuals of the quantized positions p (R, C, 3) into res (R*C*3 int8) and ext (int32);
+    returns the number of escapes, or -1 if a position is not finite or too far from origin.
+
+    Q is formed on the integer grid and D follows the module docstring's formulas exactly.
+    """
+    rows, cols = p.shape[0], p.shape[1]
+    q = np.empty((rows, cols, 3), np.int64)
+    limit = 2.0**28  # |Q| below this keeps every residual (at most 4 |Q|) inside int32
+    for r in range(rows):
+        for c in range(cols):
+            for a in range(3):
+                step = (p[r, c, a] - origin[a]) / quantum
+                if not (abs(step) < limit):  # also catches NaN
+                    return -1
+                q[r, c, a] = np.int64(np.rint(step))
+    n_ext = 0
+    k = 0
+    for r in range(rows):
+        for c in range(cols):
+            for a in range(3):
+                if r == 0 and c == 0:
+                    d = q[0, 0, a]
+                elif r == 0 and c == 1:
+                    d = q[0, 1, a] - q[0, 0, a]
+                elif r == 0:
+                    d = q[0, c, a] - 2 * q[0, c - 1, a] + q[0, c - 2, a]
+                elif c == 0 and r == 1:
+                    d = q[1, 0, a] - q[0, 0, a]
+                elif c == 0:
+                    d = q[r, 0, a] - 2 * q[r - 1, 0, a] + q[r - 2, 0, a]
+                else:
+                    d = q[r, c, a] - q[r, c - 1, a] - q[r - 1, c, a] + q[r - 1, c - 1, a]
+                if -127 <= d <= 127:
+                    res[k] = d
+                else:
+                    res[k] = ESCAPE
+                    ext[n_ext] = d
+                    n_ext += 1
+                k += 1
+    return n_ext
 
 
-def _integrate(d: np.ndarray) -> np.ndarray:
-    """Q from D: the inverse of ``_residuals``."""
-    q = np.empty_like(d)
-    q[0, 0] = d[0, 0]
-    q[0, 1:] = d[0, 0] + np.cumsum(np.cumsum(d[0, 1:], axis=0), axis=0)
-    q[1:, 0] = d[0, 0] + np.cumsum(np.cumsum(d[1:, 0], axis=0), axis=0)
-    q[1:, 1:] = q[1:, :1] + q[:1, 1:] - q[0, 0] + np.cumsum(np.cumsum(d[1:, 1:], axis=0), axis=1)
-    return q
+@njit(cache=True, nogil=True)
+def _decode_dpcm8(res, ext, rows, cols, origin, quantum, out):
+    """Positions from residuals, into out (R*C, 3) float32: the inverse of ``_encode_dpcm8``.
+
+    Returns 0, or -1 if the escapes and ext disagree, or -2 if a point lies beyond POSITION_LIMIT.
+    """
+    q = np.empty((rows, cols, 3), np.int64)
+    d = np.empty((rows, cols, 3), np.int64)
+    n_ext = 0
+    k = 0
+    for r in range(rows):
+        for c in range(cols):
+            for a in range(3):
+                v = np.int64(res[k])
+                if v == ESCAPE:
+                    if n_ext >= ext.shape[0]:
+                        return -1
+                    v = np.int64(ext[n_ext])
+                    n_ext += 1
+                d[r, c, a] = v
+                k += 1
+    if n_ext != ext.shape[0]:
+        return -1
+    for a in range(3):
+        q[0, 0, a] = d[0, 0, a]
+        f = d[0, 1, a]
+        q[0, 1, a] = q[0, 0, a] + f
+        for c in range(2, cols):
+            f += d[0, c, a]
+            q[0, c, a] = q[0, c - 1, a] + f
+        f = d[1, 0, a]
+        q[1, 0, a] = q[0, 0, a] + f
+        for r in range(2, rows):
+            f += d[r, 0, a]
+            q[r, 0, a] = q[r - 1, 0, a] + f
+        for r in range(1, rows):
+            for c in range(1, cols):
+                q[r, c, a] = d[r, c, a] + q[r, c - 1, a] + q[r - 1, c, a] - q[r - 1, c - 1, a]
+    for r in range(rows):
+        for c in range(cols):
+            for a in range(3):
+                x = origin[a] + quantum * q[r, c, a]
+                if not (abs(x) <= POSITION_LIMIT):
+                    return -2
+                out[r * cols + c, a] = x
+    return 0
 
 
 def encode_frame(
@@ -248,16 +319,13 @@ def encode_frame(
     if encoding != "dpcm8":
         raise ValueError(f"encoding: must be one of {', '.join(ENCODINGS)}, got {encoding!r}")
     origin = p[0, 0].copy()
-    steps = (p - origin) / quantum
-    # |Q| <= 2**28 keeps every residual (at most 4 |Q|) well inside ext's int32; False for NaN too.
-    if not np.all(np.abs(steps) < 2**28):
+    res = np.empty(rows * cols * 3, np.int8)
+    ext = np.empty(rows * cols * 3, "<i4")
+    n_ext = _encode_dpcm8(p, origin, float(quantum), res, ext)
+    if n_ext < 0:
         raise ValueError(f"positions: must be finite and within 2**28 quanta ({quantum:g} m) of point 0")
-    grid = np.rint(steps).astype(np.int64)
-    d = _residuals(grid).reshape(-1)
-    wide = np.abs(d) > 127
-    res = np.where(wide, ESCAPE, d).astype(np.int8)
-    ext = d[wide].astype("<i4")
-    return _pack({**head, "q": float(quantum), "origin": origin.tolist(), "res": res.tobytes(), "ext": ext.tobytes()})
+    fields = {"q": float(quantum), "origin": origin.tolist(), "res": res.tobytes(), "ext": ext[:n_ext].tobytes()}
+    return _pack({**head, **fields})
 
 
 def decode_frame(payload) -> Frame:
@@ -288,16 +356,18 @@ def decode_frame(payload) -> Frame:
         res, ext = _field(d, "res", bytes), _field(d, "ext", bytes)
         if len(res) != n:
             raise Rejected("shape", f"res has {len(res)} bytes, expected {n}")
-        r = np.frombuffer(res, np.int8).astype(np.int64)
-        escaped = np.flatnonzero(r == ESCAPE)
-        if len(ext) != 4 * len(escaped):
-            raise Rejected("shape", f"ext has {len(ext)} bytes for {len(escaped)} escapes")
-        r[escaped] = np.frombuffer(ext, "<i4")
-        grid = _integrate(r.reshape(rows, cols, 3))
-        positions = (origin + quantum * grid).reshape(-1, 3)
-        if np.abs(positions).max() > POSITION_LIMIT:
+        if len(ext) % 4:
+            raise Rejected("shape", f"ext has {len(ext)} bytes, not a whole number of int32")
+        positions = np.empty((rows * cols, 3), np.float32)
+        status = _decode_dpcm8(np.frombuffer(res, np.int8), np.frombuffer(ext, "<i4"), rows, cols, origin,
+                               quantum, positions)  # fmt: skip
+        if status == -1:
+            raise Rejected(
+                "shape",
+                f"ext has {len(ext)} bytes for {np.count_nonzero(np.frombuffer(res, np.int8) == ESCAPE)} escapes",
+            )
+        if status == -2:
             raise Rejected("range:pos", f"a point beyond {POSITION_LIMIT:g} m")
-        positions = positions.astype(np.float32)
     else:
         raise Rejected("field:enc", f"{str(enc)[:20]!r} is not one of {', '.join(ENCODINGS)}")
     return Frame(worker, kite, seq, t_sim, t_send, rows, cols, positions, enc, len(raw))
