@@ -28,6 +28,8 @@ COMMANDS = [
      "kites sim --connect tcp/127.0.0.1:7447 --scene scenes/default.toml --name w1"),
     ("viewer", "viewer.main", "the browser scene standing in for the CAVE: kites, wind wand, tracked cameras, HUD",
      "kites viewer --connect tcp/127.0.0.1:7447 --port 8080"),
+    ("bench network", "bench.network", "wind and frame latency, bytes and loss of the kites' traffic through a router",
+     "kites bench network --quick --json out/network.json"),
     ("bench viewer", "bench.viewer", "server CPU and bytes per second of the viewer for 12, 100 and 500 kites",
      "kites bench viewer --quick --json out/viewer.json"),
     ("stress", "bench.stress", "which stiffness, dt, wind and mass settings stay stable, with and without the guard",
