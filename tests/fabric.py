@@ -141,3 +141,13 @@ def get_all(session: zenoh.Session, selector: str, timeout: float = 2.0) -> dict
             raise AssertionError(f"get {selector}: error reply {reply.err.payload.to_bytes()!r}")
         values[str(reply.ok.key_expr)] = reply.ok.payload.to_bytes()
     return values
+
+
+def missing(reason: str) -> None:
+    """A test's prerequisite is not installed: skip with the reason on a developer's machine, but
+    fail under CI, whose test command installs everything (a skip there would hide a gap)."""
+    import pytest
+
+    if os.environ.get("CI"):
+        pytest.fail(f"{reason} (CI installs it through ./kites test: see its output)")
+    pytest.skip(reason)

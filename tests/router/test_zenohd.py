@@ -9,7 +9,6 @@ import os
 import subprocess
 from pathlib import Path
 
-import pytest
 import zenoh
 
 from kite import codec, keys
@@ -57,11 +56,9 @@ def test_the_install_script_does_nothing_when_both_are_cached(tmp_path):
     assert "already in" in done.stderr
 
 
-@pytest.mark.skipif(
-    not (CACHE / "bin" / "zenohd").exists() or not (CACHE / "lib" / PLUGIN).exists(),
-    reason=f"zenohd is not installed in {CACHE}: run router/install-zenohd.sh (about 20 minutes)",
-)
 def test_zenohd_with_the_config_stores_the_wind_for_a_late_client(tmp_path):
+    if not (CACHE / "bin" / "zenohd").exists() or not (CACHE / "lib" / PLUGIN).exists():
+        fabric.missing(f"zenohd is not installed in {CACHE}: run router/install-zenohd.sh (about 20 minutes)")
     port = fabric.free_port()
     endpoint = fabric.endpoint_at(port)
     command = [

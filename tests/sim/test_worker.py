@@ -18,6 +18,8 @@ import pytest
 import zenoh
 
 from kite import codec, keys
+from kite.scene import load_scene
+from sim.main import kites_of, replicate
 from tests import fabric
 from tests.sim.workers import WORKER_COMMAND, Watch, WorkerProcess, receive, start_worker, wait_ready
 
@@ -96,6 +98,27 @@ def test_the_worker_follows_every_wind_change(sky):
         for velocity in ((3.0, 0.0, 0.0), (0.0, -2.0, 1.0)):
             put_wind(session, velocity)
             sky.watch.wait_status(lambda s, v=velocity: s["wind"] == list(v))
+
+
+def test_the_status_times_every_applied_wind_from_its_sender(sky):
+    with fabric.client(sky.router.endpoint) as session:
+        before = sky.watch.wait_status()
+        n_before = before["wind_latency_ms"]["n"]
+        for i in range(5):
+            put_wind(session, (0.5 * i, 1.0, 0.0))  # stamped with time.time()
+            time.sleep(0.01)
+        session.put(keys.WIND, codec.encode_wind((0.0, 1.0, 0.0)))  # no timestamp: applied, not timed
+        status = sky.watch.wait_status(lambda s: s["wind_applied"] >= before["wind_applied"] + 6)
+    assert status["wind"] == [0.0, 1.0, 0.0]
+    latency = status["wind_latency_ms"]
+    assert latency["n"] == min(n_before + 5, 1000)
+    assert 0 < latency["p50"] <= latency["p99"] <= latency["max"]  # ms: applied after it was put, one clock
+
+
+def test_the_wind_latency_is_empty_until_a_live_wind_arrives(sky):
+    # the stored wind a worker starts in has no latency: nobody just put it
+    assert sky.first_status["wind_applied"] == 0
+    assert sky.first_status["wind_latency_ms"] == {"p50": None, "p99": None, "max": None, "n": 0}
 
 
 BAD_WINDS = [
@@ -278,6 +301,46 @@ def test_a_signal_stops_the_worker_cleanly(sky, sig):
     assert "Traceback" not in worker.err.read_text(), worker.output()
 
 
+IGRID = fabric.ROOT / "scenes" / "igrid2002.toml"
+
+
+def test_kites_of_flies_only_that_sites_kites(sky):
+    worker = start_worker(sky.tmp, sky.router.endpoint, "w-tokyo", IGRID, "--site", "Tokyo", "--kites-of", "Tokyo")
+    try:
+        with Watch(sky.router.endpoint, "w-tokyo") as watch:
+            status = watch.wait_status()
+            assert status["kites"] == ["tokyo-1", "tokyo-2", "tokyo-3"]
+            assert watch.wait_frame("tokyo-2").rows == 5
+        with fabric.client(sky.router.endpoint) as session:
+            entries = fabric.get_all(session, keys.SCENE_ALL)
+        assert {k for k, v in entries.items() if codec.decode_map(v)["worker"] == "w-tokyo"} == {
+            keys.scene(f"tokyo-{i}") for i in (1, 2, 3)
+        }
+    finally:
+        assert fabric.stop(worker.proc) == 0, worker.output()
+
+
+def test_kites_of_with_kites_copies_that_sites_first_kite():
+    scene = replicate(kites_of(load_scene(IGRID), "Vancouver"), 2)
+    assert [(k.name, k.site) for k in scene.kites] == [("vancouver-1-0", "Vancouver"), ("vancouver-1-1", "Vancouver")]
+    assert kites_of(load_scene(fabric.ROOT / "scenes" / "default.toml"), "").kites  # no site given: site ""
+
+
+def test_kites_of_a_site_without_kites_is_one_line_naming_the_option_and_status_2():
+    result = subprocess.run(
+        [*WORKER_COMMAND, "--scene", str(IGRID), "--name", "w", "--kites-of", "Mars"],
+        cwd=fabric.ROOT,
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    assert result.returncode == 2
+    assert result.stderr.strip().splitlines() == [
+        f"kites sim: {IGRID}: --kites-of: no kite has site 'Mars'; "
+        "the scene's sites are 'Chicago', 'Vancouver', 'Tokyo', 'Virginia'"
+    ]
+
+
 def test_a_bad_scene_is_one_line_and_status_2(tmp_path):
     scene = tmp_path / "bad.toml"
     scene.write_text('[[kites]]\nname = "k"\nhead = [0, 0]\n')
@@ -389,7 +452,7 @@ def zenohd_path() -> str | None:
 def test_the_worker_flies_against_zenohd(tmp_path):
     zenohd = zenohd_path()
     if zenohd is None:
-        pytest.skip(f"zenohd is not installed (not in {ZENOHD_CACHE}/bin, not on PATH): run router/install-zenohd.sh")
+        fabric.missing(f"zenohd is not installed (not in {ZENOHD_CACHE}/bin, nor on PATH): router/install-zenohd.sh")
     port = fabric.free_port()
     endpoint = fabric.endpoint_at(port)
     config = fabric.ROOT / "router" / "zenohd.json5"  # with the storage-manager plugin, as tests/router does
