@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import shutil
 import signal
 import subprocess
 import time
@@ -445,8 +444,10 @@ def test_the_guard_catches_an_unstable_kite_and_the_status_says_which(sky):
 
 
 def zenohd_path() -> str | None:
+    """zenohd with the storage plugin it needs (router/zenohd.json5 requires it), from the cache."""
     cached = ZENOHD_CACHE / "bin" / "zenohd"
-    return str(cached) if cached.exists() else shutil.which("zenohd")
+    plugin = ZENOHD_CACHE / "lib" / "libzenoh_plugin_storage_manager.so"
+    return str(cached) if cached.exists() and plugin.exists() else None
 
 
 def test_the_worker_flies_against_zenohd(tmp_path):

@@ -1,0 +1,119 @@
+"""`kites netlab`: real namespaces, links, router and workers (root only), and its link syntax."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+
+from deploy import netlab
+from kite import codec, keys
+from piece import fabric
+from tests.fabric import ROOT, wait_until
+
+NETLAB = (sys.executable, "-m", "piece.cli", "netlab")
+
+
+def test_a_link_is_parsed_from_its_settings_on_top_of_the_preset():
+    base = {s: netlab.Link(s, **v) for s, v in netlab.PRESETS["igrid2002"].items()}
+    link = netlab.parse_link("Tokyo:delay=0.2s,loss=2%", base)
+    assert link == netlab.Link("Tokyo", delay_ms=200.0, loss=0.02, rate_mbit=10.0)
+    assert netlab.parse_link("Lab:rate=500kbit").rate_mbit == 0.5
+    for bad in ("Tokyo", "Tokyo:delay=fast", "Tokyo:loss=150%", "Tokyo:jitter=1ms"):
+        with pytest.raises(netlab.BadLink):
+            netlab.parse_link(bad)
+
+
+class _Frames:
+    """Frames seen from the root namespace, per worker: (seq, kite, latency ms)."""
+
+    def __init__(self):
+        self.lock = threading.Lock()
+        self.seen: dict[str, list[tuple[int, str, float]]] = {}
+
+    def __call__(self, sample) -> None:
+        worker, kite = keys.parse_frame(str(sample.key_expr))
+        head = codec.decode_map(sample.payload.to_bytes())
+        with self.lock:
+            self.seen.setdefault(worker, []).append((head["seq"], kite, 1e3 * (time.time() - head["t_send"])))
+
+    def take(self) -> dict[str, list[tuple[int, str, float]]]:
+        with self.lock:
+            out, self.seen = self.seen, {}
+        return out
+
+
+def _loss_and_latency(frames: list[tuple[int, str, float]]) -> tuple[float, float]:
+    by_kite: dict[str, set[int]] = {}
+    for seq, kite, _ in frames:
+        by_kite.setdefault(kite, set()).add(seq)
+    expected = sum(max(s) - min(s) + 1 for s in by_kite.values())
+    latencies = sorted(lat for _, _, lat in frames)
+    return 1 - sum(map(len, by_kite.values())) / expected, latencies[len(latencies) // 2]
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="network namespaces are Linux")
+def test_a_lab_of_two_sites_delays_drops_and_changes_its_links_and_leaves_nothing(tmp_path):
+    if os.geteuid() != 0:
+        pytest.fail("test_netlab needs root: it builds network namespaces, veths, iptables rules and tc qdiscs")
+    out = open(tmp_path / "netlab.out", "w+")
+    lab = subprocess.Popen(
+        [*NETLAB, "--link", "Chicago:delay=20ms,loss=10%", "--link", "Tokyo:delay=120ms,rate=20mbit",
+         "--no-viewer", "--exit-after", "60", "--state-dir", str(tmp_path / "state")],
+        cwd=ROOT, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+    )  # fmt: skip
+    try:
+        wait_until(lambda: "kites netlab: running" in (tmp_path / "netlab.out").read_text() or lab.poll(), 150, 0.2)
+        text = (tmp_path / "netlab.out").read_text()
+        assert "kites netlab: running" in text, text
+        assert "delay by nfqueue" in text or "delay by netem" in text
+        frames = _Frames()
+        with fabric.open_session("client", connect=["tcp/10.77.0.2:7447"]) as session:
+            subscriber = session.declare_subscriber(keys.FRAMES_ALL, frames)
+            try:
+                time.sleep(5)
+                seen = frames.take()
+                assert set(seen) == {"chicago", "tokyo"}, seen.keys()
+                chicago_loss, chicago_ms = _loss_and_latency(seen["chicago"])
+                tokyo_loss, tokyo_ms = _loss_and_latency(seen["tokyo"])
+                assert 0.05 < chicago_loss < 0.16, chicago_loss  # 10% of the frames: seq gaps
+                assert tokyo_loss < 0.02, tokyo_loss
+                assert abs(chicago_ms - 20) < 6 and abs(tokyo_ms - 120) < 24, (chicago_ms, tokyo_ms)
+                change = [*NETLAB, "--set", "Chicago:delay=150ms,loss=0%", "--state-dir", str(tmp_path / "state")]
+                done = subprocess.run(change, cwd=ROOT, capture_output=True, text=True, timeout=30)
+                assert done.returncode == 0, done.stderr
+                time.sleep(2)
+                frames.take()
+                time.sleep(3)
+                chicago_loss, chicago_ms = _loss_and_latency(frames.take()["chicago"])
+                assert abs(chicago_ms - 150) < 30 and chicago_loss < 0.02, (chicago_ms, chicago_loss)
+            finally:
+                subscriber.undeclare()
+        lab.send_signal(signal.SIGINT)  # as Ctrl-C
+        assert lab.wait(30) == 0
+    finally:
+        if lab.poll() is None:
+            lab.kill()
+            lab.wait(10)
+        out.close()
+        subprocess.run([*NETLAB, "--clean"], cwd=ROOT, capture_output=True, timeout=60)
+    assert "kites netlab: removed the lab" in (tmp_path / "netlab.out").read_text()
+    assert netlab.namespaces() == []
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="network namespaces are Linux")
+def test_clean_removes_what_a_killed_lab_left():
+    if os.geteuid() != 0:
+        pytest.fail("test_netlab needs root: it builds network namespaces")
+    subprocess.run(["ip", "netns", "add", "kites-leftover"], check=True, timeout=10)
+    try:
+        done = subprocess.run([*NETLAB, "--clean"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+        assert done.returncode == 0 and "kites-leftover" in done.stdout, done
+        assert "kites-leftover" not in netlab.namespaces()
+    finally:
+        subprocess.run(["ip", "netns", "delete", "kites-leftover"], capture_output=True, timeout=10)
