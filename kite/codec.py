@@ -28,6 +28,10 @@ Frames (``kites/sim/<worker>/<kite>/frame``) carry positions in one of two encod
   so a decoder rebuilds row 0 and column 0 by two running sums each, and the rest by a 2D
   running sum: ``Q[r, c] = Q[r, 0] + Q[0, c] - Q[0, 0] + sum(D[1..r, 1..c])``; then
   ``p = origin + q * Q``. Each frame stands alone: a lost frame costs nothing later.
+
+A frame may also travel as segments (``encode_frame_segments``): each a frame of its own
+run of columns with ``seg``, ``nseg``, ``col0`` and ``kite_cols`` added (``decode_frame``
+returns them; a whole frame has seg 0, nseg 1, col0 0, kite_cols 0).
 """
 
 from __future__ import annotations
@@ -51,6 +55,7 @@ POSITION_LIMIT = 1e4  # m: anything farther from the origin is a broken frame
 DEFAULT_QUANTUM = 0.001  # m
 ENCODINGS = ("dpcm8", "f32")
 ESCAPE = -128
+MAX_SEGMENTS = 64  # segments a frame may be split into
 
 log = logging.getLogger("kites.codec")
 
@@ -204,6 +209,11 @@ class Frame:
     positions: np.ndarray  # (rows * cols, 3) float32, m
     encoding: str
     nbytes: int  # size on the wire
+    # A segment (``encode_frame_segments``) carries columns [col0, col0 + cols) of a kite ``kite_cols`` long.
+    seg: int = 0
+    nseg: int = 1
+    col0: int = 0
+    kite_cols: int = 0  # 0 in a whole frame: the kite is ``cols`` long
 
 
 @njit(cache=True, nogil=True)
@@ -370,7 +380,53 @@ def decode_frame(payload) -> Frame:
             raise Rejected("range:pos", f"a point beyond {POSITION_LIMIT:g} m")
     else:
         raise Rejected("field:enc", f"{str(enc)[:20]!r} is not one of {', '.join(ENCODINGS)}")
-    return Frame(worker, kite, seq, t_sim, t_send, rows, cols, positions, enc, len(raw))
+    seg, nseg, col0, kite_cols = 0, 1, 0, 0
+    if "nseg" in d:
+        seg, nseg, col0, kite_cols = (_field(d, name, int) for name in ("seg", "nseg", "col0", "kite_cols"))
+        if not (1 <= nseg <= MAX_SEGMENTS and 0 <= seg < nseg and 0 <= col0 and col0 + cols <= kite_cols):
+            raise Rejected("range:seg", f"segment {seg} of {nseg}, columns {col0}+{cols} of {kite_cols}")
+        if rows * kite_cols > MAX_POINTS:
+            raise Rejected("shape", f"{rows} x {kite_cols} points")
+    return Frame(worker, kite, seq, t_sim, t_send, rows, cols, positions, enc, len(raw), seg, nseg, col0, kite_cols)
+
+
+def segment_columns(cols: int, segments: int) -> list[tuple[int, int]]:
+    """[c0, c1) of each of ``segments`` near-equal runs of columns; ValueError if one would be under 3 wide."""
+    if not 1 <= segments <= MAX_SEGMENTS or cols // segments < 3:
+        raise ValueError(f"segments: must be 1 to {min(MAX_SEGMENTS, cols // 3)} for {cols} columns, got {segments}")
+    edges = [round(i * cols / segments) for i in range(segments + 1)]
+    return list(zip(edges[:-1], edges[1:], strict=True))
+
+
+def encode_frame_segments(
+    worker: str,
+    kite: str,
+    seq: int,
+    t_sim: float,
+    t_send: float,
+    rows: int,
+    cols: int,
+    positions: np.ndarray,
+    segments: int,
+    encoding: str = "dpcm8",
+    quantum: float = DEFAULT_QUANTUM,
+) -> list[bytes]:
+    """One frame as ``segments`` payloads, each a frame of its own columns (at least 3) that decodes alone.
+
+    Like the 2002 piece's UDP segments: a lost segment leaves that stretch of the tail as it
+    was (a kink) while the rest moves on. Each payload is an ordinary frame of ``rows`` x
+    (c1 - c0) points (so dpcm8's prediction starts afresh in each) plus ``seg``, ``nseg``,
+    ``col0`` and ``kite_cols``; all carry the frame's ``seq``.
+    """
+    p = np.asarray(positions).reshape(rows, cols, 3)
+    out = []
+    for i, (c0, c1) in enumerate(segment_columns(cols, segments)):
+        part = encode_frame(worker, kite, seq, t_sim, t_send, rows, c1 - c0, p[:, c0:c1].reshape(-1, 3), encoding,
+                            quantum)  # fmt: skip
+        fields = msgpack.unpackb(part, raw=False)
+        fields.update(seg=i, nseg=segments, col0=c0, kite_cols=cols)
+        out.append(msgpack.packb(fields, use_bin_type=True))
+    return out
 
 
 # -- commands to a worker ------------------------------------------------------------------------

@@ -32,6 +32,8 @@ COMMANDS = [
      "kites bench network --quick --json out/network.json"),
     ("bench viewer", "bench.viewer", "server CPU and bytes per second of the viewer for 12, 100 and 500 kites",
      "kites bench viewer --quick --json out/viewer.json"),
+    ("netlab", "deploy.netlab", "the 2002 network on one machine: a namespace per site, links with delay, loss, rate",
+     "kites netlab --preset igrid2002 --link Tokyo:delay=200ms,loss=2%"),
     ("stress", "bench.stress", "which stiffness, dt, wind and mass settings stay stable, with and without the guard",
      "kites stress --quick --json out/stress.json"),
 ]

@@ -28,6 +28,12 @@ def config(mode: str, connect=(), listen=(), connect_timeout_ms: int | None = No
     conf.insert_json5("scouting/multicast/enabled", "false")
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    # Frames travel at INTERACTIVE_HIGH with congestion control DROP. Zenoh's default queue (2
+    # batches; a message is dropped after waiting 1 ms for room) lost 0.65% of 100 kites' frames,
+    # in bursts, when a busy worker or router thread was scheduled late; a deeper queue absorbs
+    # the bursts. The wait stays at 1 ms: on a link truly slower than the stream, frames must be
+    # dropped, not block the worker's loop.
+    conf.insert_json5("transport/link/tx/queue/size/interactive_high", "8")
     if connect_timeout_ms is not None:
         conf.insert_json5("connect/timeout_ms", json.dumps(int(connect_timeout_ms)))
     if listen:

@@ -222,7 +222,7 @@ def run(args: argparse.Namespace) -> int:
                                                         str(state_dir / "router.msgpack")), "listening"))  # fmt: skip
     for name, site, copies in workers:
         argv = _kites_command("sim", "--connect", endpoint, "--scene", str(scene_path), "--name", name, "--site", site)
-        argv += ["--kites", str(copies)] if copies is not None else ["--kites-of", site]
+        argv += ["--kites", str(copies)] if copies is not None else ["--kites-of", site]  # copies: <name>-<i>
         children.append(Child(name, argv, "ready"))
     if not args.no_viewer:
         children.append(Child("viewer", _kites_command("viewer", "--connect", endpoint, "--host", args.host,

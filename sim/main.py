@@ -1,6 +1,7 @@
 """`kites sim`: a worker process (kiteSim) flying a scene's kites over a Zenoh router.
 
     kites sim --connect tcp/127.0.0.1:7447 --scene scenes/default.toml --name w1
+    kites sim --scene scenes/igrid2002.toml --name tokyo --site Tokyo --kites-of Tokyo   # one site's kites
 
 It prints one ``ready`` line on stdout once it flies (after the numba kernels are compiled
 or loaded, the stored wind fetched and the liveliness token declared), runs until SIGINT
@@ -46,19 +47,42 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--site", default="", help="where the worker runs (free text, for the status)")
     parser.add_argument("--fps", type=float, help="frames/s published per kite (default: the scene's, 60)")
     parser.add_argument("--encoding", choices=codec.ENCODINGS, default="dpcm8", help="frame encoding (default dpcm8)")
+    parser.add_argument(
+        "--segments",
+        type=int,
+        default=1,
+        metavar="N",
+        help="send each kite's frame as N segments of its columns, published separately (default 1: whole frames)",
+    )
     parser.add_argument("--threads", type=int, default=1, help="numba threads for stepping (default 1)")
+    parser.add_argument(
+        "--kites-of",
+        metavar="SITE",
+        help="fly only the scene's kites whose site is SITE (one worker per site; '' for the kites with none)",
+    )
     parser.add_argument(
         "--kites",
         type=int,
         metavar="N",
-        help="fly N copies of the scene's first kite instead, 1 m apart along y (load tests)",
+        help="fly N copies of the scene's first kite (of SITE with --kites-of) instead, named NAME-0, NAME-1, ...",
     )
 
 
-def replicate(scene: Scene, n: int) -> Scene:
-    """``scene`` with its first kite flown ``n`` times, named ``<name>-<i>``, ``REPLICA_SPACING`` apart along y."""
+def kites_of(scene: Scene, site: str) -> Scene:
+    """``scene`` with only the kites whose ``site`` is ``site``; SceneError naming --kites-of if none is."""
+    kites = tuple(k for k in scene.kites if k.site == site)
+    if not kites:
+        sites = ", ".join(map(repr, dict.fromkeys(k.site for k in scene.kites)))
+        raise SceneError(scene.source, "--kites-of", f"no kite has site {site!r}; the scene's sites are {sites}")
+    return dataclasses.replace(scene, kites=kites)
+
+
+def replicate(scene: Scene, n: int, prefix: str | None = None) -> Scene:
+    """``scene`` with its first kite flown ``n`` times, ``REPLICA_SPACING`` apart along y, named
+    ``<prefix>-<i>`` (the worker's name, so that copies flown by different workers never share a
+    name; default: the kite's own)."""
     first = scene.kites[0]
-    base = first.name[: 64 - len(str(n)) - 1]
+    base = (prefix or first.name)[: 64 - len(str(n)) - 1]
     x, y, z = first.head
     kites = tuple(
         dataclasses.replace(first, name=f"{base}-{i}", head=(x, y + i * REPLICA_SPACING, z)) for i in range(n)
@@ -73,6 +97,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         scene = load_scene(args.scene)
         kite_defaults = tomllib.loads(Path(args.scene).read_text("utf-8")).get("kite", {})
+        if args.kites_of is not None:
+            scene = kites_of(scene, args.kites_of)
     except SceneError as error:
         return _usage(str(error))
     try:
@@ -81,6 +107,8 @@ def run(args: argparse.Namespace) -> int:
         return _usage(str(error))
     if args.fps is not None and not 0 < args.fps <= 1000:
         return _usage(f"--fps: must be a number of frames/s in (0, 1000], got {args.fps:g}")
+    if not 1 <= args.segments <= codec.MAX_SEGMENTS:
+        return _usage(f"--segments: must be 1 to {codec.MAX_SEGMENTS}, got {args.segments}")
     if not 1 <= args.threads <= numba.config.NUMBA_NUM_THREADS:
         return _usage(
             f"--threads: must be 1 to {numba.config.NUMBA_NUM_THREADS} (the cores numba sees), got {args.threads}"
@@ -88,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
     if args.kites is not None:
         if not 1 <= args.kites <= MAX_KITES:
             return _usage(f"--kites: must be 1 to {MAX_KITES}, got {args.kites}")
-        scene = replicate(scene, args.kites)
+        scene = replicate(scene, args.kites, prefix=args.name)
     try:
         fabric.config("client", connect=[args.connect])
     except zenoh.ZError as error:
@@ -102,6 +130,7 @@ def run(args: argparse.Namespace) -> int:
         fps=args.fps,
         encoding=args.encoding,
         kite_defaults=kite_defaults,
+        segments=args.segments,
     )
     stop = threading.Event()
     previous = {}

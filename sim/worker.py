@@ -12,6 +12,7 @@ On the network (keys from kite.keys, payloads from kite.codec):
 | ``kites/scene/<kite>``                  | puts, deletes         | at start, on changes; deleted on  |
 |                                         |                       | removal and on a clean stop       |
 | ``kites/wind``                          | gets, subscribes      | at start, on reconnection; always |
+|                                         |                       | (applied within ~1 ms, see Wind)  |
 | ``kites/sim/<worker>/*/anchor``         | subscribes            | a grab moves a kite's head        |
 | ``kites/sim/<worker>/*/imagery``        | subscribes            | a kite shows other imagery        |
 | ``kites/sim/<worker>/control``          | queryable             | add or remove a kite (sim.control)|
@@ -20,11 +21,12 @@ On the network (keys from kite.keys, payloads from kite.codec):
 Decisions:
 
 - **One thread.** Everything that touches the kites runs on the thread that calls ``run``.
-  Subscribers and the queryable use ring channels, not callbacks: Zenoh's threads only queue
-  samples, and the loop drains them between frames, so a command is applied whole between
-  two steps and never races the physics; no lock, and no callback left declared at exit (one
-  that is hangs the interpreter). A ring channel also bounds the work a flood of commands
-  can cause per frame (the oldest are dropped). One exception: a kite added with a spec no
+  Zenoh's threads only queue samples, and the loop takes them between frames, so a command
+  is applied whole between two steps and never races the physics; no lock. Subscribers and
+  the queryable use ring channels, drained once a frame; a ring channel bounds the work a
+  flood of commands can cause per frame (the oldest are dropped). The wind is the one
+  callback (see Wind), undeclared before the session closes (a callback left declared hangs
+  the interpreter at exit). One exception: a kite added with a spec no
   flock has needs a new flock, whose stable dt takes 0.1 to 3 s to work out; that is built
   on a helper thread and handed to the loop, and the control query is answered once the
   kite flies, so the other kites do not stall meanwhile.
@@ -45,6 +47,15 @@ Decisions:
   two), and applies what it gets before it reports ready. A live sample always wins over a
   stored reply still in flight. Bad wind samples are counted per key and reason (status
   ``rejected``) and the kites fly on in the last good wind, also while the router is away.
+  A person moving the wind wand should feel it at once (the floor: p99 <= 5 ms from the put
+  to the kites on loopback), but drained once a frame a wind waited up to a frame period
+  (16.7 ms). So the wind subscriber's callback only queues the sample (a bounded deque, the
+  oldest dropped, like a ring channel) and sets an event, and the loop waits on that event
+  between frames instead of sleeping: a wind is applied (``Flock.set_wind`` on every flock,
+  microseconds) on the loop thread within about 0.1 ms of its arrival when the worker is
+  idle, and at the start of the next frame when it arrives mid-step. Status
+  ``wind_latency_ms`` is the time from the sender's timestamp (``Wind.time``) to that
+  application, over the last ``WIND_LATENCY_WINDOW`` winds (same clock only on one machine).
 - **Reconnection** (measured with zenoh 1.10.2): a client session whose router restarts
   reconnects by itself (zenoh retries every 1 s, backing off to 4 s) and re-declares its
   subscribers, queryable, publishers and liveliness token; nothing needs reopening. The
@@ -68,8 +79,10 @@ fraction of the loop); ``lag_s`` (how late the last frame started, <= 0.1 s), ``
 ``behind`` (time was given up in this window: slow motion), ``dropped_s`` (in total);
 ``guard_events``, ``unrecovered`` (totals) and ``guard`` ({kite: {events, unrecovered}} for
 the kites caught); ``frames_sent``, ``anchors``, ``kites_added``, ``kites_removed``;
-``wind`` (m/s); ``connected``, ``reconnects``; ``rejected`` ({key: {reason: count}}),
-``rejected_total``.
+``wind`` (m/s); ``wind_applied`` (live wind samples applied, in total) and
+``wind_latency_ms`` ({p50, p99, max, n}: ms from ``Wind.time`` to applied, over the last
+``WIND_LATENCY_WINDOW`` timestamped ones; None without any); ``connected``,
+``reconnects``; ``rejected`` ({key: {reason: count}}), ``rejected_total``.
 """
 
 from __future__ import annotations
@@ -79,10 +92,12 @@ import logging
 import sys
 import threading
 import time
+from collections import deque
 from collections.abc import Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 
+import numpy as np
 import zenoh
 
 from kite import codec, keys
@@ -103,6 +118,8 @@ OPEN_TIMEOUT_MS = 1000  # how long one attempt waits for the router
 FRAME_PRIORITY = zenoh.Priority.INTERACTIVE_HIGH
 COMMAND_QUEUE = 256  # samples per subscriber between two frames; older ones are dropped
 CONTROL_QUEUE = 64
+STOP_CHECK = 0.02  # s: the longest wait between two looks at the stop event
+WIND_LATENCY_WINDOW = 1000  # applied winds that status wind_latency_ms summarizes
 
 
 @dataclass
@@ -155,6 +172,27 @@ class _WindQuery:
     deadline: float
 
 
+class _WindInbox:
+    """Wind samples from Zenoh's callback thread to the loop; see "Wind" in the module docstring.
+
+    The callback only appends and sets ``ready``; the loop clears ``ready`` before it drains,
+    so a sample appended meanwhile wakes the next wait. Only the loop pops.
+    """
+
+    def __init__(self, size: int):
+        self.samples: deque[zenoh.Sample] = deque(maxlen=size)
+        self.ready = threading.Event()
+
+    def __call__(self, sample: zenoh.Sample) -> None:
+        self.samples.append(sample)
+        self.ready.set()
+
+    def drain(self) -> Iterator[zenoh.Sample]:
+        self.ready.clear()
+        while self.samples:
+            yield self.samples.popleft()
+
+
 @dataclass
 class Counters:
     frames_sent: int = 0
@@ -164,6 +202,7 @@ class Counters:
     kites_added: int = 0
     kites_removed: int = 0
     anchors: int = 0
+    wind_applied: int = 0  # live wind samples
 
 
 class Worker:
@@ -178,6 +217,7 @@ class Worker:
         fps: float | None = None,
         encoding: str = "dpcm8",
         kite_defaults: dict | None = None,
+        segments: int = 1,
         out=None,
     ):
         """``kite_defaults``: the scene file's raw ``[kite]`` table, for kites added at run time."""
@@ -192,6 +232,9 @@ class Worker:
             raise ValueError(f"fps: must be a number of frames/s in (0, 1000], got {fps!r}")
         self.period = 1.0 / self.fps
         self.encoding = encoding
+        if not 1 <= segments <= codec.MAX_SEGMENTS:
+            raise ValueError(f"segments: must be 1 to {codec.MAX_SEGMENTS}, got {segments!r}")
+        self.segments = segments  # frames go out as this many segments (fewer for a kite under 3 columns each)
         self.kite_defaults = dict(kite_defaults or {})
         self.out = out or sys.stdout
         self.wind: tuple[float, float, float] = tuple(scene.wind)
@@ -204,6 +247,7 @@ class Worker:
         self._seq: dict[str, int] = {}  # per kite name; survives a remove and re-add
         self._session: zenoh.Session | None = None
         self._pending_wind: tuple[float, float, float] | None = None
+        self._wind_latency: deque[float] = deque(maxlen=WIND_LATENCY_WINDOW)  # ms
         self._wind_query: _WindQuery | None = None
         self._entries_dirty: set[str] = set()
         self._building: list[_Building] = []
@@ -257,8 +301,15 @@ class Worker:
         return None
 
     def _fly(self, session: zenoh.Session, stop: threading.Event) -> None:
+        winds = _WindInbox(COMMAND_QUEUE)
+        subscriber = session.declare_subscriber(keys.WIND, winds)
+        try:
+            self._fly_subscribed(session, stop, winds)
+        finally:
+            subscriber.undeclare()  # before the session closes: see "One thread" in the module docstring
+
+    def _fly_subscribed(self, session: zenoh.Session, stop: threading.Event, winds: _WindInbox) -> None:
         ring = zenoh.handlers.RingChannel
-        wind = session.declare_subscriber(keys.WIND, ring(COMMAND_QUEUE))
         anchors = session.declare_subscriber(keys.anchors_of(self.name), ring(COMMAND_QUEUE))
         imagery = session.declare_subscriber(keys.imagery_of(self.name), ring(COMMAND_QUEUE))
         control = session.declare_queryable(keys.control(self.name), ring(CONTROL_QUEUE))
@@ -281,13 +332,13 @@ class Worker:
             flush=True,
         )
         try:
-            self._loop(session, stop, wind, anchors, imagery, control, status)
+            self._loop(session, stop, winds, anchors, imagery, control, status)
         finally:
             if self.connected:
                 for name in self.kites:  # see "Scene entries" in the module docstring
                     session.delete(keys.scene(name))
             token.undeclare()
-            for entity in (wind, anchors, imagery, control, status):
+            for entity in (anchors, imagery, control, status):
                 entity.undeclare()
             for kite in self.kites.values():
                 if kite.publisher is not None:
@@ -295,18 +346,16 @@ class Worker:
                     kite.publisher = None
             log.info("%s: stopped after %d frames", self.name, self.counts.frames_sent)
 
-    def _loop(self, session, stop, wind, anchors, imagery, control, status) -> None:
+    def _loop(self, session, stop, winds: _WindInbox, anchors, imagery, control, status) -> None:
         clock = FrameClock(self.period, time.perf_counter())
         window = _Window(time.perf_counter())
         while True:
-            pause = clock.wait(time.perf_counter())
-            if (pause > 0 and stop.wait(pause)) or stop.is_set():
+            if self._wait(clock, stop, winds):
                 return
             lag = clock.begin(time.perf_counter())
             t0 = time.perf_counter()
             self._check_connection(session)
-            for sample in _drain(wind):
-                self._guarded(keys.WIND, self._on_wind, sample)
+            self._take_winds(winds)
             self._poll_wind_query()
             if self._pending_wind is not None:
                 self._apply_wind(self._pending_wind)
@@ -338,6 +387,13 @@ class Worker:
                 status.put(self._status(window, clock, t3))
                 window = _Window(t3, dropped0=clock.dropped)
 
+    def _wait(self, clock: FrameClock, stop: threading.Event, winds: _WindInbox) -> bool:
+        """Wait until the next frame is due, applying winds as they arrive; True once ``stop`` is set."""
+        while (pause := clock.wait(time.perf_counter())) > 0 and not stop.is_set():
+            if winds.ready.wait(min(pause, STOP_CHECK)):
+                self._take_winds(winds)
+        return stop.is_set()
+
     # -- physics -----------------------------------------------------------------------------
 
     def _step(self) -> tuple[int, int]:
@@ -367,10 +423,16 @@ class Worker:
             x = flock.x
             for k, name in enumerate(batch.names):
                 seq = self._seq.get(name, 0)
-                payload = codec.encode_frame(
-                    self.name, name, seq, flock.time, now, spec.rows, spec.cols, x[k], self.encoding
-                )
-                self.kites[name].publisher.put(payload)
+                if self.segments > 1:
+                    for payload in codec.encode_frame_segments(self.name, name, seq, flock.time, now, spec.rows,
+                                                               spec.cols, x[k], min(self.segments, spec.cols // 3),
+                                                               self.encoding):  # fmt: skip
+                        self.kites[name].publisher.put(payload)
+                else:
+                    payload = codec.encode_frame(
+                        self.name, name, seq, flock.time, now, spec.rows, spec.cols, x[k], self.encoding
+                    )
+                    self.kites[name].publisher.put(payload)
                 self._seq[name] = seq + 1
                 self.counts.frames_sent += 1
 
@@ -405,11 +467,28 @@ class Worker:
         if time.perf_counter() > query.deadline:
             self._wind_query = None
 
+    def _take_winds(self, winds: _WindInbox) -> None:
+        for sample in winds.drain():
+            self._guarded(keys.WIND, self._on_wind, sample)
+
     def _on_wind(self, sample: zenoh.Sample) -> None:
+        """Apply a live wind at once (between steps: this runs on the loop thread) and time it."""
         if sample.kind != zenoh.SampleKind.PUT:
             return  # a deleted wind leaves the kites in the last one
-        self._pending_wind = codec.decode_wind(sample.payload.to_bytes()).velocity
+        wind = codec.decode_wind(sample.payload.to_bytes())
         self._wind_query = None  # a live wind is newer than whatever the storage answers
+        self._apply_wind(wind.velocity)
+        self.counts.wind_applied += 1
+        if wind.time > 0:  # 0: the sender gave no timestamp
+            self._wind_latency.append(1e3 * (time.time() - wind.time))
+
+    def wind_latency_ms(self) -> dict:
+        """{p50, p99, max, n} of the last applied winds' latencies (ms; None without any)."""
+        if not self._wind_latency:
+            return {"p50": None, "p99": None, "max": None, "n": 0}
+        ms = np.fromiter(self._wind_latency, float)
+        p50, p99 = np.percentile(ms, [50, 99])
+        return {"p50": float(p50), "p99": float(p99), "max": float(ms.max()), "n": len(ms)}
 
     # -- the router ------------------------------------------------------------------------------
 
@@ -624,6 +703,7 @@ class Worker:
             integrator=self.scene.integrator,
             fps=self.fps,
             encoding=self.encoding,
+            segments=self.segments,
             steps_per_s=w.steps / wall,
             kite_steps_per_s=w.kite_steps / wall,
             realtime_factor=w.sim / wall,
@@ -643,6 +723,8 @@ class Worker:
             kites_added=self.counts.kites_added,
             kites_removed=self.counts.kites_removed,
             wind=list(self.wind),
+            wind_applied=self.counts.wind_applied,
+            wind_latency_ms=self.wind_latency_ms(),
             connected=self.connected,
             reconnects=self.counts.reconnects,
             rejected=self.rejections.as_dict(),

@@ -10,6 +10,12 @@ the render loop (``viewer.main``) takes it from there at its own pace and touche
   frame that another frame overtook before it was drawn costs nothing more, the statistics
   still count every arrival, and a viewer that cannot keep up draws less often instead of
   falling behind. What is drawn is what arrived, when it arrived: no interpolation.
+- **Segments** (a worker's ``--segments N``: each frame as N payloads, each a run of columns,
+  ``codec.encode_frame_segments``): the callback keeps the latest payload of each (kite,
+  segment); ``take_frames`` decodes them and writes each into the kite's ``Tail``, so a
+  segment that was lost leaves its columns as they were (a kink, as in 2002) while the rest
+  moves on. A kite is shown once every segment has arrived once. The link statistics count
+  segment 0, one per frame, so its loss stands for the segments' loss.
 - **Workers** (liveliness ``kites/alive/sim/*``, with history): a kite is shown while its
   worker's token lives and it has sent a frame; when the token goes, its kites go.
 - **Scene entries** (``kites/scene/*``: subscribed, plus one ``get`` at start whose replies
@@ -30,6 +36,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 
+import numpy as np
 import zenoh
 
 from kite import codec, keys
@@ -51,6 +58,34 @@ class Latest:
     arrival: float  # unix s
     seq: int
     fresh: bool = True  # not yet taken by the render loop
+
+
+@dataclass
+class Tail:
+    """A segmented kite's positions, each run of columns as its latest segment left it."""
+
+    worker: str
+    rows: int
+    cols: int
+    nseg: int
+    positions: np.ndarray  # (rows, cols, 3) float32, m
+    seen: set[int] = field(default_factory=set)  # segments that arrived at least once
+
+    @property
+    def complete(self) -> bool:
+        return len(self.seen) == self.nseg
+
+
+def assemble(tails: dict[str, Tail], frame: codec.Frame) -> Tail:
+    """Write a segment's columns into its kite's tail in ``tails`` (a new one if the kite's shape changed)."""
+    cols = frame.kite_cols or frame.cols
+    tail = tails.get(frame.kite)
+    if tail is None or (tail.worker, tail.rows, tail.cols, tail.nseg) != (frame.worker, frame.rows, cols, frame.nseg):
+        tail = tails[frame.kite] = Tail(frame.worker, frame.rows, cols, frame.nseg,
+                                        np.zeros((frame.rows, cols, 3), np.float32))  # fmt: skip
+    tail.positions[:, frame.col0 : frame.col0 + frame.cols] = frame.positions.reshape(frame.rows, frame.cols, 3)
+    tail.seen.add(frame.seg)
+    return tail
 
 
 @dataclass(frozen=True)
@@ -118,7 +153,9 @@ class Feed:
         self.wind: codec.Wind | None = None
         self.wind_fresh = False
         self.changes = 0  # +1 whenever workers or entries change: the render loop rebuilds
-        self.frames_received = 0  # every frame whose header was good, ever
+        self.frames_received = 0  # every frame whose header was good, ever (segment 0 of a segmented one)
+        self.segments: dict[str, dict[int, Latest]] = {}  # kite -> segment -> its newest, not yet taken
+        self.tails: dict[str, Tail] = {}  # kite -> assembled from segments (render loop only)
         self._live_entries: set[str] = set()  # set by a live sample: stored replies must not override
         self._declared: list = []
 
@@ -179,13 +216,20 @@ class Feed:
             raise Rejected("field:seq", repr(seq)[:40])
         if not isinstance(t_send, (int, float)) or isinstance(t_send, bool) or not math.isfinite(t_send):
             raise Rejected("field:t_send", repr(t_send)[:40])
+        seg = head.get("seg", 0) if "nseg" in head else None
+        if seg is not None and (type(seg) is not int or not 0 <= seg < codec.MAX_SEGMENTS):
+            raise Rejected("field:seg", repr(seg)[:40])
         with self.lock:
-            link = self.links.get(kite)
-            if link is None:
-                link = self.links[kite] = LinkStats()
-            link.record(seq, float(t_send), arrival)
-            self.frames_received += 1
-            self.latest[kite] = Latest(worker, key, payload, arrival, seq)
+            if not seg:
+                link = self.links.get(kite)
+                if link is None:
+                    link = self.links[kite] = LinkStats()
+                link.record(seq, float(t_send), arrival)
+                self.frames_received += 1
+            if seg is None:
+                self.latest[kite] = Latest(worker, key, payload, arrival, seq)
+            else:
+                self.segments.setdefault(kite, {})[seg] = Latest(worker, key, payload, arrival, seq)
 
     def _on_worker(self, sample: zenoh.Sample) -> None:
         try:
@@ -200,6 +244,9 @@ class Feed:
                 self.status.pop(worker, None)
                 for kite in [k for k, f in self.latest.items() if f.worker == worker]:
                     del self.latest[kite]
+                    self.links.pop(kite, None)
+                for kite in [k for k, segs in self.segments.items() if any(s.worker == worker for s in segs.values())]:
+                    del self.segments[kite]
                     self.links.pop(kite, None)
             self.changes += 1
 
@@ -280,14 +327,34 @@ class Feed:
     # -- for the render loop ------------------------------------------------------------------
 
     def take_frames(self) -> dict[str, Latest]:
-        """The kites whose latest frame is new since the last call (alive workers only), marked taken."""
+        """The kites whose latest frame is new since the last call (alive workers only), marked taken.
+
+        A segmented kite's entry is its assembled tail as one f32 frame (see "Segments" above).
+        """
         with self.lock:
             out = {}
             for kite, latest in self.latest.items():
                 if latest.fresh and latest.worker in self.workers:
                     latest.fresh = False
                     out[kite] = latest
-            return out
+            pending = {k: segs for k, segs in self.segments.items() if next(iter(segs.values())).worker in self.workers}
+            for kite in pending:
+                del self.segments[kite]
+        for kite, segs in pending.items():
+            tail, last = None, None
+            for latest in segs.values():
+                try:
+                    frame = codec.decode_frame(latest.payload)
+                except Rejected as e:
+                    self.rejections.add(latest.key, e)
+                    continue
+                tail, last = assemble(self.tails, frame), (latest, frame)
+            if tail is not None and tail.complete:
+                latest, frame = last
+                whole = codec.encode_frame(frame.worker, kite, frame.seq, frame.t_sim, frame.t_send, tail.rows,
+                                           tail.cols, tail.positions.reshape(-1, 3), "f32")  # fmt: skip
+                out[kite] = Latest(latest.worker, latest.key, whole, latest.arrival, frame.seq, fresh=False)
+        return out
 
     def take_wind(self) -> codec.Wind | None:
         """The wind, if it changed since the last call."""
