@@ -1,0 +1,544 @@
+"""The viewer in a real browser: a router, a `kites sim` worker flying scenes/igrid2002.toml,
+`kites viewer`, and headless chromium driving the page with a real mouse.
+
+One router, worker, viewer and browser serve the whole module (the worker needs 15 to 25 s
+to fly); the main tab is the first client and keeps the viewer's first camera unless a test
+says otherwise. What the page shows is read from its pixels; what the mouse does is read from
+the key space (the stored wind, the frames, the liveliness tokens, the published cameras).
+
+The mouse is aimed by projecting the gizmos' parts to pixels with the camera pose the viewer
+publishes for the tab (``kites/display/<client>/camera``); their sizes are drei's
+PivotControls geometry for the scales the viewer gives them (``WAND_SCALE``, ``GRAB_SCALE``).
+A gizmo is drawn on top of the kites (``depth_test=False``) but a kite in front of it still
+takes the pointer, so the aim avoids kite points between the camera and the gizmo.
+
+On success the first test writes docs/viewer.png: the twelve kites in the viewer's first view.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import viser.transforms as tf
+from PIL import Image
+
+from kite import codec, keys
+from kite.scene import Scene, load_scene
+from tests import fabric
+from tests.browser import screen
+from tests.browser.screen import Cameras, Tab
+from tests.sim import workers
+from tests.sim.workers import Watch
+from viewer import imagery
+from viewer.avatars import avatar_colour
+from viewer.wand import POSITION as WAND_POSITION
+from viewer.wand import direction_wxyz
+
+SCENE = fabric.ROOT / "scenes" / "igrid2002.toml"
+DOCS_SHOT = fabric.ROOT / "docs" / "viewer.png"
+VIEWER_COMMAND = (sys.executable, "-m", "piece.cli", "viewer")
+VIEWER_ID = "browser"
+WORKER = "igrid"
+
+# The gizmos, as viewer/wand.py and viewer/grab.py add them, and drei's PivotControls
+# geometry: a rotation ring is a quarter circle of radius 0.65 * scale in its plane, from
+# the plane's first axis to its second; an axis arrow runs from the centre to ``scale``, its
+# grip line to 0.8 * scale, and the plane sliders sit between 0.31 and 0.45 * scale.
+WAND_SCALE = 0.9
+GRAB_SCALE = 0.4
+RING_RADIUS = 0.65 * WAND_SCALE  # m
+# The wand's rings: (first axis, second axis) in the gizmo's frame.
+X, Y, Z = np.eye(3)
+RINGS = {"xy": (X, Y), "zx": (Z, X), "yz": (Y, Z)}
+# The rings that turn the wand's +x, the wind ("yz" turns about +x). The level ring first: the
+# tails follow a level wind's turn by metres, but hardly feel an updraft along them.
+TURNING = ("xy", "zx")
+GRIP = 0.7 * GRAB_SCALE  # m up the grab gizmo's z arrow: on its grip line, above the plane sliders
+TURN = np.radians(-75.0)  # how far along its ring the wand is dragged: the tails answer by metres
+SPEED = 3.0  # m/s of the wind the tests set: enough to stream the tails away from the camera
+CLEAR_PX = 12.0  # no kite point nearer the camera may project closer than this to where we press
+
+# What "kites are shown" means in pixels, at SIZE (measured: each saturated colour of the
+# scene's imageries covers 700 to 20,000 pixels with the kites, at most about 110 without).
+KITE_PIXELS = 300
+EMPTY_PIXELS = 250
+
+
+@functools.cache
+def scene() -> Scene:
+    return load_scene(SCENE)
+
+
+def scene_kites() -> list[str]:
+    return [k.name for k in scene().kites]
+
+
+def scene_colours() -> list[str]:
+    """Every colour of the imageries the scene's kites show."""
+    return sorted({c for k in scene().kites for c in imagery.PALETTES[k.spec.imagery]})
+
+
+def kites_drawn(counts: dict[str, int]) -> bool:
+    """Nearly every imagery colour shows on enough pixels (one or two may be hidden by the view)."""
+    return sum(n >= KITE_PIXELS for n in counts.values()) >= len(counts) - 2
+
+
+def wait_for_kites(tab: Tab, timeout: float = 30.0) -> tuple[np.ndarray, dict[str, int]]:
+    """The tab's picture once it shows the kites, and its colour counts; fails with the last counts."""
+    colours = scene_colours()
+    deadline = time.monotonic() + timeout
+    while True:
+        image = tab.shot()
+        counts = screen.hue_counts(screen.scene_part(image), colours)
+        if kites_drawn(counts):
+            return image, counts
+        if time.monotonic() > deadline:
+            pytest.fail(f"the page did not show the kites within {timeout} s; imagery colour pixels: {counts}")
+        time.sleep(0.3)
+
+
+def head(frame: codec.Frame) -> np.ndarray:
+    """(3,) the kite's head: the middle of its pinned head corners, m."""
+    x = frame.positions.reshape(frame.rows, frame.cols, 3)
+    return x[[0, -1], 0].mean(axis=0)
+
+
+def tail_tips(watch: Watch) -> np.ndarray:
+    """(3,) the mean over the kites of their tails' ends in their latest frames, m."""
+    watch.poll()
+    tips = []
+    for kite in scene_kites():
+        frame = watch.last(kite)
+        assert frame is not None, f"no frame of {kite} arrived"
+        tips.append(frame.positions.reshape(frame.rows, frame.cols, 3)[:, -1].mean(axis=0))
+    return np.mean(tips, axis=0)
+
+
+def kite_points(watch: Watch, but: str | None = None) -> np.ndarray:
+    """(P, 3) the points of every kite (except ``but``) in their latest frames."""
+    watch.poll()
+    return np.concatenate([watch.last(k).positions for k in scene_kites() if k != but and watch.last(k) is not None])
+
+
+def clearance(pixel, depth: float, points: np.ndarray, camera: codec.Camera) -> float:
+    """Pixels from ``pixel`` to the nearest of ``points`` that is nearer the camera than ``depth`` (+0.3 m)."""
+    pixels, depths = screen.project(points, camera)
+    front = depths < depth + 0.3
+    return float(np.min(np.linalg.norm(pixels[front] - pixel, axis=1))) if front.any() else np.inf
+
+
+def away_from(camera: codec.Camera, turn_deg: float = 0.0) -> np.ndarray:
+    """A horizontal wind of SPEED blowing the way the camera looks, turned by ``turn_deg`` about +z.
+
+    Within about 45 degrees of the camera's own direction it streams the tails away from the camera.
+    """
+    look = np.asarray(camera.look_at) - np.asarray(camera.position)
+    look[2] = 0.0
+    return SPEED * tf.SO3.from_z_radians(np.radians(turn_deg)).as_matrix() @ (look / np.linalg.norm(look))
+
+
+def wand_rotation(wind) -> np.ndarray:
+    """(3, 3) the wand gizmo's orientation while it shows ``wind``: its +x along the wind."""
+    return tf.SO3(np.asarray(direction_wxyz(wind))).as_matrix()
+
+
+def ring_points(ring: str, angles, wind) -> np.ndarray:
+    """(N, 3) the points at ``angles`` (radians from its first axis) on one of the wand's rings, m."""
+    e1, e2 = RINGS[ring]
+    a = np.asarray(angles, float)[:, None]
+    local = np.cos(a) * e1 + np.sin(a) * e2
+    return np.asarray(WAND_POSITION) + RING_RADIUS * local @ wand_rotation(wind).T
+
+
+def put_wind(session, velocity) -> None:
+    session.put(keys.WIND, codec.encode_wind(velocity, origin="browser-test", time=time.time()))
+
+
+def stored_wind(session) -> codec.Wind | None:
+    stored = fabric.get_all(session, keys.WIND)
+    return codec.decode_wind(stored[keys.WIND]) if keys.WIND in stored else None
+
+
+def alive_displays(session) -> set[str]:
+    replies = session.liveliness().get(keys.ALIVE_DISPLAYS, timeout=2.0)
+    return {keys.parse_alive_display(str(r.ok.key_expr)) for r in replies if r.ok is not None}
+
+
+def drag(page, start, path, settle_ms: int = 150) -> None:
+    """A real mouse drag: press at ``start``, move through ``path`` (pixels), release."""
+    page.mouse.move(*start)
+    page.mouse.down()
+    for point in path:
+        page.mouse.move(*point, steps=2)
+    page.wait_for_timeout(settle_ms)  # the browser sends drag updates at most every 50 ms
+    page.mouse.up()
+
+
+class ViewerProcess:
+    """`kites viewer` on one port, stopped and started again at will; its files in ``folder``."""
+
+    def __init__(self, folder: Path, endpoint: str):
+        self.folder, self.endpoint, self.port = folder, endpoint, fabric.free_port()
+        self.proc: subprocess.Popen | None = None
+        self.starts = 0
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    @property
+    def report(self) -> Path:
+        return self.folder / f"viewer-{self.starts}.json"
+
+    def start(self, timeout: float = 30.0) -> None:
+        self.starts += 1
+        out, err = self.folder / f"viewer-{self.starts}.out", self.folder / f"viewer-{self.starts}.err"
+        command = [*VIEWER_COMMAND, "--connect", self.endpoint, "--host", "127.0.0.1", "--port", str(self.port),
+                   "--viewer-id", VIEWER_ID, "--report", str(self.report)]  # fmt: skip
+        with open(out, "wb") as stdout, open(err, "wb") as stderr:
+            self.proc = subprocess.Popen(command, cwd=fabric.ROOT, stdin=subprocess.DEVNULL, stdout=stdout,
+                                         stderr=stderr)  # fmt: skip
+        deadline = time.monotonic() + timeout
+        try:
+            while "viewer: http://" not in out.read_text():
+                if self.proc.poll() is not None or time.monotonic() > deadline:
+                    raise RuntimeError(f"kites viewer did not serve within {timeout} s:\n{err.read_text()[-3000:]}")
+                time.sleep(0.05)
+            served = out.read_text().split("viewer: ", 1)[1].split()[0]
+            assert served == self.url, f"the viewer serves {served}, not {self.url} (port taken?)"
+        except BaseException:
+            self.stop()
+            raise
+
+    def stop(self) -> int | None:
+        return fabric.stop(self.proc, timeout=10.0) if self.proc is not None else None
+
+
+# -- the stack, once per module ---------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def folder(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("browser")
+
+
+@pytest.fixture(scope="module")
+def hub(folder):
+    running = fabric.start_router(folder)
+    try:
+        yield running
+    finally:
+        fabric.stop(running.proc)
+
+
+@pytest.fixture(scope="module")
+def session(hub):
+    with fabric.client(hub.endpoint) as opened:
+        yield opened
+
+
+@pytest.fixture(scope="module")
+def cameras(session):
+    published = Cameras(session)
+    try:
+        yield published
+    finally:
+        published.close()
+
+
+@pytest.fixture(scope="module")
+def viewer(folder, hub):
+    process = ViewerProcess(folder, hub.endpoint)
+    process.start()
+    try:
+        yield process
+    finally:
+        process.stop()
+
+
+@pytest.fixture(scope="module")
+def browser():
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError as error:
+        pytest.fail(f"the browser tests need playwright (pip install playwright): {error}")
+    with sync_playwright() as playwright:
+        chromium = screen.launch(playwright)
+        try:
+            yield chromium
+        finally:
+            chromium.close()
+
+
+@pytest.fixture(scope="module")
+def tab(browser, viewer, cameras):
+    """The main tab: the viewer's first client, at the viewer's first camera."""
+    opened = screen.open_tab(browser, viewer.url, cameras)
+    try:
+        yield opened
+    finally:
+        opened.close()
+
+
+@pytest.fixture(scope="module")
+def empty_scene(tab) -> np.ndarray:
+    """The main tab's picture before any worker flies: the room alone."""
+    tab.page.wait_for_timeout(1500)
+    return tab.shot()
+
+
+@pytest.fixture(scope="module")
+def worker(folder, hub, empty_scene):
+    flying = workers.start_worker(folder, hub.endpoint, WORKER, SCENE)
+    try:
+        yield flying
+    finally:
+        fabric.stop(flying.proc, timeout=10.0)
+
+
+@pytest.fixture(scope="module")
+def watch(hub, worker):
+    with Watch(hub.endpoint, WORKER) as watching:
+
+        def every_kite():
+            watching.poll()
+            return all(watching.last(kite) is not None for kite in scene_kites())
+
+        fabric.wait_until(every_kite, 10.0, 0.05)
+        yield watching
+
+
+# -- the tests ------------------------------------------------------------------------------------------
+
+
+def test_the_canvas_shows_the_kites_in_their_imagery_colours(tab, session, empty_scene, worker):
+    empty = screen.hue_counts(screen.scene_part(empty_scene), scene_colours())
+    assert max(empty.values()) <= EMPTY_PIXELS, f"the empty room already shows imagery colours: {empty}"
+
+    image, counts = wait_for_kites(tab)
+    differs = screen.changed(screen.scene_part(image), screen.scene_part(empty_scene)).mean()
+    assert differs > 0.04, f"only {differs:.1%} of the scene changed when the kites came"
+    n = len(scene_kites())
+    tab.page.wait_for_function(f"() => document.body.innerText.includes('{n} kites in')", timeout=15000)
+
+    # For the picture: the wand shows the scene's own wind (the worker flies in it while none is stored).
+    put_wind(session, scene().wind)
+    tab.page.wait_for_timeout(3000)
+    tab.dismiss_notices()
+    tab.page.wait_for_timeout(500)
+    shot = tab.shot()
+    assert kites_drawn(screen.hue_counts(screen.scene_part(shot), scene_colours()))
+    Image.fromarray(shot.astype(np.uint8)).save(DOCS_SHOT)
+
+
+def test_dragging_the_wand_ring_turns_the_stored_wind_and_the_kites(tab, session, cameras, watch):
+    camera = cameras.settled(tab.name)
+    # Not straight away from the camera: the wand's +x would point along the view, and its
+    # zx ring be seen edge-on.
+    start = away_from(camera, -40.0)
+    put_wind(session, start)
+    tab.page.wait_for_function(f"() => document.body.innerText.includes('wind {SPEED:.1f} m/s')", timeout=10000)
+    watch.wait_status(lambda s: np.allclose(s["wind"], start, atol=1e-3), timeout=5.0)
+    time.sleep(2.0)  # the tails swing into the new wind
+    tips_a = tail_tips(watch)
+    time.sleep(1.5)
+    tips_b = tail_tips(watch)
+
+    rotation = wand_rotation(start)
+
+    def ring_point(ring: str, angle: float) -> np.ndarray:
+        return ring_points(ring, [angle], start)[0]
+
+    def aims(camera: codec.Camera) -> list[tuple[float, float, str, float, np.ndarray]]:
+        """(facing, clearance px, ring, start angle, pixel) where a press would take a ring, in TURNING order.
+
+        ``facing`` is |cos| of the angle between the line of sight and the ring's axis: a ring
+        seen nearly edge-on turns by wild amounts for a pixel of mouse.
+        """
+        points, found = kite_points(watch), []
+        for ring in TURNING:
+            axis = rotation @ np.cross(*RINGS[ring])
+            for a0 in np.radians([45.0, 25.0, 65.0]):
+                at = ring_point(ring, a0)
+                pixel, depth = screen.project(at, camera)
+                sight = (at - np.asarray(camera.position)) / np.linalg.norm(at - np.asarray(camera.position))
+                facing, clear = abs(float(sight @ axis)), clearance(pixel[0], depth[0], points, camera)
+                if screen.in_scene(pixel[0]) and facing > 0.2 and clear >= CLEAR_PX:
+                    found.append((facing, clear, ring, a0, pixel[0]))
+        return sorted(found, key=lambda f: (TURNING.index(f[2]), -f[1]))
+
+    tried, wind = [], None
+    for _attempt in range(3):
+        camera = cameras.settled(tab.name)  # a press that missed the ring orbited the camera
+        choices = [c for c in aims(camera) if (c[2], c[3]) not in [(t[0], t[1]) for t in tried]]
+        assert choices, f"kites hide every ring of the wand, or it is seen edge-on; tried {tried}"
+        facing, clear, ring, a0, pixel = choices[0]
+        path, _ = screen.project(ring_points(ring, a0 + TURN * np.linspace(0.2, 1.0, 5), start), camera)
+        drag(tab.page, pixel, path)
+        tried.append((ring, a0, round(facing, 2), round(clear)))
+
+        def moved():
+            w = stored_wind(session)
+            return w if w is not None and w.origin == tab.name else None
+
+        try:
+            wind = fabric.wait_until(moved, 3.0, 0.1)
+            break
+        except TimeoutError:
+            continue
+    assert wind is not None, f"no drag on a ring put a wind; tried (ring, start, facing, clearance px): {tried}"
+    ring = tried[-1][0]
+
+    # The wind turned about the ring's axis, the way the mouse went, and kept its speed.
+    velocity = np.asarray(wind.velocity)
+    axis = rotation @ np.cross(*RINGS[ring])
+    turned = np.degrees(np.arctan2(np.cross(start, velocity) @ axis, start @ velocity))
+    assert np.linalg.norm(velocity) == pytest.approx(SPEED, abs=0.05)
+    assert abs(velocity @ axis) < 0.05 * SPEED, f"the wind left the {ring} ring's plane: {velocity}"
+    assert -120.0 < turned < -30.0, f"the wind turned {turned:.0f} degrees on the {ring} ring, not about -75"
+
+    # The worker flies in it, and the tails swing toward the change.
+    watch.wait_status(lambda s: np.allclose(s["wind"], velocity, atol=1e-3), timeout=5.0)
+    change = (velocity - start) * [1, 1, 0]  # a tail hangs along a vertical wind: only the level part moves it
+    change /= np.linalg.norm(change)
+    drift_before = abs(float((tips_b - tips_a) @ change))  # still swinging into the first wind
+
+    def swung():
+        shift = float((tail_tips(watch) - tips_b) @ change)
+        return shift if shift > max(0.5, drift_before + 0.4) else None
+
+    try:
+        fabric.wait_until(swung, 8.0, 0.2)
+    except TimeoutError:
+        shift = float((tail_tips(watch) - tips_b) @ change)
+        pytest.fail(f"the tails moved {shift:.2f} m toward the wind's change (before it: {drift_before:.2f} m)")
+
+
+def test_two_pages_see_each_others_camera_avatars(browser, tab, viewer, session, cameras, watch):
+    # In still air the tails hang below their heads, out of the sky where the cameras see each other.
+    put_wind(session, (0.0, 0.0, 0.0))
+    highest_head = max(k.head[2] for k in scene().kites)
+    fabric.wait_until(lambda: kite_points(watch)[:, 2].max() < highest_head + 0.1, 15.0, 0.2)
+    tab.page.bring_to_front()
+    alone = tab.shot()
+    other = screen.open_tab(browser, viewer.url, cameras)
+    try:
+        assert {tab.name, other.name} <= alive_displays(session)
+        assert {tab.name, other.name} <= set(cameras.latest), "both clients' cameras are published"
+
+        # Orbit the other tab's camera half a turn (camera-controls: a drag across half the
+        # canvas height turns it by pi), so that each camera looks at the other across the CAVE.
+        height = screen.SIZE[1]
+        drag(other.page, (80, height - 60), [(80 + height / 2, height - 60)])
+        mine, theirs = cameras.settled(tab.name), cameras.settled(other.name)
+        assert np.linalg.norm(np.subtract(mine.position, theirs.position)) > 5.0, "the other camera did not move"
+        other.page.wait_for_timeout(1000)  # avatars are drawn at 10 Hz
+
+        seen = {}
+        for viewer_tab, camera, shown in ((tab, mine, theirs), (other, theirs, mine)):
+            pixel, depth = screen.project(shown.position, camera)
+            assert depth[0] > 0 and screen.in_scene(pixel[0]), f"{viewer_tab.name} cannot see {shown}: {pixel[0]}"
+            seen[viewer_tab.name] = (viewer_tab.shot(), pixel[0])
+
+        picture, pixel = seen[tab.name]
+        near = screen.window(picture, pixel)
+        colour = screen.near_colour(near, avatar_colour(other.name))
+        before = screen.near_colour(screen.window(alone, pixel), avatar_colour(other.name))
+        assert colour >= 20 and before <= 5, f"{tab.name} shows no avatar of {other.name}: {colour} vs {before} px"
+        assert screen.changed(near, screen.window(alone, pixel)).sum() >= 40
+
+        picture, pixel = seen[other.name]
+        colour = screen.near_colour(screen.window(picture, pixel), avatar_colour(tab.name))
+        assert colour >= 20, f"{other.name} shows no avatar of {tab.name} where its camera is: {colour} px"
+    finally:
+        other.close()
+
+    # The other client's token goes with its page, and so does its avatar.
+    fabric.wait_until(lambda: other.name not in alive_displays(session), 10.0, 0.2)
+    tab.page.bring_to_front()
+    tab.page.wait_for_timeout(1000)
+    pixel = seen[tab.name][1]
+    gone = screen.near_colour(screen.window(tab.shot(), pixel), avatar_colour(other.name))
+    assert gone <= 5, f"the avatar of {other.name} stayed after its page closed: {gone} px"
+
+
+def test_grabbing_a_kite_moves_its_head_in_the_frames(tab, session, cameras, watch):
+    tab.page.bring_to_front()
+    camera = cameras.settled(tab.name)
+    wind = away_from(camera)
+    put_wind(session, wind)
+    time.sleep(2.0)  # the tails stream away from the camera
+
+    # The kite whose grab arrow neither another kite nor the wand (its rings take the pointer too) hides.
+    wand = np.concatenate([ring_points(ring, np.linspace(0, np.pi / 2, 12), wind) for ring in RINGS])
+    options = []
+    for kite in scene_kites():
+        entry = codec.decode_map(fabric.get_all(session, keys.scene(kite))[keys.scene(kite)])
+        grip = np.asarray(entry["head"]) + GRIP * Z  # the viewer puts the gizmo at the entry's head
+        pixel, depth = screen.project(grip, camera)
+        if screen.in_scene(pixel[0], margin=80):
+            others = np.concatenate([kite_points(watch, but=kite), wand])
+            options.append((clearance(pixel[0], depth[0], others, camera), kite, grip))
+    clear, kite, grip = max(options, key=lambda o: o[0])
+    assert clear >= CLEAR_PX, f"something hides every kite's grab arrow: {sorted(options, key=lambda o: -o[0])[:3]}"
+
+    # Pick it in the GUI's list.
+    tab.page.get_by_label("kite", exact=True).first.click()
+    tab.page.get_by_role("option", name=kite, exact=True).click()
+    tab.page.wait_for_function(
+        f"() => [...document.querySelectorAll('input')].some(i => i.value === '{kite}')", timeout=10000
+    )
+    tab.page.wait_for_timeout(500)  # the gizmo appears at the kite's head
+    before = head(watch.wait_frame(kite))
+
+    # Drag the z arrow up the screen.
+    (press, tip), _ = screen.project([grip, grip + 0.5 * Z], camera)
+    upward = (tip - press) / np.linalg.norm(tip - press)
+    drag(tab.page, press, [press + upward * d for d in (15, 35, 55, 70)])
+
+    try:
+        frame = watch.wait_frame(kite, lambda f: head(f)[2] > before[2] + 0.3, timeout=8.0)
+    except TimeoutError:
+        pytest.fail(f"{kite}'s head did not rise in its frames: {before} then {head(watch.last(kite))}")
+    after = head(frame)
+    assert np.linalg.norm(after[:2] - before[:2]) < 0.1, f"the z arrow moved {kite}'s head sideways: {before} {after}"
+    assert watch.wait_status(timeout=3.0)["anchors"] >= 1
+
+
+def test_a_restarted_viewer_is_found_again_by_the_page(tab, viewer, session, cameras, worker):
+    tab.page.bring_to_front()  # the page only retries a lost connection while its tab has focus
+    camera = cameras.settled(tab.name)
+    assert tab.connected()
+    assert viewer.stop() == 0
+    report = json.loads(viewer.report.read_text())
+    assert sorted(report["kites_seen"]) == sorted(scene_kites()) and report["frames_received"] > 0
+
+    # The page keeps its last picture, frozen, and its client's token goes with the viewer.
+    tab.page.wait_for_selector(screen.CONNECTED, state="detached", timeout=10000)
+    fabric.wait_until(lambda: tab.name not in alive_displays(session), 5.0, 0.1)
+    stale = screen.scene_part(tab.shot())
+    time.sleep(0.5)
+    still = screen.changed(screen.scene_part(tab.shot()), stale).mean()
+    assert still < 0.001, f"{still:.2%} of the scene changed with no viewer: it is not the viewer drawing"
+    put_wind(session, away_from(camera, 70.0))  # the kites fly on unseen, and swing into a new wind
+
+    viewer.start()
+    tab.page.bring_to_front()
+    tab.page.wait_for_selector(screen.CONNECTED, timeout=30000)
+    fabric.wait_until(lambda: any(n.startswith(f"{VIEWER_ID}-") for n in alive_displays(session)), 10.0, 0.2)
+    first, _ = wait_for_kites(tab)
+    time.sleep(0.5)
+    now = screen.scene_part(tab.shot())
+    moved = screen.changed(screen.scene_part(first), stale).mean()
+    moving = screen.changed(now, screen.scene_part(first)).mean()
+    assert moved > 0.02, f"the page shows the kites as they were: {moved:.2%} of the scene differs"
+    assert moving > 0.01, f"only {moving:.2%} of the scene moved in 0.5 s after the restart: the kites are not live"
+    n = len(scene_kites())
+    tab.page.wait_for_function(f"() => document.body.innerText.includes('{n} kites in')", timeout=15000)
