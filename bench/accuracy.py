@@ -185,16 +185,21 @@ def summarize(sweep: Sweep, rows: list[dict], max_stable: dict, reference_error:
     mode = stiffest_mode(sweep.spec)
     for integrator in sweep.integrators:
         mine = [r for r in rows if r["integrator"] == integrator]
+        predicted = predicted_stable_dt(integrator, mode.omega, mode.damping_rate)
         used = []
         for r in mine:
             err = r["rms_error_m"]
             if not r["stable"] or err is None:
                 continue
+            if predicted and r["dt"] > predicted:
+                # Past the predicted limit a run that lasts 2 s still carries a slowly growing
+                # mode (explicit Euler at 4.7 us: 3e-4 m against 4e-7 m at 3.3 us); its error
+                # is that growth, not truncation.
+                continue
             floor = max(REFERENCE_FACTOR * reference_error, ROUNDOFF_FACTOR * roundoff_bound(rows, integrator, r["dt"]))
             if floor <= err <= ASYMPTOTIC_MAX_M:
                 used.append((r["dt"], err))
         order = observed_order(used)
-        predicted = predicted_stable_dt(integrator, mode.omega, mode.damping_rate)
         observed, bound = max_stable[integrator]
         summary[integrator] = {
             "order": order,
