@@ -34,6 +34,8 @@ COMMANDS = [
      "kites bench viewer --quick --json out/viewer.json"),
     ("netlab", "deploy.netlab", "the 2002 network on one machine: a namespace per site, links with delay, loss, rate",
      "kites netlab --preset igrid2002 --link Tokyo:delay=200ms,loss=2%"),
+    ("spawn", "deploy.spawn", "start workers on other hosts over SSH, pointed at the display's router, or --stop them",
+     "kites spawn --hosts hosts.toml --connect tcp/display.example.org:7447"),
     ("stress", "bench.stress", "which stiffness, dt, wind and mass settings stay stable, with and without the guard",
      "kites stress --quick --json out/stress.json"),
 ]
