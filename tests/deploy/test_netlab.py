@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -117,3 +118,25 @@ def test_clean_removes_what_a_killed_lab_left():
         assert "kites-leftover" not in netlab.namespaces()
     finally:
         subprocess.run(["ip", "netns", "delete", "kites-leftover"], capture_output=True, timeout=10)
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="network namespaces are Linux")
+def test_the_igrid_preset_meets_its_links_and_a_rate_cap_below_the_stream_lowers_the_fps(tmp_path):
+    if os.geteuid() != 0:
+        pytest.fail("kites netlab needs root (network namespaces, iptables, tc): run the tests as root")
+    # Three 5 x 50 kites at 60 fps need about 1.3 Mbit/s; Tokyo gets 0.5.
+    report = tmp_path / "lab.json"
+    lab = subprocess.run([*NETLAB, "--preset", "igrid2002", "--link", "Tokyo:rate=0.5mbit", "--no-viewer",
+                          "--state-dir", str(tmp_path / "state"), "--exit-after", "15", "--json", str(report)],
+                         cwd=ROOT, capture_output=True, text=True, timeout=180)  # fmt: skip
+    assert lab.returncode == 0, lab.stdout[-2000:] + lab.stderr[-2000:]
+    sites = {s["site"]: s for s in json.loads(report.read_text())["sites"]}
+    assert set(sites) == {"Chicago", "Vancouver", "Tokyo", "Virginia"}
+    for name in ("Chicago", "Vancouver", "Virginia"):
+        s = sites[name]
+        assert abs(s["measured_latency_ms"] - s["delay_ms"]) <= max(0.2 * s["delay_ms"], 5.0), s
+        assert abs(s["measured_loss"] - s["loss"]) <= 0.02, s
+        assert s["measured_fps"] > 50, s
+    assert sites["Tokyo"]["measured_fps"] < 0.5 * min(sites[n]["measured_fps"] for n in ("Chicago", "Virginia"))
+    assert not [n for n in subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout.split()
+                if n.startswith("kites-")]  # fmt: skip
