@@ -9,15 +9,19 @@ border of two colours is in both meshes.
 ``Layout`` is built once per set of kites and imageries: the kites' latest positions are
 stacked into one array ``P`` (kite k's points at ``offsets[k]:offsets[k + 1]``), and each
 colour's vertices are one gather from it, ``P[gather[c]]``; ``faces[c]`` index those
-vertices. A frame then costs one copy per kite into ``P`` and one take per colour.
+vertices. A frame then costs one copy per kite into ``P`` and one take for all colours
+(``gather_all``: the colours' gathers end to end, mesh c's rows at ``bounds[c]:bounds[c + 1]``).
 """
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
+from numba import njit
+from viser import _messages
 
 from kite.spec import KiteSpec
 from kite.topology import build_topology
@@ -54,6 +58,8 @@ class Layout:
     gather: tuple[np.ndarray, ...]  # C arrays (V_c,) int64: mesh c's vertices are P[gather[c]]
     faces: tuple[np.ndarray, ...]  # C arrays (F_c, 3) uint32 into mesh c's vertices
     owner: tuple[np.ndarray, ...]  # C arrays (V_c,) int32: the kite each vertex belongs to
+    gather_all: np.ndarray  # (sum V_c,) int64: the gathers end to end
+    bounds: np.ndarray  # (C + 1,) int64: mesh c's vertices are gather_all[bounds[c]:bounds[c + 1]]
 
     @property
     def n_points(self) -> int:
@@ -89,8 +95,49 @@ def build_layout(kites: list[KiteLook]) -> Layout:
         gather.append(np.concatenate(g_parts).astype(np.int64))
         faces.append(np.concatenate(f_parts).astype(np.uint32))
         owner.append(np.concatenate(o_parts))
+    bounds = np.zeros(len(gather) + 1, np.int64)
+    bounds[1:] = np.cumsum([len(g) for g in gather])
+    gather_all = np.concatenate(gather) if gather else np.zeros(0, np.int64)
     return Layout(tuple(k.name for k in kites), offsets, table.astype(np.uint8), tuple(gather), tuple(faces),
-                  tuple(owner))  # fmt: skip
+                  tuple(owner), gather_all, bounds)  # fmt: skip
+
+
+@njit(cache=True, nogil=True)
+def _gather_changed(positions, gather, bounds, last, out, changed):  # pragma: no cover - compiled
+    """out = positions[gather], and changed[c]: whether mesh c's rows of out differ from last's."""
+    for c in range(len(bounds) - 1):
+        moved = False
+        for i in range(bounds[c], bounds[c + 1]):
+            p = gather[i]
+            for j in range(3):
+                v = positions[p, j]
+                if v != last[i, j]:
+                    moved = True
+                out[i, j] = v
+        changed[c] = moved
+
+
+def send_vertices(handle, vertices: np.ndarray) -> None:
+    """``handle.vertices = vertices`` for a viser 1.1 mesh handle, without copying ``vertices``.
+
+    ``vertices``: (V, 3) float32 C-contiguous, of the handle's current shape, owned by the
+    caller and never written again (viser keeps it as the handle's state and as the update
+    for clients that connect later). ``handle.vertices = ...`` queues the same
+    ``SceneNodeUpdateMessage``, but casts ``vertices``, compares it with the current array,
+    copies it into that array and copies it again for the message (a snapshot, in case the
+    caller reuses its array), about 25 us a mesh of 4,000 vertices. Unlike the setter it
+    does not skip an unchanged array (``KiteMeshes.draw`` does); like it, a removed handle
+    raises.
+    """
+    impl = handle._impl
+    if impl.removed:
+        raise RuntimeError(f"Cannot assign to 'vertices' on a removed {type(handle).__name__}.")
+    current = impl.props.vertices
+    if current.shape != vertices.shape or vertices.dtype != np.float32 or not vertices.flags.c_contiguous:
+        handle.vertices = vertices  # viser's own path (casts and copies)
+        return
+    impl.props.vertices = vertices
+    impl.api._queue_scene_message(_messages.SceneNodeUpdateMessage(impl.name, {"vertices": vertices}))
 
 
 class KiteMeshes:
@@ -111,16 +158,23 @@ class KiteMeshes:
         self._on_click = on_click
         self._handles: list = []
         self.layout: Layout | None = None
+        self._last: np.ndarray | None = None  # the vertices last drawn, every mesh's end to end
+        self._pool: list[np.ndarray] = []  # see _frame_buffer
 
     def show(self, layout: Layout, positions: np.ndarray) -> None:
         for handle in self._handles:
             handle.remove()
         self._handles = []
         self.layout = layout
+        every = np.take(positions, layout.gather_all, axis=0).astype(np.float32, copy=False)
+        self._last = every
+        if len(every):  # compile (or load) draw's kernel now rather than at the first draw
+            _gather_changed(every[:1], layout.gather_all[:1] * 0, layout.bounds[:2] * 0, every[:1], every[:1].copy(),
+                            np.empty(1, bool))  # fmt: skip
         for c, colour in enumerate(layout.colours):
             handle = self._scene.add_mesh_simple(
                 f"{self.ROOT}/colour-{c}",
-                vertices=np.take(positions, layout.gather[c], axis=0),
+                vertices=every[layout.bounds[c] : layout.bounds[c + 1]],
                 faces=layout.faces[c],
                 color=tuple(int(x) for x in colour),
                 side="double",
@@ -138,14 +192,56 @@ class KiteMeshes:
         return clicked
 
     def draw(self, positions: np.ndarray) -> None:
-        """positions: (layout.n_points, 3) float32, the stacked kites."""
+        """positions: (layout.n_points, 3) float32, the stacked kites.
+
+        All meshes' vertices are one take (``np.take`` is 5x faster than ``positions[gather]``)
+        into a float32 array of ``_frame_buffer``, and mesh c gets the C-contiguous row slice
+        ``bounds[c]:bounds[c + 1]`` of it, which viser serializes without a copy. A mesh whose
+        vertices did not change since the last draw is not sent (as viser's setter does, but
+        compared during the gather, ``_gather_changed``, instead of one ``np.array_equal`` a
+        mesh), and the others through ``send_vertices``.
+        """
         layout = self.layout
+        if not self._handles:
+            return
+        every = self._frame_buffer(len(layout.gather_all))
+        bounds = layout.bounds
+        last = self._last
+        if last is None or last.shape != every.shape or positions.dtype != np.float32:
+            np.take(positions, layout.gather_all, axis=0, out=every)
+            changed = np.ones(len(self._handles), bool)
+        else:
+            changed = np.empty(len(self._handles), bool)
+            _gather_changed(positions, layout.gather_all, bounds, last, every, changed)
+        self._last = every
         with self._server.atomic():
-            for handle, gather in zip(self._handles, layout.gather, strict=True):
-                handle.vertices = np.take(positions, gather, axis=0)  # 5x faster than positions[gather]
+            for c, handle in enumerate(self._handles):
+                if changed[c]:
+                    send_vertices(handle, every[bounds[c] : bounds[c + 1]])
+
+    POOL = 4
+
+    def _frame_buffer(self, n: int) -> np.ndarray:
+        """A (n, 3) float32 array that nothing but this pool refers to, to write a frame into.
+
+        Each frame's vertices must be a fresh array: viser keeps views of it (the handles'
+        state, the queued update, the latest update kept for clients that connect later) and
+        serializes them later from its own thread. But a fresh 500 kB array a frame is page
+        faults on each first touch, and those cost more than the take. So the pool keeps
+        ``POOL`` arrays, and one is reused only once no view of it is left anywhere: every
+        numpy view holds a reference to its base array, so ``sys.getrefcount`` then counts
+        only the pool's own reference (and the call's argument).
+        """
+        for buffer in self._pool:
+            if buffer.shape[0] == n and sys.getrefcount(buffer) <= 3:  # the pool, `buffer`, the argument
+                return buffer
+        buffer = np.empty((n, 3), np.float32)
+        self._pool = [b for b in self._pool if b.shape[0] == n][-(self.POOL - 1) :] + [buffer]
+        return buffer
 
     def clear(self) -> None:
         for handle in self._handles:
             handle.remove()
         self._handles = []
         self.layout = None
+        self._last = None

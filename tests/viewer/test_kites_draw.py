@@ -1,0 +1,74 @@
+"""KiteMeshes.draw on a real viser server: what it sends, what it skips, and that it never
+overwrites an array viser still holds."""
+
+import numpy as np
+import pytest
+import viser
+
+import viewer.kites as kites_module
+from viewer.kites import KiteMeshes, build_layout, look
+
+
+@pytest.fixture
+def server():
+    s = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    yield s
+    s.stop()
+
+
+def layout_and_positions(n=6):
+    names = ["matisse-bands", "matisse-confetti", "matisse-leaves"]
+    layout = build_layout([look(f"k{k}", 3, 6, names[k % 3]) for k in range(n)])
+    positions = np.random.default_rng(1).normal(size=(layout.n_points, 3)).astype(np.float32)
+    return layout, positions
+
+
+def test_draw_gives_each_mesh_its_gathered_vertices(server):
+    layout, positions = layout_and_positions()
+    meshes = KiteMeshes(server)
+    meshes.show(layout, positions)
+    for _step in range(3):
+        positions = positions + np.float32(0.5)
+        meshes.draw(positions)
+        for handle, gather in zip(meshes._handles, layout.gather, strict=True):
+            assert handle.vertices.dtype == np.float32
+            assert np.array_equal(handle.vertices, np.take(positions, gather, axis=0))
+
+
+def test_only_the_meshes_that_moved_are_sent(server, monkeypatch):
+    layout, positions = layout_and_positions()
+    meshes = KiteMeshes(server)
+    meshes.show(layout, positions)
+    sent = []
+    real = kites_module.send_vertices
+
+    def recording(handle, vertices):
+        sent.append(next(c for c, h in enumerate(meshes._handles) if h is handle))
+        real(handle, vertices)
+
+    monkeypatch.setattr(kites_module, "send_vertices", recording)
+    meshes.draw(positions)
+    assert sent == []  # nothing moved since show
+    moved = positions.copy()
+    moved[layout.offsets[2]] += 1.0  # one point of kite 2
+    meshes.draw(moved)
+    want = [c for c, g in enumerate(layout.gather) if layout.offsets[2] in g]
+    assert sent == want and want
+    sent.clear()
+    meshes.draw(moved)
+    assert sent == []
+
+
+def test_a_frame_viser_still_holds_is_never_overwritten(server):
+    layout, positions = layout_and_positions()
+    meshes = KiteMeshes(server)
+    meshes.show(layout, positions)
+    kept = []
+    for step in range(12):
+        frame = positions + np.float32(step)
+        meshes.draw(frame)
+        if step % 3 == 0:  # like a queued message or a late client's backlog: a view of that frame
+            kept.append((step, meshes._handles[0].vertices))
+    for step, view in kept:
+        assert np.array_equal(view, np.take(positions + np.float32(step), layout.gather[0], axis=0))
+    assert len(meshes._pool) <= KiteMeshes.POOL
