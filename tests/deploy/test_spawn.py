@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 
 from kite import codec, keys
-from tests.fabric import ROOT, client, free_port, start_router, stop, wait_until
+from tests.fabric import ROOT, client, free_port, missing, start_router, stop, wait_until
 
 SSHD = "/usr/sbin/sshd"
 VENV_PYTHON = str(ROOT / ".venv" / "bin" / "python")
@@ -43,7 +43,7 @@ def sshd(tmp_path_factory):
     """(port, client key path) of a private sshd accepting only that key, for root."""
     _install_sshd()
     if os.geteuid() != 0:
-        pytest.skip("the private sshd logs in as root (sshd must run as root to switch user)")
+        missing("the private sshd logs in as root (sshd must run as root to switch user)")
     tmp = tmp_path_factory.mktemp("sshd")
     host_key, client_key = tmp / "host_ed25519", tmp / "client_ed25519"
     for key in (host_key, client_key):
@@ -147,7 +147,7 @@ def test_spawned_workers_stream_frames_to_the_router_and_stop_ends_them(sshd, tm
 def _python_without_package() -> str:
     python = shutil.which("python3", path="/usr/bin:/bin")
     if python is None or subprocess.run([python, "-c", "import kite"], capture_output=True, cwd="/").returncode == 0:
-        pytest.skip("no system python3 that lacks the kites package")
+        missing("no system python3 that lacks the kites package")
     return python
 
 
