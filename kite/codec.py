@@ -56,6 +56,8 @@ DEFAULT_QUANTUM = 0.001  # m
 ENCODINGS = ("dpcm8", "f32")
 ESCAPE = -128
 MAX_SEGMENTS = 64  # segments a frame may be split into
+MAX_COUNTED_KEYS = 64  # distinct keys Rejections counts apart; the rest go under OTHER_KEYS
+OTHER_KEYS = "(other keys)"
 
 log = logging.getLogger("kites.codec")
 
@@ -70,13 +72,24 @@ class Rejected(ValueError):
 
 
 class Rejections:
-    """Counts dropped messages per (key, reason) and logs the first of each."""
+    """Counts dropped messages per (key, reason) and logs the first of each.
+
+    A sender chooses the keys (an anchor for an invented kite has a key of its own), so after
+    ``MAX_COUNTED_KEYS`` distinct keys the rest are counted together under ``OTHER_KEYS``:
+    a flood of invented keys cannot grow the counters, the log or a status without bound.
+    """
 
     def __init__(self, logger: logging.Logger = log):
         self.counts: Counter[tuple[str, str]] = Counter()
+        self._keys: set[str] = set()
         self._log = logger
 
     def add(self, key: str, error: Rejected) -> None:
+        if key not in self._keys:
+            if len(self._keys) < MAX_COUNTED_KEYS:
+                self._keys.add(key)
+            else:
+                key = OTHER_KEYS
         first = (key, error.reason) not in self.counts
         self.counts[(key, error.reason)] += 1
         if first:
@@ -494,11 +507,18 @@ class Camera:
     fov: float  # radians
     look_at: tuple[float, float, float]
     time: float
+    aspect: float | None = None  # width / height of the view; None: the sender did not say (older viewers)
 
 
-def encode_camera(position, wxyz, fov: float, look_at, time: float = 0.0) -> bytes:
-    return _pack({"position": [float(c) for c in position], "wxyz": [float(c) for c in wxyz], "fov": float(fov),
-                  "look_at": [float(c) for c in look_at], "time": float(time)})  # fmt: skip
+MAX_ASPECT = 20.0  # width / height, and its inverse: a view any narrower is not a screen
+
+
+def encode_camera(position, wxyz, fov: float, look_at, time: float = 0.0, aspect: float | None = None) -> bytes:
+    fields = {"position": [float(c) for c in position], "wxyz": [float(c) for c in wxyz], "fov": float(fov),
+              "look_at": [float(c) for c in look_at], "time": float(time)}  # fmt: skip
+    if aspect is not None:
+        fields["aspect"] = float(aspect)
+    return _pack(fields)
 
 
 def decode_camera(payload) -> Camera:
@@ -507,7 +527,8 @@ def decode_camera(payload) -> Camera:
     if abs(math.sqrt(sum(c * c for c in wxyz)) - 1) > 1e-3:
         raise Rejected("range:wxyz", "not a unit quaternion")
     return Camera(_vector(d, "position", 3, 1e4), wxyz, _number(d, "fov", 1e-3, math.pi),
-                  _vector(d, "look_at", 3, 1e4), _number(d, "time", 0, 1e11, True) or 0.0)  # fmt: skip
+                  _vector(d, "look_at", 3, 1e4), _number(d, "time", 0, 1e11, True) or 0.0,
+                  _number(d, "aspect", 1 / MAX_ASPECT, MAX_ASPECT, optional=True))  # fmt: skip
 
 
 def encode_map(fields: dict) -> bytes:

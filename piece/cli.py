@@ -32,6 +32,8 @@ COMMANDS = [
      "kites bench network --quick --json out/network.json"),
     ("bench viewer", "bench.viewer", "server CPU and bytes per second of the viewer for 12, 100 and 500 kites",
      "kites bench viewer --quick --json out/viewer.json"),
+    ("bench skip", "bench.skip", "bytes per second a worker sends when a display sees all its kites, and half",
+     "kites bench skip --quick --json out/skip.json"),
     ("netlab", "deploy.netlab", "the 2002 network on one machine: a namespace per site, links with delay, loss, rate",
      "kites netlab --preset igrid2002 --link Tokyo:delay=200ms,loss=2%"),
     ("spawn", "deploy.spawn", "start workers on other hosts over SSH, pointed at the display's router, or --stop them",

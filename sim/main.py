@@ -26,7 +26,7 @@ import zenoh
 from kite import codec, keys
 from kite.scene import MAX_KITES, Scene, SceneError, load_scene
 from piece import fabric
-from sim.worker import Worker
+from sim.worker import REST_FPS, UNSEEN_FPS, Worker
 
 log = logging.getLogger("kites.sim")
 
@@ -55,6 +55,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="send each kite's frame as N segments of its columns, published separately (default 1: whole frames)",
     )
     parser.add_argument("--threads", type=int, default=1, help="numba threads for stepping (default 1)")
+    parser.add_argument(
+        "--unseen-fps",
+        type=float,
+        default=UNSEEN_FPS,
+        metavar="F",
+        help=f"frames/s of a kite no display's camera sees (default {UNSEEN_FPS:g}; the --fps value: never lower)",
+    )
+    parser.add_argument(
+        "--rest-fps",
+        type=float,
+        default=REST_FPS,
+        metavar="F",
+        help=f"frames/s of a kite at rest (default {REST_FPS:g}; the --fps value: never lower)",
+    )
     parser.add_argument(
         "--kites-of",
         metavar="SITE",
@@ -107,6 +121,9 @@ def run(args: argparse.Namespace) -> int:
         return _usage(str(error))
     if args.fps is not None and not 0 < args.fps <= 1000:
         return _usage(f"--fps: must be a number of frames/s in (0, 1000], got {args.fps:g}")
+    for flag, rate in (("--unseen-fps", args.unseen_fps), ("--rest-fps", args.rest_fps)):
+        if not 0 < rate <= 1000:
+            return _usage(f"{flag}: must be a number of frames/s in (0, 1000], got {rate:g}")
     if not 1 <= args.segments <= codec.MAX_SEGMENTS:
         return _usage(f"--segments: must be 1 to {codec.MAX_SEGMENTS}, got {args.segments}")
     if not 1 <= args.threads <= numba.config.NUMBA_NUM_THREADS:
@@ -131,6 +148,8 @@ def run(args: argparse.Namespace) -> int:
         encoding=args.encoding,
         kite_defaults=kite_defaults,
         segments=args.segments,
+        unseen_fps=args.unseen_fps,
+        rest_fps=args.rest_fps,
     )
     stop = threading.Event()
     previous = {}

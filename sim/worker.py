@@ -16,6 +16,8 @@ On the network (keys from kite.keys, payloads from kite.codec):
 | ``kites/sim/<worker>/*/anchor``         | subscribes            | a grab moves a kite's head        |
 | ``kites/sim/<worker>/*/imagery``        | subscribes            | a kite shows other imagery        |
 | ``kites/sim/<worker>/control``          | queryable             | add or remove a kite (sim.control)|
+| ``kites/display/*/camera``              | subscribes            | what the displays see (Skipping)  |
+| ``kites/alive/display/*``               | liveliness subscriber | which displays are alive          |
 | ``kites/alive/sim/<worker>``            | liveliness token      | from ready to stop                |
 
 Decisions:
@@ -42,6 +44,19 @@ Decisions:
   express: measured on loopback through a router, express did not lower the latency
   (median 0.12 to 0.2 ms either way) but made each put cost 60 us in the loop instead of
   2 us, which 100 kites would feel. Status is reliable at the default priority.
+- **Skipping what no one sees.** The physics steps every kite at the full rate, always; only
+  frames are left out. The worker keeps every display client's tracked camera
+  (``kites/display/<client>/camera``, counted while the client's liveliness token is up:
+  ``sim.view.Views``) and, each frame, tests every kite's bounding sphere against their
+  views. A kite no camera sees goes out at ``unseen_fps`` (4 by default: not frozen when a
+  camera swings back, at 1/15 of the bytes), a kite at rest (no point moved faster than
+  ``REST_SPEED`` over the last frame: it moves under 1 mm, the frame's quantum, between two
+  frames at ``rest_fps``) at ``rest_fps`` (10), the slower of the two when both hold; every other
+  kite at ``fps``. A kite is sent when its own frame period has passed since its last
+  frame, so one that comes into view goes out in the very next frame. With no live camera
+  every kite is seen: a plain subscriber or a viewer without cameras gets the full rate.
+  Sequence numbers count frames sent, so a skipped frame is not a loss. A frame carries only
+  what drawing needs: positions (1 mm dpcm8), sequence number, sim and send times.
 - **Wind.** The scene's wind until the storage says otherwise: at start the worker subscribes
   to ``kites/wind`` and then gets it from the storage (so no change can fall between the
   two), and applies what it gets before it reports ready. A live sample always wins over a
@@ -82,7 +97,10 @@ the kites caught); ``frames_sent``, ``anchors``, ``kites_added``, ``kites_remove
 ``wind`` (m/s); ``wind_applied`` (live wind samples applied, in total) and
 ``wind_latency_ms`` ({p50, p99, max, n}: ms from ``Wind.time`` to applied, over the last
 ``WIND_LATENCY_WINDOW`` timestamped ones; None without any); ``connected``,
-``reconnects``; ``rejected`` ({key: {reason: count}}), ``rejected_total``.
+``reconnects``; ``rejected`` ({key: {reason: count}}), ``rejected_total``; skipping:
+``frame_rates`` ({full, unseen, rest}: frames/s), ``rest_speed`` (m/s), ``cameras`` (the
+display clients whose camera counts), ``kites_unseen`` and ``kites_at_rest`` (at the last
+frame), ``frames_skipped`` (in total).
 """
 
 from __future__ import annotations
@@ -108,6 +126,7 @@ from kite.spec import KiteSpec
 from piece import fabric
 from sim.clock import FrameClock
 from sim.control import AddKite, decode_control
+from sim.view import Views, bounding_spheres
 
 log = logging.getLogger("kites.sim")
 
@@ -120,6 +139,9 @@ COMMAND_QUEUE = 256  # samples per subscriber between two frames; older ones are
 CONTROL_QUEUE = 64
 STOP_CHECK = 0.02  # s: the longest wait between two looks at the stop event
 WIND_LATENCY_WINDOW = 1000  # applied winds that status wind_latency_ms summarizes
+UNSEEN_FPS = 4.0  # frames/s of a kite no display sees
+REST_FPS = 10.0  # frames/s of a kite at rest
+REST_SPEED = 0.01  # m/s: a kite whose points are all slower is at rest (< 1 mm between frames at REST_FPS)
 
 
 @dataclass
@@ -128,6 +150,7 @@ class _Batch:
 
     flock: Flock
     names: list[str]
+    previous: np.ndarray | None = None  # (K, N, 3) positions at the last frame, to tell kites at rest
 
 
 @dataclass
@@ -203,6 +226,7 @@ class Counters:
     kites_removed: int = 0
     anchors: int = 0
     wind_applied: int = 0  # live wind samples
+    frames_skipped: int = 0  # kite frames left out: unseen or at rest
 
 
 class Worker:
@@ -219,8 +243,11 @@ class Worker:
         kite_defaults: dict | None = None,
         segments: int = 1,
         out=None,
+        unseen_fps: float = UNSEEN_FPS,
+        rest_fps: float = REST_FPS,
     ):
-        """``kite_defaults``: the scene file's raw ``[kite]`` table, for kites added at run time."""
+        """``kite_defaults``: the scene file's raw ``[kite]`` table, for kites added at run time.
+        ``unseen_fps``, ``rest_fps``: see "Skipping" in the module docstring (at most ``fps``)."""
         self.name = keys.check_name(name, "worker")
         if encoding not in codec.ENCODINGS:
             raise ValueError(f"encoding: must be one of {', '.join(codec.ENCODINGS)}, got {encoding!r}")
@@ -231,6 +258,14 @@ class Worker:
         if not 0 < self.fps <= 1000:
             raise ValueError(f"fps: must be a number of frames/s in (0, 1000], got {fps!r}")
         self.period = 1.0 / self.fps
+        for what, rate in (("unseen_fps", unseen_fps), ("rest_fps", rest_fps)):
+            if not 0 < rate <= 1000:
+                raise ValueError(f"{what}: must be a number of frames/s in (0, 1000], got {rate!r}")
+        self.unseen_fps, self.rest_fps = min(float(unseen_fps), self.fps), min(float(rest_fps), self.fps)
+        self.views = Views()
+        self.kites_unseen = 0  # at the last frame
+        self.kites_at_rest = 0
+        self._sent_at: dict[str, float] = {}  # kite -> sim time of its last frame
         self.encoding = encoding
         if not 1 <= segments <= codec.MAX_SEGMENTS:
             raise ValueError(f"segments: must be 1 to {codec.MAX_SEGMENTS}, got {segments!r}")
@@ -313,6 +348,8 @@ class Worker:
         anchors = session.declare_subscriber(keys.anchors_of(self.name), ring(COMMAND_QUEUE))
         imagery = session.declare_subscriber(keys.imagery_of(self.name), ring(COMMAND_QUEUE))
         control = session.declare_queryable(keys.control(self.name), ring(CONTROL_QUEUE))
+        cameras = session.declare_subscriber(keys.CAMERAS_ALL, ring(COMMAND_QUEUE))
+        displays = session.liveliness().declare_subscriber(keys.ALIVE_DISPLAYS, ring(COMMAND_QUEUE), history=True)
         status = session.declare_publisher(keys.status(self.name))
         for kite in self.kites.values():
             kite.publisher = self._declare_frames(session, kite.name)
@@ -332,13 +369,13 @@ class Worker:
             flush=True,
         )
         try:
-            self._loop(session, stop, winds, anchors, imagery, control, status)
+            self._loop(session, stop, winds, (anchors, imagery, cameras, displays), control, status)
         finally:
             if self.connected:
                 for name in self.kites:  # see "Scene entries" in the module docstring
                     session.delete(keys.scene(name))
             token.undeclare()
-            for entity in (anchors, imagery, control, status):
+            for entity in (anchors, imagery, cameras, displays, control, status):
                 entity.undeclare()
             for kite in self.kites.values():
                 if kite.publisher is not None:
@@ -346,7 +383,8 @@ class Worker:
                     kite.publisher = None
             log.info("%s: stopped after %d frames", self.name, self.counts.frames_sent)
 
-    def _loop(self, session, stop, winds: _WindInbox, anchors, imagery, control, status) -> None:
+    def _loop(self, session, stop, winds: _WindInbox, subscribers, control, status) -> None:
+        anchors, imagery, cameras, displays = subscribers
         clock = FrameClock(self.period, time.perf_counter())
         window = _Window(time.perf_counter())
         while True:
@@ -364,6 +402,10 @@ class Worker:
                 self._guarded(str(sample.key_expr), self._on_kite_command, sample)
             for sample in _drain(imagery):
                 self._guarded(str(sample.key_expr), self._on_kite_command, sample)
+            for sample in _drain(displays):
+                self._guarded(keys.ALIVE_DISPLAYS, self._on_display, sample)
+            for sample in _drain(cameras):  # counted under the one expression: client names are unbounded
+                self._guarded(keys.CAMERAS_ALL, self._on_camera, sample)
             for query in _drain(control):
                 if not self._on_control(query):
                     query.drop()  # answered; a deferred one is dropped once its flock is built
@@ -416,12 +458,40 @@ class Worker:
         for batch in self.batches:
             batch.flock.set_wind(self.wind)
 
+    def _frame_periods(self, batch: _Batch) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(periods (K,) s between frames, unseen (K,) bool, at rest (K,) bool) of ``batch``'s kites now.
+
+        At rest: no point moved faster than ``REST_SPEED`` over the last frame (by its
+        positions, so a grabbed kite whose pinned points jump between frames is moving)."""
+        x, previous = batch.flock.x, batch.previous
+        if previous is not None and previous.shape == x.shape:
+            d = x - previous
+            at_rest = (d * d).sum(axis=2).max(axis=1) < (REST_SPEED * self.period) ** 2
+            np.copyto(previous, x)
+        else:  # the first frame, or kites came or went: moving until the next frame says otherwise
+            at_rest = np.zeros(len(x), bool)
+            batch.previous = x.copy()
+        unseen = ~self.views.visible(*bounding_spheres(x)) if self.views.any else np.zeros(len(x), bool)
+        periods = np.full(len(x), self.period)
+        periods[at_rest] = 1.0 / self.rest_fps
+        periods[unseen] = np.maximum(periods[unseen], 1.0 / self.unseen_fps)
+        return periods, unseen, at_rest
+
     def _publish_frames(self) -> None:
         now = time.time()
+        unseen_total = at_rest_total = 0
         for batch in self.batches:
             flock, spec = batch.flock, batch.flock.spec
             x = flock.x
+            periods, unseen, at_rest = self._frame_periods(batch)
+            unseen_total += int(unseen.sum())
+            at_rest_total += int(at_rest.sum())
+            due = self.sim_time - periods + self.period / 2  # sent at or before this: due now
             for k, name in enumerate(batch.names):
+                if self._sent_at.get(name, -np.inf) > due[k]:
+                    self.counts.frames_skipped += 1
+                    continue
+                self._sent_at[name] = self.sim_time
                 seq = self._seq.get(name, 0)
                 if self.segments > 1:
                     for payload in codec.encode_frame_segments(self.name, name, seq, flock.time, now, spec.rows,
@@ -435,6 +505,7 @@ class Worker:
                     self.kites[name].publisher.put(payload)
                 self._seq[name] = seq + 1
                 self.counts.frames_sent += 1
+        self.kites_unseen, self.kites_at_rest = unseen_total, at_rest_total
 
     # -- the wind ------------------------------------------------------------------------------
 
@@ -541,6 +612,22 @@ class Worker:
         else:
             kite.imagery = codec.decode_imagery(payload).imagery
             self._put_entry(name)
+
+    def _on_camera(self, sample: zenoh.Sample) -> None:
+        if sample.kind != zenoh.SampleKind.PUT:
+            return  # a deleted pose: the client's token says when it is gone
+        try:
+            client = keys.parse_camera(str(sample.key_expr))
+        except keys.BadKey as e:
+            raise Rejected("key", str(e)) from None
+        self.views.camera(client, codec.decode_camera(sample.payload.to_bytes()))
+
+    def _on_display(self, sample: zenoh.Sample) -> None:
+        try:
+            client = keys.parse_alive_display(str(sample.key_expr))
+        except keys.BadKey as e:
+            raise Rejected("key", str(e)) from None
+        self.views.display(client, sample.kind == zenoh.SampleKind.PUT)
 
     def _on_control(self, query: zenoh.Query) -> bool:
         """Answer one control query; True if the answer waits for a flock being built (``_finish_builds``)."""
@@ -649,6 +736,7 @@ class Worker:
             self.batches.remove(batch)
         del self.kites[name]
         self._entries_dirty.discard(name)
+        self._sent_at.pop(name, None)
         if kite.publisher is not None:
             kite.publisher.undeclare()
         if self._session is not None:
@@ -729,6 +817,12 @@ class Worker:
             reconnects=self.counts.reconnects,
             rejected=self.rejections.as_dict(),
             rejected_total=self.rejections.total,
+            frame_rates={"full": self.fps, "unseen": self.unseen_fps, "rest": self.rest_fps},
+            rest_speed=REST_SPEED,
+            cameras=self.views.counted,
+            kites_unseen=self.kites_unseen,
+            kites_at_rest=self.kites_at_rest,
+            frames_skipped=self.counts.frames_skipped,
         )
 
     def _guard_by_kite(self) -> dict[str, dict[str, int]]:

@@ -58,7 +58,10 @@ class Avatars:
         return [local.name for local in list(self._local.values())]
 
     def _put(self, name: str, camera) -> None:
-        payload = codec.encode_camera(camera.position, camera.wxyz, camera.fov, camera.look_at, time=time.time())
+        width, height = camera.image_width, camera.image_height  # workers cull kites outside this view
+        aspect = min(max(width / height, 1 / codec.MAX_ASPECT), codec.MAX_ASPECT) if width > 0 and height > 0 else None
+        payload = codec.encode_camera(camera.position, camera.wxyz, camera.fov, camera.look_at, time=time.time(),
+                                      aspect=aspect)  # fmt: skip
         self._session.put(keys.camera(name), payload)
 
     async def connect(self, client) -> None:

@@ -209,6 +209,9 @@ def test_camera_round_trips():
     h = math.sqrt(0.5)
     camera = codec.decode_camera(codec.encode_camera((1, 2, 3), (h, 0, 0, h), 0.9, (0, 0, 2), 5.0))
     assert camera == codec.Camera((1.0, 2.0, 3.0), (h, 0.0, 0.0, h), 0.9, (0.0, 0.0, 2.0), 5.0)
+    assert camera.aspect is None  # an older viewer's pose: no aspect
+    wide = codec.decode_camera(codec.encode_camera((1, 2, 3), (h, 0, 0, h), 0.9, (0, 0, 2), 5.0, aspect=16 / 9))
+    assert wide.aspect == 16 / 9
 
 
 def test_map_round_trips():
@@ -438,6 +441,10 @@ def test_bad_anchor_imagery_status_and_camera_are_rejected():
         ({"fov": 4.0}, "range:fov"),
         ({"look_at": [0, 0]}, "shape"),
         ({"time": -5.0}, "range:time"),
+        ({"aspect": 0.0}, "range:aspect"),
+        ({"aspect": 25.0}, "range:aspect"),
+        ({"aspect": math.inf}, "non-finite:aspect"),
+        ({"aspect": "wide"}, "field:aspect"),
     ],
     ids=repr,
 )

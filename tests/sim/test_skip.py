@@ -1,0 +1,180 @@
+"""A worker lowers the frame rate of kites no display sees, and of kites at rest: real router, worker, cameras.
+
+The scene has two pairs of kites 40 m apart along y; the test's camera stands between them
+looking at the "seen" pair, so the "hidden" pair is behind it. A camera counts only while
+its client's liveliness token ``kites/alive/display/<client>`` is up, as a viewer holds one
+per browser.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+
+from kite import codec, keys
+from sim.view import look_at_wxyz
+from sim.worker import REST_FPS, UNSEEN_FPS
+from tests import fabric
+from tests.sim.workers import Watch, start_worker
+
+FPS = 60.0
+SEEN = ("seen-1", "seen-2")
+HIDDEN = ("hidden-1", "hidden-2")
+WINDOW = 2.0  # s over which frame rates are counted
+CLIENT = "test-display-0"
+
+
+def pairs_scene(tmp_path: Path) -> Path:
+    kites = [(name, 20.0 + i) for i, name in enumerate(SEEN)] + [(name, -20.0 - i) for i, name in enumerate(HIDDEN)]
+    body = "".join(f'[[kites]]\nname = "{n}"\nhead = [0.0, {y}, 2.5]\n\n' for n, y in kites)
+    path = tmp_path / "pairs.toml"
+    path.write_text(f'[scene]\nname = "pairs"\nfps = {FPS}\n\n[wind]\nvelocity = [0.0, 1.5, 0.0]\n\n{body}')
+    return path
+
+
+def camera_payload(position, target, fov: float = 1.0, aspect: float = 16 / 9) -> bytes:
+    """A pose as a viewer publishes it for a browser at ``position`` looking at ``target``."""
+    return codec.encode_camera(position, look_at_wxyz(position, target), fov, target, time=time.time(), aspect=aspect)
+
+
+LOOK_AT_SEEN = camera_payload((4.0, 5.0, 3.0), (4.0, 20.0, 2.0))
+
+
+def frame_rates(watch: Watch, seconds: float = WINDOW) -> dict[str, float]:
+    """Frames per second of each kite that arrived over the next ``seconds``."""
+    watch.poll()
+    watch.frames.clear()
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        watch.poll()
+        time.sleep(0.01)
+    watch.poll()
+    return {kite: len(frames) / seconds for kite, frames in watch.frames.items()}
+
+
+def assert_full_rate(rates: dict[str, float], kites) -> None:
+    for kite in kites:
+        assert rates.get(kite, 0) >= 0.85 * FPS, rates
+
+
+@pytest.fixture(scope="module")
+def pairs(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("skip")
+    router = fabric.start_router(tmp)
+    worker = start_worker(tmp, router.endpoint, "pairs", pairs_scene(tmp))
+    try:
+        with Watch(router.endpoint, "pairs") as watch, fabric.client(router.endpoint) as display:
+            yield router, watch, display
+    finally:
+        assert fabric.stop(worker.proc) == 0, worker.output()
+        fabric.stop(router.proc)
+
+
+def test_without_a_camera_every_kite_flies_at_the_full_rate(pairs):
+    _, watch, _ = pairs
+    status = watch.wait_status()
+    assert status["cameras"] == [] and status["kites_unseen"] == 0
+    assert status["frame_rates"] == {"full": FPS, "unseen": UNSEEN_FPS, "rest": REST_FPS}
+    assert_full_rate(frame_rates(watch), SEEN + HIDDEN)
+
+
+def test_kites_behind_the_camera_slow_down_and_the_seen_ones_keep_the_full_rate(pairs):
+    _, watch, display = pairs
+    token = display.liveliness().declare_token(keys.alive_display(CLIENT))
+    try:
+        display.put(keys.camera(CLIENT), LOOK_AT_SEEN)
+        status = watch.wait_status(lambda s: s["cameras"] == [CLIENT] and s["kites_unseen"] == len(HIDDEN))
+        physics = status["kite_steps_per_s"]
+        rates = frame_rates(watch)
+        assert_full_rate(rates, SEEN)
+        for kite in HIDDEN:
+            assert 0.5 * UNSEEN_FPS <= rates.get(kite, 0) <= 1.5 * UNSEEN_FPS, rates  # slow, not frozen
+        after = watch.wait_status()
+        assert after["frames_skipped"] > status["frames_skipped"]
+        assert after["kite_steps_per_s"] >= 0.9 * physics  # the physics steps every kite all the same
+        # The camera turns to the hidden pair: their next frame goes out at once, the others slow down.
+        display.put(keys.camera(CLIENT), camera_payload((4.0, -5.0, 3.0), (4.0, -20.0, 2.0)))
+        turned = time.monotonic()
+        watch.wait_frame(HIDDEN[0], lambda f: True, timeout=2.0)
+        assert time.monotonic() - turned < 0.2  # well under the 0.25 s between unseen frames, plus delivery
+        watch.wait_status(lambda s: s["kites_unseen"] == len(SEEN))
+        rates = frame_rates(watch)
+        assert_full_rate(rates, HIDDEN)
+        assert all(rates.get(kite, 0) <= 1.5 * UNSEEN_FPS for kite in SEEN), rates
+    finally:
+        token.undeclare()
+    # The display's token went: its camera stops counting, every kite is back at the full rate.
+    watch.wait_status(lambda s: s["cameras"] == [] and s["kites_unseen"] == 0)
+    assert_full_rate(frame_rates(watch), SEEN + HIDDEN)
+
+
+def test_a_camera_without_a_live_display_does_not_count(pairs):
+    _, watch, display = pairs
+    display.put(keys.camera("never-alive"), LOOK_AT_SEEN)
+    time.sleep(0.3)
+    status = watch.wait_status()
+    assert status["cameras"] == [] and status["kites_unseen"] == 0
+
+
+def test_a_malformed_camera_is_rejected_and_counted(pairs):
+    _, watch, display = pairs
+    before = watch.wait_status()["rejected"].get(keys.CAMERAS_ALL, {})
+    good = msgpack.unpackb(LOOK_AT_SEEN)
+    display.put(keys.camera("bad-display"), msgpack.packb({**good, "wxyz": [1.0, 1.0, 0.0, 0.0]}))
+    display.put(keys.camera("bad-display"), msgpack.packb({**good, "fov": float("nan")}))
+    display.put(keys.camera("bad-display"), b"\xc1 not msgpack")
+
+    def counted(status: dict) -> bool:
+        now = status["rejected"].get(keys.CAMERAS_ALL, {})
+        return all(now.get(r, 0) > before.get(r, 0) for r in ("range:wxyz", "non-finite:fov", "not-msgpack"))
+
+    status = watch.wait_status(counted)
+    assert status["cameras"] == [] and status["kites_unseen"] == 0
+
+
+CALM = """[scene]
+name = "calm"
+dt = 0.0005
+
+[wind]
+velocity = [0.0, 0.0, 0.0]
+
+[kite]  # every point pinned: at rest until its head is moved
+rows = 2
+cols = 3
+pinned = [[0, 0], [0, 1], [0, 2], [1, 0], [1, 1], [1, 2]]
+
+[[kites]]
+name = "calm-1"
+head = [0.0, 60.0, 2.5]
+"""
+
+
+def test_a_kite_at_rest_slows_down_and_a_moving_one_does_not(pairs, tmp_path):
+    router, _, _ = pairs
+    scene = tmp_path / "calm.toml"
+    scene.write_text(CALM)
+    worker = start_worker(tmp_path, router.endpoint, "calm", scene)
+    try:
+        with Watch(router.endpoint, "calm") as watch:
+            watch.wait_status(lambda s: s["kites_at_rest"] == 1)
+            rates = frame_rates(watch)
+            assert 0.7 * REST_FPS <= rates.get("calm-1", 0) <= 1.3 * REST_FPS, rates
+            # Dragged (a new anchor about every frame), it moves: frames go out as often as it moves.
+            watch.frames.clear()
+            start = time.monotonic()
+            for i in range(90):
+                watch.session.put(keys.anchor("calm", "calm-1"), codec.encode_anchor((0.0, 60.0 + 0.01 * i, 2.5)))
+                time.sleep(max(0.0, start + (i + 1) / FPS - time.monotonic()))
+            watch.poll()
+            moving = len(watch.frames.get("calm-1", ())) / (time.monotonic() - start)
+            assert moving >= 2.5 * REST_FPS, moving
+            last = watch.wait_frame("calm-1")
+            assert np.isclose(last.positions[:, 1].mean(), 60.89, atol=0.005)  # the frames followed the head
+            watch.wait_status(lambda s: s["kites_at_rest"] == 1)
+    finally:
+        assert fabric.stop(worker.proc) == 0, worker.output()
