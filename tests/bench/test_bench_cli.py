@@ -6,6 +6,7 @@ These pin down what the JSON promises and that the numbers are sane; they never 
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import math
 
@@ -113,3 +114,42 @@ def test_observed_order_is_the_log_log_slope():
     points = [(dt, 3.0 * dt**2) for dt in (1e-4, 2e-4, 4e-4)]
     assert accuracy.observed_order(points) == pytest.approx(2.0)
     assert accuracy.observed_order(points[:1]) is None
+
+
+def test_peers_fly_the_same_kite_and_name_the_missing_ones(tmp_path, capsys):
+    from bench import peers
+
+    result = _run(tmp_path, "bench", "peers")
+    out = capsys.readouterr().out
+
+    absent = {impl for impl, module in peers.NEEDS.items() if importlib.util.find_spec(module) is None}
+    assert set(result["missing"]) == absent
+    for impl in absent:  # in CI, where the peers extra is not installed
+        assert f"{impl}: not installed" in out and "pip install -e .[peers]" in out
+    assert result["failed"] == {}
+    rows = result["rows"]
+    assert {r["impl"] for r in rows} == set(peers.IMPLS) - absent
+    assert {"ours", "numpy"} <= {r["impl"] for r in rows}
+    for r in rows:
+        assert {"impl", "kites", "steps_per_s", "compile_s", "max_diff_m"} <= set(r)
+        assert r["steps_per_s"] > 0 and r["compile_s"] > 0
+        assert r["steps"] == round(result["t_end_s"] / result["dt"])
+        # The same model: every implementation ends within a few float32 spacings of ours.
+        assert 0 <= r["max_diff_m"] < 1e-4
+    assert all(r["max_diff_m"] == 0 for r in rows if r["impl"] == "ours")
+    assert 0 < result["ours_float32_vs_float64_max_diff_m"] < 1e-4
+
+
+def test_numpy_peer_matches_our_kernels_force_for_force():
+    from bench.peers_numpy import NumpyKites
+    from bench.peers_scene import peer_scene
+
+    # Soft springs, so that a float32 spring force is not mostly the round-off of L - L0.
+    spec = release.with_stiffness_and_mass(release.quick_kite(), 20.0, 0.007).replace(spring_damping=0.05)
+    flock = release.release(spec, "verlet", "auto", dtype=np.float64, n_kites=3)
+    flock.step(40)  # a moving, stretched, tilted state with every force at work
+    peer = NumpyKites(peer_scene(spec, 3))
+    ours = flock.forces() * flock.topology.inv_mass[None, :, None]
+    theirs = peer.accelerations(flock.x, flock.v)  # float64 in: only its float32 constants round
+    assert np.allclose(theirs, ours, rtol=0, atol=1e-4 * np.abs(ours).max())
+    assert np.all(theirs[:, flock.topology.pinned] == 0)
