@@ -34,6 +34,8 @@ COMMANDS = [
      "kites bench network --quick --json out/network.json"),
     ("bench viewer", "bench.viewer", "server CPU and bytes per second of the viewer for 12, 100 and 500 kites",
      "kites bench viewer --quick --json out/viewer.json"),
+    ("bench e2e", "bench.e2e", "the most kites `kites up` keeps at real time and 60 fps, with one client",
+     "kites bench e2e --quick --json out/e2e.json"),
     ("bench skip", "bench.skip", "bytes per second a worker sends when a display sees all its kites, and half",
      "kites bench skip --quick --json out/skip.json"),
     ("netlab", "deploy.netlab", "the 2002 network on one machine: a namespace per site, links with delay, loss, rate",

@@ -8,6 +8,8 @@ per browser.
 
 from __future__ import annotations
 
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -15,6 +17,7 @@ import msgpack
 import numpy as np
 import pytest
 
+from bench.e2e import Client
 from kite import codec, keys
 from sim.view import look_at_wxyz
 from sim.worker import REST_FPS, UNSEEN_FPS
@@ -178,3 +181,25 @@ def test_a_kite_at_rest_slows_down_and_a_moving_one_does_not(pairs, tmp_path):
             watch.wait_status(lambda s: s["kites_at_rest"] == 1)
     finally:
         assert fabric.stop(worker.proc) == 0, worker.output()
+
+
+def test_a_viewers_client_camera_reaches_the_worker_and_hides_what_it_does_not_see(pairs, tmp_path):
+    """The whole chain: a real `kites viewer`, a client on its page speaking viser's protocol (bench.e2e's
+    emulated page) looking at the seen pair; the viewer publishes the pose and the worker culls."""
+    router, watch, _ = pairs
+    port = fabric.free_port()
+    out, err = tmp_path / "viewer.out", tmp_path / "viewer.err"
+    command = [sys.executable, "-m", "piece.cli", "viewer", "--connect", router.endpoint, "--port", str(port),
+               "--viewer-id", "skiptest"]  # fmt: skip
+    with open(out, "wb") as stdout, open(err, "wb") as stderr:
+        viewer = subprocess.Popen(command, cwd=fabric.ROOT, stdin=subprocess.DEVNULL, stdout=stdout, stderr=stderr)
+    try:
+        fabric.wait_until(lambda: "viewer: http://" in out.read_text() or viewer.poll() is not None, 60.0)
+        assert viewer.poll() is None, err.read_text()
+        with Client(f"http://127.0.0.1:{port}", (4.0, 5.0, 3.0), (4.0, 20.0, 2.0)):
+            status = watch.wait_status(lambda s: len(s["cameras"]) == 1 and s["kites_unseen"] == len(HIDDEN), 15.0)
+            assert status["cameras"][0].startswith("skiptest-")
+        # The page closed: the viewer drops its token, and everything goes out at the full rate again.
+        watch.wait_status(lambda s: s["cameras"] == [] and s["kites_unseen"] == 0, 10.0)
+    finally:
+        assert fabric.stop(viewer) == 0, err.read_text()[-3000:]

@@ -1,0 +1,352 @@
+"""`kites bench e2e`: the most kites the whole piece keeps at real time and 60 fps on this machine.
+
+Each try runs `kites up --kites N --workers 2` as a user would (the router, two workers and
+the viewer as its supervised children), plus one client on the viewer's page, and watches:
+
+- **the workers**: their statuses on ``kites/sim/*/status``, read through a session of this
+  process on the router: ``realtime_factor`` (sim s per wall s) over the window, the lower
+  of the two workers' means, and the frames they sent per kite and second;
+- **the viewer**: what the client receives: the viser message windows that carry new kite
+  vertices (``SceneNodeUpdateMessage`` with ``vertices``), per second. That is the rate the
+  kites move on the client's screen, whatever the screen's own frame rate.
+
+N passes when both workers average at least ``MIN_REALTIME`` of real time, neither says
+``behind`` for more than one status, the client gets at least ``MIN_FPS`` vertex updates a
+second, and the viewer saw all N kites (`kites up --json`). A bisection between ``--range
+LO HI`` finds the largest N that passes, to within ``--step``.
+
+**The client is emulated, not a browser.** Headless chromium draws WebGL with SwiftShader on
+the CPU: about 2 frames/s for 100 kites (docs/FACTS), taking a core of the two this machine
+has. A browser on a visitor's machine draws on its own GPU, so counting chromium's
+software rendering would measure SwiftShader, not the piece. The emulated client is a
+separate process that speaks viser's websocket protocol the way the page does (the
+``viser-v<version>`` subprotocol, a ``ViewerCameraMessage`` for a 1280 x 720 canvas,
+then reading and decoding every message window), so the viewer serves it exactly as a
+page, publishes its camera on ``kites/display/<client>/camera``, and the workers cull
+against that camera. It looks from far enough back to see every kite (the worst case for
+the network: nothing is skipped); the status says how many kites it did not see (0).
+
+    kites bench e2e [--quick] [--json PATH] [--range LO HI] [--step N] [--seconds S]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import signal
+import subprocess
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from bench import release
+from bench.network import Statuses, _kites
+from bench.release import fmt
+from bench.viewer import free_port
+from kite.scene import load_scene
+from piece import fabric, up
+from sim.main import kites_of, replicate
+from sim.view import look_at_wxyz
+
+FPS = 60.0
+WORKERS = 2
+MIN_REALTIME = 0.97  # the workers' sim seconds per wall second, at least
+MIN_FPS = 0.95 * FPS  # vertex updates the client receives per second, at least
+CANVAS = (1280, 720)  # px, the client's
+CAMERA_FOV = 1.0  # rad, vertical
+READY_TIMEOUT = 180.0  # s: kites up starts its children one after another; a first start compiles kernels
+
+
+@dataclass(frozen=True)
+class Plan:
+    lo: int
+    hi: int
+    step: int  # the bisection stops when the bracket is this narrow
+    warmup_s: float  # after the client's camera counts
+    seconds: float  # measured
+
+
+FULL = Plan(lo=50, hi=1000, step=25, warmup_s=5.0, seconds=10.0)
+QUICK = Plan(lo=40, hi=200, step=40, warmup_s=3.0, seconds=4.0)
+SMOKE = Plan(lo=4, hi=4, step=1, warmup_s=1.0, seconds=2.0)
+
+
+def largest_passing(lo: int, hi: int, step: int, passes) -> tuple[int, list[int]]:
+    """The largest n in [lo, hi] for which ``passes(n)`` (assumed monotone: true up to some n), to
+    within ``step``, and the n tried in order; 0 if ``lo`` fails. ``passes`` is called once per n."""
+    tried = []
+
+    def check(n: int) -> bool:
+        tried.append(n)
+        return passes(n)
+
+    if not check(lo):
+        return 0, tried
+    if hi <= lo or check(hi):
+        return max(lo, hi), tried
+    good, bad = lo, hi
+    while bad - good > step:
+        mid = (good + bad) // 2
+        if check(mid):
+            good = mid
+        else:
+            bad = mid
+    return good, tried
+
+
+# -- the client ----------------------------------------------------------------------------------
+
+
+def kite_heads(kites: int) -> np.ndarray:
+    """(N, 3) the heads `kites up --kites N --workers 2` flies (piece.up's plan, sim.main's copies), m."""
+    scene = load_scene(up.DEFAULT_SCENE)
+    heads = []
+    for name, site, copies in up.plan_workers(scene, kites, WORKERS):
+        heads += [k.head for k in replicate(kites_of(scene, site), copies, prefix=name).kites]
+    return np.array(heads, float)
+
+
+def camera_seeing_all(kites: int) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """(position, look_at) of a camera that sees every kite of the layout with room to spare.
+
+    The kites lie along y (copies 1 m apart), their tails up to 9.1 m from their heads: the
+    camera stands back along -x far enough that the whole row and the tails fit its width."""
+    heads = kite_heads(kites)
+    low, high = heads.min(axis=0) - 10.0, heads.max(axis=0) + 10.0  # the tails' reach, m
+    centre = (low + high) / 2
+    half_width = max(high[1] - low[1], high[2] - low[2]) / 2
+    tan_half = math.tan(CAMERA_FOV / 2) * min(CANVAS[0] / CANVAS[1], 1.0)
+    distance = half_width / tan_half + (high[0] - low[0])
+    position = (float(centre[0] - distance), float(centre[1]), float(centre[2] + 2.0))
+    return position, tuple(float(c) for c in centre)
+
+
+def _client(url: str, position, look_at, counts, connected, stop) -> None:
+    """The emulated page's process: viser's handshake and camera, then count the windows with kite vertices."""
+    import msgspec
+    import viser
+    import zstandard
+    from viser import _messages
+    from websockets.sync.client import connect
+
+    camera = _messages.ViewerCameraMessage(
+        wxyz=look_at_wxyz(position, look_at), position=position, fov=CAMERA_FOV, near=0.01, far=1000.0,
+        image_height=CANVAS[1], image_width=CANVAS[0], look_at=look_at, up_direction=(0.0, 0.0, 1.0),
+    )  # fmt: skip
+    decompress = zstandard.ZstdDecompressor()
+    with connect(url, subprotocols=[f"viser-v{viser.__version__}"], max_size=None, compression=None,
+                 open_timeout=10) as ws:  # fmt: skip
+        ws.send(msgspec.msgpack.encode(camera.as_serializable_dict()))
+        connected.set()
+        while not stop.is_set():
+            try:
+                data = ws.recv(timeout=0.5)
+            except TimeoutError:
+                continue
+            inner_len, packed_len = int.from_bytes(data[:8], "little"), int.from_bytes(data[8:16], "little")
+            window = msgspec.msgpack.decode(decompress.decompress(data[16 : 16 + packed_len], inner_len))
+            moved = any(m.get("type") == "SceneNodeUpdateMessage" and "vertices" in m.get("updates", {})
+                        for m in window["messages"])  # fmt: skip
+            with counts.get_lock():
+                counts[0] += 1
+                counts[1] += moved
+                counts[2] += len(data)
+
+
+class Client:
+    """The emulated page in its own process; ``counts()`` is (windows, windows with kite vertices, bytes)."""
+
+    def __init__(self, url: str, position, look_at):
+        import multiprocessing
+
+        context = multiprocessing.get_context("spawn")
+        self.url = url.replace("http://", "ws://")
+        self._counts = context.Array("d", 3)
+        self._connected, self._stop = context.Event(), context.Event()
+        args = (self.url, position, look_at, self._counts, self._connected, self._stop)
+        self._process = context.Process(target=_client, args=args, daemon=True)
+
+    def counts(self) -> tuple[float, float, float]:
+        with self._counts.get_lock():
+            return tuple(self._counts)
+
+    def __enter__(self) -> Client:
+        self._process.start()
+        if not self._connected.wait(30.0):
+            self.__exit__()
+            raise TimeoutError(f"the client could not connect to {self.url}")
+        return self
+
+    def __exit__(self, *_exc) -> None:
+        self._stop.set()
+        self._process.join(5.0)
+        if self._process.is_alive():
+            self._process.kill()
+            self._process.join(5.0)
+
+
+# -- one try ----------------------------------------------------------------------------------------
+
+
+def _wait_for(path: Path, text: str, proc: subprocess.Popen, timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    while text not in path.read_text():
+        if proc.poll() is not None:
+            raise RuntimeError(f"kites up exited with {proc.returncode}:\n{path.read_text()[-3000:]}")
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"kites up: no {text!r} within {timeout:g} s:\n{path.read_text()[-3000:]}")
+        time.sleep(0.1)
+
+
+def try_kites(kites: int, plan: Plan, folder: Path, progress) -> dict:
+    """Run the piece with ``kites`` kites and one client; what the workers and the client did."""
+    task = progress.add_task(f"{kites} kites: starting kites up", total=None)
+    port, endpoint = free_port(), f"tcp/127.0.0.1:{free_port()}"
+    out, report = folder / f"up-{kites}.out", folder / f"up-{kites}.json"
+    argv = [*_kites("up"), "--kites", str(kites), "--workers", str(WORKERS), "--port", str(port), "--listen", endpoint,
+            "--state-dir", str(folder / f"state-{kites}"), "--exit-after", "3600", "--json", str(report)]  # fmt: skip
+    with open(out, "w") as sink:
+        proc = subprocess.Popen(argv, stdout=sink, stderr=subprocess.STDOUT, start_new_session=True)
+    try:
+        _wait_for(out, "kites up: open ", proc, READY_TIMEOUT)
+        position, look_at = camera_seeing_all(kites)
+        with fabric.open_session("client", connect=[endpoint]) as session, \
+                Client(f"http://127.0.0.1:{port}", position, look_at) as client:  # fmt: skip
+            statuses = Statuses(session)
+            workers = [name for name, _, _ in up.plan_workers(load_scene(up.DEFAULT_SCENE), kites, WORKERS)]
+            for name in workers:  # the client's camera counts in every worker
+                if statuses.wait(name, lambda s: len(s["cameras"]) == 1, timeout=20.0) is None:
+                    raise RuntimeError(f"{name} never took the client's camera: {statuses.last(name)}")
+            what = f"{kites} kites: {plan.warmup_s:g} s warm-up, {plan.seconds:g} s measured"
+            progress.update(task, description=what, total=plan.warmup_s + plan.seconds)
+            time.sleep(plan.warmup_s)
+            progress.update(task, completed=plan.warmup_s)
+            statuses.poll()
+            seen0 = {name: len(statuses.seen.get(name, ())) for name in workers}
+            counts0, t0 = client.counts(), time.monotonic()
+            while (elapsed := time.monotonic() - t0) < plan.seconds:
+                time.sleep(min(0.1, plan.seconds - elapsed))
+                statuses.poll()
+                progress.update(task, completed=plan.warmup_s + elapsed)
+            counts1, wall = client.counts(), time.monotonic() - t0
+            for name in workers:  # the status that closes the window
+                statuses.wait(name, timeout=2.0)
+            window = {name: statuses.seen.get(name, [])[seen0[name] :] for name in workers}
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(60.0)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(10.0)
+        progress.remove_task(task)
+    ended = json.loads(report.read_text()) if report.exists() else {}
+    return _row(kites, window, counts0, counts1, wall, ended, out.read_text())
+
+
+def _row(kites: int, window: dict[str, list[dict]], counts0, counts1, wall: float, ended: dict, log: str) -> dict:
+    factors = {name: [s["realtime_factor"] for s in seen] for name, seen in window.items()}
+    behind = {name: sum(bool(s["behind"]) for s in seen) for name, seen in window.items()}
+    sent = {name: seen[-1]["frames_sent"] - seen[0]["frames_sent"] if len(seen) >= 2 else 0
+            for name, seen in window.items()}  # fmt: skip
+    spans = {name: seen[-1]["t_send"] - seen[0]["t_send"] if len(seen) >= 2 else 0.0 for name, seen in window.items()}
+    per_kite = sum(sent.values()) / max(sum(len(s[-1]["kites"]) * spans[n] for n, s in window.items() if s), 1e-9)
+    realtime = min((float(np.mean(f)) if f else 0.0) for f in factors.values())
+    viewer_fps = (counts1[1] - counts0[1]) / wall
+    ticks = next((float(line.split(" ticks/s")[0].rsplit(" ", 1)[1]) for line in log.splitlines()
+                  if "kites viewer: stopping after" in line), None)  # fmt: skip
+    seen_by_viewer = ended.get("kites_seen_by_viewer")
+    row = {
+        "kites": kites,
+        "sim_realtime_factor": realtime,
+        "viewer_fps": viewer_fps,
+        "worker_frames_per_kite_s": per_kite,
+        "kites_unseen": sum(s[-1]["kites_unseen"] for s in window.values() if s),
+        "behind_statuses": behind,
+        "client_windows_per_s": (counts1[0] - counts0[0]) / wall,
+        "client_bytes_per_s": (counts1[2] - counts0[2]) / wall,
+        "viewer_ticks_per_s": ticks,
+        "kites_seen_by_viewer": seen_by_viewer,
+        "errors": ended.get("errors"),
+    }
+    row["passed"] = bool(realtime >= MIN_REALTIME and max(behind.values(), default=0) <= 1 and viewer_fps >= MIN_FPS
+                         and seen_by_viewer == kites)  # fmt: skip
+    return row
+
+
+def measure(plan: Plan, progress) -> dict:
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="kites-bench-e2e-") as tmp:
+
+        def passes(n: int) -> bool:
+            rows.append(try_kites(n, plan, Path(tmp), progress))
+            return rows[-1]["passed"]
+
+        best, tried = largest_passing(plan.lo, plan.hi, plan.step, passes)
+    by = {r["kites"]: r for r in rows}
+    top = by.get(best)
+    return {
+        "kites": best,
+        "sim_realtime_factor": top["sim_realtime_factor"] if top else None,
+        "viewer_fps": top["viewer_fps"] if top else None,
+        "tried": tried,
+        "rows": rows,
+        "criteria": {
+            "min_realtime_factor": MIN_REALTIME,
+            "min_viewer_fps": MIN_FPS,
+            "workers": WORKERS,
+            "client": "emulated viser page (see bench/e2e.py)",
+            "camera": "sees every kite",
+        },
+        "plan": {"lo": plan.lo, "hi": plan.hi, "step": plan.step, "warmup_s": plan.warmup_s, "seconds": plan.seconds},
+    }
+
+
+def print_tables(result: dict) -> None:
+    t = release.table(f"kites up, {WORKERS} workers, the viewer and one client, on this machine", "kites",
+                      "realtime factor", "client fps", "frames/s per kite", "viewer ticks/s", "seen by viewer",
+                      "kites unseen", "passed")  # fmt: skip
+    for r in sorted(result["rows"], key=lambda r: r["kites"]):
+        t.add_row(str(r["kites"]), fmt(r["sim_realtime_factor"]), fmt(r["viewer_fps"]),
+                  fmt(r["worker_frames_per_kite_s"]), fmt(r["viewer_ticks_per_s"]), fmt(r["kites_seen_by_viewer"]),
+                  str(r["kites_unseen"]), fmt(r["passed"]))  # fmt: skip
+    release.console.print(t)
+    release.console.print(f"largest number of kites at real time (>= {MIN_REALTIME:g}) and {MIN_FPS:g} fps at the "
+                          f"client: {result['kites']}")  # fmt: skip
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    release.add_common_arguments(parser, f"kites from {QUICK.lo} to {QUICK.hi} to within {QUICK.step}, "
+                                         f"{QUICK.seconds:g} s each (a few minutes)")  # fmt: skip
+    parser.add_argument("--range", nargs=2, type=int, metavar=("LO", "HI"), help="the kites to search between")
+    parser.add_argument("--step", type=int, metavar="N", help="stop when the answer is known to within N kites")
+    parser.add_argument("--seconds", type=float, metavar="S", help="seconds measured per try")
+
+
+def run(args: argparse.Namespace) -> int:
+    plan = SMOKE if args.smoke else QUICK if args.quick else FULL
+    if args.range is not None:
+        lo, hi = args.range
+        if not 1 <= lo <= hi <= 10_000:
+            print(f"kites bench e2e: --range: must be 1 <= LO <= HI <= 10000, got {lo} {hi}")
+            return 2
+        plan = Plan(lo, hi, plan.step, plan.warmup_s, plan.seconds)
+    if args.step is not None:
+        if args.step < 1:
+            print(f"kites bench e2e: --step: must be >= 1, got {args.step}")
+            return 2
+        plan = Plan(plan.lo, plan.hi, args.step, plan.warmup_s, plan.seconds)
+    if args.seconds is not None:
+        if not (math.isfinite(args.seconds) and 1 <= args.seconds <= 600):
+            print(f"kites bench e2e: --seconds: must be 1 to 600, got {args.seconds}")
+            return 2
+        plan = Plan(plan.lo, plan.hi, plan.step, plan.warmup_s, args.seconds)
+    zenoh.init_log_from_env_or("error")
+    note = f"; kites up --workers {WORKERS}, {plan.lo} to {plan.hi} kites, {plan.seconds:g} s a try"
+    release.run_benchmark(args, release.full_kite(), lambda progress: measure(plan, progress), print_tables, note)
+    return 0
