@@ -47,7 +47,7 @@ import zenoh
 from bench import release
 from bench.network import Statuses, _kites
 from bench.release import fmt
-from bench.viewer import free_port
+from bench.viewer import Probe, free_port
 from kite.scene import load_scene
 from piece import fabric, up
 from sim.main import kites_of, replicate
@@ -158,8 +158,9 @@ def _client(url: str, position, look_at, counts, connected, stop) -> None:
                 counts[2] += len(data)
 
 
-class Client:
-    """The emulated page in its own process; ``counts()`` is (windows, windows with kite vertices, bytes)."""
+class Client(Probe):
+    """The emulated page in its own process (bench.viewer's probe, which only counts bytes, with a
+    chosen camera and decoding); ``counts()`` is (windows, windows with kite vertices, bytes)."""
 
     def __init__(self, url: str, position, look_at):
         import multiprocessing
@@ -175,19 +176,9 @@ class Client:
         with self._counts.get_lock():
             return tuple(self._counts)
 
-    def __enter__(self) -> Client:
-        self._process.start()
-        if not self._connected.wait(30.0):
-            self.__exit__()
-            raise TimeoutError(f"the client could not connect to {self.url}")
-        return self
-
-    def __exit__(self, *_exc) -> None:
-        self._stop.set()
-        self._process.join(5.0)
-        if self._process.is_alive():
-            self._process.kill()
-            self._process.join(5.0)
+    @property
+    def bytes(self) -> float:
+        return self.counts()[2]
 
 
 # -- one try ----------------------------------------------------------------------------------------

@@ -126,7 +126,7 @@ from kite.spec import KiteSpec
 from piece import fabric
 from sim.clock import FrameClock
 from sim.control import AddKite, decode_control
-from sim.view import Views, bounding_spheres
+from sim.view import Views, sweep
 
 log = logging.getLogger("kites.sim")
 
@@ -150,7 +150,7 @@ class _Batch:
 
     flock: Flock
     names: list[str]
-    previous: np.ndarray | None = None  # (K, N, 3) positions at the last frame, to tell kites at rest
+    previous: np.ndarray | None = None  # (K, 3, N) positions at the last frame, to tell kites at rest
 
 
 @dataclass
@@ -303,6 +303,7 @@ class Worker:
         """One step of every flock: compiles (or loads) the numba kernels before anything is announced."""
         for batch in self.batches:
             batch.flock.step(1)
+            self._frame_periods(batch)  # compiles (or loads) sim.view.sweep too
         self.sim_time = max((b.flock.time for b in self.batches), default=0.0)
 
     def run(self, stop: threading.Event) -> None:
@@ -463,16 +464,18 @@ class Worker:
 
         At rest: no point moved faster than ``REST_SPEED`` over the last frame (by its
         positions, so a grabbed kite whose pinned points jump between frames is moving)."""
-        x, previous = batch.flock.x, batch.previous
-        if previous is not None and previous.shape == x.shape:
-            d = x - previous
-            at_rest = (d * d).sum(axis=2).max(axis=1) < (REST_SPEED * self.period) ** 2
-            np.copyto(previous, x)
+        planes = batch.flock.x.transpose(0, 2, 1)  # (K, 3, N): the flock's own layout, no copy
+        k, cameras = len(planes), self.views.any
+        moved2, centres, radii = np.empty(k), np.empty((k, 3)), np.empty(k)
+        if batch.previous is not None and batch.previous.shape == planes.shape:
+            sweep(planes, batch.previous, moved2, centres, radii, cameras)
+            at_rest = moved2 < (REST_SPEED * self.period) ** 2
         else:  # the first frame, or kites came or went: moving until the next frame says otherwise
-            at_rest = np.zeros(len(x), bool)
-            batch.previous = x.copy()
-        unseen = ~self.views.visible(*bounding_spheres(x)) if self.views.any else np.zeros(len(x), bool)
-        periods = np.full(len(x), self.period)
+            batch.previous = planes.copy()
+            sweep(planes, batch.previous, moved2, centres, radii, cameras)
+            at_rest = np.zeros(k, bool)
+        unseen = ~self.views.visible(centres, radii) if cameras else np.zeros(k, bool)
+        periods = np.full(k, self.period)
         periods[at_rest] = 1.0 / self.rest_fps
         periods[unseen] = np.maximum(periods[unseen], 1.0 / self.unseen_fps)
         return periods, unseen, at_rest

@@ -16,6 +16,7 @@ from sim.view import (
     bounding_spheres,
     frustum_planes,
     look_at_wxyz,
+    sweep,
 )
 from tests.browser import screen
 
@@ -144,3 +145,18 @@ def test_bounding_spheres_hold_every_point():
     distance = np.linalg.norm(x - centres[:, None], axis=2)
     assert (distance <= radii[:, None] + 1e-12).all()
     assert np.allclose(distance.max(axis=1), radii)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_the_compiled_sweep_measures_motion_and_spheres_as_numpy_does(dtype):
+    rng = np.random.default_rng(2)
+    planes = rng.normal(size=(5, 3, 40)).astype(dtype)  # (K, 3, N), as a flock holds them
+    before = planes + rng.normal(size=planes.shape).astype(dtype) * 0.01
+    previous = before.copy()
+    moved2, centres, radii = np.empty(5), np.empty((5, 3)), np.empty(5)
+    sweep(planes, previous, moved2, centres, radii, True)
+    x = planes.transpose(0, 2, 1).astype(float)
+    assert np.allclose(moved2, ((planes - before).astype(float) ** 2).sum(axis=1).max(axis=1), rtol=1e-5)
+    expected_centres, expected_radii = bounding_spheres(x)
+    assert np.allclose(centres, expected_centres, atol=1e-6) and np.allclose(radii, expected_radii, rtol=1e-5)
+    assert np.array_equal(previous, planes)  # ready for the next frame
