@@ -42,6 +42,10 @@ COMMANDS = [
      "kites netlab --preset igrid2002 --link Tokyo:delay=200ms,loss=2%"),
     ("spawn", "deploy.spawn", "start workers on other hosts over SSH, pointed at the display's router, or --stop them",
      "kites spawn --hosts hosts.toml --connect tcp/display.example.org:7447"),
+    ("soak", "piece.soak", "run the whole piece for N minutes in a random wind; report crashes, loss, memory growth",
+     "kites soak --minutes 60 --kites 100 --json docs/bench/soak.json"),
+    ("chaos", "piece.chaos", "kill, restart, cut and freeze parts of a live piece and measure how it recovers",
+     "kites chaos --quick --json docs/bench/chaos.json"),
     ("stress", "bench.stress", "which stiffness, dt, wind and mass settings stay stable, with and without the guard",
      "kites stress --quick --json out/stress.json"),
 ]

@@ -1,0 +1,588 @@
+"""A live piece under observation, for `kites soak` and `kites chaos`.
+
+    with Piece(folder, "--kites", "12", "--workers", "2") as piece, Observer(piece.endpoint) as seen:
+        piece.children()          # {"router": pid, "chicago": pid, ..., "viewer": pid}
+        seen.kites_of("chicago")  # the kites whose frames arrived from that worker
+
+- ``Piece`` is `kites up` as a child process (so what is measured is what a technician
+  runs): its output lines with their arrival times, what its supervisor said (exits,
+  restarts), its children found through /proc, and their resident memory.
+- ``Observer`` is a real Zenoh client of the piece's router: frames (``kites/sim/*/*/frame``,
+  decoded and validated with ``kite.codec``; sequence gaps are lost frames), worker status
+  (guard events summed over a worker's restarts), worker and display liveliness, the stored
+  wind. Its session retries a lost router every 0.1 s (zenoh's default backs off to 4 s), so
+  its own reconnection does not blur a measured one.
+- ``ViewerWatch`` is a headless viser client of the viewer (the handshake of ``bench.viewer``'s
+  probe) that decodes what the viewer sends: its HUD line ("N kites in M meshes") and its mesh
+  vertex updates, so "the kites vanish from the viewer" is read from the viewer's own state,
+  as a browser would get it. It reconnects by itself when the viewer restarts.
+
+Every wait is bounded; times are ``time.monotonic()``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from kite import codec, keys
+from kite.codec import Rejected
+from piece import fabric
+
+ROOT = Path(__file__).resolve().parents[1]
+UP_READY = re.compile(r"kites up: (open (http://\S+) in a browser|running)")
+UP_EXITED = re.compile(r"kites up: (\S+) exited with status (-?\d+)")
+UP_RESTARTING = re.compile(r"kites up: restarting (\S+) \(restart (\d+)\)")
+UP_CHILD_LINE = re.compile(r"^\s*(\S+) \| (.*)$")
+HUD_LINE = re.compile(r"(\d+) kites in (\d+) meshes")
+START_TIMEOUT = 180.0  # s: a first start compiles the numba kernels, and the machine may be busy
+# A frame this many sequence numbers behind its kite's newest starts a new sequence (its worker
+# restarted and counts from 0 again), rather than arriving late: one router path keeps order,
+# so a best-effort frame is lost or on time, seldom late.
+RESTART_SEQ = 2
+OBSERVER_RETRY = {"period_init_ms": 100, "period_max_ms": 200, "period_increase_factor": 1.0}
+
+
+def rss_bytes(pid: int) -> int | None:
+    """Resident memory of process ``pid`` (VmRSS), bytes; None if it is gone."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) * 1024
+    except (OSError, ValueError):
+        return None
+    return None
+
+
+def child_pids(parent: int) -> list[int]:
+    """The pids whose parent is ``parent``."""
+    out = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                stat = Path(f"/proc/{entry}/stat").read_text()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == parent:
+                out.append(int(entry))
+    return out
+
+
+def descendants(parent: int) -> list[int]:
+    """Every process below ``parent`` (children, their children, ...)."""
+    out, todo = [], [parent]
+    while todo:
+        kids = child_pids(todo.pop())
+        out += kids
+        todo += kids
+    return out
+
+
+def cmdline(pid: int) -> list[str]:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace").split("\0")[:-1]
+    except OSError:
+        return []
+
+
+def role_of(argv: list[str]) -> str | None:
+    """The name `kites up` gives a child from its command line: router, viewer, or the worker's --name."""
+    if "piece.cli" not in argv:
+        return None
+    words = argv[argv.index("piece.cli") + 1 :]
+    if not words:
+        return None
+    if words[0] == "sim" and "--name" in words:
+        return words[words.index("--name") + 1]
+    return words[0] if words[0] in ("router", "viewer") else None
+
+
+def conclude(command: str, measure: Callable[[], dict], show: Callable[[dict], None], path: Path | None) -> int:
+    """The end of `kites soak` and `kites chaos`: measure, show the table, write ``path`` (JSON); the exit status.
+
+    A piece that cannot be started or observed is one line on stderr and status 1, not a traceback.
+    """
+    try:
+        result = measure()
+    except (RuntimeError, TimeoutError) as error:
+        print(f"kites {command}: {error}", file=sys.stderr, flush=True)
+        return 1
+    show(result)
+    if path:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(result, indent=2))
+    return 0
+
+
+# -- the piece -------------------------------------------------------------------------------------
+
+
+class Piece:
+    """`kites up` with ``up_args`` on a free router port and a free viewer port, state in ``folder``."""
+
+    def __init__(self, folder: Path, *up_args: str, nice: int = 0):
+        self.folder = Path(folder)
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self.endpoint = fabric_endpoint(free_port())
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.argv = [sys.executable, "-m", "piece.cli", "up", "--listen", self.endpoint, "--port", str(self.port),
+                     "--state-dir", str(self.folder / "state"), *up_args]  # fmt: skip
+        self.nice = nice
+        self.lines: list[tuple[float, str]] = []  # (monotonic arrival, line), stdout and stderr merged
+        self.exits: list[tuple[float, str, int]] = []  # (t, child, status) as the supervisor reported them
+        self.restarts: list[tuple[float, str]] = []
+        self.proc: subprocess.Popen | None = None
+        self._log = open(self.folder / "up.log", "w")  # noqa: SIM115 (closed in stop)
+
+    def __enter__(self) -> Piece:
+        self.start()
+        return self
+
+    def __exit__(self, *_exc) -> None:
+        self.stop()
+
+    def start(self, timeout: float = START_TIMEOUT) -> None:
+        """Start `kites up`; return once it says it runs (every child ready), else RuntimeError with its output."""
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        preexec = (lambda: os.nice(self.nice)) if self.nice else None
+        self.proc = subprocess.Popen(self.argv, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                     stdin=subprocess.DEVNULL, text=True, preexec_fn=preexec)  # fmt: skip
+        threading.Thread(target=self._read, daemon=True).start()
+        if self.wait_line(UP_READY, timeout) is None:
+            tail = "\n".join(line for _, line in self.lines[-30:])
+            self.stop()
+            raise RuntimeError(f"kites up did not start within {timeout:g} s; its last lines:\n{tail}")
+
+    def _read(self) -> None:
+        for raw in self.proc.stdout:
+            line = raw.rstrip("\n")
+            now = time.monotonic()
+            self.lines.append((now, line))
+            self._log.write(f"{now:.3f} {line}\n")
+            if m := UP_EXITED.search(line):
+                self.exits.append((now, m[1], int(m[2])))
+            elif m := UP_RESTARTING.search(line):
+                self.restarts.append((now, m[1]))
+
+    def wait_line(self, pattern: re.Pattern | str, timeout: float, since: float = 0.0, child: str | None = None):
+        """(t, match) of the first line after ``since`` (monotonic) matching ``pattern`` (of ``child``'s
+        forwarded output if given); None after ``timeout`` s or once `kites up` has exited."""
+        pattern = re.compile(pattern) if isinstance(pattern, str) else pattern
+        deadline, seen = time.monotonic() + timeout, 0
+        while True:
+            lines = self.lines
+            for t, line in lines[seen:]:
+                if t < since:
+                    continue
+                if child is not None:
+                    forwarded = UP_CHILD_LINE.match(line)
+                    if forwarded is None or forwarded[1] != child:
+                        continue
+                    line = forwarded[2]
+                if m := pattern.search(line):
+                    return t, m
+            seen = len(lines)
+            if time.monotonic() > deadline or (self.proc is not None and self.proc.poll() is not None):
+                return None
+            time.sleep(0.02)
+
+    def children(self) -> dict[str, int]:
+        """{child name: pid} of what `kites up` runs now."""
+        if self.proc is None:
+            return {}
+        out = {}
+        for pid in child_pids(self.proc.pid):
+            name = role_of(cmdline(pid))
+            if name is not None:
+                out[name] = pid
+        return out
+
+    def wait_child(self, name: str, other_than: int | None, timeout: float) -> int | None:
+        """The pid of child ``name`` once it is not ``other_than`` (a restart); None after ``timeout`` s."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            pid = self.children().get(name)
+            if pid is not None and pid != other_than:
+                return pid
+            time.sleep(0.02)
+        return None
+
+    def stop(self, timeout: float = 60.0) -> int | None:
+        """SIGTERM `kites up` (it stops its children in order) and wait; its exit status (None: killed)."""
+        proc = self.proc
+        status = None
+        if proc is not None:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+            try:
+                status = proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                for pid in descendants(proc.pid):
+                    _kill(pid)
+                proc.kill()
+                proc.wait(10)
+        if not self._log.closed:
+            self._log.close()
+        return status
+
+
+def _kill(pid: int) -> None:
+    try:
+        os.kill(pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def fabric_endpoint(port: int) -> str:
+    return f"tcp/127.0.0.1:{port}"
+
+
+# -- what travels through the router --------------------------------------------------------------
+
+
+@dataclass
+class KiteFrames:
+    """The frames of one kite as they arrived: sequence gaps are lost frames."""
+
+    worker: str
+    last_seq: int = -1
+    received: int = 0
+    lost: int = 0
+    epochs: int = 0  # sequence restarts: a restarted worker counts from 0 again
+    arrivals: deque = field(default_factory=lambda: deque(maxlen=16))  # monotonic times of the last frames
+
+
+@dataclass
+class WorkerSeen:
+    status: dict | None = None
+    guard_events: int = 0  # over every run of this worker (its status counts from its own start)
+    unrecovered: int = 0
+    last_guard: tuple[int, int] = (0, 0)
+    runs: int = 0
+    last_frame: float = 0.0  # monotonic
+    status_at: float = 0.0  # monotonic arrival of ``status``
+    statuses: int = 0
+
+
+def _non_finite_numbers(value) -> int:
+    if isinstance(value, float):
+        return 0 if math.isfinite(value) else 1
+    if isinstance(value, dict):
+        return sum(_non_finite_numbers(v) for v in value.values())
+    if isinstance(value, (list, tuple)):
+        return sum(_non_finite_numbers(v) for v in value)
+    return 0
+
+
+class Observer:
+    """A Zenoh client on ``endpoint`` that watches frames, status and liveliness; use it in a ``with``."""
+
+    def __init__(self, endpoint: str, decode: bool = True):
+        self.endpoint = endpoint
+        self.decode = decode
+        self.lock = threading.Lock()
+        self.kites: dict[str, KiteFrames] = {}
+        self.workers: dict[str, WorkerSeen] = {}
+        self.alive: set[str] = set()  # workers with a liveliness token
+        self.displays: set[str] = set()  # display clients (browsers) with a liveliness token
+        self.events: list[tuple[float, str, str, str]] = []  # (t, "sim" | "display", name, "put" | "delete")
+        self.rejected: dict[str, int] = {}  # reason -> count, frames and status that failed to decode
+        self.non_finite = 0  # non-finite numbers seen in frames (positions) and status
+        self.frames = 0
+        self._session: zenoh.Session | None = None
+        self._entities: list = []
+
+    def __enter__(self) -> Observer:
+        conf = fabric.config("client", connect=[self.endpoint], connect_timeout_ms=10_000)
+        conf.insert_json5("connect/retry", json.dumps(OBSERVER_RETRY))
+        self._session = zenoh.open(conf)
+        s, alive = self._session, self._session.liveliness()
+        self._entities = [
+            alive.declare_subscriber(keys.ALIVE_SIMS, self._on_alive_sim, history=True),
+            alive.declare_subscriber(keys.ALIVE_DISPLAYS, self._on_alive_display, history=True),
+            s.declare_subscriber(keys.FRAMES_ALL, self._on_frame),
+            s.declare_subscriber(keys.STATUS_ALL, self._on_status),
+        ]
+        return self
+
+    def __exit__(self, *_exc) -> None:
+        for entity in self._entities:
+            entity.undeclare()
+        self._entities = []
+        if self._session is not None:
+            self._session.close()
+            self._session = None
+
+    # -- callbacks (zenoh's threads): count, never raise -------------------------------------------
+
+    def _reject(self, reason: str) -> None:
+        with self.lock:
+            self.rejected[reason] = self.rejected.get(reason, 0) + 1
+
+    def _on_frame(self, sample: zenoh.Sample) -> None:
+        now = time.monotonic()
+        try:
+            worker, kite = keys.parse_frame(str(sample.key_expr))
+            payload = sample.payload.to_bytes()
+            if self.decode:
+                frame = codec.decode_frame(payload)
+                seq, bad = frame.seq, 0 if frame.positions.size == 0 else int((~np.isfinite(frame.positions)).sum())
+            else:
+                seq, bad = int(codec.decode_map(payload)["seq"]), 0
+        except (Rejected, keys.BadKey, KeyError, TypeError, ValueError) as e:
+            self._reject(f"frame: {getattr(e, 'reason', None) or e}")
+            return
+        with self.lock:
+            self.frames += 1
+            self.non_finite += bad
+            k = self.kites.get(kite)
+            if k is None:
+                k = self.kites[kite] = KiteFrames(worker)
+            if k.last_seq < 0 or seq < k.last_seq - RESTART_SEQ or worker != k.worker:
+                k.epochs += 1  # first frame, or its worker started again (sequence from 0)
+                k.worker = worker
+            elif seq > k.last_seq + 1:
+                k.lost += seq - k.last_seq - 1
+            elif seq <= k.last_seq:
+                k.lost = max(k.lost - 1, 0)  # a late one, counted as lost when its successor came
+                k.received += 1
+                return
+            k.last_seq = seq
+            k.received += 1
+            k.arrivals.append(now)
+            w = self.workers.setdefault(worker, WorkerSeen())
+            w.last_frame = now
+
+    def _on_status(self, sample: zenoh.Sample) -> None:
+        try:
+            worker = keys.parse_status(str(sample.key_expr))
+            status = codec.decode_status(sample.payload.to_bytes())
+        except (Rejected, keys.BadKey) as e:
+            self._reject(f"status: {getattr(e, 'reason', None) or e}")
+            return
+        with self.lock:
+            self.non_finite += _non_finite_numbers(status)
+            w = self.workers.setdefault(worker, WorkerSeen())
+            guard = (int(status.get("guard_events", 0)), int(status.get("unrecovered", 0)))
+            if w.status is None or guard[0] < w.last_guard[0] or status.get("t", 0) < w.status.get("t", 0):
+                w.runs += 1  # a new run of this worker: its counts start again
+                w.last_guard = (0, 0)
+            w.guard_events += guard[0] - w.last_guard[0]
+            w.unrecovered += guard[1] - w.last_guard[1]
+            w.last_guard = guard
+            w.status = status
+            w.status_at = time.monotonic()
+            w.statuses += 1
+
+    def _on_alive(self, kind: str, parse, sample: zenoh.Sample, into: set) -> None:
+        try:
+            name = parse(str(sample.key_expr))
+        except keys.BadKey as e:
+            self._reject(f"liveliness: {e}")
+            return
+        put = sample.kind == zenoh.SampleKind.PUT
+        with self.lock:
+            (into.add if put else into.discard)(name)
+            self.events.append((time.monotonic(), kind, name, "put" if put else "delete"))
+
+    def _on_alive_sim(self, sample: zenoh.Sample) -> None:
+        self._on_alive("sim", keys.parse_alive_sim, sample, self.alive)
+
+    def _on_alive_display(self, sample: zenoh.Sample) -> None:
+        self._on_alive("display", keys.parse_alive_display, sample, self.displays)
+
+    # -- questions -----------------------------------------------------------------------------------
+
+    def kites_of(self, worker: str) -> list[str]:
+        with self.lock:
+            return sorted(k for k, f in self.kites.items() if f.worker == worker)
+
+    def flying(self, since: float) -> set[str]:
+        """The kites with a frame that arrived after ``since`` (monotonic)."""
+        with self.lock:
+            return {k for k, f in self.kites.items() if f.arrivals and f.arrivals[-1] > since}
+
+    def first_frame_after(self, kite: str, since: float) -> float | None:
+        """When the first frame of ``kite`` after ``since`` arrived (within its last 16), or None."""
+        with self.lock:
+            f = self.kites.get(kite)
+            return next((t for t in f.arrivals if t > since), None) if f else None
+
+    def event_after(self, kind: str, name: str, what: str, since: float) -> float | None:
+        with self.lock:
+            return next((t for t, k, n, w in self.events if t > since and k == kind and n == name and w == what), None)
+
+    def totals(self) -> dict:
+        with self.lock:
+            received = sum(k.received for k in self.kites.values())
+            lost = sum(k.lost for k in self.kites.values())
+            return {
+                "frames_received": received,
+                "frames_lost": lost,
+                "frames_lost_fraction": lost / max(received + lost, 1),
+                "guard_events": sum(w.guard_events for w in self.workers.values()),
+                "unrecovered": sum(w.unrecovered for w in self.workers.values()),
+                "non_finite": self.non_finite,
+                "rejected": dict(self.rejected),
+                "kites_seen": len(self.kites),
+            }
+
+    def status_of(self, worker: str, since: float = 0.0) -> dict | None:
+        """The latest status of ``worker`` if it arrived after ``since`` (monotonic)."""
+        with self.lock:
+            w = self.workers.get(worker)
+            return dict(w.status) if w and w.status and w.status_at > since else None
+
+    def epochs(self) -> dict[str, int]:
+        """{kite: how many sequences of its frames began}: a restarted worker begins a new one."""
+        with self.lock:
+            return {k: f.epochs for k, f in self.kites.items()}
+
+    def put_wind(self, velocity, origin: str = "chaos") -> codec.Wind:
+        wind = codec.Wind(tuple(float(c) for c in velocity), origin, time.time())
+        self._session.put(keys.WIND, codec.encode_wind(wind.velocity, origin=origin, time=wind.time))
+        return wind
+
+    def stored_wind(self, timeout: float = 2.0) -> codec.Wind | None:
+        for reply in self._session.get(keys.WIND, timeout=timeout):
+            if reply.ok is not None:
+                try:
+                    return codec.decode_wind(reply.ok.payload.to_bytes())
+                except Rejected:
+                    return None
+        return None
+
+
+# -- what the viewer shows -------------------------------------------------------------------------
+
+
+def looking_at(position, target) -> tuple[float, float, float, float]:
+    """wxyz of a camera at ``position`` looking at ``target`` with z up, in viser's (OpenCV) convention:
+    the camera looks along its +z with +y down; the rotation takes camera axes to world axes."""
+    import viser.transforms as tf
+
+    forward = np.asarray(target, float) - np.asarray(position, float)
+    forward /= np.linalg.norm(forward)
+    right = np.cross(forward, (0.0, 0.0, 1.0))
+    right /= np.linalg.norm(right)
+    down = np.cross(forward, right)
+    return tuple(float(c) for c in tf.SO3.from_matrix(np.stack([right, down, forward], axis=1)).wxyz)
+
+
+class ViewerWatch:
+    """A headless viser client on ``url`` reading the viewer's HUD count and mesh updates; use it in a ``with``.
+
+    ``kites_in``: the viewer's own count of the kites it draws ("N kites in M meshes", its HUD
+    line, updated every 0.5 s), with ``history`` of (t, count) changes; ``last_vertices``: when
+    the last mesh vertex update arrived (the kites moving); ``connects``: how many times it
+    (re)connected.
+    """
+
+    def __init__(self, url: str):
+        self.url = url.replace("http://", "ws://")
+        self.kites_in: int | None = None
+        self.history: deque[tuple[float, int]] = deque(maxlen=10_000)
+        self.last_vertices = 0.0
+        self.vertex_updates = 0
+        self.connects = 0
+        self.bytes = 0
+        self.error: str | None = None
+        self._stop = threading.Event()
+        self._connected = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="kites-viewer-watch", daemon=True)
+
+    def __enter__(self) -> ViewerWatch:
+        self._thread.start()
+        if not self._connected.wait(30.0):
+            self.__exit__()
+            raise TimeoutError(f"could not connect to the viewer at {self.url}: {self.error}")
+        return self
+
+    def __exit__(self, *_exc) -> None:
+        self._stop.set()
+        self._thread.join(10.0)
+
+    def count_at_least(self, n: int, since: float) -> float | None:
+        """When the HUD first said at least ``n`` kites after ``since``."""
+        return next((t for t, c in list(self.history) if t > since and c >= n), None)
+
+    def count_at_most(self, n: int, since: float) -> float | None:
+        return next((t for t, c in list(self.history) if t > since and c <= n), None)
+
+    def _run(self) -> None:
+        import msgspec
+        import viser
+        import zstandard
+        from viser import _messages
+        from websockets.exceptions import WebSocketException
+        from websockets.sync.client import connect
+
+        from viewer.scene import CAMERA_FOV, CAMERA_LOOK_AT, CAMERA_POSITION
+
+        camera = _messages.ViewerCameraMessage(
+            wxyz=looking_at(CAMERA_POSITION, CAMERA_LOOK_AT), position=tuple(CAMERA_POSITION), fov=float(CAMERA_FOV),
+            near=0.01, far=200.0, image_height=800, image_width=1280, look_at=tuple(CAMERA_LOOK_AT),
+            up_direction=(0.0, 0.0, 1.0),
+        )  # fmt: skip
+        hello = msgspec.msgpack.encode(camera.as_serializable_dict())
+        unzip = zstandard.ZstdDecompressor()
+        while not self._stop.is_set():
+            try:
+                with connect(self.url, subprotocols=[f"viser-v{viser.__version__}"], max_size=None,
+                             compression=None, open_timeout=5) as ws:  # fmt: skip
+                    ws.send(hello)
+                    self.connects += 1
+                    self._connected.set()
+                    while not self._stop.is_set():
+                        try:
+                            data = ws.recv(timeout=0.5)
+                        except TimeoutError:
+                            continue
+                        self.bytes += len(data)
+                        self._read(data, unzip, msgspec)
+            except (OSError, WebSocketException, TimeoutError) as e:
+                self.error = f"{type(e).__name__}: {e}"
+                self._stop.wait(0.1)
+
+    def _read(self, data: bytes, unzip, msgspec) -> None:
+        size, packed = int.from_bytes(data[:8], "little"), int.from_bytes(data[8:16], "little")
+        try:
+            window = msgspec.msgpack.decode(unzip.decompress(data[16 : 16 + packed], max_output_size=size))
+        except Exception as e:  # noqa: BLE001 (a message we cannot read is noted, never fatal)
+            self.error = f"undecodable message: {e}"
+            return
+        now = time.monotonic()
+        for message in window.get("messages", ()):
+            kind = message.get("type")
+            if kind == "SceneNodeUpdateMessage" and "vertices" in (message.get("updates") or {}):
+                self.last_vertices = now
+                self.vertex_updates += 1
+            elif kind == "GuiUpdateMessage":
+                text = " ".join(v for v in (message.get("updates") or {}).values() if isinstance(v, str))
+                if m := HUD_LINE.search(text):  # a markdown's "_markdown" update
+                    count = int(m[1])
+                    if count != self.kites_in:
+                        self.history.append((now, count))
+                    self.kites_in = count
