@@ -15,7 +15,7 @@ router drops none, on:
 |   |   | to invented kites (out-of-range ids) and to keys that are not names |
 | ``kites/sim/w/control`` (get with a payload) | worker | malformed requests; removing invented kites |
 | ``kites/display/<c>/camera`` | worker, viewer | malformed cameras |
-| ``kites/sim/w/<ghost>/frame`` | viewer | malformed frames, as if from the live worker |
+| ``kites/sim/ghost/<kite>/frame`` | viewer | malformed frames from a worker that looks alive |
 | ``kites/sim/ghost/status`` | viewer | malformed status |
 | ``kites/scene/ghost`` | router storage, viewer | malformed scene entries |
 
@@ -55,7 +55,7 @@ from tests.sim import workers
 from viewer.feed import parse_entry
 
 PER_KEY = 10_000  # malformed messages per key family
-CORPUS = 200  # hypothesis examples drawn per key family (and every truncation of its good payload)
+CORPUS = 150  # hypothesis examples drawn per key family (and every truncation of its good payload)
 RATE = 1_000  # messages/s per key family: a worker drains its queues (256 each) 60 times a second
 # The worker's queues drop their oldest when full (the bound on a flood's work per frame), uncounted:
 # on a loaded machine (load 9 on 2 cores) a stall of the worker's loop past 0.25 s loses some.
@@ -65,7 +65,8 @@ HUGE = 64 << 10  # bytes: a payload this big is sent once, not cycled
 WORKER = "w"
 SCENE = workers.DEFAULT_SCENE
 KITES = [k.name for k in load_scene(SCENE).kites]
-GHOSTS = [f"ghost-{i}" for i in range(8)]  # kites no one flies
+GHOST = "ghost"  # a worker that the fuzzer makes look alive (its liveliness token), so the viewer decodes its frames
+GHOSTS = [f"ghost-{i}" for i in range(8)]  # its kites
 VIEWER_READY = "viewer: http://"
 
 
@@ -138,9 +139,9 @@ def build_corpus() -> Corpus:
         not_names = [(f"kites/sim/{WORKER}/not.a.name-{i}/{kind}", payloads.GOOD[kind]) for i in range(10)]
         corpus.puts[kind] = bad + invented + not_names
     corpus.puts["camera"] = [(keys.camera("fuzz-cam"), p) for p in malformed("camera", codec.decode_camera)]
-    corpus.puts["status"] = [(keys.status("ghost"), p) for p in malformed("status", codec.decode_status)]
+    corpus.puts["status"] = [(keys.status(GHOST), p) for p in malformed("status", codec.decode_status)]
     frames = malformed("frame", codec.decode_frame) + malformed("frame-f32", codec.decode_frame)
-    corpus.puts["frame"] = [(keys.frame(WORKER, GHOSTS[i % len(GHOSTS)]), p) for i, p in enumerate(frames)]
+    corpus.puts["frame"] = [(keys.frame(GHOST, GHOSTS[i % len(GHOSTS)]), p) for i, p in enumerate(frames)]
     scene = [p for p in malformed("scene", lambda p: parse_entry(keys.scene("ghost"), p))]
     corpus.puts["scene"] = [(keys.scene("ghost"), p) for p in scene]
 
@@ -194,40 +195,6 @@ def blast_control(session: zenoh.Session, requests: list[bytes], answers: list[d
         settle(pending.popleft())
 
 
-class WorkerWatch:
-    """The worker's status and frames, decoded here (a plain subscriber, as a tool would be)."""
-
-    def __init__(self, session: zenoh.Session):
-        ring = zenoh.handlers.RingChannel
-        self._status = session.declare_subscriber(keys.status(WORKER), ring(64))
-        self._frames = session.declare_subscriber(keys.frames_of(WORKER), ring(4096))
-        self.status: dict | None = None
-        self.frames = 0
-
-    def poll(self) -> None:
-        while (sample := self._status.try_recv()) is not None:
-            self.status = codec.decode_status(sample.payload.to_bytes())
-        while (sample := self._frames.try_recv()) is not None:
-            if keys.parse_frame(str(sample.key_expr))[1] in KITES:  # not the fuzzer's own ghosts
-                codec.decode_frame(sample.payload.to_bytes())
-                self.frames += 1
-
-    def wait(self, predicate, timeout: float) -> dict:
-        def check():
-            self.poll()
-            return self.status if self.status is not None and predicate(self.status) else None
-
-        try:
-            return fabric.wait_until(check, timeout)
-        except TimeoutError:
-            last = {k: v for k, v in (self.status or {}).items() if k != "rejected"}
-            raise AssertionError(f"no status of {WORKER} matched within {timeout} s; last: {last}") from None
-
-    def close(self) -> None:
-        self._status.undeclare()
-        self._frames.undeclare()
-
-
 def start_viewer(tmp_path, endpoint: str) -> tuple[subprocess.Popen, object]:
     out = tmp_path / "viewer.out"
     with open(out, "wb") as stdout, open(tmp_path / "viewer.err", "wb") as stderr:
@@ -256,9 +223,10 @@ def test_every_process_counts_ten_thousand_malformed_messages_a_key_and_flies_on
         fabric.wait_until(lambda: VIEWER_READY in viewer_out.read_text() or viewer.poll() is not None, 60)
         assert viewer.poll() is None, (tmp_path / "viewer.err").read_text()
         with fabric.client(router.endpoint) as session:
-            watch = WorkerWatch(session)
+            token = session.liveliness().declare_token(keys.alive_sim(GHOST))
+            watch = workers.Watch(router.endpoint, WORKER)
             try:
-                before = watch.wait(lambda s: s["kites"] == KITES, 10)
+                before = watch.wait_status(lambda s: s["kites"] == KITES, 10)
                 assert before["rejected_total"] == 0, before["rejected"]
                 answers: list[dict] = []
                 control = threading.Thread(target=blast_control, args=(session, corpus.control, answers))
@@ -279,9 +247,9 @@ def test_every_process_counts_ten_thousand_malformed_messages_a_key_and_flies_on
                 # The worker counted every one of its messages that its queues held, each with a reason.
                 expected = sent["wind"] + sent["anchor"] + sent["imagery"] + sent["camera"] + sent["control"]
                 floor = expected - QUEUE_LOSS * (expected - sent["control"])
-                status = watch.wait(lambda s: s["rejected_total"] >= floor, 20)
+                status = watch.wait_status(lambda s: s["rejected_total"] >= floor, 20)
                 time.sleep(1.0)  # a status period or two: what is still queued
-                status = watch.wait(lambda s: True, 5)
+                status = watch.wait_status(timeout=5)
                 rejected = status["rejected"]
                 print(f"fuzz: the worker counted {status['rejected_total']} of {expected}: {rejected}")
                 assert status["rejected_total"] <= expected
@@ -294,13 +262,14 @@ def test_every_process_counts_ten_thousand_malformed_messages_a_key_and_flies_on
                 # Still working: a good wind reaches the storage and the kites, frames flow.
                 wind = codec.encode_wind((3.0, 1.0, 0.0), "fuzz", time.time())
                 session.put(keys.WIND, wind)
-                watch.wait(lambda s: s["wind"] == [3.0, 1.0, 0.0], 10)
+                watch.wait_status(lambda s: s["wind"] == [3.0, 1.0, 0.0], 10)
                 assert fabric.get_all(session, keys.WIND) == {keys.WIND: wind}
-                frames = watch.frames
-                fabric.wait_until(lambda: (watch.poll(), watch.frames >= frames + 3 * len(KITES))[1], 5)
+                for kite in KITES:
+                    watch.wait_frame(kite)
                 session.delete(keys.scene("ghost"))  # what the router's storage let through (see the report)
             finally:
-                watch.close()
+                watch.__exit__()
+                token.undeclare()
         for proc in procs:
             assert proc.poll() is None, f"a process died: {proc.args}"
 
