@@ -47,7 +47,7 @@ import zenoh
 from bench import release
 from bench.network import Statuses, _kites
 from bench.release import fmt
-from bench.viewer import Probe, free_port
+from bench.viewer import Browser, Probe, free_port
 from kite.scene import load_scene
 from piece import fabric, up
 from sim.main import kites_of, replicate
@@ -126,6 +126,17 @@ def camera_seeing_all(kites: int) -> tuple[tuple[float, ...], tuple[float, ...]]
     return position, tuple(float(c) for c in centre)
 
 
+def moves_kites(data: bytes, decompress) -> bool:
+    """Whether a viser message window (its wire format: msgpack lengths, zstd msgpack, binary buffers)
+    carries new kite vertices; ``decompress``: a ``zstandard.ZstdDecompressor``."""
+    import msgspec
+
+    inner_len, packed_len = int.from_bytes(data[:8], "little"), int.from_bytes(data[8:16], "little")
+    window = msgspec.msgpack.decode(decompress.decompress(data[16 : 16 + packed_len], inner_len))
+    return any(m.get("type") == "SceneNodeUpdateMessage" and "vertices" in m.get("updates", {})
+               for m in window["messages"])  # fmt: skip
+
+
 def _client(url: str, position, look_at, counts, connected, stop) -> None:
     """The emulated page's process: viser's handshake and camera, then count the windows with kite vertices."""
     import msgspec
@@ -148,10 +159,7 @@ def _client(url: str, position, look_at, counts, connected, stop) -> None:
                 data = ws.recv(timeout=0.5)
             except TimeoutError:
                 continue
-            inner_len, packed_len = int.from_bytes(data[:8], "little"), int.from_bytes(data[8:16], "little")
-            window = msgspec.msgpack.decode(decompress.decompress(data[16 : 16 + packed_len], inner_len))
-            moved = any(m.get("type") == "SceneNodeUpdateMessage" and "vertices" in m.get("updates", {})
-                        for m in window["messages"])  # fmt: skip
+            moved = moves_kites(data, decompress)
             with counts.get_lock():
                 counts[0] += 1
                 counts[1] += moved
@@ -181,6 +189,26 @@ class Client(Probe):
         return self.counts()[2]
 
 
+class Page(Browser):
+    """``--browser``: headless chromium on the viewer's page (bench.viewer's), its own camera (the viewer's
+    first view); ``counts()`` as ``Client``'s, from the websocket frames the page receives."""
+
+    def __init__(self, url: str, *_camera):
+        import zstandard
+
+        super().__init__(url)
+        self._decompress = zstandard.ZstdDecompressor()
+        self._moved = 0
+
+    def _count(self, payload) -> None:
+        super()._count(payload)
+        if isinstance(payload, bytes) and moves_kites(payload, self._decompress):
+            self._moved += 1
+
+    def counts(self) -> tuple[float, float, float]:
+        return float(self.messages), float(self._moved), float(self.bytes)
+
+
 # -- one try ----------------------------------------------------------------------------------------
 
 
@@ -194,8 +222,8 @@ def _wait_for(path: Path, text: str, proc: subprocess.Popen, timeout: float) -> 
         time.sleep(0.1)
 
 
-def try_kites(kites: int, plan: Plan, folder: Path, progress) -> dict:
-    """Run the piece with ``kites`` kites and one client; what the workers and the client did."""
+def try_kites(kites: int, plan: Plan, folder: Path, progress, browser: bool = False) -> dict:
+    """Run the piece with ``kites`` kites and one client (``browser``: chromium); what the workers and it did."""
     task = progress.add_task(f"{kites} kites: starting kites up", total=None)
     port, endpoint = free_port(), f"tcp/127.0.0.1:{free_port()}"
     out, report = folder / f"up-{kites}.out", folder / f"up-{kites}.json"
@@ -207,7 +235,7 @@ def try_kites(kites: int, plan: Plan, folder: Path, progress) -> dict:
         _wait_for(out, "kites up: open ", proc, READY_TIMEOUT)
         position, look_at = camera_seeing_all(kites)
         with fabric.open_session("client", connect=[endpoint]) as session, \
-                Client(f"http://127.0.0.1:{port}", position, look_at) as client:  # fmt: skip
+                (Page if browser else Client)(f"http://127.0.0.1:{port}", position, look_at) as client:  # fmt: skip
             statuses = Statuses(session)
             workers = [name for name, _, _ in up.plan_workers(load_scene(up.DEFAULT_SCENE), kites, WORKERS)]
             for name in workers:  # the client's camera counts in every worker
@@ -270,12 +298,12 @@ def _row(kites: int, window: dict[str, list[dict]], counts0, counts1, wall: floa
     return row
 
 
-def measure(plan: Plan, progress) -> dict:
+def measure(plan: Plan, progress, browser: bool = False) -> dict:
     rows = []
     with tempfile.TemporaryDirectory(prefix="kites-bench-e2e-") as tmp:
 
         def passes(n: int) -> bool:
-            rows.append(try_kites(n, plan, Path(tmp), progress))
+            rows.append(try_kites(n, plan, Path(tmp), progress, browser))
             return rows[-1]["passed"]
 
         best, tried = largest_passing(plan.lo, plan.hi, plan.step, passes)
@@ -291,8 +319,8 @@ def measure(plan: Plan, progress) -> dict:
             "min_realtime_factor": MIN_REALTIME,
             "min_viewer_fps": MIN_FPS,
             "workers": WORKERS,
-            "client": "emulated viser page (see bench/e2e.py)",
-            "camera": "sees every kite",
+            "client": "headless chromium" if browser else "emulated viser page (see bench/e2e.py)",
+            "camera": "the viewer's first view" if browser else "sees every kite",
         },
         "plan": {"lo": plan.lo, "hi": plan.hi, "step": plan.step, "warmup_s": plan.warmup_s, "seconds": plan.seconds},
     }
@@ -317,6 +345,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--range", nargs=2, type=int, metavar=("LO", "HI"), help="the kites to search between")
     parser.add_argument("--step", type=int, metavar="N", help="stop when the answer is known to within N kites")
     parser.add_argument("--seconds", type=float, metavar="S", help="seconds measured per try")
+    parser.add_argument("--browser", action="store_true",
+                        help="the client is headless chromium (/usr/bin/chromium) in the viewer's first view; "
+                             "on a machine without a GPU it measures SwiftShader")  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> int:
@@ -339,5 +370,9 @@ def run(args: argparse.Namespace) -> int:
         plan = Plan(plan.lo, plan.hi, plan.step, plan.warmup_s, args.seconds)
     zenoh.init_log_from_env_or("error")
     note = f"; kites up --workers {WORKERS}, {plan.lo} to {plan.hi} kites, {plan.seconds:g} s a try"
-    release.run_benchmark(args, release.full_kite(), lambda progress: measure(plan, progress), print_tables, note)
+
+    def measuring(progress) -> dict:
+        return measure(plan, progress, args.browser)
+
+    release.run_benchmark(args, release.full_kite(), measuring, print_tables, note)
     return 0
