@@ -10,6 +10,11 @@ loads the cached compilation) and touches the memory.
 Real time: a flock of K kites keeps up when it makes 1/dt flock steps per simulated second,
 i.e. K / dt kite-steps per second; we measure at each candidate K rather than extrapolating
 from one kite, because memory traffic and thread balance change with K.
+
+The distance from this CPU's limits: the flops and bytes of one kite step are counted from the
+kernel's loops (``kernels.verlet_step_cost``) and, at each row's rate, compared with peaks
+measured here and now by small numba loops on the same threads: FMA chains (the compute peak
+numba's code reaches), and a triad a = b + s c in arrays sized for L1, for L2 and for memory.
 """
 
 from __future__ import annotations
@@ -20,11 +25,14 @@ from dataclasses import dataclass
 
 import numba
 import numpy as np
+from numba import njit, prange
 
 from bench import accuracy, release
 from bench.release import FRAME_S, T_END, fmt
+from kite.kernels import verlet_step_cost
 from kite.spec import KiteSpec
 from kite.stability import auto_dt
+from kite.topology import build_topology
 
 INTEGRATOR = "verlet"  # Flock's default
 DTYPE = np.float32  # Flock's default
@@ -46,6 +54,8 @@ class Plan:
     realtime_tolerance: float  # stop the search when hi - lo <= this fraction of lo
     reference_dt: float  # s, of the accuracy reference for the real-time setting's error
     t_end: float  # s, when that error is measured
+    peak_seconds: float = 0.2  # each peak measurement runs about this long (the best of PEAK_REPEATS)
+    memory_floats: int = 32 << 20  # float32 elements per triad array for the memory bandwidth (128 MB)
 
 
 def full_plan() -> Plan:
@@ -63,7 +73,9 @@ def quick_plan() -> Plan:
 def smoke_plan() -> Plan:
     """For the test suite: a small kite, a few kites, moments of timing."""
     t_end = 0.25
-    return Plan(release.quick_kite(), (1, 4), (1, 2), 0.05, (1, 16), 0.5, release.snap_dt(1e-5, t_end), t_end)
+    return Plan(
+        release.quick_kite(), (1, 4), (1, 2), 0.05, (1, 16), 0.5, release.snap_dt(1e-5, t_end), t_end, 0.02, 1 << 20
+    )
 
 
 @dataclass(frozen=True)
@@ -94,6 +106,122 @@ def steps_per_second(
                 break
         rates.append(steps / elapsed)
     return Rate(float(np.median(rates)), max(rates))
+
+
+# -- this CPU's limits ------------------------------------------------------------------------
+
+_PEAK = dict(cache=True, fastmath=True, error_model="numpy", nogil=True)
+PEAK_REPEATS = 3
+FMA_CHAIN = 16  # dependent FMAs per element per pass in _fma_chains
+L1_FLOATS = 2 * 1024  # per thread and array: 3 arrays of 8 KB stay in a 48 KB L1
+L2_FLOATS = 32 * 1024  # 3 arrays of 128 KB: past L1, well inside a 2 MB L2
+
+
+@njit(parallel=True, **_PEAK)
+def _fma_chains(y, a, b, passes):
+    """Each element of y (one row per thread) through FMA_CHAIN dependent FMAs per pass. The
+    elements are independent chains, enough of them to keep every FMA unit busy."""
+    for t in prange(y.shape[0]):
+        row = y[t]
+        for _ in range(passes):
+            for i in range(row.shape[0]):
+                v = row[i]
+                v = v * a + b
+                v = v * a + b
+                v = v * a + b
+                v = v * a + b
+                v = v * a + b
+                v = v * a + b
+                v = v * a + b
+                v = v * a + b
+                v = v * a + b
+                v = v * a + b
+                v = v * a + b
+                v = v * a + b
+                v = v * a + b
+                v = v * a + b
+                v = v * a + b
+                v = v * a + b
+                row[i] = v
+
+
+@njit(parallel=True, **_PEAK)
+def _triad(a, b, c, s, passes):
+    """a = b + s c over each thread's row of (T, n) arrays, ``passes`` times."""
+    for t in prange(a.shape[0]):
+        at, bt, ct = a[t], b[t], c[t]
+        for _ in range(passes):
+            for i in range(at.shape[0]):
+                at[i] = bt[i] + s * ct[i]
+
+
+def _best_rate(run, work: float, seconds: float) -> float:
+    """``work`` units / s of ``run(passes)``: passes doubled until a call lasts ``seconds`` (so a parallel
+    call's start-up is a small part of it), then the best of PEAK_REPEATS calls."""
+    run(1)  # compile (or load the cache) and touch the memory
+    passes, elapsed = 1, 0.0
+    while passes < 1 << 40:
+        t0 = time.perf_counter()
+        run(passes)
+        elapsed = time.perf_counter() - t0
+        if elapsed >= seconds:
+            break
+        passes *= 2
+    best = work * passes / elapsed
+    for _ in range(PEAK_REPEATS - 1):
+        t0 = time.perf_counter()
+        run(passes)
+        best = max(best, work * passes / (time.perf_counter() - t0))
+    return best
+
+
+def measure_peaks(threads: int, seconds: float, memory_floats: int) -> dict:
+    """This CPU's compute peak (float32 flop/s) and triad bandwidths (bytes/s) on ``threads`` threads."""
+    numba.set_num_threads(threads)
+    f32 = np.float32
+    y = np.ones((threads, 4096), f32)
+    peaks = {"threads": threads}
+    peaks["flop_s"] = _best_rate(lambda n: _fma_chains(y, f32(0.999), f32(1e-3), n), 2 * FMA_CHAIN * y.size, seconds)
+    for level, n in (("l1", L1_FLOATS), ("l2", L2_FLOATS), ("memory", max(1, memory_floats // threads))):
+        a, b, c = (np.full((threads, n), 1.0, f32) for _ in range(3))
+        # A triad moves 12 bytes an element: two loads and a store (write-allocate not counted).
+        run = lambda passes, a=a, b=b, c=c: _triad(a, b, c, f32(0.5), passes)  # noqa: E731
+        peaks[f"{level}_bytes_s"] = _best_rate(run, 12 * a.size, seconds)
+    return peaks
+
+
+def limits(spec: KiteSpec, rows: list[dict], peaks: dict[int, dict], frame_steps: int) -> dict:
+    """Each row's distance from the peaks: flop/s and bytes/s reached, as fractions of the measured peaks."""
+    topo = build_topology(spec)
+    itemsize = np.dtype(DTYPE).itemsize
+    flops, core_bytes = verlet_step_cost(topo.n_points, len(topo.springs), len(topo.triangles), itemsize)
+    # Between calls only x, its compensation and v live in memory: each call reads and writes them
+    # once in the kernel and once more in the guard's backup copy.
+    state_bytes = 4 * 9 * topo.n_points * itemsize / frame_steps
+    out = []
+    for r in rows:
+        peak = peaks[r["threads"]]
+        rate = r["kite_steps_per_s"]
+        out.append(
+            {
+                "kites": r["kites"],
+                "threads": r["threads"],
+                "flop_s": flops * rate,
+                "flop_fraction": flops * rate / peak["flop_s"],
+                "core_bytes_s": core_bytes * rate,
+                "l1_fraction": core_bytes * rate / peak["l1_bytes_s"],
+                "l2_fraction": core_bytes * rate / peak["l2_bytes_s"],
+                "state_bytes_s": state_bytes * rate,
+                "memory_fraction": state_bytes * rate / peak["memory_bytes_s"],
+            }
+        )
+    return {
+        "flops_per_kite_step": flops,
+        "core_bytes_per_kite_step": core_bytes,
+        "state_bytes_per_kite_step": state_bytes,
+        "peaks": [peaks[t] for t in sorted(peaks)],
+        "rows": out,
+    }
 
 
 def realtime_kites(plan: Plan, rate_at, needed: float, progress) -> tuple[int, bool, list[dict]]:
@@ -172,6 +300,12 @@ def measure(plan: Plan, progress) -> dict:
             plan, lambda k: steps_per_second(spec, INTEGRATOR, k, most, plan.seconds), 1.0 / dt, progress
         )
 
+        task = progress.add_task("this CPU's peaks", total=len(plan.threads))
+        peaks = {}
+        for threads in plan.threads:
+            peaks[threads] = measure_peaks(threads, plan.peak_seconds, plan.memory_floats)
+            progress.advance(task)
+
         task = progress.add_task("midpoint, 1 kite, 1 thread", total=2)
         midpoint = {}
         for dtype in (np.float32, np.float64):
@@ -208,6 +342,7 @@ def measure(plan: Plan, progress) -> dict:
         "realtime_rms_error_m": error,
         "realtime_rms_error_m_float64": error64,
         "realtime_error": {"dt": error_dt, "t_end_s": plan.t_end, "reference_dt": plan.reference_dt},
+        "limits": limits(spec, rows, peaks, max(1, round(FRAME_S / dt))),
         "midpoint_steps_per_s_1_kite_1_thread": best_midpoint,
         "midpoint_steps_per_s_1_kite_1_thread_by_dtype": midpoint,
         "midpoint_dt": auto_dt(spec, "midpoint"),
@@ -248,6 +383,44 @@ def print_tables(result: dict) -> None:
     for p in result["realtime_search"]:
         s.add_row(str(p["kites"]), fmt(p["steps_per_s"], 4), fmt(p["kite_steps_per_s"], 4), fmt(p["realtime"]))
     console.print(s)
+
+    lim = result["limits"]
+    caption = (
+        f"one kite step: {lim['flops_per_kite_step']:,} flops, {lim['core_bytes_per_kite_step']:,} bytes loaded "
+        f"and stored by the core, {lim['state_bytes_per_kite_step']:,.0f} bytes of state to and from memory. "
+        "Peaks measured now: "
+        + "; ".join(
+            f"{p['threads']} thread{'s' * (p['threads'] > 1)}: {p['flop_s'] / 1e9:.3g} GFLOP/s (FMA), triad L1 "
+            f"{p['l1_bytes_s'] / 1e9:.3g}, L2 {p['l2_bytes_s'] / 1e9:.3g}, memory {p['memory_bytes_s'] / 1e9:.3g} GB/s"
+            for p in lim["peaks"]
+        )
+    )
+    d = release.table(
+        "Distance from this CPU's limits",
+        "kites",
+        "threads",
+        "GFLOP/s",
+        "of FMA peak",
+        "core GB/s",
+        "of L1 triad",
+        "of L2 triad",
+        "state GB/s",
+        "of memory triad",
+        caption=caption,
+    )
+    for r in lim["rows"]:
+        d.add_row(
+            str(r["kites"]),
+            str(r["threads"]),
+            fmt(r["flop_s"] / 1e9, 3),
+            f"{r['flop_fraction']:.1%}",
+            fmt(r["core_bytes_s"] / 1e9, 3),
+            f"{r['l1_fraction']:.1%}",
+            f"{r['l2_fraction']:.1%}",
+            fmt(r["state_bytes_s"] / 1e9, 3),
+            f"{r['memory_fraction']:.1%}",
+        )
+    console.print(d)
 
     e = result["realtime_error"]
     f = result["floors"]

@@ -270,6 +270,21 @@ def _step_verlet(x, xl, v, ws, tmp, g, p):
             ad[i] = and_[i]
 
 
+def verlet_step_cost(n_points: int, n_springs: int, n_triangles: int, itemsize: int = 4) -> tuple[int, int]:
+    """(flops, bytes) of one verlet step of one undamped kite, as the loops above execute it.
+
+    Counted from the code, per point (gravity and drag, the division by the mass, the two
+    verlet loops with the compensated move), per spring (the force, then adding it into both
+    ends) and per triangle (the wind, then adding it into three corners). An FMA counts as two
+    flops, a square root or a division as one. Bytes are the loads and stores the loops issue
+    (``itemsize`` each): what the core moves to and from L1/L2, since one kite's state and
+    scratch (~50 KB) stay in the caches for a whole call; keep these in step with the loops.
+    """
+    flops = 45 * n_points + 27 * n_springs + 61 * n_triangles
+    words = 50 * n_points + 29 * n_springs + 48 * n_triangles
+    return flops, words * itemsize
+
+
 @njit(**_FAST)
 def _step_rk4(x, xl, v, ws, tmp, g, p):
     a, xs, vs, sx, sv = ws[0], ws[1], ws[2], ws[3], ws[4]

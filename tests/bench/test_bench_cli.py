@@ -14,6 +14,8 @@ import numpy as np
 import pytest
 
 from bench import accuracy, release
+from kite.kernels import verlet_step_cost
+from kite.topology import build_topology
 from piece.cli import main
 
 
@@ -65,6 +67,23 @@ def test_capacity_reports_steps_per_second_and_realtime_kites(tmp_path):
     assert result["midpoint_steps_per_s_1_kite_1_thread"] > 0
     assert set(result["midpoint_steps_per_s_1_kite_1_thread_by_dtype"]) == {"float32", "float64"}
     assert result["integrator"] == "verlet" and result["dtype"] == "float32"
+
+    # The distance from this CPU's limits: counted work per kite step against peaks measured in the run.
+    lim = result["limits"]
+    topo = build_topology(release.quick_kite())
+    flops, core_bytes = verlet_step_cost(topo.n_points, len(topo.springs), len(topo.triangles))
+    assert lim["flops_per_kite_step"] == flops and lim["core_bytes_per_kite_step"] == core_bytes
+    assert 0 < lim["state_bytes_per_kite_step"] < core_bytes
+    assert [p["threads"] for p in lim["peaks"]] == [1, 2]
+    for p in lim["peaks"]:
+        assert min(p["flop_s"], p["l1_bytes_s"], p["l2_bytes_s"], p["memory_bytes_s"]) > 0  # no timings: shared machine
+    peaks = {p["threads"]: p for p in lim["peaks"]}
+    by = {(r["kites"], r["threads"]): r for r in result["rows"]}
+    for r in lim["rows"]:
+        rate = by[(r["kites"], r["threads"])]["kite_steps_per_s"]
+        assert r["flop_s"] == pytest.approx(flops * rate)
+        assert r["flop_fraction"] == pytest.approx(r["flop_s"] / peaks[r["threads"]]["flop_s"])
+        assert r["l2_fraction"] == pytest.approx(core_bytes * rate / peaks[r["threads"]]["l2_bytes_s"])
 
 
 def test_stress_reports_stability_with_and_without_guard_and_stable_dt(tmp_path):
