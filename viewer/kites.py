@@ -15,6 +15,7 @@ vertices. A frame then costs one copy per kite into ``P`` and one take for all c
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 from dataclasses import dataclass
 from functools import lru_cache
@@ -102,42 +103,96 @@ def build_layout(kites: list[KiteLook]) -> Layout:
                   tuple(owner), gather_all, bounds)  # fmt: skip
 
 
+MM = 1000.0  # vertices travel as int16 millimetres: the meshes are scaled by 1 / MM
+MM_LIMIT = 32767.0  # mm: the int16 range; a mesh with a point farther out goes as float32 millimetres
+
+
+@njit(cache=True, nogil=True, fastmath=True)
+def _quantize(flat, q, limit):  # pragma: no cover - compiled
+    """q = round(flat * MM) clipped to +-limit, as int16; returns whether a value was clipped.
+
+    flat: (3P,) float32, m. One straight loop, so LLVM vectorizes it (about 20 ns a point).
+    """
+    outside = False
+    for i in range(len(flat)):
+        v = flat[i] * np.float32(MM)
+        outside |= (v > limit) | (v < -limit)
+        v = min(max(v, -limit), limit)
+        q[i] = np.int16(np.int32(v + np.float32(32768.5)) - 32768)  # round half up, without a libm call
+    return outside
+
+
 @njit(cache=True, nogil=True)
-def _gather_changed(positions, gather, bounds, last, out, changed):  # pragma: no cover - compiled
-    """out = positions[gather], and changed[c]: whether mesh c's rows of out differ from last's."""
-    for c in range(len(bounds) - 1):
-        moved = False
-        for i in range(bounds[c], bounds[c + 1]):
-            p = gather[i]
-            for j in range(3):
-                v = positions[p, j]
-                if v != last[i, j]:
-                    moved = True
-                out[i, j] = v
-        changed[c] = moved
+def _moved(q, last, offsets, moved):  # pragma: no cover - compiled
+    """moved[k]: whether kite k's points (rows offsets[k]:offsets[k + 1] of (P, 3) q) differ from last's.
+
+    Stops at a kite's first difference, which for a flying kite is its first coordinate.
+    """
+    for k in range(len(offsets) - 1):
+        moved[k] = False
+        for i in range(offsets[k] * 3, offsets[k + 1] * 3):
+            if q[i] != last[i]:
+                moved[k] = True
+                break
+
+
+@njit(cache=True, nogil=True)
+def _gather(q, gather, out):  # pragma: no cover - compiled
+    """out = q[gather] for (P, 3) int16 q: a row is 6 bytes, so three scalar copies beat np.take's row copy."""
+    for i in range(len(gather)):
+        p = gather[i]
+        out[i, 0] = q[p, 0]
+        out[i, 1] = q[p, 1]
+        out[i, 2] = q[p, 2]
+
+
+@dataclasses.dataclass
+class VerticesUpdate(_messages.SceneNodeUpdateMessage):
+    """viser's ``SceneNodeUpdateMessage`` of one mesh's ``vertices``, serialized without viser's walk.
+
+    viser's ``as_serializable_dict`` walks every field against its type hints (about 17 us a
+    message, ten messages a frame); this one knows its shape and writes the same dict
+    (``tests/viewer/test_kites_draw.py`` compares the two). On the wire it is a
+    ``SceneNodeUpdateMessage``: the browser never sees this class's name.
+    """
+
+    def as_serializable_dict(self, binary_buffers: list | None = None) -> dict:
+        vertices = self.updates["vertices"]
+        if binary_buffers is None:
+            data = vertices.data
+        else:
+            data = {"__binary_index": len(binary_buffers), "dtype": vertices.dtype.str}
+            binary_buffers.append(vertices.data)
+        return {"name": self.name, "updates": {"vertices": data}, "owner": self.owner,
+                "type": "SceneNodeUpdateMessage"}  # fmt: skip
+
+
+WIRE_DTYPES = (np.dtype(np.int16), np.dtype(np.float32))
 
 
 def send_vertices(handle, vertices: np.ndarray) -> None:
-    """``handle.vertices = vertices`` for a viser 1.1 mesh handle, without copying ``vertices``.
+    """``handle.vertices = vertices`` for a viser 1.1 mesh handle, without casting or copying ``vertices``.
 
-    ``vertices``: (V, 3) float32 C-contiguous, of the handle's current shape, owned by the
-    caller and never written again (viser keeps it as the handle's state and as the update
-    for clients that connect later). ``handle.vertices = ...`` queues the same
-    ``SceneNodeUpdateMessage``, but casts ``vertices``, compares it with the current array,
-    copies it into that array and copies it again for the message (a snapshot, in case the
-    caller reuses its array), about 25 us a mesh of 4,000 vertices. Unlike the setter it
-    does not skip an unchanged array (``KiteMeshes.draw`` does); like it, a removed handle
-    raises.
+    ``vertices``: (V, 3) int16 or float32, C-contiguous, of the handle's current shape, owned
+    by the caller and never written again (viser keeps it as the handle's state and as the
+    update for clients that connect later). ``handle.vertices = ...`` queues the same
+    ``SceneNodeUpdateMessage``, but casts ``vertices`` to float32, compares it with the
+    current array, copies it into that array and copies it again for the message (a snapshot,
+    in case the caller reuses its array), about 25 us a mesh of 4,000 vertices. The browser
+    takes any typed array as a mesh's positions (viser's ``syncBufferGeometry`` reallocates
+    the GL buffer when the type changes), so int16 millimetres under a mesh scale of 1 / MM
+    draw like float32 metres at half the bytes. Unlike the setter it does not skip an
+    unchanged array (``KiteMeshes.draw`` does); like it, a removed handle raises.
     """
     impl = handle._impl
     if impl.removed:
         raise RuntimeError(f"Cannot assign to 'vertices' on a removed {type(handle).__name__}.")
     current = impl.props.vertices
-    if current.shape != vertices.shape or vertices.dtype != np.float32 or not vertices.flags.c_contiguous:
+    if current.shape != vertices.shape or vertices.dtype not in WIRE_DTYPES or not vertices.flags.c_contiguous:
         handle.vertices = vertices  # viser's own path (casts and copies)
         return
     impl.props.vertices = vertices
-    impl.api._queue_scene_message(_messages.SceneNodeUpdateMessage(impl.name, {"vertices": vertices}))
+    impl.api._queue_scene_message(VerticesUpdate(impl.name, {"vertices": vertices}))
 
 
 class KiteMeshes:
@@ -148,6 +203,11 @@ class KiteMeshes:
     never shows a kite with some colours moved and others not, and viser's event loop is
     woken once a frame instead of once a mesh. ``on_click(mesh_index, event)`` is called for a
     click on any of them.
+
+    Vertices are millimetres (each mesh is scaled by 1 / MM), sent as int16: frames arrive on
+    a 1 mm grid (``kite.codec``'s dpcm8), so nothing is lost, and a frame of 100 kites is
+    248 kB instead of 497 kB. A mesh with a point more than 32.767 m from the origin goes as
+    float32 millimetres for that frame.
     """
 
     ROOT = "/kites"
@@ -158,7 +218,9 @@ class KiteMeshes:
         self._on_click = on_click
         self._handles: list = []
         self.layout: Layout | None = None
-        self._last: np.ndarray | None = None  # the vertices last drawn, every mesh's end to end
+        self._members = np.zeros((0, 0), bool)  # (C, K): whether mesh c draws some of kite k
+        self._q = np.zeros(0, np.int16)  # (3P,) the stacked kites in mm as last drawn
+        self._q_next = np.zeros(0, np.int16)  # (3P,) the next frame's, swapped with _q
         self._pool: list[np.ndarray] = []  # see _frame_buffer
 
     def show(self, layout: Layout, positions: np.ndarray) -> None:
@@ -166,18 +228,21 @@ class KiteMeshes:
             handle.remove()
         self._handles = []
         self.layout = layout
-        every = np.take(positions, layout.gather_all, axis=0).astype(np.float32, copy=False)
-        self._last = every
-        if len(every):  # compile (or load) draw's kernel now rather than at the first draw
-            _gather_changed(every[:1], layout.gather_all[:1] * 0, layout.bounds[:2] * 0, every[:1], every[:1].copy(),
-                            np.empty(1, bool))  # fmt: skip
+        positions = np.ascontiguousarray(positions, np.float32)
+        self._members = np.zeros((len(layout.colours), len(layout.names)), bool)
+        for c, owner in enumerate(layout.owner):
+            self._members[c, owner] = True
+        self._q = np.empty(3 * layout.n_points, np.int16)
+        self._q_next = np.empty_like(self._q)
+        _quantize(positions.reshape(-1), self._q, np.float32(MM_LIMIT))
         for c, colour in enumerate(layout.colours):
             handle = self._scene.add_mesh_simple(
                 f"{self.ROOT}/colour-{c}",
-                vertices=every[layout.bounds[c] : layout.bounds[c + 1]],
+                vertices=np.take(positions, layout.gather[c], axis=0) * np.float32(MM),
                 faces=layout.faces[c],
                 color=tuple(int(x) for x in colour),
                 side="double",
+                scale=1.0 / MM,
                 cast_shadow=False,
                 receive_shadow=False,
             )
@@ -192,50 +257,58 @@ class KiteMeshes:
         return clicked
 
     def draw(self, positions: np.ndarray) -> None:
-        """positions: (layout.n_points, 3) float32, the stacked kites.
+        """positions: (layout.n_points, 3) float32, the stacked kites, m.
 
-        All meshes' vertices are one take (``np.take`` is 5x faster than ``positions[gather]``)
-        into a float32 array of ``_frame_buffer``, and mesh c gets the C-contiguous row slice
-        ``bounds[c]:bounds[c + 1]`` of it, which viser serializes without a copy. A mesh whose
-        vertices did not change since the last draw is not sent (as viser's setter does, but
-        compared during the gather, ``_gather_changed``, instead of one ``np.array_equal`` a
-        mesh), and the others through ``send_vertices``.
+        Three compiled passes: the points to int16 mm (``_quantize``), which kites moved since
+        the last draw (``_moved``), and every mesh's vertices gathered end to end into an
+        array of ``_frame_buffer`` (``_gather``). Mesh c gets the C-contiguous row slice
+        ``bounds[c]:bounds[c + 1]`` of it, which viser serializes without a copy, through
+        ``send_vertices``; a mesh none of whose kites moved is not sent (as viser's setter
+        skips an equal array, but decided per kite instead of one ``np.array_equal`` a mesh).
         """
         layout = self.layout
         if not self._handles:
             return
+        positions = np.ascontiguousarray(positions, np.float32)
+        q, last = self._q_next, self._q
+        clipped = _quantize(positions.reshape(-1), q, np.float32(MM_LIMIT))
+        moved = np.empty(len(layout.names), bool)
+        _moved(q, last, layout.offsets, moved)
+        self._q, self._q_next = q, last
+        changed = (self._members & moved).any(axis=1)
+        wide = np.zeros(len(self._handles), bool)
+        if clipped:
+            far = np.maximum.reduceat(np.abs(positions).max(axis=1), layout.offsets[:-1]) * MM > MM_LIMIT
+            wide = (self._members & far).any(axis=1)
+        if not changed.any() and not wide.any():
+            return
         every = self._frame_buffer(len(layout.gather_all))
+        _gather(q.reshape(-1, 3), layout.gather_all, every)
         bounds = layout.bounds
-        last = self._last
-        if last is None or last.shape != every.shape or positions.dtype != np.float32:
-            np.take(positions, layout.gather_all, axis=0, out=every)
-            changed = np.ones(len(self._handles), bool)
-        else:
-            changed = np.empty(len(self._handles), bool)
-            _gather_changed(positions, layout.gather_all, bounds, last, every, changed)
-        self._last = every
         with self._server.atomic():
             for c, handle in enumerate(self._handles):
-                if changed[c]:
+                if wide[c]:
+                    send_vertices(handle, np.take(positions, layout.gather[c], axis=0) * np.float32(MM))
+                elif changed[c]:
                     send_vertices(handle, every[bounds[c] : bounds[c + 1]])
 
     POOL = 4
 
     def _frame_buffer(self, n: int) -> np.ndarray:
-        """A (n, 3) float32 array that nothing but this pool refers to, to write a frame into.
+        """A (n, 3) int16 array that nothing but this pool refers to, to write a frame into.
 
         Each frame's vertices must be a fresh array: viser keeps views of it (the handles'
         state, the queued update, the latest update kept for clients that connect later) and
-        serializes them later from its own thread. But a fresh 500 kB array a frame is page
-        faults on each first touch, and those cost more than the take. So the pool keeps
-        ``POOL`` arrays, and one is reused only once no view of it is left anywhere: every
-        numpy view holds a reference to its base array, so ``sys.getrefcount`` then counts
-        only the pool's own reference (and the call's argument).
+        serializes them later from its own thread. But a fresh array a frame is page faults
+        on each first touch, and those cost more than the gather. So the pool keeps ``POOL``
+        arrays, and one is reused only once no view of it is left anywhere: every numpy view
+        holds a reference to its base array, so ``sys.getrefcount`` then counts only the
+        pool's own reference (and the call's argument).
         """
         for buffer in self._pool:
             if buffer.shape[0] == n and sys.getrefcount(buffer) <= 3:  # the pool, `buffer`, the argument
                 return buffer
-        buffer = np.empty((n, 3), np.float32)
+        buffer = np.empty((n, 3), np.int16)
         self._pool = [b for b in self._pool if b.shape[0] == n][-(self.POOL - 1) :] + [buffer]
         return buffer
 

@@ -1,12 +1,13 @@
-"""KiteMeshes.draw on a real viser server: what it sends, what it skips, and that it never
-overwrites an array viser still holds."""
+"""KiteMeshes.draw on a real viser server: what it sends (int16 millimetres), what it skips,
+and that it never overwrites an array viser still holds."""
 
 import numpy as np
 import pytest
 import viser
+from viser import _messages
 
 import viewer.kites as kites_module
-from viewer.kites import KiteMeshes, build_layout, look
+from viewer.kites import MM, KiteMeshes, VerticesUpdate, build_layout, look
 
 
 @pytest.fixture
@@ -23,16 +24,54 @@ def layout_and_positions(n=6):
     return layout, positions
 
 
-def test_draw_gives_each_mesh_its_gathered_vertices(server):
+def millimetres(positions, gather):
+    return np.floor(np.take(positions, gather, axis=0).astype(np.float64) * MM + 0.5)
+
+
+def test_draw_gives_each_mesh_its_gathered_vertices_in_int16_millimetres(server):
     layout, positions = layout_and_positions()
     meshes = KiteMeshes(server)
     meshes.show(layout, positions)
+    for handle in meshes._handles:
+        assert handle.scale == 1.0 / MM
     for _step in range(3):
         positions = positions + np.float32(0.5)
         meshes.draw(positions)
         for handle, gather in zip(meshes._handles, layout.gather, strict=True):
+            assert handle.vertices.dtype == np.int16
+            assert np.array_equal(handle.vertices, millimetres(positions, gather))
+            assert np.abs(handle.vertices / MM - np.take(positions, gather, axis=0)).max() <= 0.0005 + 1e-6
+
+
+def test_a_mesh_with_a_point_beyond_the_int16_range_goes_as_float32_millimetres(server):
+    layout, positions = layout_and_positions()
+    meshes = KiteMeshes(server)
+    meshes.show(layout, positions)
+    far = positions.copy()
+    far[layout.offsets[1]] = (40.0, -3.0, 2.0)  # m: 40,000 mm does not fit an int16
+    meshes.draw(far)
+    for c, (handle, gather) in enumerate(zip(meshes._handles, layout.gather, strict=True)):
+        if 1 in layout.owner[c]:  # a mesh drawing some of kite 1
             assert handle.vertices.dtype == np.float32
-            assert np.array_equal(handle.vertices, np.take(positions, gather, axis=0))
+            assert np.allclose(handle.vertices, np.take(far, gather, axis=0) * MM)
+        else:
+            assert handle.vertices.dtype == np.float32  # not moved: still as shown
+    meshes.draw(positions)  # back in range
+    for handle, gather in zip(meshes._handles, layout.gather, strict=True):
+        if handle.vertices.dtype == np.int16:
+            assert np.array_equal(handle.vertices, millimetres(positions, gather))
+    assert any(h.vertices.dtype == np.int16 for h in meshes._handles)
+
+
+def test_the_vertices_message_serializes_as_viser_would_serialize_it():
+    vertices = np.arange(12, dtype=np.int16).reshape(4, 3)
+    ours = VerticesUpdate("/kites/colour-3", {"vertices": vertices})
+    theirs = _messages.SceneNodeUpdateMessage("/kites/colour-3", {"vertices": vertices})
+    ours.owner = theirs.owner = "scope-7"
+    for buffers in (None, []):
+        mine, viser_buffers = ours.as_serializable_dict(buffers), [] if buffers is not None else None
+        assert mine == theirs.as_serializable_dict(viser_buffers)
+    assert ours.redundancy_key() == theirs.redundancy_key()
 
 
 def test_only_the_meshes_that_moved_are_sent(server, monkeypatch):
@@ -52,7 +91,7 @@ def test_only_the_meshes_that_moved_are_sent(server, monkeypatch):
     moved = positions.copy()
     moved[layout.offsets[2]] += 1.0  # one point of kite 2
     meshes.draw(moved)
-    want = [c for c, g in enumerate(layout.gather) if layout.offsets[2] in g]
+    want = [c for c, owner in enumerate(layout.owner) if 2 in owner]  # the meshes drawing some of kite 2
     assert sent == want and want
     sent.clear()
     meshes.draw(moved)
@@ -64,11 +103,11 @@ def test_a_frame_viser_still_holds_is_never_overwritten(server):
     meshes = KiteMeshes(server)
     meshes.show(layout, positions)
     kept = []
-    for step in range(12):
+    for step in range(1, 13):
         frame = positions + np.float32(step)
         meshes.draw(frame)
         if step % 3 == 0:  # like a queued message or a late client's backlog: a view of that frame
             kept.append((step, meshes._handles[0].vertices))
     for step, view in kept:
-        assert np.array_equal(view, np.take(positions + np.float32(step), layout.gather[0], axis=0))
+        assert np.array_equal(view, millimetres(positions + np.float32(step), layout.gather[0]))
     assert len(meshes._pool) <= KiteMeshes.POOL
