@@ -199,6 +199,16 @@ def test_a_viewers_client_camera_reaches_the_worker_and_hides_what_it_does_not_s
         with Client(f"http://127.0.0.1:{port}", (4.0, 5.0, 3.0), (4.0, 20.0, 2.0)):
             status = watch.wait_status(lambda s: len(s["cameras"]) == 1 and s["kites_unseen"] == len(HIDDEN), 15.0)
             assert status["cameras"][0].startswith("skiptest-")
+            # A worker that starts while the camera stands still learns it too: the viewer repeats a still pose.
+            scene = tmp_path / "late.toml"
+            scene.write_text('[[kites]]\nname = "late-seen"\nhead = [0.0, 20.0, 2.5]\n\n'
+                             '[[kites]]\nname = "late-hidden"\nhead = [0.0, -20.0, 2.5]\n')  # fmt: skip
+            late = start_worker(tmp_path, router.endpoint, "late", scene)
+            try:
+                with Watch(router.endpoint, "late") as late_watch:
+                    late_watch.wait_status(lambda s: s["cameras"] == status["cameras"] and s["kites_unseen"] == 1)
+            finally:
+                assert fabric.stop(late.proc) == 0, late.output()
         # The page closed: the viewer drops its token, and everything goes out at the full rate again.
         watch.wait_status(lambda s: s["cameras"] == [] and s["kites_unseen"] == 0, 10.0)
     finally:
