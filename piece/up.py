@@ -283,6 +283,9 @@ def _announce(children, endpoint, args, scene_path, workers) -> None:
         url = next((w for line in viewer.lines for w in line.split() if w.startswith("http://")), None)
         print(f"kites up: open {url or f'http://{host}:{args.port}'} in a browser (Ctrl-C stops everything)",
               flush=True)  # fmt: skip
+        local = args.host in ("127.0.0.1", "localhost", "::1")
+        print(f"kites up: the viewer binds {args.host}: " + ("only this machine can open it (--host 0.0.0.0 lets the "
+              "network in)" if local else "other machines can open it"), flush=True)  # fmt: skip
 
 
 def _supervise(children: list[Child], errors: list[str]) -> None:
