@@ -26,10 +26,12 @@ The faults, what is done, and when the piece counts as recovered:
 - ``browser-frozen``: a chromium page on the viewer; SIGSTOP chromium while the scene
   streams. The viewer drops the client (its token ``kites/alive/display/<client>`` goes)
   within 30 s, and the viewer's resident memory grows at most 10% meanwhile.
-- ``tab-unfocused``: a chromium page on the viewer, without focus (another tab in front and
-  playwright's focus emulation off, so ``document.hasFocus()`` is false, as in a kiosk whose
-  window is not active); SIGKILL the viewer, `kites up` restarts it. The page is connected
-  again (viser's connected icon) within 30 s of the new viewer's ready line.
+- ``tab-unfocused``: a chromium page on the viewer without focus (another tab in front, and
+  ``document.hasFocus()`` false for the page: see ``UNFOCUSED``); SIGKILL the viewer, `kites
+  up` restarts it. The page is back (a second display client, after the headless watcher, in
+  the new viewer's liveliness tokens) within 30 s of the new viewer's ready line. The control,
+  ``tab-focused`` (not run by default), is the same with the page focused: viser's page
+  retries then, and the harness sees it come back.
 
 ``--quick`` runs each fault once (under two minutes of faults, for CI); without it, each is run
 ``--trials`` times (default 3) and the worst recovery is reported.
@@ -66,13 +68,19 @@ FROZEN_WATCH = 40.0  # s: how long a frozen browser is watched (quick: DROP_FLOO
 MEMORY_FLOOR = 0.10  # growth of the viewer's RSS while a browser is frozen
 CHROMIUM = "/usr/bin/chromium"
 CONNECTED = "svg.tabler-icon-cloud-check"  # viser's title bar icon while its websocket is connected
+# A tab without focus, as viser's page sees it (it retries a lost connection only while
+# document.hasFocus()). Another tab in front is not enough under playwright, which tells every
+# page it has focus, and with its focus emulation off chromium still gave the viewer's page
+# focus now and then; so the page is told, before its own script runs, that it has none.
+UNFOCUSED = "document.hasFocus = () => false;"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quick", action="store_true", help="each fault once (for CI: a few minutes in all)")
     parser.add_argument("--json", type=Path, metavar="PATH", help="write the results as JSON")
-    parser.add_argument("--faults", nargs="+", choices=FAULTS, default=list(FAULTS), metavar="FAULT",
-                        help=f"which faults to run, in order (default all: {', '.join(FAULTS)})")  # fmt: skip
+    parser.add_argument("--faults", nargs="+", choices=[*FAULTS, "tab-focused"], default=list(FAULTS),
+                        metavar="FAULT", help=f"which faults to run, in order (default all: {', '.join(FAULTS)}; "
+                                              "tab-focused: the control for tab-unfocused)")  # fmt: skip
     parser.add_argument("--kites", type=int, default=12, help="kites the piece flies (default 12)")
     parser.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
     parser.add_argument("--trials", type=int, default=3, help="runs of each fault without --quick (default 3)")
@@ -296,11 +304,14 @@ class Chromium:
     def pids(self) -> list[int]:
         return [pid for pid in descendants(os.getpid()) if "chromium" in (cmdline(pid) or [""])[0]]
 
-    def open(self, live: Live, context=None):
-        """A page on the viewer, once connected: (page, its client name in the key space)."""
+    def open(self, live: Live, context=None, script: str | None = None):
+        """A page on the viewer (running ``script`` before the page's own), once connected: (page, its
+        client name in the key space)."""
         before = set(live.seen.displays)
         context = context or self.browser.new_context(viewport={"width": 1280, "height": 800})
         page = context.new_page()
+        if script:
+            page.add_init_script(script)
         page.set_default_timeout(60_000)
         page.goto(live.piece.url)
         page.wait_for_selector(CONNECTED)
@@ -367,49 +378,69 @@ def _rss_sleep(pid: int, pause: float) -> int:
 
 
 def tab_unfocused(live: Live) -> dict:
+    return _tab_after_restart(live, unfocused=True)
+
+
+def tab_focused(live: Live) -> dict:
+    """The control for ``tab-unfocused``: the same with the page in front and focused (viser's page retries)."""
+    return _tab_after_restart(live, unfocused=False)
+
+
+def _tab_after_restart(live: Live, unfocused: bool) -> dict:
+    fault = "tab-unfocused" if unfocused else "tab-focused"
     with Chromium() as chromium:
         context = chromium.browser.new_context(viewport={"width": 1280, "height": 800})
-        page, name = chromium.open(live, context)
-        other = context.new_page()
-        other.set_content("<title>another tab</title><p>the kiosk's other tab</p>")
-        other.bring_to_front()
-        # playwright tells every page it has focus; a real background tab has none
-        context.new_cdp_session(page).send("Emulation.setFocusEmulationEnabled", {"enabled": False})
+        page, name = chromium.open(live, context, UNFOCUSED if unfocused else None)
+        if unfocused:
+            other = context.new_page()
+            other.set_content("<title>another tab</title><p>the kiosk's other tab</p>")
+            other.bring_to_front()
         focused = bool(page.evaluate("document.hasFocus()"))
+        if focused == unfocused:
+            raise RuntimeError(f"the page's document.hasFocus() stayed {focused}: the fault could not be set up")
         viewer = live.pid("viewer")
-        displays = set(live.seen.displays)
+        connects = live.client.connects
         t0 = time.monotonic()
         os.kill(viewer, signal.SIGKILL)
-        # The page may take a while to notice (a background tab's script once stalled for 30 s here).
-        lost = until(lambda: page.locator(CONNECTED).count() == 0, 60.0)
         ready = live.piece.wait_line(r"http://", 90.0, since=t0, child="viewer")
-        if ready is None or lost is None:
-            what = "the viewer was not restarted within 90 s" if ready is None else "the page never lost its connection"
-            return {"fault": "tab-unfocused", "recovered": False, "recovery_s": None, "error": what}
+        if ready is None:
+            return {"fault": fault, "recovered": False, "recovery_s": None,
+                    "error": "the viewer was not restarted within 90 s"}  # fmt: skip
         t_ready = ready[0]
-        t_back = until(lambda: page.locator(CONNECTED).count() > 0, RESUME_FLOOR + max(0.0, lost - t_ready))
-        t_back = t_back and max(t_back, t_ready)
-        clients_after = sorted(set(live.seen.displays) - displays)
-        still_unfocused = not page.evaluate("document.hasFocus()")
-    back_s = _since(t_back, t_ready)
+
+        def clients() -> list[tuple[float, str]]:
+            """(when, name) of each display client the new viewer announced, first token of each."""
+            first: dict[str, float] = {}
+            for t, kind, n, what in list(live.seen.events):
+                if t > t_ready and kind == "display" and what == "put":
+                    first.setdefault(n, t)
+            return sorted((t, n) for n, t in first.items())
+
+        # Two clients come back: the headless watcher (it retries every 0.1 s) and, if it retries, the page.
+        # Read from the viewer's liveliness tokens, not from the page: a SwiftShader page's script can
+        # stall for 30 s after its viewer goes, and so can anything asked of it.
+        t_back = until(lambda: len(clients()) >= 2, RESUME_FLOOR)
+        back = clients()
+    back_s = _since(back[1][0], t_ready) if t_back is not None else None
     return {
-        "fault": "tab-unfocused",
-        "recovered": back_s is not None and back_s <= RESUME_FLOOR and not focused,
+        "fault": fault,
+        "recovered": back_s is not None and back_s <= RESUME_FLOOR and focused != unfocused,
         "recovery_s": back_s,
         "client_before": name,
         "page_had_focus": focused,
-        "page_still_without_focus": still_unfocused,
-        "page_saw_the_loss_s": _since(lost, t0),
         "viewer_ready_after_kill_s": round(t_ready - t0, 3),
+        "watcher_back_s": _since(back[0][0], t_ready) if back else None,
+        "watcher_reconnected": live.client.connects > connects,
         "page_connected_again_s": back_s,
-        "new_display_clients": len(clients_after),  # this page's and the headless watcher's, once both are back
+        "clients_back": len(back),
         "floor_s": RESUME_FLOOR,
         "measured_from": "the restarted viewer's ready line",
+        "observed_through": "the new viewer's display liveliness tokens (the page's and the watcher's)",
     }
 
 
 RUNS = {"worker-sigkill": worker_sigkill, "router-restart": router_restart, "link-cut": link_cut,
-        "browser-frozen": browser_frozen, "tab-unfocused": tab_unfocused}  # fmt: skip
+        "browser-frozen": browser_frozen, "tab-unfocused": tab_unfocused, "tab-focused": tab_focused}  # fmt: skip
 
 
 def worst(trials: list[dict]) -> dict:

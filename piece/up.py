@@ -40,7 +40,9 @@ DEFAULT_SCENE = ROOT / "scenes" / "igrid2002.toml"
 SITES = ("Chicago", "Vancouver", "Tokyo", "Virginia", "Amsterdam", "Singapore", "Fukuoka", "Paris")
 READY_TIMEOUT = 120.0  # s: a first start compiles the numba kernels
 STOP_TIMEOUT = 10.0  # s each child gets to stop before it is killed
-RESTART_PAUSE = (1.0, 30.0)  # s: first pause before a restart, and the longest
+# s: the first pause before a restart (doubling with each failure in a row), and the longest. Short,
+# because a killed worker's kites should fly again within 5 s and a worker takes 2 to 5 s to start.
+RESTART_PAUSE = (0.25, 30.0)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
