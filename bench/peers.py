@@ -8,7 +8,7 @@ kite count we report
 
 - steps per second (flock steps, each advancing every kite), the median of ``WINDOWS`` windows
   over the flight's calls after the first (and more calls, if the flight was shorter than the
-  timing asks);
+  timing asks), and the CPU time of a kite step (all the process's threads);
 - ``compile_s``: the first call (building the kites and one step) with every compiler's cache
   pointed at an empty folder (numba's ``NUMBA_CACHE_DIR``, Taichi's offline cache off, Warp's
   kernel cache dir), except in the test suite's --smoke run;
@@ -116,12 +116,20 @@ def _factory(impl: str, cache_dir: Path, cold: bool):
     raise ValueError(f"impl: must be one of {', '.join(IMPLS)}, got {impl!r}")
 
 
-def _threads(impl: str) -> int:
-    if impl == "warp":
-        return 1  # Warp runs CPU kernels on the calling thread
-    if impl == "numpy":
-        return 1
+def _threads(impl: str, n_kites: int) -> int:
+    """The threads ``impl`` steps ``n_kites`` kites on."""
+    if impl in ("warp", "numpy"):
+        return 1  # Warp runs CPU kernels on the calling thread; numpy's element-wise loops are serial
+    if impl == "ours" and n_kites == 1:
+        return 1  # one kite is stepped on the calling thread (kernels.advance_serial)
     return os.cpu_count() or 1  # numba's and Taichi's thread pools default to every core
+
+
+def _timed_call(kites, n_steps: int) -> tuple[int, float, float]:
+    """(steps, wall s, CPU s of every thread of this process) of ``kites.step(n_steps)``."""
+    t0, c0 = time.perf_counter(), time.process_time()
+    kites.step(n_steps)
+    return n_steps, time.perf_counter() - t0, time.process_time() - c0
 
 
 def measure_one(impl: str, plan: Plan, out: Path) -> list[dict]:
@@ -140,21 +148,19 @@ def measure_one(impl: str, plan: Plan, out: Path) -> list[dict]:
         kites.step(1)
         compile_s = time.perf_counter() - t0
         done, calls = 1, []
+
         while done < n_total:
             n = min(chunk, n_total - done)
-            t0 = time.perf_counter()
-            kites.step(n)
-            calls.append((n, time.perf_counter() - t0))
+            calls.append(_timed_call(kites, n))
             done += n
         np.save(out / f"{impl}-{k}.npy", np.asarray(kites.positions(), np.float64))
-        while sum(e for _, e in calls) < plan.seconds or len(calls) < WINDOWS:
-            t0 = time.perf_counter()
-            kites.step(chunk)
-            calls.append((chunk, time.perf_counter() - t0))
+        while sum(c[1] for c in calls) < plan.seconds or len(calls) < WINDOWS:
+            calls.append(_timed_call(kites, chunk))
         rates = []
         for window in np.array_split(np.arange(len(calls)), WINDOWS):
             steps = sum(calls[i][0] for i in window)
             rates.append(steps / sum(calls[i][1] for i in window))
+        cpu_per_kite_step = sum(c[2] for c in calls) / (k * sum(c[0] for c in calls))
         rows.append(
             {
                 "impl": impl,
@@ -162,7 +168,10 @@ def measure_one(impl: str, plan: Plan, out: Path) -> list[dict]:
                 "steps_per_s": float(np.median(rates)),
                 "kite_steps_per_s": k * float(np.median(rates)),
                 "compile_s": compile_s + (runtime_s if k == plan.kites[0] else 0.0),
-                "threads": _threads(impl),
+                # What a kite step costs in CPU time, waiting threads included: steadier than the
+                # rate on a busy machine, where a parallel call waits for its threads to be scheduled.
+                "cpu_us_per_kite_step": 1e6 * cpu_per_kite_step,
+                "threads": _threads(impl, k),
                 "steps": done,
             }
         )
@@ -258,6 +267,7 @@ def print_tables(result: dict) -> None:
         "threads",
         "steps/s",
         "kite-steps/s",
+        "CPU us/kite-step",
         "first call (s)",
         "max diff from ours (m)",
     )
@@ -268,6 +278,7 @@ def print_tables(result: dict) -> None:
             str(r["threads"]),
             fmt(r["steps_per_s"], 4),
             fmt(r["kite_steps_per_s"], 4),
+            fmt(r["cpu_us_per_kite_step"], 3),
             fmt(r["compile_s"], 3),
             fmt(r["max_diff_m"], 2),
         )

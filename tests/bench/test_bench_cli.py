@@ -151,7 +151,7 @@ def test_peers_fly_the_same_kite_and_name_the_missing_ones(tmp_path, capsys):
     assert {"ours", "numpy"} <= {r["impl"] for r in rows}
     for r in rows:
         assert {"impl", "kites", "steps_per_s", "compile_s", "max_diff_m"} <= set(r)
-        assert r["steps_per_s"] > 0 and r["compile_s"] > 0
+        assert r["steps_per_s"] > 0 and r["compile_s"] > 0 and r["cpu_us_per_kite_step"] > 0
         assert r["steps"] == round(result["t_end_s"] / result["dt"])
         # The same model: every implementation ends within a few float32 spacings of ours.
         assert 0 <= r["max_diff_m"] < 1e-4
