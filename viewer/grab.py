@@ -1,5 +1,9 @@
 """Grab a kite: pick it (from the list or by clicking it), move its head with a gizmo, change its imagery.
 
+A click picks the kite with a point within ``PICK_RADIUS`` of the click's ray (a click
+elsewhere picks nothing). Clicks come from the whole scene, not from the kite meshes: a mesh
+with a click handler would take every press in front of the wand's and the grab's gizmos.
+
 The gizmo appears at the picked kite's head. Dragging it puts an anchor command,
 ``kites/sim/<worker>/<kite>/anchor`` (``codec.encode_anchor``), at most ``RATE_HZ`` times a
 second with the final position always sent; the worker moves the kite's pinned points there
@@ -20,6 +24,7 @@ from viewer.throttle import Throttle
 
 NONE = "(none)"
 RATE_HZ = 20.0  # anchor puts per second at most
+PICK_RADIUS = 0.25  # m from a click's ray to the nearest point of the kite it picks
 
 
 @dataclass(frozen=True)
@@ -32,8 +37,9 @@ class Target:
     imagery: str
 
 
-def nearest_kite(positions: np.ndarray, offsets: np.ndarray, origin, direction) -> int | None:
-    """The kite (index into ``offsets``) with the point nearest to the ray ``origin + t direction``, t >= 0.
+def nearest_kite(positions: np.ndarray, offsets: np.ndarray, origin, direction, within: float = np.inf) -> int | None:
+    """The kite (index into ``offsets``) with the point nearest to the ray ``origin + t direction``, t >= 0,
+    if that point is within ``within`` (m) of the ray; None otherwise.
 
     positions: (P, 3) the stacked kites' points; kite k owns ``positions[offsets[k]:offsets[k + 1]]``.
     """
@@ -46,6 +52,8 @@ def nearest_kite(positions: np.ndarray, offsets: np.ndarray, origin, direction) 
     t = np.maximum(rel @ d, 0.0)
     distance = np.linalg.norm(rel - t[:, None] * d, axis=1)
     point = int(np.argmin(distance))
+    if distance[point] > within:
+        return None
     return int(np.searchsorted(offsets, point, side="right") - 1)
 
 

@@ -201,8 +201,9 @@ class KiteMeshes:
     ``show`` replaces the meshes (a new set of kites or imageries); ``draw`` moves their
     vertices to ``P``, all meshes in one atomic update (``server.atomic``) so that the browser
     never shows a kite with some colours moved and others not, and viser's event loop is
-    woken once a frame instead of once a mesh. ``on_click(mesh_index, event)`` is called for a
-    click on any of them.
+    woken once a frame instead of once a mesh. The meshes take no pointer events: in the
+    browser a node with a click handler is hit-tested and stops the press, so a kite in front
+    of a gizmo would take it; the viewer picks kites from scene-level clicks instead.
 
     Vertices are millimetres (each mesh is scaled by 1 / MM), sent as int16: frames arrive on
     a 1 mm grid (``kite.codec``'s dpcm8), so nothing is lost, and a frame of 100 kites is
@@ -212,10 +213,9 @@ class KiteMeshes:
 
     ROOT = "/kites"
 
-    def __init__(self, server, on_click=None):
+    def __init__(self, server):
         self._server = server
         self._scene = server.scene
-        self._on_click = on_click
         self._handles: list = []
         self.layout: Layout | None = None
         self._members = np.zeros((0, 0), bool)  # (C, K): whether mesh c draws some of kite k
@@ -246,15 +246,7 @@ class KiteMeshes:
                 cast_shadow=False,
                 receive_shadow=False,
             )
-            if self._on_click is not None:
-                handle.on_click(self._click_callback(c))
             self._handles.append(handle)
-
-    def _click_callback(self, c: int):
-        async def clicked(event) -> None:
-            self._on_click(c, event)
-
-        return clicked
 
     def draw(self, positions: np.ndarray) -> None:
         """positions: (layout.n_points, 3) float32, the stacked kites, m.

@@ -8,7 +8,8 @@ the Zenoh session, in that order, and exits 0.
 
 The parts, each in its own module: ``feed`` (what arrives), ``kites`` (merged meshes),
 ``imagery`` (patterns), ``scene`` (the room), ``wand`` (wind and traces), ``avatars``
-(tracked cameras), ``grab`` (picking and moving a kite), ``hud`` (the network made visible).
+(tracked cameras), ``grab`` (picking and moving a kite), ``hud`` (the network made visible),
+``watchdog`` (a frozen browser is dropped), ``page`` (viser's page, reconnecting without focus).
 ``Viewer`` wires them together and owns the render loop: one thread at ``FPS`` that takes
 the newest frames, decodes them, moves the meshes and paces everything else.
 """
@@ -36,11 +37,12 @@ from piece import fabric
 from viewer import imagery
 from viewer.avatars import Avatars
 from viewer.feed import Entry, Feed
-from viewer.grab import Grab, Target, nearest_kite
+from viewer.grab import PICK_RADIUS, Grab, Target, nearest_kite
 from viewer.hud import PERIOD_S, Hud, KiteLine
 from viewer.kites import KiteMeshes, build_layout, look
 from viewer.scene import build_room
 from viewer.wand import Traces, Wand
+from viewer.watchdog import Watchdog
 
 log = logging.getLogger("kites.viewer")
 
@@ -71,7 +73,8 @@ class Viewer:
         self.rejections = Rejections(log)
         self.feed = Feed(session, self.rejections)
         build_room(server)
-        self.meshes = KiteMeshes(server, on_click=self._on_mesh_click)
+        self.meshes = KiteMeshes(server)
+        server.scene.on_click()(self._on_scene_click)
         self.traces = Traces(server.scene)
         self.avatars = Avatars(session, viewer_id, self.feed)
         with server.gui.add_folder("Wind wand"):
@@ -80,6 +83,7 @@ class Viewer:
             self.grab = Grab(server, imagery.names(), self._locate, self._put_anchor, self._put_imagery,
                              self.avatars.client_name)  # fmt: skip
         self.hud = Hud(server)
+        self.watchdog = Watchdog(server, lambda client_id: f"{viewer_id}-{client_id}")
         server.on_client_connect(self.avatars.connect)
         server.on_client_disconnect(self.avatars.disconnect)
         self._positions: dict[str, np.ndarray] = {}  # kite -> (N, 3) float32, its latest decoded frame
@@ -139,7 +143,7 @@ class Viewer:
                 "frames_received": self.feed.frames_received, "frames_decoded": self.perf["decoded"],
                 "ticks_per_s": self.perf["ticks"] / elapsed, "decode_fraction": self.perf["decode_s"] / elapsed,
                 "draw_fraction": self.perf["draw_s"] / elapsed, "rejected": self.rejections.as_dict(),
-                "seconds": elapsed}  # fmt: skip
+                "clients_dropped": self.watchdog.as_list(), "seconds": elapsed}  # fmt: skip
 
     def positions(self, kite: str) -> np.ndarray | None:
         """(N, 3) the latest drawn frame of ``kite``."""
@@ -187,11 +191,11 @@ class Viewer:
             head = tuple(float(c) for c in positions.reshape(rows, cols, 3)[:, 0].mean(axis=0))
         return Target(kite, worker, head, self._imagery_of(kite, entry))
 
-    def _on_mesh_click(self, _mesh: int, event) -> None:
+    async def _on_scene_click(self, event) -> None:
         layout = self.meshes.layout
         if layout is None:
             return
-        k = nearest_kite(self._stacked, layout.offsets, event.ray_origin, event.ray_direction)
+        k = nearest_kite(self._stacked, layout.offsets, event.ray_origin, event.ray_direction, within=PICK_RADIUS)
         if k is not None:
             self.grab.pick(layout.names[k])
 
@@ -254,6 +258,7 @@ class Viewer:
         self.wand.poll(now)
         self.grab.poll(now)
         self.avatars.poll(now)
+        self.watchdog.poll(now)
         if now - last["traces"] >= 1.0 / TRACES_HZ:
             self.traces.step(min(now - last["traces"], 0.1), self.wand.velocity)
             last["traces"] = now
@@ -262,6 +267,7 @@ class Viewer:
             last["avatars"] = now
         if now - last["hud"] >= PERIOD_S:
             self._update_hud(entries)
+            self._show_flown_wind()
             last["hud"] = now
 
     def _rebuild(self, shown: tuple) -> None:
@@ -279,6 +285,25 @@ class Viewer:
         self._shown = shown
         self.kites_seen.update(kite for kite, *_rest in shown)
         self.grab.set_kites([kite for kite, *_rest in shown])
+
+    def _show_flown_wind(self) -> None:
+        """Until a wind is stored, the wand shows the wind the workers fly in: their scene's own
+        (each worker's status says which), rather than a still air that is not there."""
+        if self.wand.by_person:
+            return
+        with self.feed.lock:
+            if self.feed.wind is not None:
+                return
+            flown = [s.get("wind") for w, s in sorted(self.feed.status.items()) if w in self.feed.workers]
+        flown = [w for w in flown if isinstance(w, (list, tuple)) and len(w) == 3]
+        if not flown:
+            return
+        try:
+            velocity = tuple(float(c) for c in flown[0])
+        except (TypeError, ValueError):
+            return
+        if all(np.isfinite(velocity)) and (velocity != self.wand.velocity or not self.wand.note):
+            self.wand.follow(velocity, note="the scene's wind (none stored)")
 
     def _update_hud(self, entries: dict[str, Entry]) -> None:
         wall = time.time()
@@ -298,6 +323,8 @@ class Viewer:
             f" and draw {self.perf['draw_s'] / elapsed * 100:.1f} % of a core · {self.rejections.total} rejected"
             f" · {len(self.client_names())} browsers"
         )
+        if self.watchdog.dropped:
+            line += f" · {len(self.watchdog.dropped)} dropped (frozen)"
         picked = self.selected_kite
         self.hud.update(wall, lines, status, picked, line)
 
@@ -329,7 +356,7 @@ def _open(endpoint: str, stop: threading.Event) -> zenoh.Session | None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import viser
+    from viewer.page import close_page, viser_server
 
     if not logging.getLogger().handlers:
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -345,7 +372,7 @@ def run(args: argparse.Namespace) -> int:
         if session is None:
             return 0 if stop.is_set() else 1
         with session:
-            server = viser.ViserServer(host=args.host, port=args.port, label="Kites", verbose=False)
+            server = viser_server(args.host, args.port, label="Kites")
             try:
                 with Viewer(session, server, viewer_id) as viewer:
                     print(f"viewer: http://{args.host}:{server.get_port()}", flush=True)
@@ -363,7 +390,7 @@ def run(args: argparse.Namespace) -> int:
                         args.report.parent.mkdir(parents=True, exist_ok=True)
                         args.report.write_text(json.dumps(viewer.report(), indent=2))
             finally:
-                server.stop()
+                close_page(server)
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)

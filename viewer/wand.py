@@ -59,6 +59,8 @@ class Wand:
         self._client_name = client_name  # ClientHandle -> its name in the key space
         self.throttle = Throttle(rate_hz, lambda wind: send(*wind))
         self.velocity = (0.0, 0.0, 0.0)
+        self.by_person = False  # whether a person here set the wind (then only stored winds move the wand)
+        self.note = ""  # where the wind shown came from, when it is not a stored one
         self.gizmo = server.scene.add_transform_controls(
             "/wand", scale=0.9, disable_axes=True, disable_sliders=True, depth_test=False, position=POSITION
         )
@@ -77,7 +79,8 @@ class Wand:
 
     def _readout(self) -> str:
         v = np.asarray(self.velocity)
-        return f"wind **{np.linalg.norm(v):.1f} m/s** toward ({v[0]:+.1f}, {v[1]:+.1f}, {v[2]:+.1f})"
+        line = f"wind **{np.linalg.norm(v):.1f} m/s** toward ({v[0]:+.1f}, {v[1]:+.1f}, {v[2]:+.1f})"
+        return f"{line} · {self.note}" if self.note else line
 
     def _show(self, speed: float) -> None:
         self.arrow.points = self._arrow_points(speed)
@@ -89,6 +92,7 @@ class Wand:
         speed = float(self.slider.value)
         direction = wxyz_direction(self.gizmo.wxyz)
         self.velocity = tuple(float(c) for c in speed * direction)
+        self.by_person, self.note = True, ""
         self._show(speed)
         self.throttle.offer((self.velocity, self._client_name(client)), time.monotonic())
 
@@ -100,8 +104,9 @@ class Wand:
         if event.client is not None:  # None: set from here (follow), not by a person
             self._changed(event.client)
 
-    def follow(self, velocity) -> None:
-        """Show a wind someone else set, without sending it back."""
+    def follow(self, velocity, note: str = "") -> None:
+        """Show a wind someone else set (or the workers fly in: ``note`` says so), without sending it back."""
+        self.note = note
         v = np.asarray(velocity, float)
         speed = float(np.linalg.norm(v))
         self.velocity = tuple(float(c) for c in v)

@@ -58,3 +58,10 @@ def test_a_click_ray_picks_the_kite_it_passes_nearest():
     assert nearest_kite(positions, offsets, origin=(0, 0.5, 10), direction=(0, 0, -2)) == 0
     assert nearest_kite(positions, offsets, origin=(9, 9, 20), direction=(0, 0, -1)) == 2
     assert nearest_kite(np.zeros((0, 3)), np.array([0]), origin=(0, 0, 0), direction=(1, 0, 0)) is None
+
+
+def test_a_click_far_from_every_kite_picks_none():
+    positions = np.array([[0, 0, 0], [0, 1, 0], [5, 0, 0]], np.float32)
+    offsets = np.array([0, 2, 3])
+    assert nearest_kite(positions, offsets, origin=(5, 0.2, 10), direction=(0, 0, -1), within=0.25) == 1
+    assert nearest_kite(positions, offsets, origin=(2.5, 0.5, 10), direction=(0, 0, -1), within=0.25) is None
