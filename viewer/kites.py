@@ -16,6 +16,7 @@ vertices. A frame then costs one copy per kite into ``P`` and one take for all c
 from __future__ import annotations
 
 import dataclasses
+import functools
 import sys
 from dataclasses import dataclass
 from functools import lru_cache
@@ -67,7 +68,12 @@ class Layout:
         return int(self.offsets[-1])
 
     def index(self, name: str) -> int:
-        return self.names.index(name)
+        """Kite ``name``'s place in the stack (a dict, built once: the render loop asks for every fresh kite)."""
+        return self._indices[name]
+
+    @functools.cached_property
+    def _indices(self) -> dict[str, int]:
+        return {name: k for k, name in enumerate(self.names)}
 
 
 def build_layout(kites: list[KiteLook]) -> Layout:
