@@ -56,7 +56,7 @@ DEFAULT_QUANTUM = 0.001  # m
 ENCODINGS = ("dpcm8", "f32")
 ESCAPE = -128
 MAX_SEGMENTS = 64  # segments a frame may be split into
-MAX_COUNTED_KEYS = 64  # distinct keys Rejections counts apart; the rest go under OTHER_KEYS
+MAX_COUNTED_KEYS = 64  # distinct keys Rejections counts apart; then as many shapes; the rest under OTHER_KEYS
 OTHER_KEYS = "(other keys)"
 
 log = logging.getLogger("kites.codec")
@@ -71,12 +71,21 @@ class Rejected(ValueError):
         self.detail = detail
 
 
+def key_shape(key: str) -> str:
+    """``key`` with the chunks that carry names as ``*``: kites/sim/w/k-9/anchor -> kites/sim/*/*/anchor."""
+    parts = str(key).split("/")
+    if len(parts) <= 2:
+        return key
+    return "/".join([*parts[:2], *["*"] * (len(parts) - 3), parts[-1]] if len(parts) > 3 else [*parts[:2], "*"])
+
+
 class Rejections:
     """Counts dropped messages per (key, reason) and logs the first of each.
 
     A sender chooses the keys (an anchor for an invented kite has a key of its own), so after
-    ``MAX_COUNTED_KEYS`` distinct keys the rest are counted together under ``OTHER_KEYS``:
-    a flood of invented keys cannot grow the counters, the log or a status without bound.
+    ``MAX_COUNTED_KEYS`` distinct keys a new one is counted under its shape (``key_shape``:
+    ``kites/sim/*/*/anchor``), and past as many shapes under ``OTHER_KEYS``: a flood of invented
+    keys cannot grow the counters, the log or a status without bound, nor hide later keys.
     """
 
     def __init__(self, logger: logging.Logger = log):
@@ -84,12 +93,20 @@ class Rejections:
         self._keys: set[str] = set()
         self._log = logger
 
+    def _counted_as(self, key: str) -> str:
+        if key in self._keys:
+            return key
+        if len(self._keys) < MAX_COUNTED_KEYS:
+            self._keys.add(key)
+            return key
+        shape = key_shape(key)
+        if shape in self._keys or len(self._keys) < 2 * MAX_COUNTED_KEYS:
+            self._keys.add(shape)
+            return shape
+        return OTHER_KEYS
+
     def add(self, key: str, error: Rejected) -> None:
-        if key not in self._keys:
-            if len(self._keys) < MAX_COUNTED_KEYS:
-                self._keys.add(key)
-            else:
-                key = OTHER_KEYS
+        key = self._counted_as(key)
         first = (key, error.reason) not in self.counts
         self.counts[(key, error.reason)] += 1
         if first:

@@ -121,12 +121,21 @@ def test_key_parsers_raise_only_bad_key(key):
 
 
 def test_rejections_keep_a_bounded_number_of_keys_however_many_are_named(caplog):
-    """A flood of anchors to invented kites must not grow a worker's counters (and its status) without bound."""
+    """A flood of anchors to invented kites must not grow a worker's counters (and its status) without bound,
+    nor hide what comes after it under another key."""
     rejections = codec.Rejections(logging.getLogger("fuzz"))
     with caplog.at_level(logging.WARNING, "fuzz"):
         for i in range(5000):
             rejections.add(keys.anchor("w", f"no-such-{i}"), Rejected("unknown-kite"))
-    assert rejections.total == 5000
-    assert len(rejections.counts) <= codec.MAX_COUNTED_KEYS + 1
-    assert len(caplog.records) <= codec.MAX_COUNTED_KEYS + 1
-    assert rejections.as_dict()[codec.OTHER_KEYS]["unknown-kite"] == 5000 - codec.MAX_COUNTED_KEYS
+        for key in (keys.WIND, keys.control("w"), f"kites/scene/{'x/' * 200}y"):
+            rejections.add(key, Rejected("version"))
+        for i in range(500):
+            rejections.add(f"kites/scene/{'x/' * i}y", Rejected("version"))
+    counts = rejections.as_dict()
+    assert rejections.total == 5000 + 3 + 500
+    assert len(counts) <= 2 * codec.MAX_COUNTED_KEYS + 1
+    assert len(caplog.records) <= 2 * codec.MAX_COUNTED_KEYS + 1
+    assert counts["kites/sim/*/*/anchor"]["unknown-kite"] == 5000 - codec.MAX_COUNTED_KEYS
+    assert counts[keys.WIND] == {"version": 1}
+    assert counts["kites/sim/*/control"] == {"version": 1}
+    assert sum(counts[codec.OTHER_KEYS].values()) > 0

@@ -255,9 +255,10 @@ def test_every_process_counts_ten_thousand_malformed_messages_a_key_and_flies_on
                 assert status["rejected_total"] <= expected
                 assert _sum(rejected, lambda k: k == keys.WIND) >= (1 - QUEUE_LOSS) * sent["wind"]
                 assert _sum(rejected, lambda k: k == keys.CAMERAS_ALL) >= (1 - QUEUE_LOSS) * sent["camera"]
-                assert _sum(rejected, lambda k: k == keys.control(WORKER)) == sent["control"]
+                control_keys = (keys.control(WORKER), codec.key_shape(keys.control(WORKER)))  # after 64 keys, by shape
+                assert _sum(rejected, lambda k: k in control_keys) == sent["control"]
                 assert all(reason for reasons in rejected.values() for reason in reasons)
-                assert len(rejected) <= codec.MAX_COUNTED_KEYS + 1, "the counters grew with the invented keys"
+                assert len(rejected) <= 2 * codec.MAX_COUNTED_KEYS + 1, "the counters grew with the invented keys"
 
                 # Still working: a good wind reaches the storage and the kites, frames flow.
                 wind = codec.encode_wind((3.0, 1.0, 0.0), "fuzz", time.time())
