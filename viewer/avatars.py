@@ -4,7 +4,7 @@ In the CAVE the head tracker told the renderer where the visitor stood. Here eac
 client is a visitor named ``<viewer id>-<client id>``: while it is connected it holds a
 liveliness token ``kites/alive/display/<name>`` and its camera pose goes to
 ``kites/display/<name>/camera`` at most ``RATE_HZ`` times a second (the last pose always
-sent, and a still one again every ``REPEAT_S``). Workers use the poses to send less of what
+sent, and again whenever it has been still for ``REPEAT_S``). Workers use the poses to send less of what
 no one sees; viewers draw every *other* live client, wherever its
 viewer runs, as a small camera frustum with a head and its name. An avatar goes when its
 client's token goes.
@@ -24,7 +24,7 @@ from kite import codec, keys
 from viewer.throttle import Throttle
 
 RATE_HZ = 10.0  # camera puts per second at most, per client
-REPEAT_S = 1.0  # a still camera is put again this often: a worker that starts later learns what is seen
+REPEAT_S = 2.0  # a camera still for this long is put again: a worker that starts later learns what is seen
 COLOURS = [(29, 63, 143), (217, 65, 43), (47, 125, 50), (226, 54, 111), (15, 110, 140), (246, 165, 28)]
 
 
@@ -42,6 +42,7 @@ class _Local:
     throttle: Throttle
     shown: dict[str, tuple[object, float]] = field(default_factory=dict)  # other client -> (frame handle, pose time)
     repeat_at: float = 0.0  # time.monotonic() of the next repeat of a still pose
+    sent: int = 0  # throttle.sent when last looked at
 
 
 class Avatars:
@@ -87,8 +88,9 @@ class Avatars:
     def poll(self, now: float) -> None:
         for local in list(self._local.values()):
             local.throttle.poll(now)
-            if now >= local.repeat_at:
-                local.repeat_at = now + REPEAT_S
+            if local.throttle.sent != local.sent:  # a pose went out: repeat it once it has been still a while
+                local.sent, local.repeat_at = local.throttle.sent, now + REPEAT_S
+            elif now >= local.repeat_at:
                 local.throttle.offer(local.client.camera, now)
 
     def draw(self) -> None:
