@@ -56,7 +56,10 @@ from sim.view import look_at_wxyz
 FPS = 60.0
 WORKERS = 2
 MIN_REALTIME = 0.97  # the workers' sim seconds per wall second, at least
-MIN_FPS = 0.95 * FPS  # vertex updates the client receives per second, at least
+# Vertex updates the client receives per second, at least. Not 60: viser paces its message
+# windows by waiting one window (1/60 s) after each send that finds nothing newer, so the
+# windows drift against the viewer's 60 Hz ticks and now and then carry two ticks at once.
+MIN_FPS = 0.9 * FPS
 CANVAS = (1280, 720)  # px, the client's
 CAMERA_FOV = 1.0  # rad, vertical
 READY_TIMEOUT = 180.0  # s: kites up starts its children one after another; a first start compiles kernels
