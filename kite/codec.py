@@ -45,6 +45,7 @@ import msgpack
 import numpy as np
 from numba import njit
 
+from kite import keys
 from kite.keys import NAME_PATTERN
 from kite.spec import WIND_MAX
 
@@ -71,19 +72,11 @@ class Rejected(ValueError):
         self.detail = detail
 
 
-def key_shape(key: str) -> str:
-    """``key`` with the chunks that carry names as ``*``: kites/sim/w/k-9/anchor -> kites/sim/*/*/anchor."""
-    parts = str(key).split("/")
-    if len(parts) <= 2:
-        return key
-    return "/".join([*parts[:2], *["*"] * (len(parts) - 3), parts[-1]] if len(parts) > 3 else [*parts[:2], "*"])
-
-
 class Rejections:
     """Counts dropped messages per (key, reason) and logs the first of each.
 
     A sender chooses the keys (an anchor for an invented kite has a key of its own), so after
-    ``MAX_COUNTED_KEYS`` distinct keys a new one is counted under its shape (``key_shape``:
+    ``MAX_COUNTED_KEYS`` distinct keys a new one is counted under its shape (``keys.shape``:
     ``kites/sim/*/*/anchor``), and past as many shapes under ``OTHER_KEYS``: a flood of invented
     keys cannot grow the counters, the log or a status without bound, nor hide later keys.
     """
@@ -99,7 +92,7 @@ class Rejections:
         if len(self._keys) < MAX_COUNTED_KEYS:
             self._keys.add(key)
             return key
-        shape = key_shape(key)
+        shape = keys.shape(key)
         if shape in self._keys or len(self._keys) < 2 * MAX_COUNTED_KEYS:
             self._keys.add(shape)
             return shape

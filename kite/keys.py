@@ -38,6 +38,16 @@ ALIVE_SIMS = f"{ROOT}/alive/sim/*"
 ALIVE_DISPLAYS = f"{ROOT}/alive/display/*"
 
 
+# The fixed chunks of the keys above and below; every other chunk of a Kites key is a name.
+WORDS = frozenset({ROOT, "wind", "scene", "sim", "frame", "status", "anchor", "imagery", "control", "display",
+                   "camera", "alive"})  # fmt: skip
+
+
+def shape(key: str) -> str:
+    """``key`` with its names as ``*``: kites/sim/w/k-9/anchor -> kites/sim/*/*/anchor (to count many keys as one)."""
+    return "/".join(c if c in WORDS or c in ("*", "**") else "*" for c in str(key).split("/"))
+
+
 class BadKey(ValueError):
     """A name that cannot be one key chunk, or a key that is not of the expected shape."""
 

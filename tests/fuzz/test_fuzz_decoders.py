@@ -139,3 +139,14 @@ def test_rejections_keep_a_bounded_number_of_keys_however_many_are_named(caplog)
     assert counts[keys.WIND] == {"version": 1}
     assert counts["kites/sim/*/control"] == {"version": 1}
     assert sum(counts[codec.OTHER_KEYS].values()) > 0
+    assert keys.shape(keys.ALIVE_DISPLAYS) == keys.ALIVE_DISPLAYS and keys.shape("kites/alive/sim/x") == keys.ALIVE_SIMS
+    assert all(keys.shape(expr) == expr for expr in (keys.WIND, keys.FRAMES_ALL, keys.CAMERAS_ALL, keys.SCENE_ALL))
+
+
+def test_the_shape_of_every_key_keeps_its_words_and_hides_its_names():
+    builders = (keys.scene, keys.frame, keys.status, keys.anchor, keys.imagery, keys.control, keys.camera,
+                keys.alive_sim, keys.alive_display)  # fmt: skip
+    for build in builders:
+        n = build.__code__.co_argcount
+        shaped = keys.shape(build(*["name-x"] * n))
+        assert "name-x" not in shaped and shaped.count("*") == n, shaped

@@ -18,6 +18,8 @@ router drops none, on:
 | ``kites/sim/ghost/<kite>/frame`` | viewer | malformed frames from a worker that looks alive |
 | ``kites/sim/ghost/status`` | viewer | malformed status |
 | ``kites/scene/ghost`` | router storage, viewer | malformed scene entries |
+| ``kites/alive/sim/*``, ``kites/alive/display/*`` | viewer; worker (displays) | TOKENS liveliness tokens |
+|   |   | whose names are not names |
 
 The worker's command queues hold 256 samples a frame (60 frames/s), so puts are paced at
 RATE per key and control queries kept at most CONTROL_WINDOW in flight: every message then
@@ -61,6 +63,7 @@ RATE = 1_000  # messages/s per key family: a worker drains its queues (256 each)
 # on a loaded machine (load 9 on 2 cores) a stall of the worker's loop past 0.25 s loses some.
 QUEUE_LOSS = 0.02
 CONTROL_WINDOW = 32  # control queries in flight (the worker's queue holds 64)
+TOKENS = 500  # liveliness tokens with bad names, of workers and of displays (each a PUT and a DELETE)
 HUGE = 64 << 10  # bytes: a payload this big is sent once, not cycled
 WORKER = "w"
 SCENE = workers.DEFAULT_SCENE
@@ -180,6 +183,21 @@ def blast_puts(session: zenoh.Session, corpus: Corpus) -> None:
             time.sleep(ahead)
 
 
+def blast_tokens(session: zenoh.Session) -> None:
+    """TOKENS liveliness tokens of workers and of displays whose names are not names, declared then withdrawn."""
+    alive = session.liveliness()
+    tokens = []
+    for start in range(0, TOKENS, 50):  # 50 of each a 50 ms: the worker's queue holds 256 a frame
+        for i in range(start, min(start + 50, TOKENS)):
+            tokens += [alive.declare_token(f"kites/alive/sim/not.a.name-{i}"),
+                       alive.declare_token(f"kites/alive/display/not.a.name-{i}")]  # fmt: skip
+        time.sleep(0.05)
+    for start in range(0, len(tokens), 100):
+        for token in tokens[start : start + 100]:
+            token.undeclare()
+        time.sleep(0.05)
+
+
 def blast_control(session: zenoh.Session, requests: list[bytes], answers: list[dict]) -> None:
     pending: deque = deque()
 
@@ -233,6 +251,7 @@ def test_every_process_counts_ten_thousand_malformed_messages_a_key_and_flies_on
                 t1 = time.perf_counter()
                 control.start()
                 blast_puts(session, corpus)
+                blast_tokens(session)
                 control.join(60)
                 blast_s = time.perf_counter() - t1
                 sent = {family: len(messages) for family, messages in corpus.puts.items()}
@@ -245,7 +264,9 @@ def test_every_process_counts_ten_thousand_malformed_messages_a_key_and_flies_on
                 assert len(answers) == sent["control"]
                 assert all(a.get("ok") is False and a.get("error") for a in answers)
                 # The worker counted every one of its messages that its queues held, each with a reason.
+                sent["tokens"] = 2 * TOKENS  # each one's appearance and withdrawal, on each of the two expressions
                 expected = sent["wind"] + sent["anchor"] + sent["imagery"] + sent["camera"] + sent["control"]
+                expected += sent["tokens"]
                 floor = expected - QUEUE_LOSS * (expected - sent["control"])
                 status = watch.wait_status(lambda s: s["rejected_total"] >= floor, 20)
                 time.sleep(1.0)  # a status period or two: what is still queued
@@ -255,7 +276,8 @@ def test_every_process_counts_ten_thousand_malformed_messages_a_key_and_flies_on
                 assert status["rejected_total"] <= expected
                 assert _sum(rejected, lambda k: k == keys.WIND) >= (1 - QUEUE_LOSS) * sent["wind"]
                 assert _sum(rejected, lambda k: k == keys.CAMERAS_ALL) >= (1 - QUEUE_LOSS) * sent["camera"]
-                control_keys = (keys.control(WORKER), codec.key_shape(keys.control(WORKER)))  # after 64 keys, by shape
+                assert _sum(rejected, lambda k: k == keys.ALIVE_DISPLAYS) >= (1 - QUEUE_LOSS) * sent["tokens"]
+                control_keys = (keys.control(WORKER), keys.shape(keys.control(WORKER)))  # after 64 keys, by shape
                 assert _sum(rejected, lambda k: k in control_keys) == sent["control"]
                 assert all(reason for reasons in rejected.values() for reason in reasons)
                 assert len(rejected) <= 2 * codec.MAX_COUNTED_KEYS + 1, "the counters grew with the invented keys"
@@ -282,6 +304,8 @@ def test_every_process_counts_ten_thousand_malformed_messages_a_key_and_flies_on
         assert _sum(seen, lambda k: k == keys.CAMERAS_ALL) == sent["camera"]
         assert _sum(seen, lambda k: k == keys.STATUS_ALL) == sent["status"]
         assert _sum(seen, lambda k: k == keys.SCENE_ALL) == sent["scene"]
+        assert _sum(seen, lambda k: k == keys.ALIVE_SIMS) == sent["tokens"]
+        assert _sum(seen, lambda k: k == keys.ALIVE_DISPLAYS) == sent["tokens"]
         frames_counted = _sum(seen, lambda k: k == keys.FRAMES_ALL or k.endswith("/frame") or k == codec.OTHER_KEYS)
         assert corpus.frames_not_a_map <= frames_counted <= sent["frame"]
         print(f"fuzz: the viewer counted {frames_counted} of {sent['frame']} frames (the rest were overtaken)")
