@@ -68,11 +68,14 @@ FROZEN_WATCH = 40.0  # s: how long a frozen browser is watched (quick: DROP_FLOO
 MEMORY_FLOOR = 0.10  # growth of the viewer's RSS while a browser is frozen
 CHROMIUM = "/usr/bin/chromium"
 CONNECTED = "svg.tabler-icon-cloud-check"  # viser's title bar icon while its websocket is connected
-# A tab without focus, as viser's page sees it (it retries a lost connection only while
-# document.hasFocus()). Another tab in front is not enough under playwright, which tells every
-# page it has focus, and with its focus emulation off chromium still gave the viewer's page
-# focus now and then; so the page is told, before its own script runs, that it has none.
-UNFOCUSED = "document.hasFocus = () => false;"
+# A tab without focus: the browser's own answer to document.hasFocus() is false. Another tab in
+# front is not enough under playwright, which tells every page it has focus, and with its focus
+# emulation off chromium still gave the viewer's page focus now and then; so the browser's answer
+# (Document.prototype.hasFocus) is replaced, before any of the page's scripts, by a false one.
+# viser's page retries a lost connection only while that answer is true; what the viewer serves
+# may answer otherwise (viewer/page.py keeps the browser's answer as document.kitesHasFocus()).
+UNFOCUSED = "Document.prototype.hasFocus = function () { return false; };"
+BROWSER_FOCUS = "(document.kitesHasFocus || document.hasFocus).call(document)"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -333,7 +336,7 @@ def browser_frozen(live: Live) -> dict:
         page, name = chromium.open(live)
         time.sleep(3.0)  # let it stream
         viewer = live.pid("viewer")
-        base = np.median([_rss_sleep(viewer, 0.2) for _ in range(5)])
+        base = float(np.median([_rss_sleep(viewer, 0.2) for _ in range(5)]))
         frozen = chromium.pids()
         t0 = time.monotonic()
         for pid in frozen:
@@ -395,9 +398,10 @@ def _tab_after_restart(live: Live, unfocused: bool) -> dict:
             other = context.new_page()
             other.set_content("<title>another tab</title><p>the kiosk's other tab</p>")
             other.bring_to_front()
-        focused = bool(page.evaluate("document.hasFocus()"))
+        focused = bool(page.evaluate(BROWSER_FOCUS))
         if focused == unfocused:
-            raise RuntimeError(f"the page's document.hasFocus() stayed {focused}: the fault could not be set up")
+            raise RuntimeError(f"the browser's document.hasFocus() stayed {focused}: the fault could not be set up")
+        page_sees_focus = bool(page.evaluate("document.hasFocus()"))  # what viser's script asks
         viewer = live.pid("viewer")
         connects = live.client.connects
         t0 = time.monotonic()
@@ -419,7 +423,7 @@ def _tab_after_restart(live: Live, unfocused: bool) -> dict:
         # Two clients come back: the headless watcher (it retries every 0.1 s) and, if it retries, the page.
         # Read from the viewer's liveliness tokens, not from the page: a SwiftShader page's script can
         # stall for 30 s after its viewer goes, and so can anything asked of it.
-        t_back = until(lambda: len(clients()) >= 2, RESUME_FLOOR)
+        t_back = until(lambda: len(clients()) >= 2, 2 * RESUME_FLOOR)  # watched past the floor, to say how late
         back = clients()
     back_s = _since(back[1][0], t_ready) if t_back is not None else None
     return {
@@ -428,6 +432,7 @@ def _tab_after_restart(live: Live, unfocused: bool) -> dict:
         "recovery_s": back_s,
         "client_before": name,
         "page_had_focus": focused,
+        "page_script_sees_focus": page_sees_focus,
         "viewer_ready_after_kill_s": round(t_ready - t0, 3),
         "watcher_back_s": _since(back[0][0], t_ready) if back else None,
         "watcher_reconnected": live.client.connects > connects,
