@@ -365,6 +365,9 @@ def run(args: argparse.Namespace) -> int:
     if not keys.NAME_PATTERN.fullmatch(viewer_id) or len(viewer_id) > ID_MAX:
         print(f"kites viewer: --viewer-id: must match [A-Za-z0-9_-]{{1,{ID_MAX}}}, got {viewer_id!r}", file=sys.stderr)
         return 2
+    if not 0 <= args.port <= 65535:  # viser's server thread dies on any other, and the viewer then hangs
+        print(f"kites viewer: --port: must be 0 to 65535, got {args.port}", file=sys.stderr)
+        return 2
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:

@@ -97,6 +97,8 @@ BAD_LINES = [
     (["sim", *REQUIRED["sim"], "--kites", "-3"], "--kites: must be 1 to 10000, got -3"),
     (["sim", "--scene", SCENE, "--name", "a/b"], "--name: must match [A-Za-z0-9_-]{1,64}, got 'a/b'"),
     (["viewer", "--port", "eighty"], "argument --port: invalid int value: 'eighty'"),
+    (["viewer", "--port", "70000"], "kites viewer: --port: must be 0 to 65535, got 70000"),
+    (["viewer", "--port", "-5"], "kites viewer: --port: must be 0 to 65535, got -5"),
     (["run", "--scene", SCENE, "--seconds", "inf"], "--seconds: must be a number > 0, got inf"),
     (["up", "--workers", "0"], "--workers: must be 1 to 64, got 0"),
     (["router", "--listen", "not-an-endpoint"], "--listen: not a Zenoh endpoint"),
