@@ -135,6 +135,7 @@ def test_only_the_display_sets_the_stored_wind(router):
                         time.sleep(0.5)  # the stranger may publish nothing: no marker can pass
                     continue
                 session.put(keys.WIND, codec.encode_wind((9.0, 0.0, 0.0), who))
+                session.delete(keys.WIND)  # nor may it take the wind away
                 status.wait_for(_marker(session, who))
             assert winds.got == [], "a worker's or a stranger's wind reached the display"
             assert stored_wind(local).origin == "display", "a denied wind replaced the stored one"
