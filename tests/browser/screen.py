@@ -10,6 +10,7 @@ pose, with the canvas size, is all ``project`` needs to aim the mouse at a point
 from __future__ import annotations
 
 import io
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -180,3 +181,58 @@ def launch(playwright):
         return playwright.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS)
     except Exception as error:
         pytest.fail(f"headless chromium ({CHROMIUM}) did not start: {error}")
+
+
+def parents() -> dict[int, int]:
+    """Every process's parent, from /proc."""
+    out = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                out[int(entry.name)] = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):  # gone meanwhile
+                continue
+    return out
+
+
+def descendants(pid: int, parent: dict[int, int] | None = None) -> set[int]:
+    """Every process below ``pid`` (children, theirs, ...)."""
+    children: dict[int, list[int]] = {}
+    for child, ppid in (parent or parents()).items():
+        children.setdefault(ppid, []).append(child)
+    found, todo = set(), [pid]
+    while todo:
+        for child in children.get(todo.pop(), []):
+            found.add(child)
+            todo.append(child)
+    return found
+
+
+def chromium_roots() -> set[int]:
+    """The chromium browsers this test process started (through playwright's driver): their first processes."""
+    parent = parents()
+    roots = set()
+    for pid in descendants(os.getpid(), parent):
+        try:
+            command = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")[0]
+        except OSError:
+            continue
+        if command.endswith(b"chromium"):  # the browser itself; its helpers run chrome_crashpad_handler etc.
+            roots.add(pid)
+    return {pid for pid in roots if parent.get(pid) not in roots}
+
+
+def rss_bytes(pid: int) -> int:
+    """Resident memory of process ``pid``."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) * 1024
+    raise RuntimeError(f"no VmRSS for process {pid}")
+
+
+def unfocus(page, other) -> None:
+    """Take the focus from ``page`` as a kiosk window loses it: playwright's focus emulation (which
+    tells every page it has focus) off for it, and ``other``, a page of the same context (one of
+    another context does not take it), brought to the front."""
+    page.context.new_cdp_session(page).send("Emulation.setFocusEmulationEnabled", {"enabled": False})
+    other.bring_to_front()

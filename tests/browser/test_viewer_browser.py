@@ -9,8 +9,14 @@ the key space (the stored wind, the frames, the liveliness tokens, the published
 The mouse is aimed by projecting the gizmos' parts to pixels with the camera pose the viewer
 publishes for the tab (``kites/display/<client>/camera``); their sizes are drei's
 PivotControls geometry for the scales the viewer gives them (``WAND_SCALE``, ``GRAB_SCALE``).
-A gizmo is drawn on top of the kites (``depth_test=False``) but a kite in front of it still
-takes the pointer, so the aim avoids kite points between the camera and the gizmo.
+A gizmo is drawn on top of the kites (``depth_test=False``); the kites take no pointer events
+(the viewer picks them from scene clicks), but the aim still avoids kite points between the
+camera and the gizmo, so that what is pressed is plainly the gizmo. A kite is picked with a
+click on one of its points, the wand's gizmo away from it (the gizmo would take the press).
+
+A second chromium is frozen (SIGSTOP on all its processes) while the scene streams: the viewer
+drops its client within 30 s and its memory stays within 10%. The last test restarts the viewer
+under the main tab without focus (a kiosk's window): it reconnects and shows the kites.
 
 On success the first test writes docs/viewer.png: the twelve kites in the viewer's first view.
 """
@@ -19,6 +25,8 @@ from __future__ import annotations
 
 import functools
 import json
+import os
+import signal
 import subprocess
 import sys
 import time
@@ -64,6 +72,9 @@ GRIP = 0.7 * GRAB_SCALE  # m up the grab gizmo's z arrow: on its grip line, abov
 TURN = np.radians(-75.0)  # how far along its ring the wand is dragged: the tails answer by metres
 SPEED = 3.0  # m/s of the wind the tests set: enough to stream the tails away from the camera
 CLEAR_PX = 12.0  # no kite point nearer the camera may project closer than this to where we press
+
+DROP_S = 30.0  # s: a frozen browser is dropped within this
+RSS_GROWTH = 0.10  # the viewer's resident memory while a browser is frozen grows at most this fraction
 
 # What "kites are shown" means in pixels, at SIZE (measured: each saturated colour of the
 # scene's imageries covers 700 to 20,000 pixels with the kites, at most about 110 without).
@@ -328,7 +339,13 @@ def test_the_canvas_shows_the_kites_in_their_imagery_colours(tab, session, empty
     n = len(scene_kites())
     tab.page.wait_for_function(f"() => document.body.innerText.includes('{n} kites in')", timeout=15000)
 
-    # For the picture: the wand shows the scene's own wind (the worker flies in it while none is stored).
+    # No wind is stored yet: the wand shows the one the worker flies in, the scene's own.
+    assert stored_wind(session) is None
+    speed = f"wind {np.linalg.norm(scene().wind):.1f} m/s"
+    tab.page.wait_for_function(f"() => document.body.innerText.includes('{speed}')", timeout=10000)
+    assert "the scene's wind (none stored)" in tab.page.inner_text("body")
+
+    # For the picture: the same wind, stored.
     put_wind(session, scene().wind)
     tab.page.wait_for_timeout(3000)
     tab.dismiss_notices()
@@ -489,9 +506,15 @@ def test_grabbing_a_kite_moves_its_head_in_the_frames(tab, session, cameras, wat
     clear, kite, grip = max(options, key=lambda o: o[0])
     assert clear >= CLEAR_PX, f"something hides every kite's grab arrow: {sorted(options, key=lambda o: -o[0])[:3]}"
 
-    # Pick it in the GUI's list.
-    tab.page.get_by_label("kite", exact=True).first.click()
-    tab.page.get_by_role("option", name=kite, exact=True).click()
+    # Pick it with a click on one of its points: the one farthest on the screen from every other
+    # kite and from the wand (whose gizmo, drawn on top, would take the press).
+    pixels, depths = screen.project(watch.last(kite).positions, camera)
+    others, _ = screen.project(np.concatenate([kite_points(watch, but=kite), wand]), camera)
+    room = [np.min(np.linalg.norm(others - px, axis=1)) if screen.in_scene(px) and d > 0 else 0.0
+            for px, d in zip(pixels, depths, strict=True)]  # fmt: skip
+    best = int(np.argmax(room))
+    assert room[best] >= CLEAR_PX, f"every point of {kite} is within {room[best]:.0f} px of another kite"
+    tab.page.mouse.click(*pixels[best])
     tab.page.wait_for_function(
         f"() => [...document.querySelectorAll('input')].some(i => i.value === '{kite}')", timeout=10000
     )
@@ -512,13 +535,55 @@ def test_grabbing_a_kite_moves_its_head_in_the_frames(tab, session, cameras, wat
     assert watch.wait_status(timeout=3.0)["anchors"] >= 1
 
 
-def test_a_restarted_viewer_is_found_again_by_the_page(tab, viewer, session, cameras, worker):
-    tab.page.bring_to_front()  # the page only retries a lost connection while its tab has focus
+def test_a_frozen_browser_is_dropped_within_30_s_and_the_viewer_memory_stays_flat(browser, tab, viewer, session,
+                                                                                 cameras, watch):  # fmt: skip
+    before = screen.chromium_roots()
+    other = browser.browser_type.launch(executable_path=screen.CHROMIUM, headless=True, args=screen.ARGS)
+    stopped: set[int] = set()
+    try:
+        frozen = screen.open_tab(other, viewer.url, cameras)  # connected: the scene streams to it
+        frozen.page.wait_for_timeout(1000)
+        (root,) = screen.chromium_roots() - before
+        stopped = {root, *screen.descendants(root)}  # the whole second browser, as a frozen machine's
+        samples = []
+        for _ in range(5):
+            samples.append(screen.rss_bytes(viewer.proc.pid))
+            time.sleep(0.1)
+        base = float(np.median(samples))
+        for pid in stopped:
+            os.kill(pid, signal.SIGSTOP)
+        t0, peak = time.monotonic(), base
+        while frozen.name in alive_displays(session):
+            peak = max(peak, screen.rss_bytes(viewer.proc.pid))
+            assert time.monotonic() - t0 < DROP_S, f"the frozen client {frozen.name} was not dropped in {DROP_S} s"
+            time.sleep(0.5)
+        dropped_s = time.monotonic() - t0
+        assert peak <= base * (1 + RSS_GROWTH), f"the viewer grew from {base / 2**20:.0f} to {peak / 2**20:.0f} MB"
+        assert tab.name in alive_displays(session), "the other page was dropped too"
+        err = viewer.folder / f"viewer-{viewer.starts}.err"
+        assert f"client {frozen.name} dropped: frozen" in err.read_text(), f"no drop line after {dropped_s:.1f} s"
+        tab.page.bring_to_front()
+        tab.page.wait_for_function("() => document.body.innerText.includes('1 dropped (frozen)')", timeout=10000)
+    finally:
+        for pid in stopped:
+            try:
+                os.kill(pid, signal.SIGCONT)
+            except ProcessLookupError:
+                pass
+        other.close()
+
+
+def test_a_restarted_viewer_is_found_again_by_a_page_without_focus(tab, viewer, session, cameras, worker):
+    # A kiosk's window is not the active one: the page must reconnect without focus.
+    front = tab.context.new_page()
+    screen.unfocus(tab.page, front)
+    assert not tab.page.evaluate("document.kitesHasFocus()"), "the page still has the focus"
     camera = cameras.settled(tab.name)
     assert tab.connected()
     assert viewer.stop() == 0
     report = json.loads(viewer.report.read_text())
     assert sorted(report["kites_seen"]) == sorted(scene_kites()) and report["frames_received"] > 0
+    assert len(report["clients_dropped"]) == 1, f"one frozen client was dropped: {report['clients_dropped']}"
 
     # The page keeps its last picture, frozen, and its client's token goes with the viewer.
     tab.page.wait_for_selector(screen.CONNECTED, state="detached", timeout=10000)
@@ -530,7 +595,7 @@ def test_a_restarted_viewer_is_found_again_by_the_page(tab, viewer, session, cam
     put_wind(session, away_from(camera, 70.0))  # the kites fly on unseen, and swing into a new wind
 
     viewer.start()
-    tab.page.bring_to_front()
+    assert not tab.page.evaluate("document.kitesHasFocus()"), "the page got the focus back"
     tab.page.wait_for_selector(screen.CONNECTED, timeout=30000)
     fabric.wait_until(lambda: any(n.startswith(f"{VIEWER_ID}-") for n in alive_displays(session)), 10.0, 0.2)
     first, _ = wait_for_kites(tab)
@@ -542,3 +607,4 @@ def test_a_restarted_viewer_is_found_again_by_the_page(tab, viewer, session, cam
     assert moving > 0.01, f"only {moving:.2%} of the scene moved in 0.5 s after the restart: the kites are not live"
     n = len(scene_kites())
     tab.page.wait_for_function(f"() => document.body.innerText.includes('{n} kites in')", timeout=15000)
+    front.close()
