@@ -548,3 +548,32 @@ def encode_map(fields: dict) -> bytes:
 
 def decode_map(payload) -> dict:
     return _unpack(payload)
+
+
+SPEC_ROWS_COLS_LIMIT = 1000  # points per side of a kite a scene entry may claim
+
+
+def decode_scene_entry(payload, kite: str | None = None) -> dict:
+    """A scene entry (``kites/scene/<kite>``), checked field by field; the map itself is returned.
+
+    ``kite`` (the key's name) must match the entry's own ``kite`` field when it has one.
+    ``worker`` and ``site`` are names or empty, ``head`` three finite numbers, ``heading``
+    a finite angle, ``imagery`` a short string, ``spec`` a map whose ``rows`` and ``cols``
+    (if given) are positive integers.
+    """
+    d = _unpack(payload)
+    name = _name(d, "kite", optional=True)
+    if kite is not None and name is not None and name != kite:
+        raise Rejected("field:kite", f"{name!r} under the key of {kite!r}")
+    for field_name in ("worker", "site"):
+        if _text(d, field_name, 64) and not NAME_PATTERN.fullmatch(d[field_name]):
+            raise Rejected(f"field:{field_name}", f"{d[field_name][:40]!r} is not [A-Za-z0-9_-]{{1,64}}")
+    _vector(d, "head", 3, POSITION_LIMIT, optional=True)
+    _number(d, "heading", -100.0, 100.0, optional=True)
+    _text(d, "imagery")
+    spec = _field(d, "spec", dict, optional=True) or {}
+    for side in ("rows", "cols"):
+        value = spec.get(side)
+        if value is not None and (type(value) is not int or not 1 <= value <= SPEC_ROWS_COLS_LIMIT):
+            raise Rejected("field:spec", f"{side} must be an integer in [1, {SPEC_ROWS_COLS_LIMIT}], got {value!r}")
+    return d

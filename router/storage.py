@@ -5,7 +5,7 @@ storage-manager config is accepted there and silently does nothing), so this sto
 own: a subscriber and a queryable on each key expression of ``kite.keys.STORED``.
 
 - A PUT is validated first (``decode_wind`` for ``kites/wind``; a ``kites/scene/<kite>`` key
-  and ``decode_map`` for scene entries). A bad one is counted and logged once per key and
+  and ``decode_scene_entry`` for scene entries). A bad one is counted and logged once per key and
   reason (``Rejections``) and dropped: it never replaces the good value already stored.
   A PUT older than the stored value (by its Zenoh timestamp) is dropped as stale, and a new
   key beyond ``MAX_VALUES`` as full.
@@ -70,10 +70,10 @@ def validate(key: str, payload: bytes) -> None:
         codec.decode_wind(payload)
         return
     try:
-        keys.parse_scene(key)
+        kite = keys.parse_scene(key)
     except keys.BadKey as error:
         raise codec.Rejected("key", str(error)) from None
-    codec.decode_map(payload)
+    codec.decode_scene_entry(payload, kite)
 
 
 # -- the state file -------------------------------------------------------------------------
