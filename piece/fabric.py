@@ -13,6 +13,19 @@ import zenoh
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
 
+def web_port(text: str) -> int:
+    """An argparse type: a TCP port, 0 to 65535 (0: any free one)."""
+    import argparse
+
+    try:
+        port = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a port number: {text!r}") from None
+    if not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"must be 0 to 65535, got {port}")
+    return port
+
+
 def config(mode: str, connect=(), listen=(), connect_timeout_ms: int | None = None) -> zenoh.Config:
     """A zenoh.Config for ``mode`` ("router", "client" or "peer").
 

@@ -60,7 +60,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="N",
         help="spread the kites over N worker processes (default: one per site in the scene)",
     )
-    parser.add_argument("--port", type=int, default=8080, help="the viewer's web port (default 8080)")
+    parser.add_argument("--port", type=fabric.web_port, default=8080, help="the viewer's web port (default 8080)")
     parser.add_argument("--host", default="127.0.0.1", help="address the viewer binds (default 127.0.0.1)")
     parser.add_argument("--connect", metavar="ENDPOINT", help="join this router instead of starting one")
     parser.add_argument(

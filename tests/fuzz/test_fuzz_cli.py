@@ -101,6 +101,7 @@ BAD_LINES = [
     (["viewer", "--port", "-5"], "kites viewer: --port: must be 0 to 65535, got -5"),
     (["run", "--scene", SCENE, "--seconds", "inf"], "--seconds: must be a number > 0, got inf"),
     (["up", "--workers", "0"], "--workers: must be 1 to 64, got 0"),
+    (["up", "--port", "70000"], "argument --port: must be 0 to 65535, got 70000"),
     (["router", "--listen", "not-an-endpoint"], "--listen: not a Zenoh endpoint"),
     (["run", "--scene", str(ROOT / "pyproject.toml")], "pyproject.toml: build-system: unknown key"),
 ]
