@@ -29,13 +29,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     console = Console()
+    errors = Console(stderr=True, soft_wrap=True)  # one unwrapped line on stderr, for people and scripts
     try:
         scene = load_scene(args.scene)
     except SceneError as error:
-        console.print(f"[red]error:[/red] {error}")
+        errors.print(f"[red]error:[/red] {error}")
         return 2
     if not (args.seconds > 0 and np.isfinite(args.seconds)):
-        console.print(f"[red]error:[/red] --seconds: must be a number > 0, got {args.seconds}")
+        errors.print(f"[red]error:[/red] --seconds: must be a number > 0, got {args.seconds}")
         return 2
     overrides = {}
     if args.integrator:
@@ -44,7 +45,7 @@ def run(args: argparse.Namespace) -> int:
         try:
             overrides["dt"] = args.dt if args.dt == "auto" else float(args.dt)
         except ValueError:
-            console.print(f'[red]error:[/red] --dt: must be seconds or "auto", got {args.dt!r}')
+            errors.print(f'[red]error:[/red] --dt: must be seconds or "auto", got {args.dt!r}')
             return 2
     if overrides:
         scene = dataclasses.replace(scene, **overrides)

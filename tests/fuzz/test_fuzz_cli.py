@@ -118,5 +118,4 @@ def test_bad_command_lines_exit_2_with_one_line_naming_the_problem_and_no_traceb
             proc.kill()
         assert proc.returncode == 2, (argv, proc.returncode, err)
         assert "Traceback" not in err + out, (argv, err)
-        # kites run says it on stdout, wrapped by its console (reported to its owner): look at both
-        assert expected in " ".join((err + out).split()), (argv, err, out)
+        assert expected in err, (argv, err, out)
