@@ -36,6 +36,7 @@ import json
 import math
 import signal
 import subprocess
+import sys
 import tempfile
 import time
 from dataclasses import dataclass
@@ -358,17 +359,17 @@ def run(args: argparse.Namespace) -> int:
     if args.range is not None:
         lo, hi = args.range
         if not 1 <= lo <= hi <= 10_000:
-            print(f"kites bench e2e: --range: must be 1 <= LO <= HI <= 10000, got {lo} {hi}")
+            print(f"kites bench e2e: --range: must be 1 <= LO <= HI <= 10000, got {lo} {hi}", file=sys.stderr)
             return 2
         plan = Plan(lo, hi, plan.step, plan.warmup_s, plan.seconds)
     if args.step is not None:
         if args.step < 1:
-            print(f"kites bench e2e: --step: must be >= 1, got {args.step}")
+            print(f"kites bench e2e: --step: must be >= 1, got {args.step}", file=sys.stderr)
             return 2
         plan = Plan(plan.lo, plan.hi, args.step, plan.warmup_s, plan.seconds)
     if args.seconds is not None:
         if not (math.isfinite(args.seconds) and 1 <= args.seconds <= 600):
-            print(f"kites bench e2e: --seconds: must be 1 to 600, got {args.seconds}")
+            print(f"kites bench e2e: --seconds: must be 1 to 600, got {args.seconds}", file=sys.stderr)
             return 2
         plan = Plan(plan.lo, plan.hi, plan.step, plan.warmup_s, args.seconds)
     zenoh.init_log_from_env_or("error")

@@ -58,3 +58,14 @@ def test_one_try_of_the_whole_piece_reports_the_workers_and_the_client(tmp_path)
     assert row["sim_realtime_factor"] > 0.5 and row["worker_frames_per_kite_s"] > 30
     assert row["viewer_fps"] > 10 and row["client_bytes_per_s"] > 0
     assert row["passed"] == (result["kites"] == 4)
+
+
+@pytest.mark.parametrize(
+    ("args", "named"),
+    [(["--range", "10", "5"], "--range"), (["--range", "0", "5"], "--range"), (["--seconds", "nan"], "--seconds"),
+     (["--step", "0"], "--step")],
+)  # fmt: skip
+def test_bad_values_are_one_line_naming_the_option_and_status_2(args, named, capsys):
+    assert main(["bench", "e2e", *args]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"kites bench e2e: {named}: must be") and err.count("\n") == 1

@@ -19,6 +19,7 @@ import pytest
 
 from bench.e2e import Client
 from kite import codec, keys
+from piece.cli import main
 from sim.view import look_at_wxyz
 from sim.worker import REST_FPS, UNSEEN_FPS
 from tests import fabric
@@ -213,3 +214,12 @@ def test_a_viewers_client_camera_reaches_the_worker_and_hides_what_it_does_not_s
         watch.wait_status(lambda s: s["cameras"] == [] and s["kites_unseen"] == 0, 10.0)
     finally:
         assert fabric.stop(viewer) == 0, err.read_text()[-3000:]
+
+
+@pytest.mark.parametrize("flag", ["--unseen-fps", "--rest-fps"])
+@pytest.mark.parametrize("value", ["0", "-4", "nan", "2000"])
+def test_bad_frame_rates_are_one_line_naming_the_option_and_status_2(flag, value, capsys):
+    scene = fabric.ROOT / "scenes" / "default.toml"
+    assert main(["sim", "--scene", str(scene), "--name", "w", flag, value]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"kites sim: {flag}: must be a number of frames/s in (0, 1000]") and err.count("\n") == 1
