@@ -25,8 +25,9 @@ then reading and decoding every message window), so the viewer serves it exactly
 page, publishes its camera on ``kites/display/<client>/camera``, and the workers cull
 against that camera. It looks from far enough back to see every kite (the worst case for
 the network: nothing is skipped); the status says how many kites it did not see (0).
+``--browser`` puts headless chromium on the page instead, in the viewer's first view.
 
-    kites bench e2e [--quick] [--json PATH] [--range LO HI] [--step N] [--seconds S]
+    kites bench e2e [--quick] [--json PATH] [--range LO HI] [--step N] [--seconds S] [--browser]
 """
 
 from __future__ import annotations
