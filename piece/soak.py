@@ -17,6 +17,8 @@ so) and watches every frame and status. At the end it reports:
   reported them), and ``restarts``: how often it started one again;
 - ``frames_lost_fraction``: sequence gaps over frames expected, as this client received them
   (a worker's restart starts a new sequence and is not counted as loss);
+- ``realtime_factor``: per worker, simulated seconds per wall second over the run (1.0: real
+  time; lower: the machine could not keep up and the kites flew in slow motion);
 - ``rss_growth_fraction``: the largest growth of resident memory (VmRSS, /proc) of any
   process of the piece (`kites up` itself, the router, each worker, the viewer) between the
   end of the warm-up (a sixth of the run, at most two minutes: caches, buffers and the
@@ -148,6 +150,7 @@ def _run(piece: Piece, seen: Observer, client: ViewerWatch, seconds: float, warm
     t0 = time.monotonic()
     crashes0, restarts0 = len(piece.exits), len(piece.restarts)
     base = seen.totals()
+    sim0 = {w: (s["t"], time.monotonic()) for w in seen.workers if (s := seen.status_of(w))}
     load0 = os.getloadavg()
     next_sample = next_progress = t0
     try:
@@ -180,6 +183,9 @@ def _run(piece: Piece, seen: Observer, client: ViewerWatch, seconds: float, warm
     received = totals["frames_received"] - base["frames_received"]
     lost = totals["frames_lost"] - base["frames_lost"]
     statuses = {w: seen.status_of(w) for w in sorted(seen.workers)}
+    # sim seconds flown per wall second over the run, for a worker that ran all along (its sim clock kept going)
+    pace = {w: (s["t"] - sim0[w][0]) / (time.monotonic() - sim0[w][1]) for w, s in statuses.items()
+            if s and w in sim0 and s["t"] > sim0[w][0]}  # fmt: skip
     return {
         "minutes": elapsed / 60,
         "kites": kites,
@@ -199,7 +205,7 @@ def _run(piece: Piece, seen: Observer, client: ViewerWatch, seconds: float, warm
         "crashed": [{"process": name, "status": status, "after_s": t - t0} for t, name, status in crashes],
         "warmup_s": warmup,
         "processes": processes,
-        "realtime_factor": {w: s.get("realtime_factor") for w, s in statuses.items() if s},
+        "realtime_factor": pace,
         "viewer_client": {
             "connects": client.connects,
             "bytes": client.bytes,

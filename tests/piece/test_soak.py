@@ -75,6 +75,8 @@ def test_a_short_soak_reports_every_field_and_nothing_went_wrong(tmp_path):
     assert result["frames_received"] > 3_000
     assert result["frames_lost_fraction"] < 0.05
     assert result["winds_put"] >= 30  # twice a second
+    assert set(result["realtime_factor"]) == {"chicago", "vancouver"}
+    assert all(0.2 < r < 1.5 for r in result["realtime_factor"].values())
     assert {p["process"] for p in result["processes"]} == PIECE
     assert all(p["rss_start_mb"] > 10 and p["rss_end_mb"] > 10 for p in result["processes"])
     assert result["rss_growth_fraction"] == max(p["growth_fraction"] for p in result["processes"])
