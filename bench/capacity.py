@@ -37,7 +37,7 @@ from kite.topology import build_topology
 INTEGRATOR = "verlet"  # Flock's default
 DTYPE = np.float32  # Flock's default
 MIDPOINT_FLOOR = 60_000  # flock steps/s, one kite, one core
-REALTIME_FLOOR = 200  # kites
+REALTIME_FLOOR = 500  # kites (issue 7)
 REALTIME_ERROR_FLOOR_M = 1e-3
 # Each point is timed in this many equal windows and the median window reported: the machine is
 # shared, and one burst of someone else's work should not decide a row.
@@ -347,7 +347,7 @@ def measure(plan: Plan, progress) -> dict:
         "midpoint_steps_per_s_1_kite_1_thread_by_dtype": midpoint,
         "midpoint_dt": auto_dt(spec, "midpoint"),
         "floors": {
-            "realtime_kites_ge_200": found >= REALTIME_FLOOR,
+            "realtime_kites_ge_500": found >= REALTIME_FLOOR,
             "realtime_rms_error_le_1mm": error is not None and error <= REALTIME_ERROR_FLOOR_M,
             "midpoint_ge_60000": best_midpoint >= MIDPOINT_FLOOR,
         },
@@ -431,7 +431,7 @@ def print_tables(result: dict) -> None:
         "kites in real time" + bound,
         str(result["realtime_kites"]),
         f">= {REALTIME_FLOOR}",
-        fmt(f["realtime_kites_ge_200"]),
+        fmt(f["realtime_kites_ge_500"]),
     )
     summary.add_row(
         f"RMS error of that setting at t = {e['t_end_s']:g} s (m)",
