@@ -285,9 +285,10 @@ def print_tables(result: dict) -> None:
     console.print(t)
     console.print(f"our float32 flight vs our float64 flight: {fmt(result['ours_float32_vs_float64_max_diff_m'], 2)} m")
     for impl in result["missing"]:
-        console.print(f"{impl}: not installed, not measured (install the peers with `{result['install_hint']}`)")
+        hint = f"{impl}: not installed, not measured (install the peers with `{result['install_hint']}`)"
+        console.print(hint, markup=False)  # "[peers]" is not rich markup
     for impl, why in result["failed"].items():
-        console.print(f"[red]{impl} failed:[/red] {why}")
+        console.print(f"{impl} failed: {why}", markup=False, style="red")
     ratio = result["ours_over_fastest_peer_at_100"]
     if ratio is not None:
         met = fmt(result["floors"]["ours_ge_1.5x_fastest_peer_at_100"])
