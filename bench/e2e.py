@@ -61,6 +61,8 @@ MIN_REALTIME = 0.97  # the workers' sim seconds per wall second, at least
 # Vertex updates the client receives per second, at least. Not 60: viser paces its message
 # windows by waiting one window (1/60 s) after each send that finds nothing newer, so the
 # windows drift against the viewer's 60 Hz ticks and now and then carry two ticks at once.
+# Measured here: a bare viser server updating a mesh at 60 Hz reached a client at 54 to 56
+# windows/s, and at 60.0 when it called ``server.flush()`` after each update.
 MIN_FPS = 0.9 * FPS
 CANVAS = (1280, 720)  # px, the client's
 CAMERA_FOV = 1.0  # rad, vertical
