@@ -21,8 +21,8 @@ is width / height of the canvas. A camera without an aspect is taken to be
 
 The test is generous on purpose: a kite counts as seen when its bounding sphere, grown by
 ``MARGIN`` (what a kite and the camera move between two camera reports, 0.1 s apart), cuts
-the view pyramid widened by ``FOV_SLACK``. There is no far plane: the viewer draws to 200 m
-and a kite that far is one pixel, but it is cheap.
+the view pyramid widened by ``FOV_SLACK``. There is no far plane (the viewer draws to 200 m):
+a kite beyond it is sent as if seen, which costs bytes but never hides a kite.
 """
 
 from __future__ import annotations
