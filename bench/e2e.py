@@ -24,7 +24,9 @@ separate process that speaks viser's websocket protocol the way the page does (t
 then reading and decoding every message window), so the viewer serves it exactly as a
 page, publishes its camera on ``kites/display/<client>/camera``, and the workers cull
 against that camera. It looks from far enough back to see every kite (the worst case for
-the network: nothing is skipped); the status says how many kites it did not see (0).
+the network: nothing is skipped); the status says how many kites it did not see (0). The
+viewer's own first view sees them all too (`kites up` lays the copies in a row receding from
+the CAVE; measured at 100 kites: 0 unseen).
 ``--browser`` puts headless chromium on the page instead, in the viewer's first view.
 
     kites bench e2e [--quick] [--json PATH] [--range LO HI] [--step N] [--seconds S] [--browser]
