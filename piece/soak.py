@@ -8,9 +8,9 @@ and a Zenoh client (``piece.live.Observer``) that puts a new random wind on ``ki
 twice a second (a random walk of direction and speed, 0 to 12 m/s, and a gust every 20 s or
 so) and watches every frame and status. At the end it reports:
 
-- ``non_finite``: non-finite numbers in decoded frames and worker status, plus workers that
-  died saying a position was not finite (a non-finite position cannot be encoded: the
-  worker's guard must catch it first);
+- ``non_finite``: non-finite numbers in decoded frames and worker status, frames the decoder
+  refused as not finite, and workers that died saying a position was not finite (a
+  non-finite position cannot be encoded: the worker's guard must catch it first);
 - ``guard_events``: the workers' guard events (``status.guard_events``, summed over restarts),
   with ``unrecovered`` (kites the guard froze) alongside;
 - ``crashes``: children that exited while nobody asked them to (as `kites up`'s supervisor
@@ -51,7 +51,8 @@ SAMPLE_PERIOD = 5.0  # s between memory samples
 PROGRESS_PERIOD = 30.0  # s between progress lines
 WARMUP_MAX = 120.0  # s
 FLOOR = {"non_finite": 0, "crashes": 0, "rss_growth_fraction": 0.10}
-NON_FINITE_DEATH = re.compile(r"must be finite|non-finite|not finite", re.IGNORECASE)
+# The last line of a traceback a worker dies with when a position it encodes is not finite.
+NON_FINITE_DEATH = re.compile(r"\w+Error: .*(must be finite|non-finite|not finite)", re.IGNORECASE)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -142,7 +143,11 @@ def _run(piece: Piece, seen: Observer, client: ViewerWatch, seconds: float, warm
             seen.put_wind(wind.next(WIND_PERIOD), origin="soak")
 
     deadline = time.monotonic() + 60.0
-    while len(seen.flying(time.monotonic() - 2.0)) < kites and time.monotonic() < deadline:
+
+    def started() -> bool:  # every kite flies, and every worker has reported its sim time
+        return len(seen.flying(time.monotonic() - 2.0)) >= kites and all(seen.status_of(w) for w in seen.alive.copy())
+
+    while not started() and time.monotonic() < deadline:
         time.sleep(0.2)
     blower = threading.Thread(target=blow, name="kites-soak-wind", daemon=True)
     blower.start()
@@ -178,8 +183,9 @@ def _run(piece: Piece, seen: Observer, client: ViewerWatch, seconds: float, warm
     totals = seen.totals()
     crashes = piece.exits[crashes0:]
     up_died = piece.proc.poll() is not None
-    deaths = [line for _, line in piece.lines if NON_FINITE_DEATH.search(line) and "Traceback" not in line]
+    deaths = [line for _, line in piece.lines if NON_FINITE_DEATH.search(line)]
     processes = memory_report(samples, t0 + warmup)
+    refused_non_finite = sum(n for reason, n in totals["rejected"].items() if "finite" in reason)
     received = totals["frames_received"] - base["frames_received"]
     lost = totals["frames_lost"] - base["frames_lost"]
     statuses = {w: seen.status_of(w) for w in sorted(seen.workers)}
@@ -189,7 +195,7 @@ def _run(piece: Piece, seen: Observer, client: ViewerWatch, seconds: float, warm
     return {
         "minutes": elapsed / 60,
         "kites": kites,
-        "non_finite": totals["non_finite"] + len(deaths),
+        "non_finite": totals["non_finite"] + len(deaths) + refused_non_finite,
         "guard_events": totals["guard_events"],
         "crashes": len(crashes) + int(up_died),
         "restarts": len(piece.restarts) - restarts0,
