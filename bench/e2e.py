@@ -296,6 +296,13 @@ def _row(kites: int, window: dict[str, list[dict]], counts0, counts1, wall: floa
         "worker_frames_per_kite_s": per_kite,
         "kites_unseen": sum(s[-1]["kites_unseen"] for s in window.values() if s),
         "behind_statuses": behind,
+        "worker_load": {n: float(np.mean([s["load"] for s in seen])) if seen else None for n, seen in window.items()},
+        "step_cost_ms": {
+            n: float(np.mean([s["step_cost_ms"] for s in seen])) if seen else None for n, seen in window.items()
+        },  # fmt: skip
+        "publish_cost_ms": {
+            n: float(np.mean([s["publish_cost_ms"] for s in seen])) if seen else None for n, seen in window.items()
+        },  # fmt: skip
         "client_windows_per_s": (counts1[0] - counts0[0]) / wall,
         "client_bytes_per_s": (counts1[2] - counts0[2]) / wall,
         "viewer_ticks_per_s": ticks,
