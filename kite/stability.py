@@ -57,6 +57,8 @@ def stiffest_mode(spec: KiteSpec, tol: float = 1e-10, max_iter: int = 20000) -> 
     free = np.ones(n, bool)
     free[topo.pinned] = False
     inv_sqrt_m = 1.0 / np.sqrt(topo.mass)
+    if not free.any():  # every point pinned: nothing vibrates, any step is stable
+        return StiffestMode(omega=0.0, damping_rate=0.0, iterations=0)
     rng = np.random.default_rng(0)
     y = rng.standard_normal((n, 3)) * free[:, None]
     y /= np.linalg.norm(y)
@@ -122,10 +124,10 @@ def spectral_radius(method: str, h: float, omega: float, gamma: float) -> float:
 def predicted_stable_dt(method: str, omega: float, gamma: float) -> float | None:
     """Largest dt at which ``method`` does not amplify the mode (omega, gamma).
 
-    None if there is no limit (A-stable); 0.0 if the method amplifies the mode at every step
-    (explicit Euler or midpoint on an undamped oscillator).
+    None if there is no limit (A-stable, or nothing vibrates: omega 0); 0.0 if the method
+    amplifies the mode at every step (explicit Euler or midpoint on an undamped oscillator).
     """
-    if method == "implicit_euler":
+    if method == "implicit_euler" or omega <= 0.0:
         return None
 
     def stable(h):

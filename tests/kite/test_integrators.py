@@ -413,3 +413,12 @@ def test_verlet_at_auto_dt_flies_the_default_kite_in_wind_without_guard_events()
     for _ in range(4):
         flock.step(int(round(0.25 / flock.dt)))
     assert flock.counts.events[0] == 0 and np.all(np.isfinite(flock.x))
+
+
+def test_auto_dt_of_a_kite_pinned_everywhere_is_a_plain_step():
+    """Nothing vibrates when every point is pinned: no limit, and `dt = "auto"` still gives a step."""
+    from kite.stability import AUTO_IMPLICIT_DT, auto_dt, stiffest_mode
+
+    spec = KiteSpec(rows=2, cols=3, pinned=tuple((r, c) for r in range(2) for c in range(3)))
+    assert stiffest_mode(spec).omega == 0.0
+    assert auto_dt(spec, "verlet") == AUTO_IMPLICIT_DT
