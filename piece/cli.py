@@ -22,7 +22,7 @@ COMMANDS = [
      "kites bench accuracy --quick --json out/accuracy.json --plot out/frontier.png"),
     ("bench capacity", "bench.capacity", "steps per second for 1 to 1000 kites, and how many fly in real time",
      "kites bench capacity --quick --json out/capacity.json"),
-    ("bench peers", "bench.peers", "the same kite in numpy, Taichi and Warp beside ours: speed, compile time, accord",
+    ("bench peers", "bench.peers", "one kite in numpy, Taichi and Warp beside ours: speed, compile time, agreement",
      "kites bench peers --quick --json out/peers.json"),
     ("router", "router.main", "the Zenoh router the others meet at, with the storage that keeps the wind and the scene",
      "kites router --listen tcp/127.0.0.1:7447 --state ~/.local/state/kites/router.msgpack"),
