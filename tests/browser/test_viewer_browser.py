@@ -493,28 +493,30 @@ def test_grabbing_a_kite_moves_its_head_in_the_frames(tab, session, cameras, wat
     put_wind(session, wind)
     time.sleep(2.0)  # the tails stream away from the camera
 
-    # The kite whose grab arrow neither another kite nor the wand (its rings take the pointer too) hides.
+    # The kite whose grab arrow neither another kite nor the wand (its rings take the pointer too)
+    # hides, and which has a point to click on farther from every other kite and from the wand
+    # (whose gizmo, drawn on top, would take the press): the best of both clearances.
     wand = np.concatenate([ring_points(ring, np.linspace(0, np.pi / 2, 12), wind) for ring in RINGS])
     options = []
     for kite in scene_kites():
         entry = codec.decode_map(fabric.get_all(session, keys.scene(kite))[keys.scene(kite)])
         grip = np.asarray(entry["head"]) + GRIP * Z  # the viewer puts the gizmo at the entry's head
         pixel, depth = screen.project(grip, camera)
-        if screen.in_scene(pixel[0], margin=80):
-            others = np.concatenate([kite_points(watch, but=kite), wand])
-            options.append((clearance(pixel[0], depth[0], others, camera), kite, grip))
-    clear, kite, grip = max(options, key=lambda o: o[0])
-    assert clear >= CLEAR_PX, f"something hides every kite's grab arrow: {sorted(options, key=lambda o: -o[0])[:3]}"
-
-    # Pick it with a click on one of its points: the one farthest on the screen from every other
-    # kite and from the wand (whose gizmo, drawn on top, would take the press).
-    pixels, depths = screen.project(watch.last(kite).positions, camera)
-    others, _ = screen.project(np.concatenate([kite_points(watch, but=kite), wand]), camera)
-    room = [np.min(np.linalg.norm(others - px, axis=1)) if screen.in_scene(px) and d > 0 else 0.0
-            for px, d in zip(pixels, depths, strict=True)]  # fmt: skip
-    best = int(np.argmax(room))
-    assert room[best] >= CLEAR_PX, f"every point of {kite} is within {room[best]:.0f} px of another kite"
-    tab.page.mouse.click(*pixels[best])
+        if not screen.in_scene(pixel[0], margin=80):
+            continue
+        others = np.concatenate([kite_points(watch, but=kite), wand])
+        pixels, depths = screen.project(watch.last(kite).positions, camera)
+        others_px, _ = screen.project(others, camera)
+        room = [np.min(np.linalg.norm(others_px - px, axis=1)) if screen.in_scene(px) and d > 0 else 0.0
+                for px, d in zip(pixels, depths, strict=True)]  # fmt: skip
+        best = int(np.argmax(room))
+        arrow = clearance(pixel[0], depth[0], others, camera)
+        options.append((min(arrow, room[best]), arrow, room[best], kite, grip, pixels[best]))
+    assert options, "no kite's grab arrow is on the screen"
+    clear, _, _, kite, grip, point = max(options, key=lambda o: o[0])
+    ranked = [o[:4] for o in sorted(options, key=lambda o: -o[0])[:3]]
+    assert clear >= CLEAR_PX, f"no kite has a clear grab arrow and a clear point (both, arrow, point, kite): {ranked}"
+    tab.page.mouse.click(*point)
     tab.page.wait_for_function(
         f"() => [...document.querySelectorAll('input')].some(i => i.value === '{kite}')", timeout=10000
     )
