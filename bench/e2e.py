@@ -51,7 +51,7 @@ import zenoh
 from bench import release
 from bench.network import Statuses, _kites
 from bench.release import fmt
-from bench.viewer import Browser, Probe, free_port
+from bench.viewer import Browser, Probe, free_port, viser_windows
 from kite.scene import load_scene
 from piece import fabric, up
 from sim.main import kites_of, replicate
@@ -148,31 +148,20 @@ def moves_kites(data: bytes, decompress) -> bool:
 
 def _client(url: str, position, look_at, counts, connected, stop) -> None:
     """The emulated page's process: viser's handshake and camera, then count the windows with kite vertices."""
-    import msgspec
-    import viser
     import zstandard
     from viser import _messages
-    from websockets.sync.client import connect
 
     camera = _messages.ViewerCameraMessage(
         wxyz=look_at_wxyz(position, look_at), position=position, fov=CAMERA_FOV, near=0.01, far=1000.0,
         image_height=CANVAS[1], image_width=CANVAS[0], look_at=look_at, up_direction=(0.0, 0.0, 1.0),
     )  # fmt: skip
     decompress = zstandard.ZstdDecompressor()
-    with connect(url, subprotocols=[f"viser-v{viser.__version__}"], max_size=None, compression=None,
-                 open_timeout=10) as ws:  # fmt: skip
-        ws.send(msgspec.msgpack.encode(camera.as_serializable_dict()))
-        connected.set()
-        while not stop.is_set():
-            try:
-                data = ws.recv(timeout=0.5)
-            except TimeoutError:
-                continue
-            moved = moves_kites(data, decompress)
-            with counts.get_lock():
-                counts[0] += 1
-                counts[1] += moved
-                counts[2] += len(data)
+    for data in viser_windows(url, camera, connected, stop):
+        moved = moves_kites(data, decompress)
+        with counts.get_lock():
+            counts[0] += 1
+            counts[1] += moved
+            counts[2] += len(data)
 
 
 class Client(Probe):

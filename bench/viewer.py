@@ -58,28 +58,35 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def _probe(url: str, received, connected, stop) -> None:
-    """The probe's process: handshake, one camera report, then add every byte received to ``received``."""
+def viser_windows(url: str, camera, connected, stop):
+    """As a viser page does: the handshake and one camera report (a ``ViewerCameraMessage``), then
+    yield every message window received until ``stop`` is set; ``connected`` is set once it is in."""
     import msgspec
     import viser
-    from viser import _messages
     from websockets.sync.client import connect
 
-    camera = _messages.ViewerCameraMessage(
-        wxyz=(1.0, 0.0, 0.0, 0.0), position=(7.5, -9.0, 5.0), fov=1.0, near=0.01, far=1000.0,
-        image_height=850, image_width=1400, look_at=(0.0, 0.0, 1.2), up_direction=(0.0, 0.0, 1.0),
-    )  # fmt: skip
     with connect(url, subprotocols=[f"viser-v{viser.__version__}"], max_size=None, compression=None,
                  open_timeout=10) as ws:  # fmt: skip
         ws.send(msgspec.msgpack.encode(camera.as_serializable_dict()))
         connected.set()
         while not stop.is_set():
             try:
-                data = ws.recv(timeout=0.5)
+                yield ws.recv(timeout=0.5)
             except TimeoutError:
                 continue
-            with received.get_lock():
-                received.value += len(data)
+
+
+def _probe(url: str, received, connected, stop) -> None:
+    """The probe's process: handshake, one camera report, then add every byte received to ``received``."""
+    from viser import _messages
+
+    camera = _messages.ViewerCameraMessage(
+        wxyz=(1.0, 0.0, 0.0, 0.0), position=(7.5, -9.0, 5.0), fov=1.0, near=0.01, far=1000.0,
+        image_height=850, image_width=1400, look_at=(0.0, 0.0, 1.2), up_direction=(0.0, 0.0, 1.0),
+    )  # fmt: skip
+    for data in viser_windows(url, camera, connected, stop):
+        with received.get_lock():
+            received.value += len(data)
 
 
 class Probe:
