@@ -53,7 +53,7 @@ from pathlib import Path
 
 import numpy as np
 
-from piece.live import Observer, Piece, ViewerWatch, cmdline, conclude, descendants, rss_bytes
+from piece.live import Observer, Piece, ViewerWatch, cmdline, conclude, descendants, rss_bytes, send_signal
 
 FAULTS = ("worker-sigkill", "router-restart", "link-cut", "browser-frozen", "tab-unfocused")
 POLL = 0.02  # s
@@ -298,7 +298,7 @@ class Chromium:
 
     def __exit__(self, *_exc) -> None:
         for pid in self.pids():
-            _signal(pid, signal.SIGCONT)
+            send_signal(pid, signal.SIGCONT)
         try:
             self.browser.close()
         finally:
@@ -323,13 +323,6 @@ class Chromium:
         return page, sorted(set(live.seen.displays) - before)[0]
 
 
-def _signal(pid: int, sig: int) -> None:
-    try:
-        os.kill(pid, sig)
-    except ProcessLookupError:
-        pass
-
-
 def browser_frozen(live: Live) -> dict:
     watch_s = DROP_FLOOR + 5.0 if live.quick else FROZEN_WATCH
     with Chromium() as chromium:
@@ -340,7 +333,7 @@ def browser_frozen(live: Live) -> dict:
         frozen = chromium.pids()
         t0 = time.monotonic()
         for pid in frozen:
-            _signal(pid, signal.SIGSTOP)
+            send_signal(pid, signal.SIGSTOP)
         samples, t_drop = [], None
         try:
             while (now := time.monotonic()) < min(t0 + watch_s, (t_drop or float("inf")) + 5.0):
@@ -353,7 +346,7 @@ def browser_frozen(live: Live) -> dict:
             other_live = time.monotonic() - live.client.last_vertices < 2.0
         finally:
             for pid in frozen:
-                _signal(pid, signal.SIGCONT)
+                send_signal(pid, signal.SIGCONT)
     peak = max(r for _, r in samples) if samples else base
     growth = (peak - base) / base
     drop_s = _since(t_drop, t0)

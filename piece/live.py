@@ -234,7 +234,7 @@ class Piece:
                 status = proc.wait(timeout)
             except subprocess.TimeoutExpired:
                 for pid in descendants(proc.pid):
-                    _kill(pid)
+                    send_signal(pid, signal.SIGKILL)
                 proc.kill()
                 proc.wait(10)
         if not self._log.closed:
@@ -242,9 +242,10 @@ class Piece:
         return status
 
 
-def _kill(pid: int) -> None:
+def send_signal(pid: int, sig: int) -> None:
+    """``os.kill`` that lets a process already gone be."""
     try:
-        os.kill(pid, signal.SIGKILL)
+        os.kill(pid, sig)
     except ProcessLookupError:
         pass
 
