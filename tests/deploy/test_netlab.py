@@ -43,6 +43,10 @@ class _Frames:
         with self.lock:
             self.seen.setdefault(worker, []).append((head["seq"], kite, 1e3 * (time.time() - head["t_send"])))
 
+    def workers(self) -> set[str]:
+        with self.lock:
+            return set(self.seen)
+
     def take(self) -> dict[str, list[tuple[int, str, float]]]:
         with self.lock:
             out, self.seen = self.seen, {}
@@ -77,6 +81,11 @@ def test_a_lab_of_two_sites_delays_drops_and_changes_its_links_and_leaves_nothin
         with fabric.open_session("client", connect=["tcp/10.77.0.2:7447"]) as session:
             subscriber = session.declare_subscriber(keys.FRAMES_ALL, frames)
             try:
+                # Both sites' frames reach this subscriber (a fresh subscription crosses the lossy
+                # link in its own time: once, a full-suite run saw none of chicago's in 5 s),
+                # then a fresh 5 s window is measured.
+                wait_until(lambda: frames.workers() == {"chicago", "tokyo"}, 30, 0.2)
+                frames.take()
                 time.sleep(5)
                 seen = frames.take()
                 assert set(seen) == {"chicago", "tokyo"}, seen.keys()
