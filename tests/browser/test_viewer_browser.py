@@ -36,6 +36,7 @@ import numpy as np
 import pytest
 import viser.transforms as tf
 from PIL import Image
+from playwright.sync_api import TimeoutError as PlaywrightTimeout
 
 from kite import codec, keys
 from kite.scene import Scene, load_scene
@@ -494,9 +495,13 @@ def test_grabbing_a_kite_moves_its_head_in_the_frames(tab, session, cameras, wat
     time.sleep(2.0)  # the tails stream away from the camera
 
     # The kite whose grab arrow neither another kite nor the wand (its rings take the pointer too)
-    # hides, and which has a point to click on farther from every other kite and from the wand
-    # (whose gizmo, drawn on top, would take the press): the best of both clearances.
+    # hides, and which has a point to click on far from every other kite and from the wand
+    # (whose gizmo, drawn on top, would take the press): the best of both clearances. Of the
+    # kite's points with room, the one that moves least: the tail's end flutters by more than
+    # the pick radius between the frame we project and the one the viewer holds at the click.
     wand = np.concatenate([ring_points(ring, np.linspace(0, np.pi / 2, 12), wind) for ring in RINGS])
+    earlier = {k: watch.last(k).positions for k in scene_kites()}
+    time.sleep(0.3)
     options = []
     for kite in scene_kites():
         entry = codec.decode_map(fabric.get_all(session, keys.scene(kite))[keys.scene(kite)])
@@ -506,20 +511,29 @@ def test_grabbing_a_kite_moves_its_head_in_the_frames(tab, session, cameras, wat
             continue
         others = np.concatenate([kite_points(watch, but=kite), wand])
         pixels, depths = screen.project(watch.last(kite).positions, camera)
+        moved = np.linalg.norm(pixels - screen.project(earlier[kite], camera)[0], axis=1)
         others_px, _ = screen.project(others, camera)
-        room = [np.min(np.linalg.norm(others_px - px, axis=1)) if screen.in_scene(px) and d > 0 else 0.0
-                for px, d in zip(pixels, depths, strict=True)]  # fmt: skip
-        best = int(np.argmax(room))
+        room = np.array([np.min(np.linalg.norm(others_px - px, axis=1)) if screen.in_scene(px) and d > 0 else 0.0
+                         for px, d in zip(pixels, depths, strict=True)])  # fmt: skip
+        roomy = np.flatnonzero(room >= 2 * CLEAR_PX + moved)
+        best = int(roomy[np.argmin(moved[roomy])]) if roomy.size else int(np.argmax(room))
         arrow = clearance(pixel[0], depth[0], others, camera)
-        options.append((min(arrow, room[best]), arrow, room[best], kite, grip, pixels[best]))
+        options.append((min(arrow, room[best]), arrow, room[best], kite, grip, best))
     assert options, "no kite's grab arrow is on the screen"
-    clear, _, _, kite, grip, point = max(options, key=lambda o: o[0])
+    clear, _, _, kite, grip, best = max(options, key=lambda o: o[0])
     ranked = [o[:4] for o in sorted(options, key=lambda o: -o[0])[:3]]
     assert clear >= CLEAR_PX, f"no kite has a clear grab arrow and a clear point (both, arrow, point, kite): {ranked}"
-    tab.page.mouse.click(*point)
-    tab.page.wait_for_function(
-        f"() => [...document.querySelectorAll('input')].some(i => i.value === '{kite}')", timeout=10000
-    )
+    picked = f"() => [...document.querySelectorAll('input')].some(i => i.value === '{kite}')"
+    for attempt in range(3):  # each press at where the point is in the latest frame
+        watch.poll()
+        (point,), _ = screen.project(watch.last(kite).positions[best], camera)
+        tab.page.mouse.click(*point)
+        try:
+            tab.page.wait_for_function(picked, timeout=4000)
+            break
+        except PlaywrightTimeout:
+            if attempt == 2:
+                pytest.fail(f"3 clicks on {kite}'s point {best} (last at {point}, clearances {ranked}) did not pick it")
     tab.page.wait_for_timeout(500)  # the gizmo appears at the kite's head
     before = head(watch.wait_frame(kite))
 
