@@ -29,7 +29,8 @@ from numba import njit, prange
 
 from bench import accuracy, release
 from bench.release import FRAME_S, T_END, fmt
-from kite.kernels import verlet_step_cost
+from kite.flock import steps_in_blocks
+from kite.kernels import LANES, verlet_block_step_cost, verlet_step_cost
 from kite.spec import KiteSpec
 from kite.stability import auto_dt
 from kite.topology import build_topology
@@ -71,11 +72,10 @@ def quick_plan() -> Plan:
 
 
 def smoke_plan() -> Plan:
-    """For the test suite: a small kite, a few kites, moments of timing."""
+    """For the test suite: a small kite, a few kites (and a block of them), moments of timing."""
     t_end = 0.25
-    return Plan(
-        release.quick_kite(), (1, 4), (1, 2), 0.05, (1, 16), 0.5, release.snap_dt(1e-5, t_end), t_end, 0.02, 1 << 20
-    )
+    reference_dt = release.snap_dt(1e-5, t_end)
+    return Plan(release.quick_kite(), (1, 4, LANES), (1, 2), 0.05, (1, 16), 0.5, reference_dt, t_end, 0.02, 1 << 20)
 
 
 @dataclass(frozen=True)
@@ -194,7 +194,8 @@ def limits(spec: KiteSpec, rows: list[dict], peaks: dict[int, dict], frame_steps
     """Each row's distance from the peaks: flop/s and bytes/s reached, as fractions of the measured peaks."""
     topo = build_topology(spec)
     itemsize = np.dtype(DTYPE).itemsize
-    flops, core_bytes = verlet_step_cost(topo.n_points, len(topo.springs), len(topo.triangles), itemsize)
+    counts = (topo.n_points, len(topo.springs), len(topo.triangles), itemsize)
+    cost = {"per kite": verlet_step_cost(*counts), "blocks": verlet_block_step_cost(*counts)}
     # Between calls only x, its compensation and v live in memory: each call reads and writes them
     # once in the kernel and once more in the guard's backup copy.
     state_bytes = 4 * 9 * topo.n_points * itemsize / frame_steps
@@ -202,10 +203,13 @@ def limits(spec: KiteSpec, rows: list[dict], peaks: dict[int, dict], frame_steps
     for r in rows:
         peak = peaks[r["threads"]]
         rate = r["kite_steps_per_s"]
+        kernel = "blocks" if steps_in_blocks(spec, INTEGRATOR, r["kites"], r["threads"]) else "per kite"
+        flops, core_bytes = cost[kernel]
         out.append(
             {
                 "kites": r["kites"],
                 "threads": r["threads"],
+                "kernel": kernel,
                 "flop_s": flops * rate,
                 "flop_fraction": flops * rate / peak["flop_s"],
                 "core_bytes_s": core_bytes * rate,
@@ -216,8 +220,10 @@ def limits(spec: KiteSpec, rows: list[dict], peaks: dict[int, dict], frame_steps
             }
         )
     return {
-        "flops_per_kite_step": flops,
-        "core_bytes_per_kite_step": core_bytes,
+        "flops_per_kite_step": cost["per kite"][0],
+        "core_bytes_per_kite_step": cost["per kite"][1],
+        "block_flops_per_kite_step": cost["blocks"][0],
+        "block_core_bytes_per_kite_step": cost["blocks"][1],
         "state_bytes_per_kite_step": state_bytes,
         "peaks": [peaks[t] for t in sorted(peaks)],
         "rows": out,
@@ -386,8 +392,10 @@ def print_tables(result: dict) -> None:
 
     lim = result["limits"]
     caption = (
-        f"one kite step: {lim['flops_per_kite_step']:,} flops, {lim['core_bytes_per_kite_step']:,} bytes loaded "
-        f"and stored by the core, {lim['state_bytes_per_kite_step']:,.0f} bytes of state to and from memory. "
+        f"one kite step: {lim['flops_per_kite_step']:,} flops and {lim['core_bytes_per_kite_step']:,} bytes loaded "
+        f"and stored by the core one kite at a time, {lim['block_flops_per_kite_step']:,} and "
+        f"{lim['block_core_bytes_per_kite_step']:,} in blocks of {LANES} kites (rows of {LANES // 2} kites a thread "
+        f"or more), {lim['state_bytes_per_kite_step']:,.0f} bytes of state to and from memory. "
         "Peaks measured now: "
         + "; ".join(
             f"{p['threads']} thread{'s' * (p['threads'] > 1)}: {p['flop_s'] / 1e9:.3g} GFLOP/s (FMA), triad L1 "

@@ -33,6 +33,15 @@ CG_MAX_ITER = 300
 CG_TOL = {np.dtype(np.float32): 1e-5, np.dtype(np.float64): 1e-8}
 
 
+def aligned_zeros(shape: tuple[int, ...], dtype, align: int = 64) -> np.ndarray:
+    """np.zeros starting on an ``align``-byte boundary: numpy's 16 leaves the block kernel's
+    rows straddling cache lines (measured: 15-25% slower)."""
+    size = math.prod(shape) * np.dtype(dtype).itemsize
+    raw = np.zeros(size + align, np.uint8)
+    start = -raw.ctypes.data % align
+    return raw[start : start + size].view(dtype).reshape(shape)
+
+
 def heading_rotation(heading: float) -> np.ndarray:
     """(3, 3) rotation about z taking the kite frame's +x (its tail) to ``heading`` radians."""
     c, s = math.cos(heading), math.sin(heading)
@@ -56,6 +65,18 @@ class GuardCounts:
     def cg_unconverged(self) -> np.ndarray:
         """Backward Euler steps whose CG solve stopped at CG_MAX_ITER before converging."""
         return self.cg[:, 1]
+
+
+def steps_in_blocks(spec: KiteSpec, integrator: str, n_kites: int, threads: int) -> bool:
+    """Whether a call stepping ``n_kites`` kites on ``threads`` threads runs the block kernel
+    (kernels.LANES kites side by side) rather than the per-kite kernels.
+
+    Only undamped velocity Verlet has one. A block costs what LANES kites cost in it, about
+    LANES / 2 kites one by one (measured: 1.9 against 3.8 us per kite step), so blocks pay
+    from half a block per thread on. Either kernel gives the same kite to rounding (float64:
+    1e-13 m after 1 s; float32: 6e-5 m, its own rounding grown by the flutter).
+    """
+    return integrator == "verlet" and spec.spring_damping == 0 and n_kites >= threads * kernels.LANES // 2
 
 
 class Flock:
@@ -99,6 +120,16 @@ class Flock:
             tris, topo.mass.astype(t), topo.inv_mass.astype(t), kernels.runs(topo.springs), kernels.runs(tris),
             self._pinned,
         )  # fmt: skip
+        # Undamped verlet flocks step in blocks of kernels.LANES kites (``_advance``).
+        self._bg = kernels.block_geometry(
+            spec.rows, spec.cols, topo.springs, tris, self._g[kernels.G_K], self._rest, self._g[kernels.G_MASS],
+            self._g[kernels.G_INV_MASS], self._pinned,
+        )  # fmt: skip
+        self._backup = (np.zeros(0, t),) * 3  # the state before a step call, for the guard
+        self._block_work = np.zeros((0, 5, topo.n_points, 3, kernels.LANES), t)
+        self._block_scratch = np.zeros((0, 3, kernels.LANES), t)
+        self._block_flags = np.zeros((0, kernels.LANES), np.bool_)
+        self._block_kites = np.zeros((0, kernels.LANES), np.int64)
         n = topo.n_points
         # Positions and velocities are stored one plane per coordinate, (K, 3, N), for the
         # kernels; ``x`` and ``v`` are (K, N, 3) views of them.
@@ -204,10 +235,26 @@ class Flock:
 
     # -- stepping ----------------------------------------------------------------------
 
+    def uses_blocks(self, n_kites: int) -> bool:
+        """Whether a call stepping ``n_kites`` kites runs the block kernel (``steps_in_blocks``)."""
+        return steps_in_blocks(self.spec, self.integrator, n_kites, numba.get_num_threads())
+
     def _advance(self, which: np.ndarray, dt: float, n_steps: int) -> np.ndarray:
         """Step the kites ``which``; returns which of them pass the blow-up check."""
-        run = kernels.advance if len(which) > 1 and numba.get_num_threads() > 1 else kernels.advance_serial
         ok = np.zeros(len(which), np.bool_)
+        if self.uses_blocks(len(which)):
+            blocks = -(-len(which) // kernels.LANES)
+            if len(self._block_work) < blocks:
+                self._block_work = aligned_zeros((blocks, *self._block_work.shape[1:]), self.dtype)
+                self._block_scratch = aligned_zeros((blocks, *self._block_scratch.shape[1:]), self.dtype)
+                self._block_flags = np.zeros((blocks, kernels.LANES), np.bool_)
+                self._block_kites = np.zeros((blocks, kernels.LANES), np.int64)
+            kernels.advance_verlet_blocks(
+                self._x, self._xl, self._v, which, n_steps, self.anchors, self._g, self._bg, self.params(dt),
+                self._block_work, self._block_scratch, self._block_flags, self._block_kites, ok,
+            )  # fmt: skip
+            return ok
+        run = kernels.advance if len(which) > 1 and numba.get_num_threads() > 1 else kernels.advance_serial
         run(
             self._x, self._xl, self._v, which, METHOD_CODES[self.integrator], n_steps, self.anchors, self._g,
             self.params(dt), CG_MAX_ITER, self.counts.cg, ok,
@@ -219,10 +266,19 @@ class Flock:
         if n_steps < 1 or self.n_kites == 0:
             return 0
         which = np.arange(self.n_kites)
-        x0, xl0, v0 = self._x.copy(), self._xl.copy(), self._v.copy()
+        if self._backup[0].shape != self._x.shape:
+            self._backup = tuple(np.empty_like(self._x) for _ in range(3))
+        x0, xl0, v0 = self._backup  # kept between calls: a fresh copy each call cost page faults
+        blocks = self.uses_blocks(len(which))
+        if not blocks:
+            np.copyto(x0, self._x)
+            np.copyto(xl0, self._xl)
+            np.copyto(v0, self._v)
         bad = which[~self._advance(which, self.dt, n_steps)]
         caught = len(bad)
         if caught:
+            if blocks:  # the block kernel does not write back a kite that fails
+                x0[bad], xl0[bad], v0[bad] = self._x[bad], self._xl[bad], self._v[bad]
             self.counts.events[bad] += 1
             if self.guard:
                 for depth in range(1, MAX_SUBDIVISIONS + 1):

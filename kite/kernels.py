@@ -319,6 +319,12 @@ def _step_rk4(x, xl, v, ws, tmp, g, p):
 
 
 @njit(**_FAST)
+def _cross(ax, ay, az, bx, by, bz):
+    """a x b: a triangle's normal (twice its area long) from two of its edges."""
+    return ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+
+
+@njit(**_FAST)
 def _implicit_operator(q, out, h, g, mu_d, c_iso, c_dir, u, nw):
     """out = (M - h dF/dv - h^2 dF/dx) q, with the pinned rows filtered out.
 
@@ -429,11 +435,10 @@ def _step_implicit_euler(x, xl, v, ws, tmp, g, p, sw, max_iter):
     mu_w = p[P_MU_W]
     for t in range(tris.shape[0]):
         ia, ib, ic = tris[t, 0], tris[t, 1], tris[t, 2]
-        e1x, e1y, e1z = x[0, ib] - x[0, ia], x[1, ib] - x[1, ia], x[2, ib] - x[2, ia]
-        e2x, e2y, e2z = x[0, ic] - x[0, ia], x[1, ic] - x[1, ia], x[2, ic] - x[2, ia]
-        nx = e1y * e2z - e1z * e2y
-        ny = e1z * e2x - e1x * e2z
-        nz = e1x * e2y - e1y * e2x
+        nx, ny, nz = _cross(
+            x[0, ib] - x[0, ia], x[1, ib] - x[1, ia], x[2, ib] - x[2, ia],
+            x[0, ic] - x[0, ia], x[1, ic] - x[1, ia], x[2, ic] - x[2, ia],
+        )  # fmt: skip
         nn = np.sqrt(nx * nx + ny * ny + nz * nz)
         if nn == 0 or mu_w == 0:
             nw[0, t] = 0
@@ -590,3 +595,257 @@ def advance_serial(X, XL, V, which, method, n_steps, anchors, g, p, max_iter, cg
     for w in range(which.shape[0]):
         k = which[w]
         ok[w] = _advance_kite(X[k], XL[k], V[k], anchors[k], method, n_steps, g, p, max_iter, cg[k])
+
+
+# -- velocity Verlet over blocks of kites ------------------------------------------------------
+#
+# The per-kite kernels above vectorize along a kite's springs, in runs of at most a kite's
+# length (49 here), with a scalar remainder after every run and the scratch traffic of one
+# pass per spring end. Kites of one flock share everything but their state, so the block
+# kernel lays ``LANES`` of them side by side instead, lane innermost, and every loop runs over
+# the lanes: the same instructions for every lane, whatever the spring or triangle. Measured
+# on this machine (default kite, float32, one core): 3.8 us per kite step per kite, 1.9 us in
+# blocks of 64.
+#
+#     x, xl, u, an, vp: (N, 3, LANES) one block's positions, their compensation terms, the
+#                       half-kicked velocities (``_block_sweep``), the force being summed, and
+#                       the velocity it is evaluated at; points in the kernel's order (below)
+#
+# Points are renumbered across the width first (``block_geometry``), and springs and triangles
+# are grouped by their lowest point. One sweep then walks the points in order: it adds the
+# forces of the springs and triangles that start at point i, after which no force on i is
+# still to come, and updates i at once. Point i's new position is only read by springs and
+# triangles whose lowest point is i or later, which is what the next sweep needs: a sweep is
+# one verlet step, and its working set is the few points of the window, in L1.
+#
+# A loop that both reads positions and adds into forces is not vectorized by LLVM (it would
+# need more run-time overlap checks than it allows); each force goes through the small
+# scratch ``F`` (3, LANES) instead, which keeps every loop to one output.
+
+LANES = 64  # kites per block: 64 float32 lanes keep a block (1.2 MB) in this core's L2
+
+
+def block_geometry(rows: int, cols: int, springs, triangles, stiffness, rest, mass, inv_mass, pinned) -> tuple:
+    """The geometry tuple of the block kernel for a kite of ``rows`` x ``cols`` points.
+
+    (perm, soff, sj, k, rest, toff, tris, mass, inv_mass, pinned): ``perm`` (N,) maps the
+    kernel's point order (across the width first) to the kite's; spring s joins point i, with
+    soff[i] <= s < soff[i + 1], to sj[s] > i; triangles likewise, by their lowest point;
+    ``pinned`` in the kernel's order. Arrays of values come in the dtype they are given in.
+    """
+    n = rows * cols
+    r, c = np.divmod(np.arange(n), cols)
+    perm = np.lexsort((r, c))
+    order_of = np.empty(n, np.int64)
+    order_of[perm] = np.arange(n)
+    ends = order_of[np.asarray(springs, np.int64)]
+    lo, hi = ends.min(axis=1), ends.max(axis=1)  # a spring's force is the same seen from either end
+    by_spring = np.lexsort((hi, lo))
+    soff = np.searchsorted(lo[by_spring], np.arange(n + 1))
+    tris = order_of[np.asarray(triangles, np.int64)]  # corner order kept: it sets the normal's side
+    first = tris.min(axis=1)
+    by_tri = np.argsort(first, kind="stable")
+    toff = np.searchsorted(first[by_tri], np.arange(n + 1))
+    return (
+        perm.astype(np.int64), soff.astype(np.int64), np.ascontiguousarray(hi[by_spring]),
+        np.ascontiguousarray(stiffness[by_spring]), np.ascontiguousarray(rest[by_spring]),
+        toff.astype(np.int64), np.ascontiguousarray(tris[by_tri]), np.ascontiguousarray(mass[perm]),
+        np.ascontiguousarray(inv_mass[perm]), order_of[np.asarray(pinned, np.int64)],
+    )  # fmt: skip
+
+
+def verlet_block_step_cost(n_points: int, n_springs: int, n_triangles: int, itemsize: int = 4) -> tuple[int, int]:
+    """(flops, bytes) of one verlet step of one kite in the block kernel, as its loops execute it.
+
+    Per lane: per point, the update (12 flops, 4 loads and 5 stores a coordinate); per spring,
+    the force (15 flops, 6 loads, 3 stores into ``f``) and its addition into both ends
+    (6 flops, 12 loads, 6 stores); per triangle, the wind (43 flops, 18 loads, 3 stores) and its
+    addition into three corners (9 flops, 18 loads, 9 stores). Counted like
+    ``verlet_step_cost``: an FMA two flops, a square root or a division one; keep in step.
+    """
+    flops = 36 * n_points + 21 * n_springs + 52 * n_triangles
+    words = 27 * n_points + 27 * n_springs + 48 * n_triangles
+    return flops, words * itemsize
+
+
+@njit(cache=True, nogil=True)
+def _block_ok(x, v, bg, p, ok):
+    """``_kite_ok`` for every lane of a block at once (ok: (LANES,) bool, cleared for a lane
+    that fails), the lanes innermost so that the checks vectorize; compiled without fastmath,
+    like ``_kite_ok``, so that NaN is NaN."""
+    soff, sj, rest = bg[1], bg[2], bg[4]
+    stretch, speed = p[P_STRETCH], p[P_SPEED]
+    speed2 = speed * speed
+    for b in range(LANES):
+        ok[b] = True
+    for i in range(x.shape[0]):
+        xi, vi = x[i], v[i]
+        for b in range(LANES):
+            finite = (np.isfinite(xi[0, b]) & np.isfinite(xi[1, b]) & np.isfinite(xi[2, b])
+                      & np.isfinite(vi[0, b]) & np.isfinite(vi[1, b]) & np.isfinite(vi[2, b]))  # fmt: skip
+            slow = vi[0, b] * vi[0, b] + vi[1, b] * vi[1, b] + vi[2, b] * vi[2, b] <= speed2
+            ok[b] &= finite & slow
+        for s in range(soff[i], soff[i + 1]):
+            xj = x[sj[s]]
+            lim = stretch * rest[s]
+            lim2 = lim * lim
+            for b in range(LANES):
+                dx = xj[0, b] - xi[0, b]
+                dy = xj[1, b] - xi[1, b]
+                dz = xj[2, b] - xi[2, b]
+                ok[b] &= dx * dx + dy * dy + dz * dz <= lim2
+
+
+@njit(**_FAST)
+def _block_sweep(x, xl, u, an, vp, f, mode, bg, p):
+    """One force evaluation at (x, vp), each point updated as soon as its force is complete.
+
+    ``_step_verlet`` with the half-kicked velocity u = v + h/2 a carried instead of v and a,
+    which saves a plane: x += h u is its x += h v + h^2/2 a, and the force is evaluated at
+    vp = u + h/2 a = v + h a; ``an`` starts as gravity and drag at vp. mode 0 starts a call
+    (u holds v: half a kick), 1 is a whole step (the two half kicks of v in one), 2 ends a
+    call (the closing half kick: u holds v again).
+    """
+    soff, sj, ks, rest, toff, tris, mass, inv_mass = bg[1], bg[2], bg[3], bg[4], bg[5], bg[6], bg[7], bg[8]
+    h, hh, mu_d, wk, third = p[P_H], p[P_HALF_H], p[P_MU_D], p[P_WIND_K], p[P_THIRD]
+    wx, wy, wz = p[P_WIND], p[P_WIND + 1], p[P_WIND + 2]
+    f0, f1, f2 = f[0], f[1], f[2]
+    for i in range(x.shape[0]):
+        xi, ai = x[i], an[i]
+        for s in range(soff[i], soff[i + 1]):
+            xj, aj = x[sj[s]], an[sj[s]]
+            k, rest_s = ks[s], rest[s]
+            for b in range(LANES):
+                dx = xj[0, b] - xi[0, b]
+                dy = xj[1, b] - xi[1, b]
+                dz = xj[2, b] - xi[2, b]
+                length = np.sqrt(dx * dx + dy * dy + dz * dz)
+                fs = k * (length - rest_s) / length
+                f0[b] = fs * dx
+                f1[b] = fs * dy
+                f2[b] = fs * dz
+            for d in range(3):
+                for b in range(LANES):
+                    ai[d, b] += f[d, b]
+            for d in range(3):
+                for b in range(LANES):
+                    aj[d, b] -= f[d, b]
+        if wk != 0:
+            for t in range(toff[i], toff[i + 1]):
+                ia, ib, ic = tris[t, 0], tris[t, 1], tris[t, 2]
+                xa, xb, xc, va, vb, vc = x[ia], x[ib], x[ic], vp[ia], vp[ib], vp[ic]
+                for b in range(LANES):
+                    nx, ny, nz = _cross(
+                        xb[0, b] - xa[0, b], xb[1, b] - xa[1, b], xb[2, b] - xa[2, b],
+                        xc[0, b] - xa[0, b], xc[1, b] - xa[1, b], xc[2, b] - xa[2, b],
+                    )  # fmt: skip
+                    nn = np.sqrt(nx * nx + ny * ny + nz * nz)
+                    rx = wx - (va[0, b] + vb[0, b] + vc[0, b]) * third
+                    ry = wy - (va[1, b] + vb[1, b] + vc[1, b]) * third
+                    rz = wz - (va[2, b] + vb[2, b] + vc[2, b]) * third
+                    s_w = wk * (nx * rx + ny * ry + nz * rz) / nn if nn > 0 else nn  # as ``accelerations``
+                    f0[b] = s_w * nx
+                    f1[b] = s_w * ny
+                    f2[b] = s_w * nz
+                for corner in (an[ia], an[ib], an[ic]):
+                    for d in range(3):
+                        for b in range(LANES):
+                            corner[d, b] += f[d, b]
+        w, m = inv_mass[i], mass[i]
+        for d in range(3):
+            gd = m * p[P_G + d]
+            xd, xld, ud, and_, vpd = x[i, d], xl[i, d], u[i, d], an[i, d], vp[i, d]
+            if mode == 2:
+                for b in range(LANES):
+                    ud[b] += hh * (and_[b] * w)  # the closing half kick: u is v again
+                continue
+            kick = hh if mode == 0 else h  # a call's first half kick; then two halves in one
+            for b in range(LANES):
+                a_new = and_[b] * w
+                u_new = ud[b] + kick * a_new
+                ud[b] = u_new
+                v_pred = u_new + hh * a_new
+                vpd[b] = v_pred
+                y = h * u_new + xld[b]  # the compensated move of ``_move``
+                moved = xd[b] + y
+                xld[b] = y - (moved - xd[b])
+                xd[b] = moved
+                and_[b] = gd - mu_d * v_pred
+
+
+@njit(**_FAST)
+def _verlet_block(x, xl, u, an, vp, f, n_steps, bg, p):
+    """``n_steps`` verlet steps of one block (u holds v on entry and exit): n_steps + 1
+    sweeps, as ``_advance_kite``'s force evaluation at the start of a call and one per step."""
+    mass, mu_d = bg[7], p[P_MU_D]
+    for i in range(x.shape[0]):
+        for d in range(3):
+            gd = mass[i] * p[P_G + d]
+            for b in range(LANES):
+                vp[i, d, b] = u[i, d, b]
+                an[i, d, b] = gd - mu_d * u[i, d, b]
+    _block_sweep(x, xl, u, an, vp, f, 0, bg, p)
+    for _ in range(n_steps - 1):
+        _block_sweep(x, xl, u, an, vp, f, 1, bg, p)
+    _block_sweep(x, xl, u, an, vp, f, 2, bg, p)
+
+
+@njit(parallel=True, **_FAST)
+def advance_verlet_blocks(X, XL, V, which, n_steps, anchors, g, bg, p, work, scratch, lane_flags, lane_kites, ok):
+    """``advance`` for undamped velocity Verlet, ``LANES`` kites of ``which`` at a time, in
+    parallel over blocks; ok[w] for kite which[w], checked in the same parallel region.
+
+    work: (B, 5, N, 3, LANES) and scratch: (B, 3, LANES) of X's dtype, lane_flags: (B, LANES)
+    bool and lane_kites: (B, LANES) int64, where B >= ceil(W / LANES).
+    A block's unused lanes fly a copy of its last kite, which is not written back.
+    """
+    pinned, perm = g[G_PINNED], bg[0]
+    n = X.shape[2]
+    n_which = which.shape[0]
+    span = p[P_H] * n_steps
+    for blk in prange((n_which + LANES - 1) // LANES):
+        x, xl, v, an, vp = work[blk, 0], work[blk, 1], work[blk, 2], work[blk, 3], work[blk, 4]
+        kites = lane_kites[blk]
+        for b in range(LANES):
+            kites[b] = which[min(blk * LANES + b, n_which - 1)]
+        # Lanes innermost: each write fills a row, each read comes from a kite's plane, in L2.
+        for i in range(n):
+            o = perm[i]
+            for d in range(3):
+                xd, xld, vd = x[i, d], xl[i, d], v[i, d]
+                for b in range(LANES):
+                    xd[b] = X[kites[b], d, o]
+                    xld[b] = XL[kites[b], d, o]
+                    vd[b] = V[kites[b], d, o]
+        for b in range(LANES):
+            k = kites[b]
+            for q in range(pinned.shape[0]):  # kinematic, as in ``_advance_kite``
+                for d in range(3):
+                    v[bg[9][q], d, b] = (anchors[k, q, d] - X[k, d, pinned[q]]) / span
+        _verlet_block(x, xl, v, an, vp, scratch[blk], n_steps, bg, p)
+        for b in range(min(LANES, n_which - blk * LANES)):
+            k = which[blk * LANES + b]
+            for q in range(pinned.shape[0]):  # onto the anchors, then checked as ``_advance_kite``
+                for d in range(3):
+                    x[bg[9][q], d, b] = anchors[k, q, d]
+                    xl[bg[9][q], d, b] = 0
+                    v[bg[9][q], d, b] = 0
+        lanes_ok = lane_flags[blk]
+        _block_ok(x, v, bg, p, lanes_ok)
+        used = min(LANES, n_which - blk * LANES)
+        for b in range(used):
+            ok[blk * LANES + b] = lanes_ok[b]
+            if not lanes_ok[b]:
+                kites[b] = -1  # left as it was before the call, for the guard to retry
+        for b in range(used, LANES):
+            kites[b] = -1  # a copy of the block's last kite
+        for i in range(n):
+            o = perm[i]
+            for d in range(3):
+                xd, xld, vd = x[i, d], xl[i, d], v[i, d]
+                for b in range(LANES):
+                    k = kites[b]
+                    if k >= 0:
+                        X[k, d, o] = xd[b]
+                        XL[k, d, o] = xld[b]
+                        V[k, d, o] = vd[b]

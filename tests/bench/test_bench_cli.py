@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from bench import accuracy, release
-from kite.kernels import verlet_step_cost
+from kite.kernels import LANES, verlet_block_step_cost, verlet_step_cost
 from kite.topology import build_topology
 from piece.cli import main
 
@@ -58,7 +58,7 @@ def test_accuracy_reports_error_cost_and_stability_per_integrator_and_dt(tmp_pat
 def test_capacity_reports_steps_per_second_and_realtime_kites(tmp_path):
     result = _run(tmp_path, "bench", "capacity")
 
-    assert {(r["kites"], r["threads"]) for r in result["rows"]} == {(1, 1), (1, 2), (4, 1), (4, 2)}
+    assert {(r["kites"], r["threads"]) for r in result["rows"]} == {(k, t) for k in (1, 4, LANES) for t in (1, 2)}
     for r in result["rows"]:
         assert r["steps_per_s"] > 0
         assert r["kite_steps_per_s"] == pytest.approx(r["kites"] * r["steps_per_s"])
@@ -71,9 +71,11 @@ def test_capacity_reports_steps_per_second_and_realtime_kites(tmp_path):
     # The distance from this CPU's limits: counted work per kite step against peaks measured in the run.
     lim = result["limits"]
     topo = build_topology(release.quick_kite())
-    flops, core_bytes = verlet_step_cost(topo.n_points, len(topo.springs), len(topo.triangles))
-    assert lim["flops_per_kite_step"] == flops and lim["core_bytes_per_kite_step"] == core_bytes
-    assert 0 < lim["state_bytes_per_kite_step"] < core_bytes
+    counts = (topo.n_points, len(topo.springs), len(topo.triangles))
+    cost = {"per kite": verlet_step_cost(*counts), "blocks": verlet_block_step_cost(*counts)}
+    assert (lim["flops_per_kite_step"], lim["core_bytes_per_kite_step"]) == cost["per kite"]
+    assert (lim["block_flops_per_kite_step"], lim["block_core_bytes_per_kite_step"]) == cost["blocks"]
+    assert 0 < lim["state_bytes_per_kite_step"] < min(cost["per kite"][1], cost["blocks"][1])
     assert [p["threads"] for p in lim["peaks"]] == [1, 2]
     for p in lim["peaks"]:
         assert min(p["flop_s"], p["l1_bytes_s"], p["l2_bytes_s"], p["memory_bytes_s"]) > 0  # no timings: shared machine
@@ -81,6 +83,8 @@ def test_capacity_reports_steps_per_second_and_realtime_kites(tmp_path):
     by = {(r["kites"], r["threads"]): r for r in result["rows"]}
     for r in lim["rows"]:
         rate = by[(r["kites"], r["threads"])]["kite_steps_per_s"]
+        assert r["kernel"] == ("blocks" if r["kites"] >= r["threads"] * LANES // 2 else "per kite")
+        flops, core_bytes = cost[r["kernel"]]
         assert r["flop_s"] == pytest.approx(flops * rate)
         assert r["flop_fraction"] == pytest.approx(r["flop_s"] / peaks[r["threads"]]["flop_s"])
         assert r["l2_fraction"] == pytest.approx(core_bytes * rate / peaks[r["threads"]]["l2_bytes_s"])

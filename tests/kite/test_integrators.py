@@ -10,6 +10,7 @@ import numba
 import numpy as np
 import pytest
 
+from kite import kernels
 from kite.flock import MAX_SUBDIVISIONS, Flock
 from kite.spec import KiteSpec
 from kite.stability import (
@@ -258,6 +259,76 @@ def test_kites_stepped_together_in_parallel_move_as_if_each_flew_alone(all_numba
             flock.step(100)
     for k, flock in enumerate(alone):
         np.testing.assert_allclose(together.x[k], flock.x[0], rtol=0, atol=1e-12)
+
+
+# -- the block kernel -----------------------------------------------------------------------
+
+# More kites than one block holds, so that one block is full and the next is not: on one
+# thread a flock of 32 or more steps in blocks of kernels.LANES.
+BLOCK_KITES = kernels.LANES + 6
+
+
+def block_heads(n: int = BLOCK_KITES) -> tuple[list, np.ndarray]:
+    return [(2.0 * (k % 10), 2.0 * (k // 10), 10.0) for k in range(n)], np.linspace(0, 2 * np.pi, n, endpoint=False)
+
+
+def block_flock(dtype, n: int = BLOCK_KITES) -> Flock:
+    heads, headings = block_heads(n)
+    return Flock(KiteSpec(), heads=heads, headings=headings, dtype=dtype, wind=(3.0, 1.0, 0.5))
+
+
+def test_kites_stepped_in_blocks_fly_as_each_flies_alone_in_the_per_kite_kernel():
+    together = block_flock(F64)
+    assert together.uses_blocks(together.n_kites)
+    heads, headings = block_heads()
+    alone = [
+        Flock(KiteSpec(), heads=[h], headings=[a], dtype=F64, wind=(3.0, 1.0, 0.5))
+        for h, a in zip(heads, headings, strict=True)
+    ]
+    assert not alone[0].uses_blocks(1)
+    for call in range(12):
+        if call == 4:  # grab three heads half a metre, one in the second (partial) block
+            for k, shift in ((0, (0.0, 0.0, 0.5)), (33, (0.3, -0.4, 0.0)), (BLOCK_KITES - 1, (0.0, 0.3, -0.4))):
+                head = np.asarray(heads[k]) + shift
+                together.move_head(k, head)
+                alone[k].move_head(0, head)
+        together.step(30)
+        for flock in alone:
+            flock.step(30)
+    assert together.counts.events.sum() == 0
+    for k, flock in enumerate(alone):
+        np.testing.assert_allclose(together.x[k], flock.x[0], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(together.v[k], flock.v[0], rtol=0, atol=1e-6)
+    np.testing.assert_array_equal(together.x[33, together.topology.pinned], together.anchors[33])
+    assert np.max(np.abs(together.x - block_flock(F64).x)) > 0.1  # m: the wind did move them
+
+
+def test_the_block_kernel_in_float32_stays_within_a_tenth_of_a_millimetre_of_float64():
+    runs = {}
+    for dtype in (np.float32, F64):
+        flock = block_flock(dtype)
+        assert flock.uses_blocks(flock.n_kites)
+        flock.step(int(round(0.2 / flock.dt)))
+        runs[dtype] = flock.x.astype(float)
+    assert np.max(np.abs(runs[np.float32] - runs[F64])) < 1e-4  # m; measured 6e-5, as one kite alone
+
+
+@pytest.mark.parametrize("injury", ["nan_velocity", "huge_velocity"])
+def test_a_blown_kite_in_a_block_is_frozen_and_its_block_mates_fly_on_untouched(injury):
+    hurt, clean = block_flock(np.float32), block_flock(np.float32)
+    for flock in (hurt, clean):
+        flock.step(30)
+    hurt.v[5, 10] = np.nan if injury == "nan_velocity" else (1e5, 0.0, 0.0)
+    before = hurt.x[5].copy()
+    assert hurt.step(30) == 1
+    clean.step(30)
+    others = np.arange(hurt.n_kites) != 5
+    assert np.all(np.isfinite(hurt.x)) and np.all(np.isfinite(hurt.v))
+    assert hurt.counts.events[5] == 1 and hurt.counts.unrecovered[5] == 1 and hurt.counts.events[others].sum() == 0
+    np.testing.assert_array_equal(hurt.x[5], before)
+    np.testing.assert_array_equal(hurt.v[5], 0.0)
+    np.testing.assert_array_equal(hurt.x[others], clean.x[others])
+    np.testing.assert_array_equal(hurt.v[others], clean.v[others])
 
 
 # -- precision ----------------------------------------------------------------------------
