@@ -620,9 +620,9 @@ def advance_serial(X, XL, V, which, method, n_steps, anchors, g, p, max_iter, cg
 #
 # A loop that both reads positions and adds into forces is not vectorized by LLVM (it would
 # need more run-time overlap checks than it allows); each force goes through the small
-# scratch ``F`` (3, LANES) instead, which keeps every loop to one output.
+# scratch ``f`` (3, LANES) instead, which keeps every loop to one output.
 
-LANES = 64  # kites per block: 64 float32 lanes keep a block (1.2 MB) in this core's L2
+LANES = 64  # kites per block: 64 float32 lanes keep a block (1 MB) in this core's L2
 
 
 def block_geometry(rows: int, cols: int, springs, triangles, stiffness, rest, mass, inv_mass, pinned) -> tuple:
