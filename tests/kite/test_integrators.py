@@ -310,7 +310,7 @@ def test_the_block_kernel_in_float32_stays_within_a_tenth_of_a_millimetre_of_flo
         assert flock.uses_blocks(flock.n_kites)
         flock.step(int(round(0.2 / flock.dt)))
         runs[dtype] = flock.x.astype(float)
-    assert np.max(np.abs(runs[np.float32] - runs[F64])) < 1e-4  # m; measured 6e-5, as one kite alone
+    assert np.max(np.abs(runs[np.float32] - runs[F64])) < 1e-4  # m; measured 2.7e-5 (70 kites, 1 thread)
 
 
 @pytest.mark.parametrize("injury", ["nan_velocity", "huge_velocity"])
