@@ -40,6 +40,7 @@ from playwright.sync_api import TimeoutError as PlaywrightTimeout
 
 from kite import codec, keys
 from kite.scene import Scene, load_scene
+from piece.live import send_signal
 from tests import fabric
 from tests.browser import screen
 from tests.browser.screen import Cameras, Tab
@@ -582,10 +583,7 @@ def test_a_frozen_browser_is_dropped_within_30_s_and_the_viewer_memory_stays_fla
         tab.page.wait_for_function("() => document.body.innerText.includes('1 dropped (frozen)')", timeout=10000)
     finally:
         for pid in stopped:
-            try:
-                os.kill(pid, signal.SIGCONT)
-            except ProcessLookupError:
-                pass
+            send_signal(pid, signal.SIGCONT)
         other.close()
 
 
