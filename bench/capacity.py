@@ -11,10 +11,16 @@ Real time: a flock of K kites keeps up when it makes 1/dt flock steps per simula
 i.e. K / dt kite-steps per second; we measure at each candidate K rather than extrapolating
 from one kite, because memory traffic and thread balance change with K.
 
+Flocks of 32 kites a thread or more step in blocks of 64 (``kite.flock.steps_in_blocks``), in
+kite/native's C sweeps where this machine could build them, else in numba's block kernel; each
+row names its kernel. The real-time setting's error is measured for one kite flown alone and for
+a block of 64 in the block kernel the search ran.
+
 The distance from this CPU's limits: the flops and bytes of one kite step are counted from the
-kernel's loops (``kernels.verlet_step_cost``) and, at each row's rate, compared with peaks
-measured here and now by small numba loops on the same threads: FMA chains (the compute peak
-numba's code reaches), and a triad a = b + s c in arrays sized for L1, for L2 and for memory.
+kernel's loops (``kernels.verlet_step_cost``, ``verlet_block_step_cost``, ``native.step_cost``)
+and, at each row's rate, compared with peaks measured here and now by small numba loops on the
+same threads: FMA chains (the compute peak numba's code reaches; the native kernel's 512-bit
+vectors may pass it), and a triad a = b + s c in arrays sized for L1, for L2 and for memory.
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ from numba import njit, prange
 
 from bench import accuracy, release
 from bench.release import FRAME_S, T_END, fmt
+from kite import native
 from kite.flock import steps_in_blocks
 from kite.kernels import LANES, verlet_block_step_cost, verlet_step_cost
 from kite.spec import KiteSpec
@@ -196,6 +203,10 @@ def limits(spec: KiteSpec, rows: list[dict], peaks: dict[int, dict], frame_steps
     itemsize = np.dtype(DTYPE).itemsize
     counts = (topo.n_points, len(topo.springs), len(topo.triangles), itemsize)
     cost = {"per kite": verlet_step_cost(*counts), "blocks": verlet_block_step_cost(*counts)}
+    if block_kernel() == "native":
+        # AVX-512's float32 1/sqrt estimate, where verlet_block.c uses it
+        fast_rsqrt = np.dtype(DTYPE) == np.float32 and native.status().vector_lanes == 16
+        cost["blocks"] = native.step_cost(*counts, fast_rsqrt=fast_rsqrt)
     # Between calls only x, its compensation and v live in memory: each call reads and writes them
     # once in the kernel and once more in the guard's backup copy.
     state_bytes = 4 * 9 * topo.n_points * itemsize / frame_steps
@@ -205,6 +216,7 @@ def limits(spec: KiteSpec, rows: list[dict], peaks: dict[int, dict], frame_steps
         rate = r["kite_steps_per_s"]
         kernel = "blocks" if steps_in_blocks(spec, INTEGRATOR, r["kites"], r["threads"]) else "per kite"
         flops, core_bytes = cost[kernel]
+        kernel = f"blocks ({block_kernel()})" if kernel == "blocks" else kernel
         out.append(
             {
                 "kites": r["kites"],
@@ -278,6 +290,26 @@ def realtime_kites(plan: Plan, rate_at, needed: float, progress) -> tuple[int, b
     return lo, False, tried
 
 
+def block_kernel() -> str:
+    """What steps the benchmark's blocks: "native" (kite/native's C sweeps) or "numba"."""
+    return "numba" if native.sweeps(DTYPE) is None else "native"
+
+
+def block_error(spec: KiteSpec, dt: float, t_end: float, x_ref: np.ndarray) -> float | None:
+    """The largest RMS error at ``t_end`` among a block of LANES release kites flown together in
+    the block kernel, each against the reference moved to its head (the scene is the same for
+    every kite, 1 m apart); None if one was not stable."""
+    flock = release.release(spec, INTEGRATOR, dt, dtype=DTYPE, guard=True, n_kites=LANES)
+    n_total, chunk = max(1, round(t_end / dt)), max(1, round(FRAME_S / dt))
+    assert flock.uses_blocks(LANES)
+    for done in range(0, n_total, chunk):
+        flock.step(min(chunk, n_total - done))
+    if flock.counts.events.any() or not np.isfinite(flock.x).all():
+        return None
+    x = flock.x.astype(np.float64)
+    return max(release.rms_error(x[k] - (0.0, float(k), 0.0), x_ref) for k in range(LANES))
+
+
 def measure(plan: Plan, progress) -> dict:
     spec = plan.spec
     dt = auto_dt(spec, INTEGRATOR)
@@ -330,6 +362,10 @@ def measure(plan: Plan, progress) -> dict:
     # The same setting in float64 separates the integrator's error from float32 round-off.
     flight64 = release.fly(spec, INTEGRATOR, error_dt, t_end=plan.t_end, dtype=np.float64, guard=True)
     error64 = release.rms_error(flight64.x, x_ref) if flight64.stable else None
+    # The search's flocks step in blocks: their kernel's error, which may round differently.
+    error_blocks = block_error(spec, error_dt, plan.t_end, x_ref)
+    errors = (error, error_blocks)
+    worst = None if None in errors else max(errors)
 
     best_midpoint = max(midpoint.values())
     return {
@@ -347,6 +383,9 @@ def measure(plan: Plan, progress) -> dict:
         "realtime_search": search,
         "realtime_rms_error_m": error,
         "realtime_rms_error_m_float64": error64,
+        "realtime_rms_error_m_blocks": error_blocks,
+        "block_kernel": block_kernel(),
+        "block_kernel_status": native.status().reason,
         "realtime_error": {"dt": error_dt, "t_end_s": plan.t_end, "reference_dt": plan.reference_dt},
         "limits": limits(spec, rows, peaks, max(1, round(FRAME_S / dt))),
         "midpoint_steps_per_s_1_kite_1_thread": best_midpoint,
@@ -354,7 +393,7 @@ def measure(plan: Plan, progress) -> dict:
         "midpoint_dt": auto_dt(spec, "midpoint"),
         "floors": {
             "realtime_kites_ge_500": found >= REALTIME_FLOOR,
-            "realtime_rms_error_le_1mm": error is not None and error <= REALTIME_ERROR_FLOOR_M,
+            "realtime_rms_error_le_1mm": worst is not None and worst <= REALTIME_ERROR_FLOOR_M,
             "midpoint_ge_60000": best_midpoint >= MIDPOINT_FLOOR,
         },
     }
@@ -394,7 +433,8 @@ def print_tables(result: dict) -> None:
     caption = (
         f"one kite step: {lim['flops_per_kite_step']:,} flops and {lim['core_bytes_per_kite_step']:,} bytes loaded "
         f"and stored by the core one kite at a time, {lim['block_flops_per_kite_step']:,} and "
-        f"{lim['block_core_bytes_per_kite_step']:,} in blocks of {LANES} kites (rows of {LANES // 2} kites a thread "
+        f"{lim['block_core_bytes_per_kite_step']:,} in blocks of {LANES} kites "
+        f"({result['block_kernel']}; rows of {LANES // 2} kites a thread "
         f"or more), {lim['state_bytes_per_kite_step']:,.0f} bytes of state to and from memory. "
         "Peaks measured now: "
         + "; ".join(
@@ -442,12 +482,18 @@ def print_tables(result: dict) -> None:
         fmt(f["realtime_kites_ge_500"]),
     )
     summary.add_row(
-        f"RMS error of that setting at t = {e['t_end_s']:g} s (m)",
+        f"RMS error of that setting at t = {e['t_end_s']:g} s, one kite (m)",
         fmt(result["realtime_rms_error_m"], 3),
         f"<= {REALTIME_ERROR_FLOOR_M:g}",
         fmt(f["realtime_rms_error_le_1mm"]),
     )
-    summary.add_row("  the same in float64 (m)", fmt(result["realtime_rms_error_m_float64"], 3), "", "")
+    summary.add_row(
+        f"  the worst of {LANES} kites in a block ({result['block_kernel']}) (m)",
+        fmt(result["realtime_rms_error_m_blocks"], 3),
+        f"<= {REALTIME_ERROR_FLOOR_M:g}",
+        "",
+    )
+    summary.add_row("  one kite in float64 (m)", fmt(result["realtime_rms_error_m_float64"], 3), "", "")
     for dtype, rate in m.items():
         summary.add_row(
             f"midpoint steps/s, 1 kite, 1 thread, {dtype}",

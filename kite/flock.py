@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import numba
 import numpy as np
 
-from kite import kernels
+from kite import kernels, native
 from kite.spec import KiteSpec
 from kite.stability import INTEGRATORS, auto_dt
 from kite.topology import build_topology
@@ -72,9 +72,11 @@ def steps_in_blocks(spec: KiteSpec, integrator: str, n_kites: int, threads: int)
     (kernels.LANES kites side by side) rather than the per-kite kernels.
 
     Only undamped velocity Verlet has one. A block costs what LANES kites cost in it, about
-    LANES / 2 kites one by one (measured: 1.9 against 3.8 us per kite step), so blocks pay
-    from half a block per thread on. Either kernel gives the same kite to rounding (float64:
-    1e-13 m after 1 s; float32: 6e-5 m, its own rounding grown by the flutter).
+    LANES / 2 kites one by one in numba's block kernel (measured: 1.9 against 3.8 us per kite
+    step), so blocks pay from half a block per thread on; kite/native's sweeps, where they
+    build, pay sooner, but the same threshold keeps small flocks on one path. Every kernel
+    gives the same kite to rounding (float64: 1e-13 m after 1 s; float32: 6e-5 m, its own
+    rounding grown by the flutter).
     """
     return integrator == "verlet" and spec.spring_damping == 0 and n_kites >= threads * kernels.LANES // 2
 
@@ -92,6 +94,7 @@ class Flock:
         dtype=np.float32,
         wind=(0.0, 0.0, 0.0),
         guard: bool = True,
+        use_native: bool = True,
     ):
         if integrator not in METHOD_CODES:
             raise ValueError(f"integrator: must be one of {', '.join(INTEGRATORS)}, got {integrator!r}")
@@ -125,6 +128,8 @@ class Flock:
             spec.rows, spec.cols, topo.springs, tris, self._g[kernels.G_K], self._rest, self._g[kernels.G_MASS],
             self._g[kernels.G_INV_MASS], self._pinned,
         )  # fmt: skip
+        # Blocks step in kite/native's C sweeps where they could be built (``block_kernel``).
+        self._sweeps = native.sweeps(t) if use_native else None
         self._backup = (np.zeros(0, t),) * 3  # the state before a step call, for the guard
         self._block_work = np.zeros((0, 5, topo.n_points, 3, kernels.LANES), t)
         self._block_scratch = np.zeros((0, 3, kernels.LANES), t)
@@ -235,6 +240,11 @@ class Flock:
 
     # -- stepping ----------------------------------------------------------------------
 
+    @property
+    def block_kernel(self) -> str:
+        """What steps this flock's blocks: "native" (kite/native's C sweeps) or "numba"."""
+        return "numba" if self._sweeps is None else "native"
+
     def uses_blocks(self, n_kites: int) -> bool:
         """Whether a call stepping ``n_kites`` kites runs the block kernel (``steps_in_blocks``)."""
         return steps_in_blocks(self.spec, self.integrator, n_kites, numba.get_num_threads())
@@ -249,6 +259,12 @@ class Flock:
                 self._block_scratch = aligned_zeros((blocks, *self._block_scratch.shape[1:]), self.dtype)
                 self._block_flags = np.zeros((blocks, kernels.LANES), np.bool_)
                 self._block_kites = np.zeros((blocks, kernels.LANES), np.int64)
+            if self._sweeps is not None:
+                kernels.advance_native_blocks(
+                    self._sweeps, self._x, self._xl, self._v, which, n_steps, self.anchors, self._g, self._bg,
+                    self.params(dt), self._block_work, self._block_flags, self._block_kites, ok,
+                )  # fmt: skip
+                return ok
             kernels.advance_verlet_blocks(
                 self._x, self._xl, self._v, which, n_steps, self.anchors, self._g, self._bg, self.params(dt),
                 self._block_work, self._block_scratch, self._block_flags, self._block_kites, ok,

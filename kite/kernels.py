@@ -790,6 +790,64 @@ def _verlet_block(x, xl, u, an, vp, f, n_steps, bg, p):
     _block_sweep(x, xl, u, an, vp, f, 2, bg, p)
 
 
+@njit(**_FAST)
+def _load_block(X, XL, V, which, n_steps, anchors, g, bg, p, x, xl, v, kites, blk):
+    """Block ``blk`` of ``which`` into the planes x, xl, v (u = v), the pinned points given the
+    velocity that carries them onto their anchors in the call; kites[b] is lane b's kite."""
+    pinned, perm = g[G_PINNED], bg[0]
+    n_which = which.shape[0]
+    span = p[P_H] * n_steps
+    for b in range(LANES):
+        kites[b] = which[min(blk * LANES + b, n_which - 1)]
+    # Lanes innermost: each write fills a row, each read comes from a kite's plane, in L2.
+    for i in range(X.shape[2]):
+        o = perm[i]
+        for d in range(3):
+            xd, xld, vd = x[i, d], xl[i, d], v[i, d]
+            for b in range(LANES):
+                xd[b] = X[kites[b], d, o]
+                xld[b] = XL[kites[b], d, o]
+                vd[b] = V[kites[b], d, o]
+    for b in range(LANES):
+        k = kites[b]
+        for q in range(pinned.shape[0]):  # kinematic, as in ``_advance_kite``
+            for d in range(3):
+                v[bg[9][q], d, b] = (anchors[k, q, d] - X[k, d, pinned[q]]) / span
+
+
+@njit(**_FAST)
+def _store_block(X, XL, V, which, anchors, bg, p, x, xl, v, kites, lanes_ok, ok, blk):
+    """The pinned points onto their anchors, the check of ``_advance_kite`` for every lane, and
+    the lanes that pass written back; a lane that fails is left as it was before the call."""
+    n_which = which.shape[0]
+    for b in range(min(LANES, n_which - blk * LANES)):
+        k = which[blk * LANES + b]
+        for q in range(bg[9].shape[0]):
+            for d in range(3):
+                x[bg[9][q], d, b] = anchors[k, q, d]
+                xl[bg[9][q], d, b] = 0
+                v[bg[9][q], d, b] = 0
+    _block_ok(x, v, bg, p, lanes_ok)
+    used = min(LANES, n_which - blk * LANES)
+    for b in range(used):
+        ok[blk * LANES + b] = lanes_ok[b]
+        if not lanes_ok[b]:
+            kites[b] = -1  # for the guard to retry
+    for b in range(used, LANES):
+        kites[b] = -1  # a copy of the block's last kite
+    perm = bg[0]
+    for i in range(X.shape[2]):
+        o = perm[i]
+        for d in range(3):
+            xd, xld, vd = x[i, d], xl[i, d], v[i, d]
+            for b in range(LANES):
+                k = kites[b]
+                if k >= 0:
+                    X[k, d, o] = xd[b]
+                    XL[k, d, o] = xld[b]
+                    V[k, d, o] = vd[b]
+
+
 @njit(parallel=True, **_FAST)
 def advance_verlet_blocks(X, XL, V, which, n_steps, anchors, g, bg, p, work, scratch, lane_flags, lane_kites, ok):
     """``advance`` for undamped velocity Verlet, ``LANES`` kites of ``which`` at a time, in
@@ -799,53 +857,25 @@ def advance_verlet_blocks(X, XL, V, which, n_steps, anchors, g, bg, p, work, scr
     bool and lane_kites: (B, LANES) int64, where B >= ceil(W / LANES).
     A block's unused lanes fly a copy of its last kite, which is not written back.
     """
-    pinned, perm = g[G_PINNED], bg[0]
-    n = X.shape[2]
-    n_which = which.shape[0]
-    span = p[P_H] * n_steps
-    for blk in prange((n_which + LANES - 1) // LANES):
+    for blk in prange((which.shape[0] + LANES - 1) // LANES):
         x, xl, v, an, vp = work[blk, 0], work[blk, 1], work[blk, 2], work[blk, 3], work[blk, 4]
-        kites = lane_kites[blk]
-        for b in range(LANES):
-            kites[b] = which[min(blk * LANES + b, n_which - 1)]
-        # Lanes innermost: each write fills a row, each read comes from a kite's plane, in L2.
-        for i in range(n):
-            o = perm[i]
-            for d in range(3):
-                xd, xld, vd = x[i, d], xl[i, d], v[i, d]
-                for b in range(LANES):
-                    xd[b] = X[kites[b], d, o]
-                    xld[b] = XL[kites[b], d, o]
-                    vd[b] = V[kites[b], d, o]
-        for b in range(LANES):
-            k = kites[b]
-            for q in range(pinned.shape[0]):  # kinematic, as in ``_advance_kite``
-                for d in range(3):
-                    v[bg[9][q], d, b] = (anchors[k, q, d] - X[k, d, pinned[q]]) / span
+        _load_block(X, XL, V, which, n_steps, anchors, g, bg, p, x, xl, v, lane_kites[blk], blk)
         _verlet_block(x, xl, v, an, vp, scratch[blk], n_steps, bg, p)
-        for b in range(min(LANES, n_which - blk * LANES)):
-            k = which[blk * LANES + b]
-            for q in range(pinned.shape[0]):  # onto the anchors, then checked as ``_advance_kite``
-                for d in range(3):
-                    x[bg[9][q], d, b] = anchors[k, q, d]
-                    xl[bg[9][q], d, b] = 0
-                    v[bg[9][q], d, b] = 0
-        lanes_ok = lane_flags[blk]
-        _block_ok(x, v, bg, p, lanes_ok)
-        used = min(LANES, n_which - blk * LANES)
-        for b in range(used):
-            ok[blk * LANES + b] = lanes_ok[b]
-            if not lanes_ok[b]:
-                kites[b] = -1  # left as it was before the call, for the guard to retry
-        for b in range(used, LANES):
-            kites[b] = -1  # a copy of the block's last kite
-        for i in range(n):
-            o = perm[i]
-            for d in range(3):
-                xd, xld, vd = x[i, d], xl[i, d], v[i, d]
-                for b in range(LANES):
-                    k = kites[b]
-                    if k >= 0:
-                        X[k, d, o] = xd[b]
-                        XL[k, d, o] = xld[b]
-                        V[k, d, o] = vd[b]
+        _store_block(X, XL, V, which, anchors, bg, p, x, xl, v, lane_kites[blk], lane_flags[blk], ok, blk)
+
+
+@njit(parallel=True, **_FAST)
+def advance_native_blocks(sweeps, X, XL, V, which, n_steps, anchors, g, bg, p, work, lane_flags, lane_kites, ok):
+    """``advance_verlet_blocks`` with the sweeps of kite/native/verlet_block.c: ``sweeps`` is
+    its ctypes function for X's dtype, and bg's and p's arrays are of X's dtype, contiguous."""
+    n = X.shape[2]
+    soff, sj, ks, rest, toff, tris, mass, inv_mass = bg[1], bg[2], bg[3], bg[4], bg[5], bg[6], bg[7], bg[8]
+    for blk in prange((which.shape[0] + LANES - 1) // LANES):
+        x, xl, v, an, vp = work[blk, 0], work[blk, 1], work[blk, 2], work[blk, 3], work[blk, 4]
+        _load_block(X, XL, V, which, n_steps, anchors, g, bg, p, x, xl, v, lane_kites[blk], blk)
+        sweeps(
+            n, x.ctypes.data, xl.ctypes.data, v.ctypes.data, an.ctypes.data, vp.ctypes.data, n_steps,
+            soff.ctypes.data, sj.ctypes.data, ks.ctypes.data, rest.ctypes.data, toff.ctypes.data, tris.ctypes.data,
+            mass.ctypes.data, inv_mass.ctypes.data, p.ctypes.data,
+        )  # fmt: skip
+        _store_block(X, XL, V, which, anchors, bg, p, x, xl, v, lane_kites[blk], lane_flags[blk], ok, blk)

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from bench import accuracy, release
+from kite import native
 from kite.kernels import LANES, verlet_block_step_cost, verlet_step_cost
 from kite.topology import build_topology
 from piece.cli import main
@@ -64,6 +65,9 @@ def test_capacity_reports_steps_per_second_and_realtime_kites(tmp_path):
         assert r["kite_steps_per_s"] == pytest.approx(r["kites"] * r["steps_per_s"])
     assert isinstance(result["realtime_kites"], int) and result["realtime_kites"] >= 1
     assert 0 < result["realtime_rms_error_m"] < 1e-3
+    assert 0 < result["realtime_rms_error_m_blocks"] < 1e-3
+    # This machine has a C compiler (./kites test installs one), so blocks step in kite/native.
+    assert result["block_kernel"] == "native", result["block_kernel_status"]
     assert result["midpoint_steps_per_s_1_kite_1_thread"] > 0
     assert set(result["midpoint_steps_per_s_1_kite_1_thread_by_dtype"]) == {"float32", "float64"}
     assert result["integrator"] == "verlet" and result["dtype"] == "float32"
@@ -72,7 +76,10 @@ def test_capacity_reports_steps_per_second_and_realtime_kites(tmp_path):
     lim = result["limits"]
     topo = build_topology(release.quick_kite())
     counts = (topo.n_points, len(topo.springs), len(topo.triangles))
-    cost = {"per kite": verlet_step_cost(*counts), "blocks": verlet_block_step_cost(*counts)}
+    fast_rsqrt = native.status().vector_lanes == 16  # float32, AVX-512's estimate
+    cost = {"per kite": verlet_step_cost(*counts), "blocks (native)": native.step_cost(*counts, fast_rsqrt=fast_rsqrt)}
+    cost["blocks"] = cost["blocks (native)"]
+    assert native.step_cost(*counts)[1] < verlet_block_step_cost(*counts)[1]  # registers, not scratch
     assert (lim["flops_per_kite_step"], lim["core_bytes_per_kite_step"]) == cost["per kite"]
     assert (lim["block_flops_per_kite_step"], lim["block_core_bytes_per_kite_step"]) == cost["blocks"]
     assert 0 < lim["state_bytes_per_kite_step"] < min(cost["per kite"][1], cost["blocks"][1])
@@ -83,7 +90,7 @@ def test_capacity_reports_steps_per_second_and_realtime_kites(tmp_path):
     by = {(r["kites"], r["threads"]): r for r in result["rows"]}
     for r in lim["rows"]:
         rate = by[(r["kites"], r["threads"])]["kite_steps_per_s"]
-        assert r["kernel"] == ("blocks" if r["kites"] >= r["threads"] * LANES // 2 else "per kite")
+        assert r["kernel"] == ("blocks (native)" if r["kites"] >= r["threads"] * LANES // 2 else "per kite")
         flops, core_bytes = cost[r["kernel"]]
         assert r["flop_s"] == pytest.approx(flops * rate)
         assert r["flop_fraction"] == pytest.approx(r["flop_s"] / peaks[r["threads"]]["flop_s"])

@@ -10,7 +10,7 @@ import numba
 import numpy as np
 import pytest
 
-from kite import kernels
+from kite import kernels, native
 from kite.flock import MAX_SUBDIVISIONS, Flock
 from kite.spec import KiteSpec
 from kite.stability import (
@@ -272,13 +272,23 @@ def block_heads(n: int = BLOCK_KITES) -> tuple[list, np.ndarray]:
     return [(2.0 * (k % 10), 2.0 * (k // 10), 10.0) for k in range(n)], np.linspace(0, 2 * np.pi, n, endpoint=False)
 
 
-def block_flock(dtype, n: int = BLOCK_KITES) -> Flock:
+# Both block kernels: kite/native's C sweeps, and numba's, which runs where they cannot be built.
+BLOCK_KERNELS = ("native", "numba")
+
+
+def block_flock(dtype, kernel: str = "native", n: int = BLOCK_KITES) -> Flock:
     heads, headings = block_heads(n)
-    return Flock(KiteSpec(), heads=heads, headings=headings, dtype=dtype, wind=(3.0, 1.0, 0.5))
+    flock = Flock(
+        KiteSpec(), heads=heads, headings=headings, dtype=dtype, wind=(3.0, 1.0, 0.5), use_native=kernel == "native"
+    )
+    if flock.block_kernel != kernel:
+        pytest.fail(f"the {kernel} block kernel is not available: {native.status().reason}")
+    return flock
 
 
-def test_kites_stepped_in_blocks_fly_as_each_flies_alone_in_the_per_kite_kernel():
-    together = block_flock(F64)
+@pytest.mark.parametrize("kernel", BLOCK_KERNELS)
+def test_kites_stepped_in_blocks_fly_as_each_flies_alone_in_the_per_kite_kernel(kernel):
+    together = block_flock(F64, kernel)
     assert together.uses_blocks(together.n_kites)
     heads, headings = block_heads()
     alone = [
@@ -300,22 +310,24 @@ def test_kites_stepped_in_blocks_fly_as_each_flies_alone_in_the_per_kite_kernel(
         np.testing.assert_allclose(together.x[k], flock.x[0], rtol=0, atol=1e-9)
         np.testing.assert_allclose(together.v[k], flock.v[0], rtol=0, atol=1e-6)
     np.testing.assert_array_equal(together.x[33, together.topology.pinned], together.anchors[33])
-    assert np.max(np.abs(together.x - block_flock(F64).x)) > 0.1  # m: the wind did move them
+    assert np.max(np.abs(together.x - block_flock(F64, kernel).x)) > 0.1  # m: the wind did move them
 
 
-def test_the_block_kernel_in_float32_stays_within_a_tenth_of_a_millimetre_of_float64():
+@pytest.mark.parametrize("kernel", BLOCK_KERNELS)
+def test_the_block_kernel_in_float32_stays_within_a_tenth_of_a_millimetre_of_float64(kernel):
     runs = {}
     for dtype in (np.float32, F64):
-        flock = block_flock(dtype)
+        flock = block_flock(dtype, kernel)
         assert flock.uses_blocks(flock.n_kites)
         flock.step(int(round(0.2 / flock.dt)))
         runs[dtype] = flock.x.astype(float)
     assert np.max(np.abs(runs[np.float32] - runs[F64])) < 1e-4  # m; measured 2.7e-5 (70 kites, 1 thread)
 
 
+@pytest.mark.parametrize("kernel", BLOCK_KERNELS)
 @pytest.mark.parametrize("injury", ["nan_velocity", "huge_velocity"])
-def test_a_blown_kite_in_a_block_is_frozen_and_its_block_mates_fly_on_untouched(injury):
-    hurt, clean = block_flock(np.float32), block_flock(np.float32)
+def test_a_blown_kite_in_a_block_is_frozen_and_its_block_mates_fly_on_untouched(injury, kernel):
+    hurt, clean = block_flock(np.float32, kernel), block_flock(np.float32, kernel)
     for flock in (hurt, clean):
         flock.step(30)
     hurt.v[5, 10] = np.nan if injury == "nan_velocity" else (1e5, 0.0, 0.0)

@@ -1,0 +1,105 @@
+"""kite/native: the C sweeps of the block kernel, their build, and the fall-back to numba."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from kite import kernels, native
+from kite.flock import Flock
+from kite.spec import KiteSpec
+
+BLOCK_KITES = kernels.LANES + 6  # a full block and a partial one
+
+
+def loaded() -> native.Native:
+    status = native.status()
+    if status.lib is None:
+        pytest.fail(f"the native block kernel should build here (./kites test installs gcc): {status.reason}")
+    return status
+
+
+def flock(dtype, sweeps=None) -> Flock:
+    heads = [(2.0 * (k % 10), 2.0 * (k // 10), 10.0) for k in range(BLOCK_KITES)]
+    f = Flock(KiteSpec(), heads=heads, dtype=dtype, wind=(3.0, 1.0, 0.5), use_native=sweeps is not None)
+    if sweeps is not None:
+        f._sweeps = sweeps  # this build's sweeps instead of the process's
+    assert f.uses_blocks(f.n_kites)
+    return f
+
+
+def test_the_c_source_uses_the_layout_of_kernels_py():
+    layout = loaded().layout()
+    assert layout == {name: getattr(kernels, name) for name in native.LAYOUT_NAMES}
+
+
+def test_flocks_step_in_the_native_kernel_when_it_builds():
+    assert flock(np.float32, native.sweeps(np.float32)).block_kernel == "native"
+    assert Flock(KiteSpec(), heads=[(0, 0, 10.0)]).block_kernel == "native"
+    assert Flock(KiteSpec(), heads=[(0, 0, 10.0)], use_native=False).block_kernel == "numba"
+
+
+@pytest.mark.parametrize("dtype, atol", [(np.float64, 1e-9), (np.float32, 1e-4)])
+def test_the_avx2_build_flies_a_block_as_numba_does(tmp_path, dtype, atol):
+    """The build for CPUs without AVX-512 (8 float32 lanes, exact square roots), compiled here
+    with AVX-512 turned off, against numba's block kernel. Only float64 grabs a head: the jolt
+    grows float32's different roundings to centimetres."""
+    loaded()
+    path = native.build(extra_flags=("-mno-avx512f",), cache_dir=tmp_path)
+    avx2 = native.load(path)
+    assert avx2.vector_lanes == 8 and avx2.layout()["LANES"] == kernels.LANES
+    suffix = "f32" if dtype == np.float32 else "f64"
+    c, ref = flock(dtype, getattr(avx2.lib, f"kites_verlet_block_{suffix}")), flock(dtype)
+    assert c.block_kernel == "native" and ref.block_kernel == "numba"
+    for call in range(6):
+        if call == 2 and dtype == np.float64:
+            for f in (c, ref):
+                f.move_head(33, f.anchors[33, 0] + (0.3, -0.4, 0.0))
+        c.step(30)
+        ref.step(30)
+    assert c.counts.events.sum() == 0 == ref.counts.events.sum()
+    np.testing.assert_allclose(c.x, ref.x, rtol=0, atol=atol)
+    assert np.max(np.abs(c.x - flock(dtype).x)) > 0.01  # m: they did fly (2.5 cm in 0.1 s)
+
+
+def test_the_build_is_cached_per_source_flags_compiler_and_cpu(tmp_path):
+    loaded()
+    first = native.build(cache_dir=tmp_path)
+    stamp = first.stat().st_mtime_ns
+    assert native.build(cache_dir=tmp_path) == first and first.stat().st_mtime_ns == stamp
+    other = native.build(extra_flags=("-mno-avx512f",), cache_dir=tmp_path)
+    assert other != first and sorted(p.name for p in tmp_path.iterdir()) == sorted([first.name, other.name])
+
+
+def _kernel_in_child(env: dict) -> list[str]:
+    code = (
+        "from kite import native; from kite.flock import Flock; from kite.spec import KiteSpec;"
+        "f = Flock(KiteSpec(), heads=[(0, 0, 10.0)]); f.step(3);"
+        "print(f.block_kernel); print(native.status().reason)"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env={**os.environ, **env}
+    )
+    assert done.returncode == 0, done.stderr
+    return [*done.stdout.strip().splitlines(), done.stderr]
+
+
+@pytest.mark.parametrize(
+    "env, why",
+    [
+        ({"CC": "/nonexistent/cc"}, "no C compiler '/nonexistent/cc'"),
+        ({"CC": "false"}, "false -O3 -march=native"),
+        ({"KITES_NATIVE": "0"}, "KITES_NATIVE=0"),
+    ],
+    ids=["no-compiler", "compile-fails", "turned-off"],
+)
+def test_without_the_native_build_numba_steps_the_blocks_and_says_why(tmp_path, env, why):
+    kernel, reason, stderr = _kernel_in_child({"XDG_CACHE_HOME": str(tmp_path), **env})
+    assert kernel == "numba"
+    assert why in reason
+    if "CC" in env:
+        assert "the native block kernel is not available, numba's runs instead" in stderr
