@@ -12,7 +12,7 @@ i.e. K / dt kite-steps per second; we measure at each candidate K rather than ex
 from one kite, because memory traffic and thread balance change with K.
 
 Flocks of 32 kites a thread or more step in blocks of 64 (``kite.flock.steps_in_blocks``), in
-kite/native's C sweeps where this machine could build them, else in numba's block kernel; each
+kite/native's C block step where this machine could build it, else in numba's block kernel; each
 row names its kernel. The real-time setting's error is measured for one kite flown alone and for
 a block of 64 in the block kernel the search ran.
 
@@ -204,8 +204,7 @@ def limits(spec: KiteSpec, rows: list[dict], peaks: dict[int, dict], frame_steps
     counts = (topo.n_points, len(topo.springs), len(topo.triangles), itemsize)
     cost = {"per kite": verlet_step_cost(*counts), "blocks": verlet_block_step_cost(*counts)}
     if block_kernel() == "native":
-        # AVX-512's float32 1/sqrt estimate, where verlet_block.c uses it
-        fast_rsqrt = np.dtype(DTYPE) == np.float32 and native.status().vector_lanes == 16
+        fast_rsqrt = np.dtype(DTYPE) == np.float32  # verlet_block.c: the estimate and a Newton step
         cost["blocks"] = native.step_cost(*counts, fast_rsqrt=fast_rsqrt)
     # Between calls only x, its compensation and v live in memory: each call reads and writes them
     # once in the kernel and once more in the guard's backup copy.
@@ -291,8 +290,8 @@ def realtime_kites(plan: Plan, rate_at, needed: float, progress) -> tuple[int, b
 
 
 def block_kernel() -> str:
-    """What steps the benchmark's blocks: "native" (kite/native's C sweeps) or "numba"."""
-    return "numba" if native.sweeps(DTYPE) is None else "native"
+    """What steps the benchmark's blocks: "native" (kite/native's C block step) or "numba"."""
+    return "numba" if native.block_step(DTYPE) is None else "native"
 
 
 def block_error(spec: KiteSpec, dt: float, t_end: float, x_ref: np.ndarray) -> float | None:

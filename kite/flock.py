@@ -73,8 +73,8 @@ def steps_in_blocks(spec: KiteSpec, integrator: str, n_kites: int, threads: int)
 
     Only undamped velocity Verlet has one. A block costs what LANES kites cost in it, about
     LANES / 2 kites one by one in numba's block kernel (measured: 1.9 against 3.8 us per kite
-    step), so blocks pay from half a block per thread on; kite/native's sweeps, where they
-    build, pay sooner, but the same threshold keeps small flocks on one path. Every kernel
+    step), so blocks pay from half a block per thread on; kite/native's C block step, where it
+    builds, pays sooner, but the same threshold keeps small flocks on one path. Every kernel
     gives the same kite to rounding (float64: 1e-13 m after 1 s; float32: 6e-5 m, its own
     rounding grown by the flutter).
     """
@@ -128,8 +128,8 @@ class Flock:
             spec.rows, spec.cols, topo.springs, tris, self._g[kernels.G_K], self._rest, self._g[kernels.G_MASS],
             self._g[kernels.G_INV_MASS], self._pinned,
         )  # fmt: skip
-        # Blocks step in kite/native's C sweeps where they could be built (``block_kernel``).
-        self._sweeps = native.sweeps(t) if use_native else None
+        # Blocks step in kite/native's C block step where they could be built (``block_kernel``).
+        self._block_step = native.block_step(t) if use_native else None
         self._backup = (np.zeros(0, t),) * 3  # the state before a step call, for the guard
         self._block_work = np.zeros((0, 5, topo.n_points, 3, kernels.LANES), t)
         self._block_scratch = np.zeros((0, 3, kernels.LANES), t)
@@ -242,8 +242,8 @@ class Flock:
 
     @property
     def block_kernel(self) -> str:
-        """What steps this flock's blocks: "native" (kite/native's C sweeps) or "numba"."""
-        return "numba" if self._sweeps is None else "native"
+        """What steps this flock's blocks: "native" (kite/native's C block step) or "numba"."""
+        return "numba" if self._block_step is None else "native"
 
     def uses_blocks(self, n_kites: int) -> bool:
         """Whether a call stepping ``n_kites`` kites runs the block kernel (``steps_in_blocks``)."""
@@ -255,13 +255,16 @@ class Flock:
         if self.uses_blocks(len(which)):
             blocks = -(-len(which) // kernels.LANES)
             if len(self._block_work) < blocks:
-                self._block_work = aligned_zeros((blocks, *self._block_work.shape[1:]), self.dtype)
+                if self._block_step is not None:
+                    self._block_work = native.work_planes(blocks, self.topology.n_points, self.dtype)
+                else:  # numba's kernel wants them contiguous (a strided view is 5x slower there)
+                    self._block_work = aligned_zeros((blocks, *self._block_work.shape[1:]), self.dtype)
                 self._block_scratch = aligned_zeros((blocks, *self._block_scratch.shape[1:]), self.dtype)
                 self._block_flags = np.zeros((blocks, kernels.LANES), np.bool_)
                 self._block_kites = np.zeros((blocks, kernels.LANES), np.int64)
-            if self._sweeps is not None:
+            if self._block_step is not None:
                 kernels.advance_native_blocks(
-                    self._sweeps, self._x, self._xl, self._v, which, n_steps, self.anchors, self._g, self._bg,
+                    self._block_step, self._x, self._xl, self._v, which, n_steps, self.anchors, self._bg,
                     self.params(dt), self._block_work, self._block_flags, self._block_kites, ok,
                 )  # fmt: skip
                 return ok

@@ -865,17 +865,32 @@ def advance_verlet_blocks(X, XL, V, which, n_steps, anchors, g, bg, p, work, scr
 
 
 @njit(parallel=True, **_FAST)
-def advance_native_blocks(sweeps, X, XL, V, which, n_steps, anchors, g, bg, p, work, lane_flags, lane_kites, ok):
-    """``advance_verlet_blocks`` with the sweeps of kite/native/verlet_block.c: ``sweeps`` is
-    its ctypes function for X's dtype, and bg's and p's arrays are of X's dtype, contiguous."""
+def advance_native_blocks(block_step, X, XL, V, which, n_steps, anchors, bg, p, work, lane_flags, lane_kites, ok):
+    """``advance_verlet_blocks`` with kite/native's C block step (``native.block_step``): ``block_step``
+    is its ctypes function for X's dtype, which gathers, steps, checks and writes back one block;
+    bg's and p's arrays are of X's dtype, contiguous, and work's planes (n, 3, LANES) each
+    contiguous (``native.work_planes``). lane_flags is set to each lane's check."""
     n = X.shape[2]
-    soff, sj, ks, rest, toff, tris, mass, inv_mass = bg[1], bg[2], bg[3], bg[4], bg[5], bg[6], bg[7], bg[8]
-    for blk in prange((which.shape[0] + LANES - 1) // LANES):
+    n_which = which.shape[0]
+    perm, soff, sj, ks, rest, toff, tris, mass, inv_mass, pk = bg
+    n_blocks = (n_which + LANES - 1) // LANES
+    for t in prange(n_blocks):
+        # The last block may be partial, and the C step does only the lanes it uses. The
+        # threads get equal runs of t, the first ones the longer runs when they cannot be equal
+        # (OpenMP's static schedule): last block first puts the short block in a longer run
+        # (measured, 520 kites on 2 threads: 1.40 us a kite step in order, against 1.12 at 512).
+        blk = n_blocks - 1 - t
         x, xl, v, an, vp = work[blk, 0], work[blk, 1], work[blk, 2], work[blk, 3], work[blk, 4]
-        _load_block(X, XL, V, which, n_steps, anchors, g, bg, p, x, xl, v, lane_kites[blk], blk)
-        sweeps(
-            n, x.ctypes.data, xl.ctypes.data, v.ctypes.data, an.ctypes.data, vp.ctypes.data, n_steps,
+        kites, flags = lane_kites[blk], lane_flags[blk]
+        for b in range(LANES):
+            kites[b] = which[min(blk * LANES + b, n_which - 1)]
+        used = min(LANES, n_which - blk * LANES)
+        block_step(
+            n, X.ctypes.data, XL.ctypes.data, V.ctypes.data, kites.ctypes.data, used, perm.ctypes.data,
+            pk.shape[0], pk.ctypes.data, anchors.ctypes.data, n_steps,
+            x.ctypes.data, xl.ctypes.data, v.ctypes.data, an.ctypes.data, vp.ctypes.data,
             soff.ctypes.data, sj.ctypes.data, ks.ctypes.data, rest.ctypes.data, toff.ctypes.data, tris.ctypes.data,
-            mass.ctypes.data, inv_mass.ctypes.data, p.ctypes.data,
+            mass.ctypes.data, inv_mass.ctypes.data, p.ctypes.data, flags.ctypes.data,
         )  # fmt: skip
-        _store_block(X, XL, V, which, anchors, bg, p, x, xl, v, lane_kites[blk], lane_flags[blk], ok, blk)
+        for b in range(used):
+            ok[blk * LANES + b] = flags[b]

@@ -17,13 +17,15 @@
 #define P_G 5
 #define P_WIND 8
 #define P_THIRD 12
+#define P_STRETCH 18
+#define P_SPEED 19
 
 /* Row d of point i of a (n, 3, LANES) plane. */
 #define AT(a, i, d) ((a) + ((i) * 3 + (d)) * LANES)
 
 int64_t kites_layout(int64_t what)
 {
-    const int64_t values[] = {LANES, P_H, P_HALF_H, P_WIND_K, P_MU_D, P_G, P_WIND, P_THIRD};
+    const int64_t values[] = {LANES, P_H, P_HALF_H, P_WIND_K, P_MU_D, P_G, P_WIND, P_THIRD, P_STRETCH, P_SPEED};
     return what >= 0 && what < (int64_t)(sizeof values / sizeof values[0]) ? values[what] : -1;
 }
 
@@ -67,7 +69,8 @@ typedef __m256 V;
 #define VFMA _mm256_fmadd_ps
 #define VFNMA _mm256_fnmadd_ps
 #define VKEEP_POSITIVE(m, v) _mm256_and_ps(v, _mm256_cmp_ps(m, _mm256_setzero_ps(), _CMP_GT_OQ))
-#define FAST_RSQRT 0 /* AVX2's estimate has 12 bits: one Newton step would not reach float32's */
+#define VRSQRT _mm256_rsqrt_ps
+#define FAST_RSQRT 1
 #endif
 #include "verlet_block.h"
 #undef SFX

@@ -76,7 +76,7 @@ def test_capacity_reports_steps_per_second_and_realtime_kites(tmp_path):
     lim = result["limits"]
     topo = build_topology(release.quick_kite())
     counts = (topo.n_points, len(topo.springs), len(topo.triangles))
-    fast_rsqrt = native.status().vector_lanes == 16  # float32, AVX-512's estimate
+    fast_rsqrt = True  # float32: the estimate and a Newton step
     cost = {"per kite": verlet_step_cost(*counts), "blocks (native)": native.step_cost(*counts, fast_rsqrt=fast_rsqrt)}
     cost["blocks"] = cost["blocks (native)"]
     assert native.step_cost(*counts)[1] < verlet_block_step_cost(*counts)[1]  # registers, not scratch

@@ -272,7 +272,7 @@ def block_heads(n: int = BLOCK_KITES) -> tuple[list, np.ndarray]:
     return [(2.0 * (k % 10), 2.0 * (k // 10), 10.0) for k in range(n)], np.linspace(0, 2 * np.pi, n, endpoint=False)
 
 
-# Both block kernels: kite/native's C sweeps, and numba's, which runs where they cannot be built.
+# Both block kernels: kite/native's C block step, and numba's, which runs where C cannot be built.
 BLOCK_KERNELS = ("native", "numba")
 
 

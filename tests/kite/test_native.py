@@ -1,4 +1,4 @@
-"""kite/native: the C sweeps of the block kernel, their build, and the fall-back to numba."""
+"""kite/native: the C block step, its build, its work planes, and the fall-back to numba."""
 
 from __future__ import annotations
 
@@ -23,11 +23,11 @@ def loaded() -> native.Native:
     return status
 
 
-def flock(dtype, sweeps=None) -> Flock:
+def flock(dtype, block_step=None) -> Flock:
     heads = [(2.0 * (k % 10), 2.0 * (k // 10), 10.0) for k in range(BLOCK_KITES)]
-    f = Flock(KiteSpec(), heads=heads, dtype=dtype, wind=(3.0, 1.0, 0.5), use_native=sweeps is not None)
-    if sweeps is not None:
-        f._sweeps = sweeps  # this build's sweeps instead of the process's
+    f = Flock(KiteSpec(), heads=heads, dtype=dtype, wind=(3.0, 1.0, 0.5), use_native=block_step is not None)
+    if block_step is not None:
+        f._block_step = block_step  # this build's instead of the process's
     assert f.uses_blocks(f.n_kites)
     return f
 
@@ -38,7 +38,7 @@ def test_the_c_source_uses_the_layout_of_kernels_py():
 
 
 def test_flocks_step_in_the_native_kernel_when_it_builds():
-    assert flock(np.float32, native.sweeps(np.float32)).block_kernel == "native"
+    assert flock(np.float32, native.block_step(np.float32)).block_kernel == "native"
     assert Flock(KiteSpec(), heads=[(0, 0, 10.0)]).block_kernel == "native"
     assert Flock(KiteSpec(), heads=[(0, 0, 10.0)], use_native=False).block_kernel == "numba"
 
@@ -53,7 +53,7 @@ def test_the_avx2_build_flies_a_block_as_numba_does(tmp_path, dtype, atol):
     avx2 = native.load(path)
     assert avx2.vector_lanes == 8 and avx2.layout()["LANES"] == kernels.LANES
     suffix = "f32" if dtype == np.float32 else "f64"
-    c, ref = flock(dtype, getattr(avx2.lib, f"kites_verlet_block_{suffix}")), flock(dtype)
+    c, ref = flock(dtype, getattr(avx2.lib, f"kites_advance_block_{suffix}")), flock(dtype)
     assert c.block_kernel == "native" and ref.block_kernel == "numba"
     for call in range(6):
         if call == 2 and dtype == np.float64:
@@ -64,6 +64,51 @@ def test_the_avx2_build_flies_a_block_as_numba_does(tmp_path, dtype, atol):
     assert c.counts.events.sum() == 0 == ref.counts.events.sum()
     np.testing.assert_allclose(c.x, ref.x, rtol=0, atol=atol)
     assert np.max(np.abs(c.x - flock(dtype).x)) > 0.01  # m: they did fly (2.5 cm in 0.1 s)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_the_c_check_passes_and_fails_the_same_lanes_as_numbas(dtype):
+    """The blow-up check the C block step runs before writing back, against ``_block_ok``, on
+    a block whose lanes are each hurt in one way (and a few left whole)."""
+    status = loaded()
+    f = flock(dtype)
+    f.step(3)
+    bg, p = f._bg, f.params(f.dt)
+    n = f.topology.n_points
+    order = bg[0]
+    x = np.ascontiguousarray(np.repeat(f._x[0][:, order].T[:, :, None], kernels.LANES, axis=2))  # (n, 3, LANES)
+    v = np.ascontiguousarray(np.repeat(f._v[0][:, order].T[:, :, None], kernels.LANES, axis=2))
+    i, j = bg[2][bg[1][40]], 40  # a spring from point 40 (kernel order) to point i
+    x[10, 0, 1] = np.nan
+    x[11, 2, 2] = np.inf
+    v[12, 1, 3] = -np.inf
+    v[13, 0, 4] = np.nan
+    v[14, 2, 5] = 1.01 * p[kernels.P_SPEED]  # just too fast
+    v[15, 2, 6] = 0.99 * p[kernels.P_SPEED]  # just fast enough
+    d = x[i, :, 7] - x[j, :, 7]
+    x[i, :, 7] = x[j, :, 7] + d / np.linalg.norm(d) * 1.01 * p[kernels.P_STRETCH] * bg[4][bg[1][40]]  # too long
+    x[i, :, 8] = x[j, :, 8] + d / np.linalg.norm(d) * 0.99 * p[kernels.P_STRETCH] * bg[4][bg[1][40]]  # not quite
+    expected = np.zeros(kernels.LANES, np.bool_)
+    kernels._block_ok(x, v, bg, p, expected)
+    got = np.zeros(kernels.LANES, np.uint8)
+    check = getattr(status.lib, "kites_check_block_f32" if dtype == np.float32 else "kites_check_block_f64")
+    args = (x, v, bg[1], bg[2], bg[4], p, got)
+    check(n, *(a.ctypes.data for a in args))
+    np.testing.assert_array_equal(got.astype(bool), expected)
+    assert list(np.flatnonzero(~expected)) == [1, 2, 3, 4, 5, 7]
+
+
+def test_the_work_planes_are_aligned_and_apart_modulo_4_kb():
+    w = native.work_planes(3, 250, np.float32)
+    assert w.shape == (3, 5, 250, 3, kernels.LANES) and not np.any(w)
+    starts = [w[b, k].ctypes.data for b in range(3) for k in range(5)]
+    assert all(s % 64 == 0 for s in starts)
+    for b in range(3):
+        offsets = [w[b, k].ctypes.data % native.PAGE for k in range(5)]
+        assert len(set(offsets)) == 5 and len({o % 256 for o in offsets}) > 1
+        assert all(w[b, k].flags.c_contiguous for k in range(5))
+    w[2, 4, 249, 2, kernels.LANES - 1] = 1.0  # the last element is inside the buffer
+    assert w.sum() == 1.0
 
 
 def test_the_build_is_cached_per_source_flags_compiler_and_cpu(tmp_path):
