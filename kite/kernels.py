@@ -878,7 +878,7 @@ def advance_native_blocks(block_step, X, XL, V, which, n_steps, anchors, bg, p, 
         # The last block may be partial, and the C step does only the lanes it uses. The
         # threads get equal runs of t, the first ones the longer runs when they cannot be equal
         # (OpenMP's static schedule): last block first puts the short block in a longer run
-        # (measured, 520 kites on 2 threads: 1.40 us a kite step in order, against 1.12 at 512).
+        # (measured, 520 kites on 2 threads: 1.40 us a kite step in order, 1.17 last first; 1.12 at 512).
         blk = n_blocks - 1 - t
         x, xl, v, an, vp = work[blk, 0], work[blk, 1], work[blk, 2], work[blk, 3], work[blk, 4]
         kites, flags = lane_kites[blk], lane_flags[blk]
