@@ -176,8 +176,8 @@ static void SFX(verlet_block)(int64_t n, int active, real *x, real *xl, real *u,
 
 /* ``_load_block`` with the lanes' kites given: the flock's X, XL, V, (K, 3, n) each, into the
  * block's planes x, xl, u in the kernel's point order (kernel point i is kite point perm[i]);
- * the pinned points (pk, in the kernel's order) get the velocity that carries them onto their anchors, (K, P, 3), in
- * the call (computed in double as numba does for float32: its span is float64). */
+ * the pinned points (pk, in the kernel's order) get the velocity that carries them onto their
+ * anchors, (K, P, 3), in the call (divided in double, as numba does: its span is float64). */
 static void SFX(load)(int64_t n, int active, const real *X, const real *XL, const real *V, const int64_t *kites,
                       const int64_t *perm, int64_t n_pinned, const int64_t *pk, const real *anchors, real h,
                       int64_t n_steps, real *x, real *xl, real *u)
