@@ -19,8 +19,8 @@ a block of 64 in the block kernel the search ran.
 The distance from this CPU's limits: the flops and bytes of one kite step are counted from the
 kernel's loops (``kernels.verlet_step_cost``, ``verlet_block_step_cost``, ``native.step_cost``)
 and, at each row's rate, compared with peaks measured here and now by small numba loops on the
-same threads: FMA chains (the compute peak numba's code reaches; the native kernel's 512-bit
-vectors may pass it), and a triad a = b + s c in arrays sized for L1, for L2 and for memory.
+same threads: FMA chains (the compute peak numba's code reaches; the C block step may pass it,
+its adds running beside its FMAs), and a triad a = b + s c in arrays sized for L1, for L2 and for memory.
 """
 
 from __future__ import annotations

@@ -38,6 +38,21 @@ static inline V SFX(rlen2)(V l2)
 #endif
 }
 
+/* row += f and row -= f, for the three rows of a point (ROW) from one lane on */
+static inline void SFX(add_row)(real *row, V f0, V f1, V f2)
+{
+    VS(row, VADD(VL(row), f0));
+    VS(row + LANES, VADD(VL(row + LANES), f1));
+    VS(row + 2 * LANES, VADD(VL(row + 2 * LANES), f2));
+}
+
+static inline void SFX(sub_row)(real *row, V f0, V f1, V f2)
+{
+    VS(row, VSUB(VL(row), f0));
+    VS(row + LANES, VSUB(VL(row + LANES), f1));
+    VS(row + 2 * LANES, VSUB(VL(row + 2 * LANES), f2));
+}
+
 static void SFX(sweep)(int64_t n, real *restrict x, real *restrict xl, real *restrict u, real *restrict an,
                        real *restrict vp, int mode, const int64_t *restrict soff, const int64_t *restrict sj,
                        const real *restrict ks, const real *restrict rest, const int64_t *restrict toff,
@@ -67,16 +82,13 @@ static void SFX(sweep)(int64_t n, real *restrict x, real *restrict xl, real *res
             const V kr = VB((real)0.5 * (ks[s] * rest[s])), kk = VB(ks[s]);
             for (int k = 0; k < NC; k++) {
                 const real *xo = xj + k * W;
-                real *ao = aj + k * W;
                 const V dx = VSUB(VL(xo), xi0[k]), dy = VSUB(LD(xo, 1), xi1[k]), dz = VSUB(LD(xo, 2), xi2[k]);
                 const V fs = VFNMA(kr, SFX(rlen2)(VFMA(dx, dx, VFMA(dy, dy, VMUL(dz, dz)))), kk);
                 const V f0 = VMUL(fs, dx), f1 = VMUL(fs, dy), f2 = VMUL(fs, dz);
                 a0[k] = VADD(a0[k], f0);
                 a1[k] = VADD(a1[k], f1);
                 a2[k] = VADD(a2[k], f2);
-                VS(ao, VSUB(VL(ao), f0));
-                VS(ao + LANES, VSUB(LD(ao, 1), f1));
-                VS(ao + 2 * LANES, VSUB(LD(ao, 2), f2));
+                SFX(sub_row)(aj + k * W, f0, f1, f2);
             }
         }
         if (wind_k != 0) {
@@ -92,7 +104,6 @@ static void SFX(sweep)(int64_t n, real *restrict x, real *restrict xl, real *res
                     const int o = k * W;
                     const real *xa_ = xa + o, *xb_ = xb + o, *xc_ = xc + o;
                     const real *va_ = va + o, *vb_ = vb + o, *vc_ = vc + o;
-                    real *qa_ = qa + o, *qb_ = qb + o;
                     const V xa0 = VL(xa_), xa1 = LD(xa_, 1), xa2 = LD(xa_, 2);
                     const V e0 = VSUB(VL(xb_), xa0), e1 = VSUB(LD(xb_, 1), xa1), e2 = VSUB(LD(xb_, 2), xa2);
                     const V g0 = VSUB(VL(xc_), xa0), g1 = VSUB(LD(xc_, 1), xa1), g2 = VSUB(LD(xc_, 2), xa2);
@@ -110,12 +121,8 @@ static void SFX(sweep)(int64_t n, real *restrict x, real *restrict xl, real *res
                     a0[k] = VADD(a0[k], f0);
                     a1[k] = VADD(a1[k], f1);
                     a2[k] = VADD(a2[k], f2);
-                    VS(qa_, VADD(VL(qa_), f0));
-                    VS(qa_ + LANES, VADD(LD(qa_, 1), f1));
-                    VS(qa_ + 2 * LANES, VADD(LD(qa_, 2), f2));
-                    VS(qb_, VADD(VL(qb_), f0));
-                    VS(qb_ + LANES, VADD(LD(qb_, 1), f1));
-                    VS(qb_ + 2 * LANES, VADD(LD(qb_, 2), f2));
+                    SFX(add_row)(qa + o, f0, f1, f2);
+                    SFX(add_row)(qb + o, f0, f1, f2);
                 }
             }
         }

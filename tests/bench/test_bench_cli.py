@@ -76,13 +76,12 @@ def test_capacity_reports_steps_per_second_and_realtime_kites(tmp_path):
     lim = result["limits"]
     topo = build_topology(release.quick_kite())
     counts = (topo.n_points, len(topo.springs), len(topo.triangles))
-    fast_rsqrt = True  # float32: the estimate and a Newton step
-    cost = {"per kite": verlet_step_cost(*counts), "blocks (native)": native.step_cost(*counts, fast_rsqrt=fast_rsqrt)}
-    cost["blocks"] = cost["blocks (native)"]
+    # float32 in the C block step: 1/|d| from the estimate and a Newton step
+    cost = {"per kite": verlet_step_cost(*counts), "blocks (native)": native.step_cost(*counts, fast_rsqrt=True)}
     assert native.step_cost(*counts)[1] < verlet_block_step_cost(*counts)[1]  # registers, not scratch
     assert (lim["flops_per_kite_step"], lim["core_bytes_per_kite_step"]) == cost["per kite"]
-    assert (lim["block_flops_per_kite_step"], lim["block_core_bytes_per_kite_step"]) == cost["blocks"]
-    assert 0 < lim["state_bytes_per_kite_step"] < min(cost["per kite"][1], cost["blocks"][1])
+    assert (lim["block_flops_per_kite_step"], lim["block_core_bytes_per_kite_step"]) == cost["blocks (native)"]
+    assert 0 < lim["state_bytes_per_kite_step"] < min(cost["per kite"][1], cost["blocks (native)"][1])
     assert [p["threads"] for p in lim["peaks"]] == [1, 2]
     for p in lim["peaks"]:
         assert min(p["flop_s"], p["l1_bytes_s"], p["l2_bytes_s"], p["memory_bytes_s"]) > 0  # no timings: shared machine
