@@ -84,7 +84,15 @@ def test_a_lab_of_two_sites_delays_drops_and_changes_its_links_and_leaves_nothin
                 # Both sites' frames reach this subscriber (a fresh subscription crosses the lossy
                 # link in its own time: once, a full-suite run saw none of chicago's in 5 s),
                 # then a fresh 5 s window is measured.
-                wait_until(lambda: frames.workers() == {"chicago", "tokyo"}, 30, 0.2)
+                try:
+                    wait_until(lambda: frames.workers() == {"chicago", "tokyo"}, 30, 0.2)
+                except TimeoutError:  # say which site stayed silent, and what it and the lab printed
+                    silent = sorted({"chicago", "tokyo"} - frames.workers())
+                    logs = "".join(
+                        f"\n{w}.log:\n{(tmp_path / 'state' / 'logs' / f'{w}.log').read_text()[-2000:]}" for w in silent
+                    )
+                    lab_said = (tmp_path / "netlab.out").read_text()
+                    pytest.fail(f"in 30 s no frame came from {silent}; the lab said:\n{lab_said}{logs}")
                 frames.take()
                 time.sleep(5)
                 seen = frames.take()
