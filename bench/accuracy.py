@@ -26,8 +26,9 @@ from rich.table import Table
 
 from bench import release
 from bench.release import T_END, WIND, Flight, fly, fmt
+from kite.integrators import INTEGRATORS
 from kite.spec import KiteSpec
-from kite.stability import INTEGRATORS, predicted_stable_dt, stiffest_mode
+from kite.stability import predicted_stable_dt, stiffest_mode
 
 THEORY_ORDER = {"euler": 1, "symplectic_euler": 1, "midpoint": 2, "verlet": 2, "rk4": 4, "implicit_euler": 1}
 

@@ -11,14 +11,14 @@ Real time: a flock of K kites keeps up when it makes 1/dt flock steps per simula
 i.e. K / dt kite-steps per second; we measure at each candidate K rather than extrapolating
 from one kite, because memory traffic and thread balance change with K.
 
-Flocks of 32 kites a thread or more step in blocks of 64 (``kite.flock.steps_in_blocks``), in
-kite/native's C block step where this machine could build it, else in numba's block kernel; each
-row names its kernel. The real-time setting's error is measured for one kite flown alone and for
-a block of 64 in the block kernel the search ran.
+Flocks of 32 kites a thread or more step in blocks of 64 (``kite.flock.steps_in_blocks``) in the
+fast tier, kite/native's C block step, where this machine could build it, else one kite at a time
+in the reference tier; each row names its kernel. The real-time setting's error is measured for
+one kite flown alone and for a block of 64 in the fast tier.
 
 The distance from this CPU's limits: the flops and bytes of one kite step are counted from the
-kernel's loops (``kernels.verlet_step_cost``, ``verlet_block_step_cost``, ``native.step_cost``)
-and, at each row's rate, compared with peaks measured here and now by small numba loops on the
+kernels' loops (``kite.model.step_cost``, from the forces' table) and, at each row's rate,
+compared with peaks measured here and now by small numba loops on the
 same threads: FMA chains (the compute peak numba's code reaches; the C block step may pass it,
 its adds running beside its FMAs), and a triad a = b + s c in arrays sized for L1, for L2 and for memory.
 """
@@ -37,7 +37,7 @@ from bench import accuracy, release
 from bench.release import FRAME_S, T_END, fmt
 from kite import native
 from kite.flock import steps_in_blocks
-from kite.kernels import LANES, verlet_block_step_cost, verlet_step_cost
+from kite.model import LANES, step_cost
 from kite.spec import KiteSpec
 from kite.stability import auto_dt
 from kite.topology import build_topology
@@ -201,11 +201,11 @@ def limits(spec: KiteSpec, rows: list[dict], peaks: dict[int, dict], frame_steps
     """Each row's distance from the peaks: flop/s and bytes/s reached, as fractions of the measured peaks."""
     topo = build_topology(spec)
     itemsize = np.dtype(DTYPE).itemsize
-    counts = (topo.n_points, len(topo.springs), len(topo.triangles), itemsize)
-    cost = {"per kite": verlet_step_cost(*counts), "blocks": verlet_block_step_cost(*counts)}
-    if block_kernel() == "native":
-        fast_rsqrt = np.dtype(DTYPE) == np.float32  # verlet_block.c: the estimate and a Newton step
-        cost["blocks"] = native.step_cost(*counts, fast_rsqrt=fast_rsqrt)
+    fast_rsqrt = np.dtype(DTYPE) == np.float32  # the fast tier's 1/|d|: the estimate and a Newton step
+    cost = {
+        "per kite": step_cost(spec, topo, "reference", itemsize),
+        "blocks": step_cost(spec, topo, "fast", itemsize, fast_rsqrt),
+    }
     # Between calls only x, its compensation and v live in memory: each call reads and writes them
     # once in the kernel and once more in the guard's backup copy.
     state_bytes = 4 * 9 * topo.n_points * itemsize / frame_steps
@@ -213,7 +213,8 @@ def limits(spec: KiteSpec, rows: list[dict], peaks: dict[int, dict], frame_steps
     for r in rows:
         peak = peaks[r["threads"]]
         rate = r["kite_steps_per_s"]
-        kernel = "blocks" if steps_in_blocks(spec, INTEGRATOR, r["kites"], r["threads"]) else "per kite"
+        blocks = block_kernel() == "native" and steps_in_blocks(INTEGRATOR, r["kites"], r["threads"])
+        kernel = "blocks" if blocks else "per kite"
         flops, core_bytes = cost[kernel]
         kernel = f"blocks ({block_kernel()})" if kernel == "blocks" else kernel
         out.append(
@@ -290,17 +291,19 @@ def realtime_kites(plan: Plan, rate_at, needed: float, progress) -> tuple[int, b
 
 
 def block_kernel() -> str:
-    """What steps the benchmark's blocks: "native" (kite/native's C block step) or "numba"."""
-    return "numba" if native.block_step(DTYPE) is None else "native"
+    """What steps the benchmark's blocks: "native" (kite/native's C block step), or "none"
+    where it could not be built (every kite then steps alone in the reference tier)."""
+    return "none" if native.block_step(DTYPE) is None else "native"
 
 
 def block_error(spec: KiteSpec, dt: float, t_end: float, x_ref: np.ndarray) -> float | None:
     """The largest RMS error at ``t_end`` among a block of LANES release kites flown together in
-    the block kernel, each against the reference moved to its head (the scene is the same for
-    every kite, 1 m apart); None if one was not stable."""
+    the fast tier, each against the reference moved to its head (the scene is the same for
+    every kite, 1 m apart); None if one was not stable or there is no fast tier here."""
     flock = release.release(spec, INTEGRATOR, dt, dtype=DTYPE, guard=True, n_kites=LANES)
     n_total, chunk = max(1, round(t_end / dt)), max(1, round(FRAME_S / dt))
-    assert flock.uses_blocks(LANES)
+    if not flock.uses_blocks(LANES):
+        return None
     for done in range(0, n_total, chunk):
         flock.step(min(chunk, n_total - done))
     if flock.counts.events.any() or not np.isfinite(flock.x).all():

@@ -21,8 +21,9 @@ import numpy as np
 
 from bench import release
 from bench.release import WIND, fmt, with_stiffness_and_mass
+from kite.integrators import INTEGRATORS
 from kite.spec import KiteSpec
-from kite.stability import INTEGRATORS, predicted_stable_dt, stiffest_mode
+from kite.stability import predicted_stable_dt, stiffest_mode
 
 DTYPE = np.float32
 WIND_DIRECTION = tuple(np.asarray(WIND) / np.linalg.norm(WIND))

@@ -20,26 +20,17 @@ from dataclasses import dataclass, field
 import numba
 import numpy as np
 
-from kite import kernels, native
+from kite import kernels, model, native
+from kite.forces import accelerations
+from kite.integrators import integrator as integrator_named
+from kite.model import LANES
 from kite.spec import KiteSpec
-from kite.stability import INTEGRATORS, auto_dt
+from kite.stability import auto_dt
 from kite.topology import build_topology
-
-METHOD_CODES = {name: code for code, name in enumerate(INTEGRATORS)}
-assert METHOD_CODES["implicit_euler"] == kernels.IMPLICIT_EULER and METHOD_CODES["rk4"] == kernels.RK4
 
 MAX_SUBDIVISIONS = 4  # the guard retries down to dt / 16
 CG_MAX_ITER = 300
 CG_TOL = {np.dtype(np.float32): 1e-5, np.dtype(np.float64): 1e-8}
-
-
-def aligned_zeros(shape: tuple[int, ...], dtype, align: int = 64) -> np.ndarray:
-    """np.zeros starting on an ``align``-byte boundary: numpy's 16 leaves the block kernel's
-    rows straddling cache lines (measured: 15-25% slower)."""
-    size = math.prod(shape) * np.dtype(dtype).itemsize
-    raw = np.zeros(size + align, np.uint8)
-    start = -raw.ctypes.data % align
-    return raw[start : start + size].view(dtype).reshape(shape)
 
 
 def heading_rotation(heading: float) -> np.ndarray:
@@ -67,18 +58,18 @@ class GuardCounts:
         return self.cg[:, 1]
 
 
-def steps_in_blocks(spec: KiteSpec, integrator: str, n_kites: int, threads: int) -> bool:
-    """Whether a call stepping ``n_kites`` kites on ``threads`` threads runs the block kernel
-    (kernels.LANES kites side by side) rather than the per-kite kernels.
+def steps_in_blocks(integrator: str, n_kites: int, threads: int) -> bool:
+    """Whether a call stepping ``n_kites`` kites on ``threads`` threads runs the fast tier
+    (kite/native, ``model.LANES`` kites side by side), where it is built, rather than the
+    reference tier one kite at a time.
 
-    Only undamped velocity Verlet has one. A block costs what LANES kites cost in it, about
-    LANES / 2 kites one by one in numba's block kernel (measured: 1.9 against 3.8 us per kite
-    step), so blocks pay from half a block per thread on; kite/native's C block step, where it
-    builds, pays sooner, but the same threshold keeps small flocks on one path. Every kernel
-    gives the same kite to rounding (float64: 1e-13 m after 1 s; float32: 6e-5 m, its own
-    rounding grown by the flutter).
+    The fast tier has velocity Verlet, with every force of the model. A block costs what LANES
+    kites cost in it, so blocks pay from half a block per thread on (the C step pays sooner,
+    but the same threshold keeps small flocks on one path). Both tiers give the same kite to
+    rounding (float64: 1e-12 m after 1 s; float32: within 0.1 mm, its own rounding grown by
+    the flutter).
     """
-    return integrator == "verlet" and spec.spring_damping == 0 and n_kites >= threads * kernels.LANES // 2
+    return integrator_named(integrator).fast_tier and n_kites >= threads * LANES // 2
 
 
 class Flock:
@@ -96,8 +87,7 @@ class Flock:
         guard: bool = True,
         use_native: bool = True,
     ):
-        if integrator not in METHOD_CODES:
-            raise ValueError(f"integrator: must be one of {', '.join(INTEGRATORS)}, got {integrator!r}")
+        self.method = integrator_named(integrator)  # raises ValueError naming the allowed ones
         self.spec = spec
         self.topology = topo = build_topology(spec)
         self.integrator = integrator
@@ -112,36 +102,23 @@ class Flock:
         self._wind = np.zeros(3)
         self._params: dict[float, np.ndarray] = {}
         t = self.dtype
-        self._si = np.ascontiguousarray(topo.springs[:, 0])
-        self._sj = np.ascontiguousarray(topo.springs[:, 1])
-        self._rest = topo.rest_length.astype(t)
-        self._pinned = topo.pinned
-        tris = np.ascontiguousarray(topo.triangles)
-        # The geometry tuple the kernels take, laid out by kernels.G_*.
-        self._g = (
-            self._si, self._sj, self._rest, topo.stiffness.astype(t), np.full(len(self._si), spec.spring_damping, t),
-            tris, topo.mass.astype(t), topo.inv_mass.astype(t), kernels.runs(topo.springs), kernels.runs(tris),
-            self._pinned,
-        )  # fmt: skip
-        # Undamped verlet flocks step in blocks of kernels.LANES kites (``_advance``).
-        self._bg = kernels.block_geometry(
-            spec.rows, spec.cols, topo.springs, tris, self._g[kernels.G_K], self._rest, self._g[kernels.G_MASS],
-            self._g[kernels.G_INV_MASS], self._pinned,
-        )  # fmt: skip
-        # Blocks step in kite/native's C block step where they could be built (``block_kernel``).
-        self._block_step = native.block_step(t) if use_native else None
+        self._g = model.geometry(spec, topo, t)
+        # Flocks of fast-tier integrators step in blocks in kite/native's C step where it was
+        # built (``uses_blocks``), one kite at a time otherwise.
+        self._block_step = native.block_step(t) if use_native and self.method.fast_tier else None
+        self._bg = model.block_geometry(spec, topo, t) if self._block_step is not None else None
         self._backup = (np.zeros(0, t),) * 3  # the state before a step call, for the guard
-        self._block_work = np.zeros((0, 5, topo.n_points, 3, kernels.LANES), t)
-        self._block_scratch = np.zeros((0, 3, kernels.LANES), t)
-        self._block_flags = np.zeros((0, kernels.LANES), np.bool_)
-        self._block_kites = np.zeros((0, kernels.LANES), np.int64)
+        self._block_work = native.work_planes(0, topo.n_points, t)
+        self._block_planes = np.zeros((0, 5), np.uint64)
+        self._block_flags = np.zeros((0, LANES), np.uint8)
+        self._block_kites = np.zeros((0, LANES), np.int64)
         n = topo.n_points
         # Positions and velocities are stored one plane per coordinate, (K, 3, N), for the
         # kernels; ``x`` and ``v`` are (K, N, 3) views of them.
         self._x = np.zeros((0, 3, n), t)
         self._xl = np.zeros((0, 3, n), t)  # the positions' compensation terms (kernels.py)
         self._v = np.zeros((0, 3, n), t)
-        self.anchors = np.zeros((0, len(self._pinned), 3), t)
+        self.anchors = np.zeros((0, len(topo.pinned), 3), t)
         self.headings = np.zeros(0)
         self.counts = GuardCounts(*(np.zeros(0, np.int64) for _ in range(3)), np.zeros((0, 2), np.int64))
         heads = np.asarray(heads, float).reshape(-1, 3)
@@ -177,7 +154,7 @@ class Flock:
         self._x = np.concatenate([self._x, rest.T[None].astype(self.dtype)])
         self._xl = np.concatenate([self._xl, np.zeros((1, *rest.T.shape), self.dtype)])
         self._v = np.concatenate([self._v, np.zeros((1, *rest.T.shape), self.dtype)])
-        self.anchors = np.concatenate([self.anchors, rest[None, self._pinned].astype(self.dtype)])
+        self.anchors = np.concatenate([self.anchors, rest[None, self.topology.pinned].astype(self.dtype)])
         self.headings = np.append(self.headings, heading)
         for name in ("events", "subdivisions", "unrecovered"):
             setattr(self.counts, name, np.append(getattr(self.counts, name), 0))
@@ -202,7 +179,7 @@ class Flock:
         if heading is not None:
             self.headings[index] = heading
         rot = heading_rotation(self.headings[index])
-        self.anchors[index] = (self.topology.rest_positions[self._pinned] @ rot.T + head).astype(self.dtype)
+        self.anchors[index] = (self.topology.rest_positions[self.topology.pinned] @ rot.T + head).astype(self.dtype)
 
     # -- the world ---------------------------------------------------------------------
 
@@ -218,64 +195,43 @@ class Flock:
         self._params.clear()
 
     def params(self, dt: float) -> np.ndarray:
+        """The kernels' params for a call at step ``dt`` (model.pack_params), kept per dt."""
         p = self._params.get(dt)
         if p is None:
-            p = np.zeros(kernels.N_PARAMS)
-            p[kernels.P_H] = dt
-            p[kernels.P_HALF_H] = dt / 2
-            p[kernels.P_SIXTH_H] = dt / 6
-            p[kernels.P_HALF_H2] = dt * dt / 2
-            p[kernels.P_WIND_K] = self.spec.wind_coefficient / 6
-            p[kernels.P_MU_W] = self.spec.wind_coefficient
-            p[kernels.P_MU_D] = self.spec.mu_drag
-            p[kernels.P_G : kernels.P_G + 3] = (0.0, 0.0, -self.spec.gravity)
-            p[kernels.P_WIND : kernels.P_WIND + 3] = self._wind
-            p[kernels.P_ONE], p[kernels.P_THIRD], p[kernels.P_TWO] = 1.0, 1.0 / 3.0, 2.0
-            p[kernels.P_CG_TOL] = CG_TOL[self.dtype]
-            p[kernels.P_DAMPED] = float(self.spec.spring_damping > 0)
-            p[kernels.P_STRETCH] = self.spec.blowup_stretch
-            p[kernels.P_SPEED] = self.spec.blowup_speed
-            p = self._params[dt] = p.astype(self.dtype)
+            call = model.Call(dt=dt, wind=tuple(self._wind), cg_tol=CG_TOL[self.dtype])
+            p = self._params[dt] = model.pack_params(self.spec, call, self.dtype)
         return p
 
     # -- stepping ----------------------------------------------------------------------
 
     @property
-    def block_kernel(self) -> str:
-        """What steps this flock's blocks: "native" (kite/native's C block step) or "numba"."""
-        return "numba" if self._block_step is None else "native"
+    def fast_tier(self) -> bool:
+        """Whether this flock's blocks step in kite/native's C step (else one kite at a time)."""
+        return self._block_step is not None
 
     def uses_blocks(self, n_kites: int) -> bool:
-        """Whether a call stepping ``n_kites`` kites runs the block kernel (``steps_in_blocks``)."""
-        return steps_in_blocks(self.spec, self.integrator, n_kites, numba.get_num_threads())
+        """Whether a call stepping ``n_kites`` kites runs the fast tier (``steps_in_blocks``)."""
+        return self.fast_tier and steps_in_blocks(self.integrator, n_kites, numba.get_num_threads())
 
     def _advance(self, which: np.ndarray, dt: float, n_steps: int) -> np.ndarray:
         """Step the kites ``which``; returns which of them pass the blow-up check."""
         ok = np.zeros(len(which), np.bool_)
         if self.uses_blocks(len(which)):
-            blocks = -(-len(which) // kernels.LANES)
+            blocks = -(-len(which) // LANES)
             if len(self._block_work) < blocks:
-                if self._block_step is not None:
-                    self._block_work = native.work_planes(blocks, self.topology.n_points, self.dtype)
-                else:  # numba's kernel wants them contiguous (a strided view is 5x slower there)
-                    self._block_work = aligned_zeros((blocks, *self._block_work.shape[1:]), self.dtype)
-                self._block_scratch = aligned_zeros((blocks, *self._block_scratch.shape[1:]), self.dtype)
-                self._block_flags = np.zeros((blocks, kernels.LANES), np.bool_)
-                self._block_kites = np.zeros((blocks, kernels.LANES), np.int64)
-            if self._block_step is not None:
-                kernels.advance_native_blocks(
-                    self._block_step, self._x, self._xl, self._v, which, n_steps, self.anchors, self._bg,
-                    self.params(dt), self._block_work, self._block_flags, self._block_kites, ok,
-                )  # fmt: skip
-                return ok
-            kernels.advance_verlet_blocks(
-                self._x, self._xl, self._v, which, n_steps, self.anchors, self._g, self._bg, self.params(dt),
-                self._block_work, self._block_scratch, self._block_flags, self._block_kites, ok,
+                self._block_work = native.work_planes(blocks, self.topology.n_points, self.dtype)
+                self._block_planes = native.plane_addresses(self._block_work)
+                self._block_flags = np.zeros((blocks, LANES), np.uint8)
+                self._block_kites = np.zeros((blocks, LANES), np.int64)
+            state = np.array([a.ctypes.data for a in (self._x, self._xl, self._v, self.anchors)], np.uint64)
+            kernels.advance_blocks(
+                self._block_step, self.params(dt), self._bg.address, state, self._block_planes, which, n_steps,
+                self._block_flags, self._block_kites, ok,
             )  # fmt: skip
             return ok
         run = kernels.advance if len(which) > 1 and numba.get_num_threads() > 1 else kernels.advance_serial
         run(
-            self._x, self._xl, self._v, which, METHOD_CODES[self.integrator], n_steps, self.anchors, self._g,
+            self._x, self._xl, self._v, which, self.method.code, n_steps, self.anchors, self._g,
             self.params(dt), CG_MAX_ITER, self.counts.cg, ok,
         )  # fmt: skip
         return ok
@@ -317,22 +273,20 @@ class Flock:
     def forces(self) -> np.ndarray:
         """(K, N, 3) total force on every point, N, pinned points included, at the current state."""
         out = np.empty_like(self._x)
-        g = list(self._g)
-        g[kernels.G_INV_MASS] = np.ones_like(g[kernels.G_INV_MASS])
-        g = tuple(g)
-        tmp = np.empty((3, max(len(self._si), len(g[kernels.G_TRIS]))), self.dtype)
+        g = self._g._replace(inv_mass=np.ones_like(self._g.inv_mass))
+        f = np.empty((3, max(len(g.si), len(g.tris))), self.dtype)
         p = self.params(self.dt)
         for k in range(self.n_kites):
-            kernels.accelerations(self._x[k], self._v[k], out[k], tmp, g, p)
+            accelerations(self._x[k], self._v[k], out[k], f, g, p)
         return out.transpose(0, 2, 1)
 
     def anchor_reactions(self) -> np.ndarray:
         """(K, 3) force the anchors exert on each kite, N (what holds it up)."""
-        return -self.forces()[:, self._pinned].astype(float).sum(axis=1)
+        return -self.forces()[:, self.topology.pinned].astype(float).sum(axis=1)
 
     def stretch(self) -> np.ndarray:
         """(K,) the largest spring length over rest length of each kite."""
-        d = self.x[:, self._sj] - self.x[:, self._si]
+        d = self.x[:, self._g.sj] - self.x[:, self._g.si]
         return (np.linalg.norm(d.astype(float), axis=2) / self.topology.rest_length).max(axis=1)
 
     def energy(self) -> np.ndarray:
@@ -341,6 +295,6 @@ class Flock:
         m = self.topology.mass
         kinetic = 0.5 * np.einsum("n,knd,knd->k", m, v, v)
         gravity = self.spec.gravity * np.einsum("n,kn->k", m, x[:, :, 2])
-        length = np.linalg.norm(x[:, self._sj] - x[:, self._si], axis=2)
+        length = np.linalg.norm(x[:, self._g.sj] - x[:, self._g.si], axis=2)
         springs = 0.5 * np.sum(self.topology.stiffness * (length - self.topology.rest_length) ** 2, axis=1)
         return kinetic + gravity + springs

@@ -49,9 +49,9 @@ from pathlib import Path
 from typing import Literal
 
 from kite.flock import Flock
+from kite.integrators import INTEGRATORS
 from kite.keys import NAME_PATTERN
 from kite.spec import PIN_LAYOUTS, SPEC_FIELDS, WIND_MAX, KiteSpec, SpecError, preset
-from kite.stability import INTEGRATORS
 
 DT_MIN, DT_MAX = 1e-6, 0.05  # s
 FPS_MIN, FPS_MAX = 1, 240  # frames/s

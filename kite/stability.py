@@ -17,10 +17,9 @@ from functools import lru_cache
 
 import numpy as np
 
+from kite.integrators import integrator
 from kite.spec import KiteSpec
 from kite.topology import build_topology
-
-INTEGRATORS = ("euler", "symplectic_euler", "midpoint", "verlet", "rk4", "implicit_euler")
 
 # The step `dt = "auto"` takes, as a fraction of the predicted limit: the limit is computed at
 # rest, and a stretched kite is a little stiffer.
@@ -83,38 +82,12 @@ def stiffest_mode(spec: KiteSpec, tol: float = 1e-10, max_iter: int = 20000) -> 
 
 def _amplification(method: str, h: float, omega: float, gamma: float) -> np.ndarray:
     """One step of ``method`` on a = -omega^2 x - gamma v, as a matrix on (x, v) or (x, v, a)."""
+    record = integrator(method)
 
     def acc(x, v):
         return -omega * omega * x - gamma * v
 
-    def step(state):
-        x, v = state[0], state[1]
-        if method == "euler":
-            return [x + h * v, v + h * acc(x, v)]
-        if method == "symplectic_euler":
-            v2 = v + h * acc(x, v)
-            return [x + h * v2, v2]
-        if method == "midpoint":
-            xm, vm = x + h / 2 * v, v + h / 2 * acc(x, v)
-            return [x + h * vm, v + h * acc(xm, vm)]
-        if method == "rk4":
-            k1x, k1v = v, acc(x, v)
-            k2x, k2v = v + h / 2 * k1v, acc(x + h / 2 * k1x, v + h / 2 * k1v)
-            k3x, k3v = v + h / 2 * k2v, acc(x + h / 2 * k2x, v + h / 2 * k2v)
-            k4x, k4v = v + h * k3v, acc(x + h * k3x, v + h * k3v)
-            return [x + h / 6 * (k1x + 2 * k2x + 2 * k3x + k4x), v + h / 6 * (k1v + 2 * k2v + 2 * k3v + k4v)]
-        if method == "verlet":  # the carried acceleration is part of the state
-            a = state[2]
-            x2 = x + h * v + h * h / 2 * a
-            a2 = acc(x2, v + h * a)
-            return [x2, v + h / 2 * (a + a2), a2]
-        if method == "implicit_euler":  # (1 + h gamma + h^2 omega^2) v' = v - h omega^2 x
-            v2 = (v - h * omega * omega * x) / (1 + h * gamma + h * h * omega * omega)
-            return [x + h * v2, v2]
-        raise ValueError(f"unknown integrator {method!r}; allowed: {', '.join(INTEGRATORS)}")
-
-    dim = 3 if method == "verlet" else 2
-    return np.array([step(list(e)) for e in np.eye(dim)]).T
+    return np.array([record.oscillator(list(e), h, acc) for e in np.eye(record.state)]).T
 
 
 def spectral_radius(method: str, h: float, omega: float, gamma: float) -> float:
@@ -127,7 +100,7 @@ def predicted_stable_dt(method: str, omega: float, gamma: float) -> float | None
     None if there is no limit (A-stable, or nothing vibrates: omega 0); 0.0 if the method
     amplifies the mode at every step (explicit Euler or midpoint on an undamped oscillator).
     """
-    if method == "implicit_euler" or omega <= 0.0:
+    if integrator(method).a_stable or omega <= 0.0:
         return None
 
     def stable(h):

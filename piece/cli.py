@@ -22,6 +22,8 @@ COMMANDS = [
      "kites bench accuracy --quick --json out/accuracy.json --plot out/frontier.png"),
     ("bench capacity", "bench.capacity", "steps per second for 1 to 1000 kites, and how many fly in real time",
      "kites bench capacity --quick --json out/capacity.json"),
+    ("bench ab", "bench.ab", "this tree's physics timed against another commit's, interleaved in one run",
+     "kites bench ab --against HEAD~1 --kites 1000 --threads 1"),
     ("bench peers", "bench.peers", "one kite in numpy, Taichi and Warp beside ours: speed, compile time, agreement",
      "kites bench peers --quick --json out/peers.json"),
     ("router", "router.main", "the Zenoh router the others meet at, with the storage that keeps the wind and the scene",

@@ -13,8 +13,8 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
+from kite.integrators import INTEGRATORS
 from kite.scene import SceneError, load_scene, scene_flocks
-from kite.stability import INTEGRATORS
 from viewer.imagery import PALETTES
 
 

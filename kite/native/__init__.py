@@ -1,21 +1,21 @@
-"""The block kernel's step in C with explicit vectors (verlet_block.c), built on first use.
+"""The fast tier: velocity Verlet for blocks of kites in C with explicit vectors, built on first use.
 
-Why C: numba (LLVM) vectorizes the block kernel only with every spring's force going through
-memory (see kernels.py), so a step is bound by loads and stores. Written with explicit vectors,
-a cache line's worth of kites keeps each point's position and force in registers, and float32
-uses the CPU's 1/sqrt estimate and a Newton step. One C call does a whole block: the gather
-from the flock, the steps, the blow-up check and the write-back (``kites_advance_block_*``);
-numba's ``kernels.advance_native_blocks`` hands it the blocks in parallel through ctypes.
-Measured through ``Flock.step``, float32, 512 kites of 250 points, interleaved in one process:
-on an AVX-512 machine 0.71 us a kite step against numba's 1.10 on 2 threads (the sweeps alone
-in C); on a Zen 2 (AVX2) 1.05 against 1.64 on 2 threads.
+One C call does a whole block of ``model.LANES`` kites: the gather from the flock, the steps,
+the blow-up check and the write-back (``kites_advance_block_*``); ``kernels.advance_blocks``
+hands it the blocks in parallel through ctypes. It takes a pointer to ``struct params`` (the
+params array itself) and one to ``struct geometry`` (``model.BlockGeometry``), both declared
+from kite/model.py's tables through the ``model.h`` this module writes beside the build; when
+the library loads, the offsets it reports are checked against the tables.
 
 The library is compiled for this CPU (``-march=native``) with the system's C compiler (``$CC``,
 else ``cc``) into ``$XDG_CACHE_HOME/kites/native`` (else ``~/.cache``), once per source,
-compiler and CPU; the file is written under a temporary name and renamed, so processes that
-start together may both compile but never load half a file. No compiler, a CPU without AVX2
-and FMA, or ``KITES_NATIVE=0`` leaves the numba kernel in place: ``status()`` says which runs
-and why.
+model, flags, compiler and CPU; the file is written under a temporary name and renamed, so
+processes that start together may both compile but never load half a file. It is built here
+rather than when the package installs because it is built for the CPU it runs on, and the
+machines a checkout runs on change (one session's had AVX-512, the next's only AVX2: an
+AVX-512 build dies there with an illegal instruction). No compiler, a CPU without AVX2 and
+FMA, or ``KITES_NATIVE=0`` leaves every kite to the reference tier, one kite at a time:
+``status()`` says which runs and why, in one logged line.
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ import ctypes
 import hashlib
 import logging
 import os
+import shutil
 import subprocess
 import tempfile
 from dataclasses import dataclass
@@ -32,15 +33,15 @@ from pathlib import Path
 
 import numpy as np
 
-from kite.kernels import LANES
+from kite import model
+from kite.model import LANES
 
 log = logging.getLogger(__name__)
 
 HERE = Path(__file__).parent
-SOURCES = (HERE / "verlet_block.c", HERE / "verlet_block.h")
+SOURCES = (HERE / "verlet_block.c", HERE / "verlet_block.h", HERE / "forces.h")
 FLAGS = ("-O3", "-march=native", "-std=gnu11", "-fPIC", "-shared")
 COMPILE_TIMEOUT_S = 120
-LAYOUT_NAMES = ("LANES", "P_H", "P_HALF_H", "P_WIND_K", "P_MU_D", "P_G", "P_WIND", "P_THIRD", "P_STRETCH", "P_SPEED")
 PAGE = 4096
 PLANE_SKEW = 832  # bytes: plane k of a block starts k * 832 past a 4 KB boundary (mod 4 KB)
 
@@ -54,11 +55,27 @@ class Native:
     reason: str
     vector_lanes: int = 0  # float32 lanes a vector holds: 16 with AVX-512, 8 with AVX2
 
-    def layout(self) -> dict[str, int]:
-        """The constants the C source was compiled with, to check against kernels.py."""
-        get = self.lib.kites_layout
-        get.restype, get.argtypes = ctypes.c_int64, [ctypes.c_int64]
-        return {name: int(get(i)) for i, name in enumerate(LAYOUT_NAMES)}
+    def layout(self, suffix: str = "f32") -> dict[str, list[int] | int]:
+        """The structs' layout the library was compiled with: each param's offset in reals, each
+        geometry field's in bytes, and their sizes (``kites_layout_*``)."""
+        get = getattr(self.lib, f"kites_layout_{suffix}")
+        return {
+            "params": [int(get(0, i)) for i in range(len(model.PARAMS))],
+            "geometry": [int(get(1, i)) for i in range(len(model.BLOCK_FIELDS))],
+            "params_size": int(get(2, 0)),
+            "geometry_size": int(get(3, 0)),
+        }
+
+
+def expected_layout() -> dict[str, list[int] | int]:
+    """The layout kite/model.py's tables give the structs (``Native.layout`` must equal it)."""
+    record = model.BLOCK_RECORD
+    return {
+        "params": model.param_offsets(),
+        "geometry": [record.fields[name][1] for name in model.BLOCK_FIELDS],
+        "params_size": model.N_PARAMS,
+        "geometry_size": record.itemsize,
+    }
 
 
 def work_planes(blocks: int, n_points: int, dtype) -> np.ndarray:
@@ -83,6 +100,12 @@ def work_planes(blocks: int, n_points: int, dtype) -> np.ndarray:
     return np.lib.stride_tricks.as_strided(
         base, shape=(blocks, 5, n_points, 3, LANES), strides=(block_stride, plane_stride, 3 * row, row, itemsize)
     )
+
+
+def plane_addresses(work: np.ndarray) -> np.ndarray:
+    """(B, 5) uint64: the address of each block's five planes in ``work`` (``work_planes``),
+    what ``kites_advance_block`` takes as ``work``."""
+    return np.array([[work[b, k].ctypes.data for k in range(5)] for b in range(len(work))], np.uint64).reshape(-1, 5)
 
 
 def _cache_dir() -> Path:
@@ -111,8 +134,10 @@ def build(extra_flags: tuple[str, ...] = (), cache_dir: Path | None = None) -> P
         version = subprocess.run([cc, "--version"], capture_output=True, text=True, timeout=30).stdout
     except (OSError, subprocess.TimeoutExpired) as e:
         raise RuntimeError(f"no C compiler {cc!r} ({e})") from e
+    header = model.c_header()
     key = hashlib.sha256()
-    for part in [*(p.read_bytes() for p in SOURCES), " ".join(flags).encode(), version.encode(), _cpu_flags().encode()]:
+    parts = [*(p.read_bytes() for p in SOURCES), header.encode(), " ".join(flags).encode(), version.encode()]
+    for part in [*parts, _cpu_flags().encode()]:
         key.update(part)
         key.update(b"\0")
     out_dir = cache_dir or _cache_dir()
@@ -122,8 +147,10 @@ def build(extra_flags: tuple[str, ...] = (), cache_dir: Path | None = None) -> P
     out_dir.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=".build-", suffix=".so", dir=out_dir)
     os.close(fd)
+    include = tempfile.mkdtemp(prefix=".model-", dir=out_dir)
     try:
-        cmd = [cc, *flags, "-o", tmp, str(SOURCES[0])]
+        (Path(include) / "model.h").write_text(header)
+        cmd = [cc, *flags, f"-I{include}", "-o", tmp, str(SOURCES[0])]
         done = subprocess.run(cmd, capture_output=True, text=True, timeout=COMPILE_TIMEOUT_S)
         if done.returncode != 0:
             errors = "\n".join(done.stderr.strip().splitlines()[:6])
@@ -134,32 +161,46 @@ def build(extra_flags: tuple[str, ...] = (), cache_dir: Path | None = None) -> P
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        shutil.rmtree(include, ignore_errors=True)
     return target
 
 
 def load(path: Path) -> Native:
+    """The library at ``path``, its functions typed; ``lib`` None if its structs' layout is not
+    the one kite/model.py's tables give (a build from other sources)."""
     lib = ctypes.CDLL(str(path))
     ptr, i64 = ctypes.c_void_p, ctypes.c_int64
     for suffix in ("f32", "f64"):
+        # (params, geometry, flock, work, kites, used, n_steps, ok)
         fn = getattr(lib, f"kites_advance_block_{suffix}")
-        fn.restype = None
-        fn.argtypes = [i64, ptr, ptr, ptr, ptr, i64, ptr, i64, ptr, ptr, i64, *[ptr] * 15]
-        check = getattr(lib, f"kites_check_block_{suffix}")
-        check.restype, check.argtypes = None, [i64, *[ptr] * 7]
+        fn.restype, fn.argtypes = None, [ptr, ptr, ptr, ptr, ptr, i64, i64, ptr]
+        check = getattr(lib, f"kites_check_block_{suffix}")  # (params, geometry, x, u, ok)
+        check.restype, check.argtypes = None, [ptr] * 5
+        layout = getattr(lib, f"kites_layout_{suffix}")
+        layout.restype, layout.argtypes = i64, [i64, i64]
     lib.kites_vector_lanes.restype = i64
-    return Native(lib, path, f"compiled {path.name}", int(lib.kites_vector_lanes()))
+    native = Native(lib, path, f"compiled {path.name}", int(lib.kites_vector_lanes()))
+    want = expected_layout()
+    for suffix in ("f32", "f64"):
+        got = native.layout(suffix)
+        if got != want:
+            wrong = [name for name in want if got[name] != want[name]]
+            return Native(None, path, f"{path.name}: its {suffix} structs' layout is not kite/model.py's ({wrong})")
+    return native
 
 
 @lru_cache(maxsize=1)
 def status() -> Native:
     """The native library of this process, built or found once; ``lib`` None says why not."""
     if os.environ.get("KITES_NATIVE", "1") == "0":
-        return Native(None, None, "KITES_NATIVE=0")
-    try:
-        native = load(build())
-    except (RuntimeError, OSError) as e:
-        log.warning("the native block kernel is not available, numba's runs instead: %s", e)
-        return Native(None, None, str(e))
+        native = Native(None, None, "KITES_NATIVE=0")
+    else:
+        try:
+            native = load(build())
+        except (RuntimeError, OSError) as e:
+            native = Native(None, None, str(e))
+    if native.lib is None:
+        log.warning("the fast tier (kite/native) is not available, kites step one at a time: %s", native.reason)
     return native
 
 
@@ -171,20 +212,3 @@ def block_step(dtype) -> ctypes._CFuncPtr | None:
     return getattr(
         native.lib, "kites_advance_block_f32" if np.dtype(dtype) == np.float32 else "kites_advance_block_f64"
     )
-
-
-def step_cost(n_points: int, n_springs: int, n_triangles: int, itemsize: int = 4, fast_rsqrt: bool = True):
-    """(flops, bytes) of one verlet step of one kite in verlet_block.h, as its loops execute it.
-
-    Per lane: per point, the update (13 flops, 4 loads and 5 stores a coordinate, and 3 loads
-    of the position kept in registers); per spring, the force and its addition into both ends
-    (19 flops and 1/|d|; 6 loads, 3 stores); per triangle, the wind and its addition into the
-    two corners that are not the point in registers (51 flops and 1/|n|; 24 loads, 6 stores).
-    2/|d| is 5 flops from the estimate and a Newton step (float32), else 2 (a square root and a
-    division: float64). Counted like ``kernels.verlet_step_cost``; keep in step. The copies
-    into and out of the block and the check, once a call, are not counted.
-    """
-    rlen = 5 if fast_rsqrt else 2
-    flops = 39 * n_points + (19 + rlen) * n_springs + (51 + rlen) * n_triangles
-    words = 30 * n_points + 9 * n_springs + 30 * n_triangles
-    return flops, words * itemsize

@@ -1,33 +1,18 @@
-/* The block kernel's sweeps with explicit vectors, for float and double: compiled on first
+/* The fast tier's block step with explicit vectors, for float and double: compiled on first
  * use by kite/native/__init__.py for this machine (-march=native) and called from
- * kernels.advance_native_blocks. Needs AVX-512, or AVX2 with FMA. */
+ * kernels.advance_blocks. Needs AVX-512, or AVX2 with FMA. */
 #include <immintrin.h>
+#include <stddef.h>
 #include <stdint.h>
 
 #if !defined(__AVX512F__) && !(defined(__AVX2__) && defined(__FMA__))
 #error "kites: the native block kernel needs AVX-512, or AVX2 with FMA"
 #endif
 
-/* Kept equal to kite/kernels.py, which kites_layout() lets a test check. */
-#define LANES 64
-#define P_H 0
-#define P_HALF_H 1
-#define P_WIND_K 3
-#define P_MU_D 4
-#define P_G 5
-#define P_WIND 8
-#define P_THIRD 12
-#define P_STRETCH 18
-#define P_SPEED 19
-
-/* Row d of point i of a (n, 3, LANES) plane. */
-#define AT(a, i, d) ((a) + ((i) * 3 + (d)) * LANES)
-
-int64_t kites_layout(int64_t what)
-{
-    const int64_t values[] = {LANES, P_H, P_HALF_H, P_WIND_K, P_MU_D, P_G, P_WIND, P_THIRD, P_STRETCH, P_SPEED};
-    return what >= 0 && what < (int64_t)(sizeof values / sizeof values[0]) ? values[what] : -1;
-}
+/* model.h is written by kite/model.py from its tables (c_header) into the build directory:
+ * the params and geometry fields that struct params and struct geometry hold. */
+#include "model.h"
+#define LANES KITES_LANES
 
 /* Lanes a vector holds in float32, which kites_vector_lanes() reports. */
 #ifdef __AVX512F__
@@ -90,7 +75,7 @@ typedef __m256 V;
 #undef FAST_RSQRT
 #define real real_f64
 
-/* -- double: exact square roots and divisions, as the numba kernels ------------------------ */
+/* -- double: exact square roots and divisions, as the reference tier ------------------------ */
 typedef double real_f64;
 #define SFX(name) name##_f64
 #define FAST_RSQRT 0

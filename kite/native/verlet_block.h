@@ -1,41 +1,73 @@
-/* One block's velocity Verlet steps, for one precision: included by verlet_block.c once for
- * float and once for double, with `real`, the vector type V (W lanes of real) and its
- * operations defined. This is kernels._verlet_block and kernels._block_sweep, step for step;
- * see there (and ARCHITECTURE.md) for the method, the layout and why it sweeps points in
- * order.
+/* The fast tier: velocity Verlet for a block of LANES kites side by side, for one precision.
+ * Included by verlet_block.c once for float and once for double, with `real`, the vector type
+ * V (W lanes of real) and its operations defined, after model.h (written by kite/model.py).
  *
- * What differs from the numba kernel, and why it is faster:
- *  - The loops run over the lanes of one cache line of each row at a time (16 float32 or 8
- *    float64 lanes: NC vectors of W), that line outermost: those lanes are kites flown apart
- *    from the others, so point i's position and force stay in registers while its springs
- *    and triangles are summed, where numba reads and writes them once per spring. With
- *    256-bit vectors the NC = 2 vectors of a line are independent work for the out-of-order
- *    core (measured on a Zen 2: 10% faster than one vector a pass; four: slower).
- *  - A point's rows are one address plus constant displacements (ROW), which keeps the
- *    address arithmetic out of the inner loops (7% on that Zen 2).
- *  - float32 takes 1 / |d| from the hardware estimate and one Newton step instead of a square
- *    root and a division: AVX-512's has 14 bits (after the step, relative error below 1e-8),
- *    AVX2's 12 (1.8e-7 after the step, measured over 1e-4 to 1e3; float32 rounds to 6e-8).
- *  - The caller (native.work_planes) starts the five planes at different offsets modulo 4 KB:
- *    equal offsets make loads wait on stores to other planes (4K aliasing; 1.2x on Zen 2).
- *  - The gather from the flock, the check and the write-back are here too (kites_advance_block),
- *    one kite at a time, and a partly used block steps only the cache lines of lanes it uses.
- *    (Copying 16 kites' rows a line at a time was 2x slower: gcc gathers them.)
- */
+ * The block's planes, (n, 3, LANES) each: x the positions, xl their compensation terms, u the
+ * half-kicked velocities v + h/2 a, an the force being summed, vp the velocity it is evaluated
+ * at. Points are in the kernel's order (across the width first: geometry.perm), springs and
+ * triangles grouped by their lowest point (soff, toff). One sweep is one step: walking the
+ * points in order, it adds the forces of the springs and triangles that start at point i,
+ * after which no force on i is still to come, and updates i at once. Point i's new position is
+ * only read by springs and triangles whose lowest point is i or later, which is what the next
+ * sweep needs, so the working set is the window of points a sweep is at, in L1.
+ *
+ * Carrying u = v + h/2 a instead of v and a saves a plane: x += h u is velocity Verlet's
+ * x += h v + h^2/2 a, and the forces are evaluated at vp = u + h/2 a = v + h a, the
+ * Euler-predicted velocity of kite/integrators.py's ``step_verlet``. A call's first sweep
+ * gives half a kick (u holds v on entry), the last the closing half kick (u is v again).
+ *
+ * Why it is fast (measured, see docs/bench/notes.md):
+ *  - the loops run over the lanes of one cache line of each row at a time (16 float32 or 8
+ *    float64 lanes: NC vectors of W), that line outermost, so point i's position and force
+ *    stay in registers while its springs and triangles are summed; with 256-bit vectors the
+ *    NC = 2 vectors of a line are independent work for the out-of-order core;
+ *  - a point's rows are one address plus constant displacements (ROW);
+ *  - the caller (native.work_planes) starts the five planes at different offsets modulo 4 KB,
+ *    since equal offsets make loads wait on stores to other planes (4K aliasing);
+ *  - a partly used block steps only the cache lines of lanes it uses. */
 
 /* Vectors of W lanes a pass: one 64-byte cache line of each row. */
 #define NC (64 / (W * (int)sizeof(real)))
+/* Lanes a cache line of a row holds: a block steps its lanes a line at a time. */
+#define LINE (64 / (int)sizeof(real))
 
-/* 2 / sqrt(l2): twice the inverse length, which saves the Newton step's multiplication by
- * 1/2 (the callers halve their constants instead; exact, as scaling by 2 is). */
-static inline V SFX(rlen2)(V l2)
+#define P_SCALAR(name) real name;
+#define P_VECTOR(name, size) real name[size];
+struct SFX(params) {
+    KITES_PARAMS(P_SCALAR, P_VECTOR)
+};
+#define G_COUNT(name) int64_t name;
+#define G_INDEX(name) const int64_t *name;
+#define G_REAL(name) const real *name;
+struct SFX(geometry) {
+    KITES_GEOMETRY(G_COUNT, G_INDEX, G_REAL)
+};
+/* The flock's state, (K, 3, n) each, and its anchors, (K, n_pinned, 3). */
+struct SFX(flock) {
+    real *x, *xl, *v;
+    const real *anchors;
+};
+
+#include "forces.h"
+
+/* The layout check's report: each param's offset in reals, then the geometry's fields'
+ * offsets in bytes, in the tables' order; -1 past the end. */
+#define P_SCALAR_OFF(name) (int64_t)(offsetof(struct SFX(params), name) / sizeof(real)),
+#define P_VECTOR_OFF(name, size) P_SCALAR_OFF(name)
+#define G_OFF(name) (int64_t)offsetof(struct SFX(geometry), name),
+#define G_OFF_INDEX(name) G_OFF(name)
+int64_t SFX(kites_layout)(int64_t what, int64_t i)
 {
-#if FAST_RSQRT
-    const V y = VRSQRT(l2);
-    return VMUL(y, VFNMA(VMUL(l2, y), y, VB(3.0)));
-#else
-    return VDIV(VB(2.0), VSQRT(l2));
-#endif
+    const int64_t params[] = {KITES_PARAMS(P_SCALAR_OFF, P_VECTOR_OFF)};
+    const int64_t geometry[] = {KITES_GEOMETRY(G_OFF, G_OFF_INDEX, G_OFF)};
+    const int64_t n_params = sizeof params / sizeof params[0], n_geometry = sizeof geometry / sizeof geometry[0];
+    if (what == 0)
+        return i >= 0 && i < n_params ? params[i] : -1;
+    if (what == 1)
+        return i >= 0 && i < n_geometry ? geometry[i] : -1;
+    if (what == 2)
+        return (int64_t)(sizeof(struct SFX(params)) / sizeof(real));
+    return (int64_t)sizeof(struct SFX(geometry));
 }
 
 /* row += f and row -= f, for the three rows of a point (ROW) from one lane on */
@@ -53,46 +85,58 @@ static inline void SFX(sub_row)(real *row, V f0, V f1, V f2)
     VS(row + 2 * LANES, VSUB(VL(row + 2 * LANES), f2));
 }
 
-static void SFX(sweep)(int64_t n, real *restrict x, real *restrict xl, real *restrict u, real *restrict an,
-                       real *restrict vp, int mode, const int64_t *restrict soff, const int64_t *restrict sj,
-                       const real *restrict ks, const real *restrict rest, const int64_t *restrict toff,
-                       const int64_t *restrict tris, const real *restrict mass, const real *restrict inv_mass,
-                       const real *restrict p, int c)
+/* One sweep over the cache line of lanes from lane c; mode 0 starts a call (half a kick),
+ * 1 is a whole step, 2 ends a call (the closing half kick). Inlined into ``sweep`` with
+ * ``damped`` a constant, so the undamped sweep has no trace of the damping. */
+static inline __attribute__((always_inline)) void SFX(sweep_body)(
+    const struct SFX(params) *restrict params, const struct SFX(geometry) *restrict geometry, real *restrict x,
+    real *restrict xl, real *restrict u, real *restrict an, real *restrict vp, int mode, int c, const int damped)
 {
-    const V h = VB(p[P_H]), hh = VB(p[P_HALF_H]), mu_d = VB(p[P_MU_D]), third = VB(p[P_THIRD]);
-    const V wx = VB(p[P_WIND]), wy = VB(p[P_WIND + 1]), wz = VB(p[P_WIND + 2]);
-    const real wind_k = p[P_WIND_K];
-    const V wk_half = VB((real)0.5 * wind_k);
+    /* Values, not pointers (see forces.h): their fields stay in registers. */
+    const struct SFX(params) P = *params;
+    const struct SFX(geometry) G = *geometry;
+    const int64_t n = G.n, *restrict soff = G.soff, *restrict sj = G.sj, *restrict toff = G.toff, *restrict tris = G.tris;
+    const real *restrict inv_mass = G.inv_mass;
+    const struct SFX(air) air = SFX(air)(P);
+    const V h = VB(P.h), hh = VB(P.half_h);
     const V kick = mode == 0 ? hh : h; /* a call's first half kick; then the two halves in one */
+    const int windy = P.wind_k != 0;
     /* Each plane from this pass's first lane on: point j's row d is ROW(plane, j) + d * LANES. */
     x += c, xl += c, u += c, an += c, vp += c;
 #define ROW(a, j) ((a) + (j) * (3 * LANES))
 #define LD(row, d) VL((row) + (d) * LANES)
     for (int64_t i = 0; i < n; i++) {
-        const real *xi = ROW(x, i);
+        const real *xi = ROW(x, i), *vi = ROW(vp, i);
         V xi0[NC], xi1[NC], xi2[NC], a0[NC], a1[NC], a2[NC]; /* a: the force on i from here on */
+        V vi0[NC], vi1[NC], vi2[NC];
         for (int k = 0; k < NC; k++) {
             xi0[k] = LD(xi + k * W, 0), xi1[k] = LD(xi + k * W, 1), xi2[k] = LD(xi + k * W, 2);
             a0[k] = VB(0.0), a1[k] = VB(0.0), a2[k] = VB(0.0);
+            if (damped)
+                vi0[k] = LD(vi + k * W, 0), vi1[k] = LD(vi + k * W, 1), vi2[k] = LD(vi + k * W, 2);
         }
-        for (int64_t s = soff[i]; s < soff[i + 1]; s++) {
-            const real *xj = ROW(x, sj[s]);
+        /* The bounds in registers: a vector store may alias anything (GCC's __m256 is
+         * may_alias), so a bound read in the loop's test is read again after every store. */
+        const int64_t s_end = soff[i + 1], t_end = windy ? toff[i + 1] : 0;
+        for (int64_t s = soff[i]; s < s_end; s++) {
+            const real *xj = ROW(x, sj[s]), *vj = ROW(vp, sj[s]);
             real *aj = ROW(an, sj[s]);
-            /* k (|d| - rest) / |d| = k - (k rest / 2) (2 / |d|) */
-            const V kr = VB((real)0.5 * (ks[s] * rest[s])), kk = VB(ks[s]);
+            const struct SFX(spring) spring = SFX(spring_of)(G, s, damped);
             for (int k = 0; k < NC; k++) {
-                const real *xo = xj + k * W;
-                const V dx = VSUB(VL(xo), xi0[k]), dy = VSUB(LD(xo, 1), xi1[k]), dz = VSUB(LD(xo, 2), xi2[k]);
-                const V fs = VFNMA(kr, SFX(rlen2)(VFMA(dx, dx, VFMA(dy, dy, VMUL(dz, dz)))), kk);
-                const V f0 = VMUL(fs, dx), f1 = VMUL(fs, dy), f2 = VMUL(fs, dz);
+                const real *xo = xj + k * W, *vo = vj + k * W;
+                V f0, f1, f2;
+                SFX(spring_forces)(&spring, damped, VSUB(VL(xo), xi0[k]), VSUB(LD(xo, 1), xi1[k]),
+                                   VSUB(LD(xo, 2), xi2[k]), damped ? VSUB(VL(vo), vi0[k]) : VB(0.0),
+                                   damped ? VSUB(LD(vo, 1), vi1[k]) : VB(0.0),
+                                   damped ? VSUB(LD(vo, 2), vi2[k]) : VB(0.0), &f0, &f1, &f2);
                 a0[k] = VADD(a0[k], f0);
                 a1[k] = VADD(a1[k], f1);
                 a2[k] = VADD(a2[k], f2);
                 SFX(sub_row)(aj + k * W, f0, f1, f2);
             }
         }
-        if (wind_k != 0) {
-            for (int64_t t = toff[i]; t < toff[i + 1]; t++) {
+        if (windy) {
+            for (int64_t t = toff[i]; t < t_end; t++) {
                 const int64_t ia = tris[3 * t], ib = tris[3 * t + 1], ic = tris[3 * t + 2];
                 /* i is one of the corners (a triangle is listed under its lowest point): its
                  * share stays in registers, the other two corners' go to memory */
@@ -105,19 +149,11 @@ static void SFX(sweep)(int64_t n, real *restrict x, real *restrict xl, real *res
                     const real *xa_ = xa + o, *xb_ = xb + o, *xc_ = xc + o;
                     const real *va_ = va + o, *vb_ = vb + o, *vc_ = vc + o;
                     const V xa0 = VL(xa_), xa1 = LD(xa_, 1), xa2 = LD(xa_, 2);
-                    const V e0 = VSUB(VL(xb_), xa0), e1 = VSUB(LD(xb_, 1), xa1), e2 = VSUB(LD(xb_, 2), xa2);
-                    const V g0 = VSUB(VL(xc_), xa0), g1 = VSUB(LD(xc_, 1), xa1), g2 = VSUB(LD(xc_, 2), xa2);
-                    const V nx = VFNMA(e2, g1, VMUL(e1, g2)); /* (b - a) x (c - a): twice the area */
-                    const V ny = VFNMA(e0, g2, VMUL(e2, g0));
-                    const V nz = VFNMA(e1, g0, VMUL(e0, g1));
-                    const V rx = VFNMA(VADD(VADD(VL(va_), VL(vb_)), VL(vc_)), third, wx);
-                    const V ry = VFNMA(VADD(VADD(LD(va_, 1), LD(vb_, 1)), LD(vc_, 1)), third, wy);
-                    const V rz = VFNMA(VADD(VADD(LD(va_, 2), LD(vb_, 2)), LD(vc_, 2)), third, wz);
-                    const V nn2 = VFMA(nx, nx, VFMA(ny, ny, VMUL(nz, nz)));
-                    /* wk (n . r) / |n|, and no force from a triangle without area (as ``accelerations``) */
-                    const V n_dot_r = VFMA(nx, rx, VFMA(ny, ry, VMUL(nz, rz)));
-                    const V sw = VKEEP_POSITIVE(nn2, VMUL(VMUL(wk_half, n_dot_r), SFX(rlen2)(nn2)));
-                    const V f0 = VMUL(sw, nx), f1 = VMUL(sw, ny), f2 = VMUL(sw, nz);
+                    V f0, f1, f2;
+                    SFX(wind_force)(&air, VSUB(VL(xb_), xa0), VSUB(LD(xb_, 1), xa1), VSUB(LD(xb_, 2), xa2),
+                                    VSUB(VL(xc_), xa0), VSUB(LD(xc_, 1), xa1), VSUB(LD(xc_, 2), xa2),
+                                    VADD(VADD(VL(va_), VL(vb_)), VL(vc_)), VADD(VADD(LD(va_, 1), LD(vb_, 1)), LD(vc_, 1)),
+                                    VADD(VADD(LD(va_, 2), LD(vb_, 2)), LD(vc_, 2)), &f0, &f1, &f2);
                     a0[k] = VADD(a0[k], f0);
                     a1[k] = VADD(a1[k], f1);
                     a2[k] = VADD(a2[k], f2);
@@ -126,7 +162,7 @@ static void SFX(sweep)(int64_t n, real *restrict x, real *restrict xl, real *res
                 }
             }
         }
-        /* No force on i is still to come: update it (``_block_sweep``'s last loop). */
+        /* No force on i is still to come: update it. */
         const V w = VB(inv_mass[i]);
         for (int k = 0; k < NC; k++) {
             const V acc[3] = {a0[k], a1[k], a2[k]};
@@ -143,11 +179,11 @@ static void SFX(sweep)(int64_t n, real *restrict x, real *restrict xl, real *res
                 const V v_pred = VFMA(hh, a_new, u_new);
                 VS(vpd, v_pred);
                 const V x_old = VL(xd);
-                const V y = VFMA(h, u_new, VL(xld)); /* the compensated move of ``_move`` */
+                const V y = VFMA(h, u_new, VL(xld)); /* the compensated move of integrators._move */
                 const V moved = VADD(x_old, y);
                 VS(xld, VSUB(y, VSUB(moved, x_old)));
                 VS(xd, moved);
-                VS(ad, VFNMA(mu_d, v_pred, VB(mass[i] * p[P_G + d])));
+                VS(ad, SFX(point_forces)(G, P, &air, i, d, v_pred));
             }
         }
     }
@@ -155,73 +191,89 @@ static void SFX(sweep)(int64_t n, real *restrict x, real *restrict xl, real *res
 #undef LD
 }
 
-/* ``_verlet_block``: n_steps verlet steps of one block, (n, 3, LANES) planes, u holding v on
- * entry and exit; n_steps + 1 sweeps, a cache line of lanes at a time, of the first ``active``
- * lanes (a multiple of a line's). */
-static void SFX(verlet_block)(int64_t n, int active, real *x, real *xl, real *u, real *an, real *vp, int64_t n_steps,
-                             const int64_t *soff, const int64_t *sj, const real *ks, const real *rest,
-                             const int64_t *toff, const int64_t *tris, const real *mass, const real *inv_mass,
-                             const real *p)
+static __attribute__((noinline)) void SFX(sweep_plain)(const struct SFX(params) *P, const struct SFX(geometry) *G,
+                                                       real *x, real *xl, real *u, real *an, real *vp, int mode, int c)
 {
+    SFX(sweep_body)(P, G, x, xl, u, an, vp, mode, c, 0);
+}
+
+static __attribute__((noinline)) void SFX(sweep_damped)(const struct SFX(params) *P, const struct SFX(geometry) *G,
+                                                        real *x, real *xl, real *u, real *an, real *vp, int mode, int c)
+{
+    SFX(sweep_body)(P, G, x, xl, u, an, vp, mode, c, 1);
+}
+
+static inline void SFX(sweep)(const struct SFX(params) *P, const struct SFX(geometry) *G, real *x, real *xl, real *u,
+                              real *an, real *vp, int mode, int c)
+{
+    if (P->damped != 0)
+        SFX(sweep_damped)(P, G, x, xl, u, an, vp, mode, c);
+    else
+        SFX(sweep_plain)(P, G, x, xl, u, an, vp, mode, c);
+}
+
+/* n_steps verlet steps of one block, u holding v on entry and exit: n_steps + 1 sweeps, a
+ * cache line of lanes at a time, of the first ``active`` lanes (a multiple of a line's). */
+static void SFX(verlet_block)(const struct SFX(params) *P, const struct SFX(geometry) *G, int active, real *x,
+                              real *xl, real *u, real *an, real *vp, int64_t n_steps)
+{
+    const struct SFX(air) air = SFX(air)(*P);
     for (int c = 0; c < active; c += NC * W) {
-        for (int64_t i = 0; i < n; i++)
+        for (int64_t i = 0; i < G->n; i++)
             for (int d = 0; d < 3; d++)
                 for (int k = c; k < c + NC * W; k += W) {
-                    const V v = VL(AT(u, i, d) + k);
-                    VS(AT(vp, i, d) + k, v);
-                    VS(AT(an, i, d) + k, VFNMA(VB(p[P_MU_D]), v, VB(mass[i] * p[P_G + d])));
+                    const int64_t r = (i * 3 + d) * LANES + k;
+                    const V v = VL(u + r);
+                    VS(vp + r, v);
+                    VS(an + r, SFX(point_forces)(*G, *P, &air, i, d, v));
                 }
-        SFX(sweep)(n, x, xl, u, an, vp, 0, soff, sj, ks, rest, toff, tris, mass, inv_mass, p, c);
+        SFX(sweep)(P, G, x, xl, u, an, vp, 0, c);
         for (int64_t s = 0; s < n_steps - 1; s++)
-            SFX(sweep)(n, x, xl, u, an, vp, 1, soff, sj, ks, rest, toff, tris, mass, inv_mass, p, c);
-        SFX(sweep)(n, x, xl, u, an, vp, 2, soff, sj, ks, rest, toff, tris, mass, inv_mass, p, c);
+            SFX(sweep)(P, G, x, xl, u, an, vp, 1, c);
+        SFX(sweep)(P, G, x, xl, u, an, vp, 2, c);
     }
 }
 
-/* Lanes a cache line of a row holds: a block steps its lanes a line at a time. */
-#define LINE (64 / (int)sizeof(real))
-
-/* ``_load_block`` with the lanes' kites given: the flock's X, XL, V, (K, 3, n) each, into the
- * block's planes x, xl, u in the kernel's point order (kernel point i is kite point perm[i]);
- * the pinned points (pk, in the kernel's order) get the velocity that carries them onto their
- * anchors, (K, P, 3), in the call (divided in double, as numba does: its span is float64). */
-static void SFX(load)(int64_t n, int active, const real *X, const real *XL, const real *V, const int64_t *kites,
-                      const int64_t *perm, int64_t n_pinned, const int64_t *pk, const real *anchors, real h,
-                      int64_t n_steps, real *x, real *xl, real *u)
+/* The flock's X, XL, V into the block's planes x, xl, u for the lanes' kites, in the kernel's
+ * point order; the pinned points get the velocity that carries them onto their anchors in the
+ * call (divided in double, as the reference tier does: its span is float64). */
+static void SFX(load)(const struct SFX(params) *P, const struct SFX(geometry) *G, const struct SFX(flock) *F,
+                      int active, const int64_t *kites, int64_t n_steps, real *x, real *xl, real *u)
 {
+    const int64_t n = G->n;
     for (int b = 0; b < active; b++)
         for (int d = 0; d < 3; d++) {
             const int64_t row = (kites[b] * 3 + d) * n;
             for (int64_t i = 0; i < n; i++) {
-                const int64_t src = row + perm[i], r = (i * 3 + d) * LANES + b;
-                x[r] = X[src];
-                xl[r] = XL[src];
-                u[r] = V[src];
+                const int64_t src = row + G->perm[i], r = (i * 3 + d) * LANES + b;
+                x[r] = F->x[src];
+                xl[r] = F->xl[src];
+                u[r] = F->v[src];
             }
         }
-    const double span = (double)h * (double)n_steps;
+    const double span = (double)P->h * (double)n_steps;
     for (int b = 0; b < active; b++)
-        for (int64_t q = 0; q < n_pinned; q++)
+        for (int64_t q = 0; q < G->n_pinned; q++)
             for (int d = 0; d < 3; d++) {
-                const int64_t k = kites[b];
-                const real gap = anchors[(k * n_pinned + q) * 3 + d] - X[(k * 3 + d) * n + perm[pk[q]]];
-                u[(pk[q] * 3 + d) * LANES + b] = (real)((double)gap / span);
+                const int64_t k = kites[b], pq = G->pk[q];
+                const real gap = F->anchors[(k * G->n_pinned + q) * 3 + d] - F->x[(k * 3 + d) * n + G->perm[pq]];
+                u[(pq * 3 + d) * LANES + b] = (real)((double)gap / span);
             }
 }
 
-/* ``_block_ok`` for the first ``active`` lanes: ok[b] = 1 if lane b is finite, no point is
- * faster than p[P_SPEED] and no spring longer than p[P_STRETCH] rest lengths, else 0.
- * Compiled without contraction, as numba compiles ``_block_ok`` (without fast math), so that
- * the same lanes pass. */
-__attribute__((optimize("fp-contract=off"))) static void SFX(check)(int64_t n, int active, const real *x, const real *u,
-                                                                     const int64_t *soff, const int64_t *sj,
-                                                                     const real *rest, const real *p, uint8_t *ok)
+/* The blow-up check of kernels.kite_ok for the first ``active`` lanes: ok[b] = 1 if lane b is
+ * finite, no point is faster than P->speed and no spring longer than P->stretch rest lengths,
+ * else 0. Compiled without contraction, as numba compiles ``kite_ok`` (without fast math), so
+ * that the same kites pass. */
+__attribute__((optimize("fp-contract=off"))) static void SFX(check)(const struct SFX(params) *P,
+                                                                     const struct SFX(geometry) *G, int active,
+                                                                     const real *x, const real *u, uint8_t *ok)
 {
-    const real stretch = p[P_STRETCH], speed = p[P_SPEED];
+    const real stretch = P->stretch, speed = P->speed;
     const real speed2 = speed * speed;
     for (int b = 0; b < LANES; b++)
         ok[b] = 1;
-    for (int64_t i = 0; i < n; i++) {
+    for (int64_t i = 0; i < G->n; i++) {
         const real *xi = x + i * 3 * LANES, *vi = u + i * 3 * LANES;
         for (int b = 0; b < active; b++) {
             const real v0 = vi[b], v1 = vi[LANES + b], v2 = vi[2 * LANES + b];
@@ -230,9 +282,9 @@ __attribute__((optimize("fp-contract=off"))) static void SFX(check)(int64_t n, i
                                (xi[2 * LANES + b] - xi[2 * LANES + b] == 0);
             ok[b] &= finite & (v0 * v0 + v1 * v1 + v2 * v2 <= speed2);
         }
-        for (int64_t s = soff[i]; s < soff[i + 1]; s++) {
-            const real *xj = x + sj[s] * 3 * LANES;
-            const real lim = stretch * rest[s];
+        for (int64_t s = G->soff[i]; s < G->soff[i + 1]; s++) {
+            const real *xj = x + G->sj[s] * 3 * LANES;
+            const real lim = stretch * G->rest[s];
             const real lim2 = lim * lim;
             for (int b = 0; b < active; b++) {
                 const real dx = xj[b] - xi[b], dy = xj[LANES + b] - xi[LANES + b],
@@ -243,54 +295,63 @@ __attribute__((optimize("fp-contract=off"))) static void SFX(check)(int64_t n, i
     }
 }
 
-/* ``_store_block``'s write-back: lanes b < used whose ok[b] is set go back to kite kites[b]. */
-static void SFX(store)(int64_t n, real *X, real *XL, real *V, const int64_t *kites, int64_t used, const uint8_t *ok,
-                       const int64_t *perm, const real *x, const real *xl, const real *u)
+/* Lanes b < used whose ok[b] is set go back to kite kites[b]. */
+static void SFX(store)(const struct SFX(geometry) *G, const struct SFX(flock) *F, const int64_t *kites,
+                       int64_t used, const uint8_t *ok, const real *x, const real *xl, const real *u)
 {
+    const int64_t n = G->n;
     for (int b = 0; b < used; b++)
         for (int d = 0; ok[b] && d < 3; d++) {
             const int64_t row = (kites[b] * 3 + d) * n;
             for (int64_t i = 0; i < n; i++) {
-                const int64_t dst = row + perm[i], r = (i * 3 + d) * LANES + b;
-                X[dst] = x[r];
-                XL[dst] = xl[r];
-                V[dst] = u[r];
+                const int64_t dst = row + G->perm[i], r = (i * 3 + d) * LANES + b;
+                F->x[dst] = x[r];
+                F->xl[dst] = xl[r];
+                F->v[dst] = u[r];
             }
         }
 }
 
-/* One block of ``kernels.advance_native_blocks``: its LANES kites (kites[b]; lanes from used
- * on repeat the last kite and are not written back) gathered from the flock, n_steps verlet
+/* One block of ``kernels.advance_blocks``: its LANES kites (kites[b]; lanes from ``used`` on
+ * repeat the last kite and are not written back) gathered from the flock, n_steps verlet
  * steps, the pinned points put onto their anchors, every lane checked (ok) and the lanes that
- * pass written back. What numba's ``_load_block``, ``_verlet_block`` and ``_store_block`` do. */
-void SFX(kites_advance_block)(int64_t n, real *X, real *XL, real *V, const int64_t *kites, int64_t used,
-                              const int64_t *perm, int64_t n_pinned, const int64_t *pk, const real *anchors,
-                              int64_t n_steps, real *x, real *xl, real *u, real *an, real *vp,
-                              const int64_t *soff, const int64_t *sj, const real *ks, const real *rest,
-                              const int64_t *toff, const int64_t *tris, const real *mass, const real *inv_mass,
-                              const real *p, uint8_t *ok)
+ * pass written back; a lane that fails is left as it was before the call. ``work``: the
+ * block's five planes x, xl, u, an, vp. */
+void SFX(kites_advance_block)(const struct SFX(params) *P, const struct SFX(geometry) *G, const struct SFX(flock) *F,
+                              real *const *work, const int64_t *kites, int64_t used, int64_t n_steps, uint8_t *ok)
 {
+    real *x = work[0], *xl = work[1], *u = work[2], *an = work[3], *vp = work[4];
     /* Only the cache lines of lanes that hold a kite to step: a block's last lanes may not. */
     const int active = (int)((used + LINE - 1) / LINE) * LINE;
-    SFX(load)(n, active, X, XL, V, kites, perm, n_pinned, pk, anchors, p[P_H], n_steps, x, xl, u);
-    SFX(verlet_block)(n, active, x, xl, u, an, vp, n_steps, soff, sj, ks, rest, toff, tris, mass, inv_mass, p);
+    SFX(load)(P, G, F, active, kites, n_steps, x, xl, u);
+    SFX(verlet_block)(P, G, active, x, xl, u, an, vp, n_steps);
     for (int b = 0; b < used; b++)
-        for (int64_t q = 0; q < n_pinned; q++)
+        for (int64_t q = 0; q < G->n_pinned; q++)
             for (int d = 0; d < 3; d++) {
-                const int64_t r = (pk[q] * 3 + d) * LANES + b;
-                x[r] = anchors[(kites[b] * n_pinned + q) * 3 + d];
+                const int64_t r = (G->pk[q] * 3 + d) * LANES + b;
+                x[r] = F->anchors[(kites[b] * G->n_pinned + q) * 3 + d];
                 xl[r] = 0;
                 u[r] = 0;
             }
-    SFX(check)(n, active, x, u, soff, sj, rest, p, ok);
-    SFX(store)(n, X, XL, V, kites, used, ok, perm, x, xl, u);
+    SFX(check)(P, G, active, x, u, ok);
+    SFX(store)(G, F, kites, used, ok, x, xl, u);
 }
 
-/* The check alone, on all LANES lanes of a block's planes, for tests against ``_block_ok``. */
-void SFX(kites_check_block)(int64_t n, const real *x, const real *u, const int64_t *soff, const int64_t *sj,
-                            const real *rest, const real *p, uint8_t *ok)
+/* The check alone, on all LANES lanes of a block's planes x and u, for the tests. */
+void SFX(kites_check_block)(const struct SFX(params) *P, const struct SFX(geometry) *G, const real *x, const real *u,
+                            uint8_t *ok)
 {
-    SFX(check)(n, LANES, x, u, soff, sj, rest, p, ok);
+    SFX(check)(P, G, LANES, x, u, ok);
 }
+
+#undef P_SCALAR
+#undef P_VECTOR
+#undef G_COUNT
+#undef G_INDEX
+#undef G_REAL
+#undef P_SCALAR_OFF
+#undef P_VECTOR_OFF
+#undef G_OFF
+#undef G_OFF_INDEX
 #undef LINE
 #undef NC

@@ -14,8 +14,7 @@ import numpy as np
 import pytest
 
 from bench import accuracy, release
-from kite import native
-from kite.kernels import LANES, verlet_block_step_cost, verlet_step_cost
+from kite.model import LANES, step_cost
 from kite.topology import build_topology
 from piece.cli import main
 
@@ -74,11 +73,11 @@ def test_capacity_reports_steps_per_second_and_realtime_kites(tmp_path):
 
     # The distance from this CPU's limits: counted work per kite step against peaks measured in the run.
     lim = result["limits"]
-    topo = build_topology(release.quick_kite())
-    counts = (topo.n_points, len(topo.springs), len(topo.triangles))
+    spec = release.quick_kite()
+    topo = build_topology(spec)
     # float32 in the C block step: 1/|d| from the estimate and a Newton step
-    cost = {"per kite": verlet_step_cost(*counts), "blocks (native)": native.step_cost(*counts, fast_rsqrt=True)}
-    assert native.step_cost(*counts)[1] < verlet_block_step_cost(*counts)[1]  # registers, not scratch
+    cost = {"per kite": step_cost(spec, topo, "reference"), "blocks (native)": step_cost(spec, topo, "fast")}
+    assert cost["blocks (native)"][1] < cost["per kite"][1]  # registers, not scratch
     assert (lim["flops_per_kite_step"], lim["core_bytes_per_kite_step"]) == cost["per kite"]
     assert (lim["block_flops_per_kite_step"], lim["block_core_bytes_per_kite_step"]) == cost["blocks (native)"]
     assert 0 < lim["state_bytes_per_kite_step"] < min(cost["per kite"][1], cost["blocks (native)"][1])

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from kite.flock import Flock, heading_rotation
+from kite.integrators import INTEGRATORS
 from kite.spec import KiteSpec
-from kite.stability import INTEGRATORS
 from kite.topology import build_topology
 
 F64 = np.float64

@@ -8,9 +8,9 @@ from pathlib import Path
 
 import pytest
 
+from kite.integrators import INTEGRATORS
 from kite.scene import SceneError, load_scene, parse_scene, scene_flocks
 from kite.spec import PRESETS, SPEC_FIELDS
-from kite.stability import INTEGRATORS
 
 SCENES = Path(__file__).resolve().parents[2] / "scenes"
 

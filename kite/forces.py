@@ -1,0 +1,305 @@
+"""The reference tier's forces, each one small function with its Jacobian beside it.
+
+Every integrator (kite/integrators.py) evaluates the forces through ``accelerations`` and
+implicit_euler linearises them through ``jacobians``; nothing else evaluates a force in
+Python's tier. The fast tier's twin of each function is a block in kite/native/forces.h.
+What each reads is declared in kite/model.py (``FORCES``), and a force a scene does not use
+is not evaluated (its coefficient is tested once per call, not multiplied in).
+
+Arrays, for one kite of N points, S springs and T triangles:
+
+    x, v: (3, N)      positions (m) and the velocities the forces see (m/s)
+    a: (3, N)         the forces, summed per point (N), and then divided by the mass (m/s^2)
+    f: (3, max(S, T)) scratch: the force of each spring (on its first end) or triangle (on
+                      each corner), gathered into the points by ``scatter_springs`` and
+                      ``scatter_triangles``
+    g: model.Geometry; p: the params, by model.P_*
+
+The loops walk runs of springs or triangles whose points advance by one (model.runs),
+through views indexed from 0, so that LLVM sees unit strides and vectorizes them.
+
+Jacobians, for implicit_euler's matrix A = M - h dF/dv - h^2 dF/dx (Baraff and Witkin), come
+in three forms, which ``integrators.implicit_operator`` applies:
+
+    j_point: (N,)     a multiple of the identity per point (the mass, and drag's h mu_d)
+    j_spring: (2, S)  per spring, c_iso I + c_dir u u^T, on u: (3, S) its unit direction
+    j_tri: (3, T)     per triangle, w w^T on the sum of its corners (h and 1/9 folded in)
+
+A new force's Jacobian adds into one of them; one of another shape needs its own term there.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from kite.model import P_DAMPED, P_G, P_MU_D, P_MU_W, P_ONE, P_THIRD, P_WIND, P_WIND_K
+
+# The kernels' compile options: fast math without reassociation. The elementwise loops
+# vectorize without it, and it would fold away the compensated position sums
+# (``integrators._move``), whose rounding terms are zero in exact arithmetic. "nnan" would let
+# the compiler assume no NaN, which is why the blow-up check is compiled without these flags.
+FAST = dict(cache=True, fastmath={"nsz", "contract"}, error_model="numpy", nogil=True)
+
+
+@njit(**FAST)
+def cross(ax, ay, az, bx, by, bz):
+    """a x b: a triangle's normal (twice its area long) from two of its edges."""
+    return ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+
+
+@njit(**FAST)
+def planes(a, start, ln):
+    """The three coordinate planes of a (3, N) array over points start .. start + ln - 1."""
+    return a[0, start : start + ln], a[1, start : start + ln], a[2, start : start + ln]
+
+
+@njit(**FAST)
+def spring_vector(x, i, j):
+    """x_j - x_i of (3, N) planes: a spring's vector from its first end to its second."""
+    return x[0, j] - x[0, i], x[1, j] - x[1, i], x[2, j] - x[2, i]
+
+
+# -- gravity: m g on every point ---------------------------------------------------------------
+
+
+@njit(**FAST)
+def gravity(a, g, p):
+    """a = m g (it starts the sum); constant, so it has no Jacobian."""
+    mass = g.mass
+    for d in range(3):
+        ad, gd = a[d], p[P_G + d]
+        for i in range(ad.shape[0]):
+            ad[i] = mass[i] * gd
+
+
+# -- drag: -mu_d v on every point --------------------------------------------------------------
+
+
+@njit(**FAST)
+def drag(v, a, g, p):
+    mu_d = p[P_MU_D]
+    for d in range(3):
+        ad, vd = a[d], v[d]
+        for i in range(ad.shape[0]):
+            ad[i] -= mu_d * vd[i]
+
+
+@njit(**FAST)
+def drag_jacobian(h, g, p, j_point):
+    """-h dF/dv = h mu_d I on every point."""
+    hm = h * p[P_MU_D]
+    for i in range(j_point.shape[0]):
+        j_point[i] += hm
+
+
+# -- spring: k (|d| - rest) d / |d| on its first end, d = x_j - x_i -------------------------------
+
+
+@njit(**FAST)
+def spring(x, f, g, p):
+    sr = g.spring_runs
+    for r in range(sr.shape[0]):
+        s0, i0, j0, ln = sr[r, 0], sr[r, 1], sr[r, 2], sr[r, 3]
+        xi0, xi1, xi2 = planes(x, i0, ln)
+        xj0, xj1, xj2 = planes(x, j0, ln)
+        k_r, rest_r = g.k[s0 : s0 + ln], g.rest[s0 : s0 + ln]
+        o0, o1, o2 = planes(f, s0, ln)
+        for q in range(ln):
+            dx = xj0[q] - xi0[q]
+            dy = xj1[q] - xi1[q]
+            dz = xj2[q] - xi2[q]
+            length = np.sqrt(dx * dx + dy * dy + dz * dz)
+            fs = k_r[q] * (length - rest_r[q]) / length
+            o0[q] = fs * dx
+            o1[q] = fs * dy
+            o2[q] = fs * dz
+
+
+@njit(**FAST)
+def spring_jacobian(x, v, h, g, p, j_spring, u, b):
+    """-h^2 dF/dx per spring: c_iso = h^2 k alpha, c_dir = h^2 k (1 - alpha), alpha = 1 - rest/|d|,
+    and h dF/dx v into b (backward Euler's right-hand side). A compressed spring's negative
+    transverse stiffness is dropped (alpha >= 0), so that A stays positive definite."""
+    si, sj, rest, ks = g.si, g.sj, g.rest, g.k
+    one = p[P_ONE]
+    hsq = h * h
+    for s in range(si.shape[0]):
+        i = si[s]
+        j = sj[s]
+        dx, dy, dz = spring_vector(x, i, j)
+        length = np.sqrt(dx * dx + dy * dy + dz * dz)
+        inv = one / length
+        u[0, s], u[1, s], u[2, s] = dx * inv, dy * inv, dz * inv
+        alpha = one - rest[s] * inv
+        if alpha < 0:
+            alpha = 0
+        k = ks[s]
+        ki = k * alpha
+        kd = k * (one - alpha)
+        j_spring[0, s] = hsq * ki
+        j_spring[1, s] = hsq * kd
+        ud = kd * (u[0, s] * (v[0, j] - v[0, i]) + u[1, s] * (v[1, j] - v[1, i]) + u[2, s] * (v[2, j] - v[2, i]))
+        for d in range(3):
+            e = ki * (v[d, j] - v[d, i]) + ud * u[d, s]
+            b[d, i] += h * e
+            b[d, j] -= h * e
+
+
+# -- spring damping: c ((v_j - v_i) . d) d / |d|^2 on its first end -----------------------------
+
+
+@njit(**FAST)
+def spring_damping(x, v, f, g, p):
+    """Adds into ``spring``'s forces in f (so it runs after it, before the scatter)."""
+    sr = g.spring_runs
+    for r in range(sr.shape[0]):
+        s0, i0, j0, ln = sr[r, 0], sr[r, 1], sr[r, 2], sr[r, 3]
+        xi0, xi1, xi2 = planes(x, i0, ln)
+        xj0, xj1, xj2 = planes(x, j0, ln)
+        vi0, vi1, vi2 = planes(v, i0, ln)
+        vj0, vj1, vj2 = planes(v, j0, ln)
+        c_r = g.c[s0 : s0 + ln]
+        o0, o1, o2 = planes(f, s0, ln)
+        for q in range(ln):
+            dx = xj0[q] - xi0[q]
+            dy = xj1[q] - xi1[q]
+            dz = xj2[q] - xi2[q]
+            fd = c_r[q] * ((vj0[q] - vi0[q]) * dx + (vj1[q] - vi1[q]) * dy + (vj2[q] - vi2[q]) * dz)
+            fd /= dx * dx + dy * dy + dz * dz
+            o0[q] += fd * dx
+            o1[q] += fd * dy
+            o2[q] += fd * dz
+
+
+@njit(**FAST)
+def spring_damping_jacobian(h, g, p, j_spring):
+    """-h dF/dv = h c u u^T per spring (u from ``spring_jacobian``, which runs first)."""
+    c = g.c
+    for s in range(c.shape[0]):
+        j_spring[1, s] += h * c[s]
+
+
+# -- wind: mu_w area (n_hat . (w - v)) n_hat on each triangle, a third to each corner ----------
+
+
+@njit(**FAST)
+def wind(x, v, f, g, p):
+    tr = g.tri_runs
+    wk, third = p[P_WIND_K], p[P_THIRD]
+    wx, wy, wz = p[P_WIND], p[P_WIND + 1], p[P_WIND + 2]
+    for r in range(tr.shape[0]):
+        k0, ia, ib, ic, ln = tr[r, 0], tr[r, 1], tr[r, 2], tr[r, 3], tr[r, 4]
+        xa0, xa1, xa2 = planes(x, ia, ln)
+        xb0, xb1, xb2 = planes(x, ib, ln)
+        xc0, xc1, xc2 = planes(x, ic, ln)
+        va0, va1, va2 = planes(v, ia, ln)
+        vb0, vb1, vb2 = planes(v, ib, ln)
+        vc0, vc1, vc2 = planes(v, ic, ln)
+        o0, o1, o2 = planes(f, k0, ln)
+        for q in range(ln):
+            e1x, e1y, e1z = xb0[q] - xa0[q], xb1[q] - xa1[q], xb2[q] - xa2[q]
+            e2x, e2y, e2z = xc0[q] - xa0[q], xc1[q] - xa1[q], xc2[q] - xa2[q]
+            nx = e1y * e2z - e1z * e2y
+            ny = e1z * e2x - e1x * e2z
+            nz = e1x * e2y - e1y * e2x
+            nn = np.sqrt(nx * nx + ny * ny + nz * nz)
+            rx = wx - (va0[q] + vb0[q] + vc0[q]) * third
+            ry = wy - (va1[q] + vb1[q] + vc1[q]) * third
+            rz = wz - (va2[q] + vb2[q] + vc2[q]) * third
+            # area = nn / 2 and n_hat = n / nn; a degenerate triangle feels no wind
+            s_w = wk * (nx * rx + ny * ry + nz * rz) / nn if nn > 0 else nn
+            o0[q] = s_w * nx
+            o1[q] = s_w * ny
+            o2[q] = s_w * nz
+
+
+@njit(**FAST)
+def wind_jacobian(x, h, g, p, j_tri):
+    """-h dF/dv on a triangle's corners: h mu_w A / 9 n_hat n_hat^T from each corner's velocity
+    to each corner's force, as w w^T with w = sqrt(h mu_w A / 9) n_hat (A = |n| / 2). The
+    wind's derivative by position (the normal turning) is left out, as in Baraff and Witkin."""
+    tris = g.tris
+    mu_w = p[P_MU_W]
+    for t in range(tris.shape[0]):
+        ia, ib, ic = tris[t, 0], tris[t, 1], tris[t, 2]
+        nx, ny, nz = cross(
+            x[0, ib] - x[0, ia], x[1, ib] - x[1, ia], x[2, ib] - x[2, ia],
+            x[0, ic] - x[0, ia], x[1, ic] - x[1, ia], x[2, ic] - x[2, ia],
+        )  # fmt: skip
+        nn = np.sqrt(nx * nx + ny * ny + nz * nz)
+        if nn == 0:
+            j_tri[0, t], j_tri[1, t], j_tri[2, t] = 0, 0, 0
+            continue
+        scale = np.sqrt(h * mu_w * nn / 18) / nn
+        j_tri[0, t], j_tri[1, t], j_tri[2, t] = nx * scale, ny * scale, nz * scale
+
+
+# -- the sums ------------------------------------------------------------------------------------
+
+
+@njit(**FAST)
+def _accumulate(out, f, sign):
+    for q in range(out.shape[0]):
+        out[q] += sign * f[q]
+
+
+@njit(**FAST)
+def scatter_springs(a, f, g, p):
+    """Each spring's force f[:, s] onto its first end, minus onto its second."""
+    sr = g.spring_runs
+    one = p[P_ONE]
+    for end in range(1, 3):
+        sign = one if end == 1 else -one
+        for r in range(sr.shape[0]):
+            s0, i0, ln = sr[r, 0], sr[r, end], sr[r, 3]
+            for d in range(3):
+                _accumulate(a[d, i0 : i0 + ln], f[d, s0 : s0 + ln], sign)
+
+
+@njit(**FAST)
+def scatter_triangles(a, f, g, p):
+    """Each triangle's force f[:, t] onto each of its three corners."""
+    tr = g.tri_runs
+    one = p[P_ONE]
+    for corner in range(1, 4):
+        for r in range(tr.shape[0]):
+            k0, i0, ln = tr[r, 0], tr[r, corner], tr[r, 4]
+            for d in range(3):
+                _accumulate(a[d, i0 : i0 + ln], f[d, k0 : k0 + ln], one)
+
+
+@njit(**FAST)
+def accelerations(x, v, a, f, g, p):
+    """a = F(x, v) / m for one kite: every force the scene uses."""
+    gravity(a, g, p)
+    drag(v, a, g, p)
+    spring(x, f, g, p)
+    if p[P_DAMPED] != 0:
+        spring_damping(x, v, f, g, p)
+    scatter_springs(a, f, g, p)
+    if p[P_WIND_K] != 0:
+        wind(x, v, f, g, p)
+        scatter_triangles(a, f, g, p)
+    inv_mass = g.inv_mass
+    for d in range(3):
+        ad = a[d]
+        for i in range(ad.shape[0]):
+            ad[i] *= inv_mass[i]
+
+
+@njit(**FAST)
+def jacobians(x, v, h, g, p, j_point, j_spring, u, j_tri, b):
+    """The three forms of A = M - h dF/dv - h^2 dF/dx at (x, v) (see the module docstring),
+    and h dF/dx v added into b."""
+    mass = g.mass
+    for i in range(j_point.shape[0]):
+        j_point[i] = mass[i]
+    drag_jacobian(h, g, p, j_point)
+    spring_jacobian(x, v, h, g, p, j_spring, u, b)
+    if p[P_DAMPED] != 0:
+        spring_damping_jacobian(h, g, p, j_spring)
+    if p[P_WIND_K] != 0:
+        wind_jacobian(x, h, g, p, j_tri)
+    else:
+        j_tri[:] = 0

@@ -1,0 +1,102 @@
+/* The fast tier's forces, one block each: the twins of kite/forces.py's functions, on W lanes
+ * of kites at once. Included by verlet_block.h once per precision, with `real`, the vector
+ * type V and its operations defined (verlet_block.c), and `struct SFX(params)` and
+ * `struct SFX(geometry)` declared from kite/model.py's tables.
+ *
+ * The params and geometry come by value (a copy of the structs, made once a sweep): read
+ * through a pointer, gcc reloads their fields after every vector store (__m256 may alias
+ * anything); as values they stay in registers.
+ *
+ * The sweep (verlet_block.h) calls each per-item function in its loop: `point_forces` when
+ * a point is updated, `spring_forces` for every spring from a point, `wind_force` for every
+ * triangle under it. A force a scene does not use is not evaluated: the sweep is compiled
+ * once with and once without spring damping, and skips the triangles without wind. */
+
+/* 2 / sqrt(l2): twice the inverse length, which saves the Newton step's multiplication by
+ * 1/2 (the callers halve their constants instead; exact, as scaling by 2 is). float32 takes
+ * the CPU's estimate and one Newton step (relative error below 1e-8 after AVX-512's 14-bit
+ * estimate, 1.8e-7 after AVX2's 12-bit one, measured over 1e-4 to 1e3; float32 rounds to
+ * 6e-8); float64 an exact square root and division, as the reference tier. */
+static inline V SFX(rlen2)(V l2)
+{
+#if FAST_RSQRT
+    const V y = VRSQRT(l2);
+    return VMUL(y, VFNMA(VMUL(l2, y), y, VB(3.0)));
+#else
+    return VDIV(VB(2.0), VSQRT(l2));
+#endif
+}
+
+/* What every force evaluation of a sweep shares, broadcast once. */
+struct SFX(air) {
+    V mu_d, third, wk_half, wx, wy, wz;
+};
+
+static inline struct SFX(air) SFX(air)(const struct SFX(params) P)
+{
+    return (struct SFX(air)){VB(P.mu_d), VB(P.third), VB((real)0.5 * P.wind_k), VB(P.wind[0]), VB(P.wind[1]), VB(P.wind[2])};
+}
+
+/* gravity and drag, ``forces.gravity`` and ``forces.drag``: m g_d - mu_d v_d on point i,
+ * coordinate d, at velocity vp; this starts the point's force sum. */
+static inline V SFX(point_forces)(const struct SFX(geometry) G, const struct SFX(params) P, const struct SFX(air) *A,
+                                  int64_t i, int d, V vp)
+{
+    return VFNMA(A->mu_d, vp, VB(G.mass[i] * P.g[d]));
+}
+
+/* spring and spring damping, ``forces.spring`` and ``forces.spring_damping``: the force of
+ * spring s on its first end, along d = x_j - x_i (dv = v_j - v_i; read only when damped):
+ *   k (|d| - rest) / |d|, in float32 as k - (k rest / 2) (2 / |d|) from the estimate,
+ *   c (dv . d) / |d|^2.
+ * A spring's coefficients are broadcast once (``spring_of``), before the sweep's loop over
+ * its lanes: read inside it, gcc reloads them after every store to the forces. */
+struct SFX(spring) {
+    V k, k_rest_half, rest, c;
+};
+
+static inline struct SFX(spring) SFX(spring_of)(const struct SFX(geometry) G, int64_t s, const int damped)
+{
+    const real k = G.k[s], rest = G.rest[s];
+    return (struct SFX(spring)){VB(k), VB((real)0.5 * (k * rest)), VB(rest), damped ? VB(G.c[s]) : VB(0.0)};
+}
+
+static inline void SFX(spring_forces)(const struct SFX(spring) *S, const int damped, V dx, V dy, V dz, V dvx, V dvy,
+                                      V dvz, V *f0, V *f1, V *f2)
+{
+    const V l2 = VFMA(dx, dx, VFMA(dy, dy, VMUL(dz, dz)));
+#if FAST_RSQRT
+    V fs = VFNMA(S->k_rest_half, SFX(rlen2)(l2), S->k);
+#else /* as the reference tier: k - k rest / |d| would lose the digits of a spring near its rest length */
+    const V len = VSQRT(l2);
+    V fs = VDIV(VMUL(S->k, VSUB(len, S->rest)), len);
+#endif
+    if (damped) {
+        const V dvd = VFMA(dvx, dx, VFMA(dvy, dy, VMUL(dvz, dz)));
+        fs = VADD(fs, VDIV(VMUL(S->c, dvd), l2));
+    }
+    *f0 = VMUL(fs, dx), *f1 = VMUL(fs, dy), *f2 = VMUL(fs, dz);
+}
+
+/* wind, ``forces.wind``: on each corner of a triangle, given two edges from its first corner
+ * and the sum of its corners' velocities,
+ *   wk (n . r) / |n| n, n = e x g (twice the area), r = wind - velocities / 3;
+ * a triangle without area feels none. */
+static inline void SFX(wind_force)(const struct SFX(air) *A, V e0, V e1, V e2, V g0, V g1, V g2, V vs0, V vs1, V vs2,
+                                   V *f0, V *f1, V *f2)
+{
+    const V nx = VFNMA(e2, g1, VMUL(e1, g2));
+    const V ny = VFNMA(e0, g2, VMUL(e2, g0));
+    const V nz = VFNMA(e1, g0, VMUL(e0, g1));
+    const V rx = VFNMA(vs0, A->third, A->wx);
+    const V ry = VFNMA(vs1, A->third, A->wy);
+    const V rz = VFNMA(vs2, A->third, A->wz);
+    const V nn2 = VFMA(nx, nx, VFMA(ny, ny, VMUL(nz, nz)));
+    const V n_dot_r = VFMA(nx, rx, VFMA(ny, ry, VMUL(nz, rz)));
+#if FAST_RSQRT
+    const V sw = VKEEP_POSITIVE(nn2, VMUL(VMUL(A->wk_half, n_dot_r), SFX(rlen2)(nn2)));
+#else
+    const V sw = VKEEP_POSITIVE(nn2, VDIV(VMUL(VMUL(A->wk_half, VB(2.0)), n_dot_r), VSQRT(nn2)));
+#endif
+    *f0 = VMUL(sw, nx), *f1 = VMUL(sw, ny), *f2 = VMUL(sw, nz);
+}
