@@ -30,9 +30,10 @@ is one of kite.spec.PIN_LAYOUTS or a list of ``[row, col]`` pairs; ``point_mass`
 are left out for their defaults (TOML has no null).
 
 Every error is a SceneError whose one-line message is ``<file>: <key>: <reason>``: the key is a
-dotted path (``wind.velocity``, ``kites[2].k_bend``; kites count from 0, ``-`` for the file as
-a whole) and the reason says what is allowed and what was given. Unknown keys are errors. A
-scene is either loaded whole or not at all.
+dotted path (``wind.velocity``, ``kites[2].k_bend``; kites count from 0) and the reason says what
+is allowed and what was given. An error about the file as a whole (missing, unreadable, not
+TOML) has the key ``-`` and reads ``<file>: <reason>``. Unknown keys are errors. A scene is
+either loaded whole or not at all.
 """
 
 from __future__ import annotations
@@ -57,6 +58,7 @@ DT_MIN, DT_MAX = 1e-6, 0.05  # s
 FPS_MIN, FPS_MAX = 1, 240  # frames/s
 MAX_KITES = 10_000
 DTYPES = ("float32", "float64")
+WHOLE_FILE = "-"  # the key of an error about the file as a whole, which its message leaves out
 
 TOP_KEYS = ("scene", "wind", "kite", "kites")
 SCENE_KEYS = ("name", "integrator", "dt", "dtype", "fps")
@@ -72,7 +74,7 @@ class SceneError(ValueError):
     """A scene file is unreadable or invalid: ``path`` names the file, ``key`` the value, ``reason`` what is allowed."""
 
     def __init__(self, path: str, key: str, reason: str):
-        super().__init__(f"{path}: {key}: {reason}")
+        super().__init__(f"{path}: {reason}" if key == WHOLE_FILE else f"{path}: {key}: {reason}")
         self.path = str(path)
         self.key = key
         self.reason = reason
@@ -120,15 +122,15 @@ def load_scene(path: str | os.PathLike) -> Scene:
     try:
         raw = Path(path).read_bytes()
     except FileNotFoundError:
-        raise SceneError(source, "-", "no such file") from None
+        raise SceneError(source, WHOLE_FILE, "no such file") from None
     except IsADirectoryError:
-        raise SceneError(source, "-", "is a directory, not a scene file") from None
+        raise SceneError(source, WHOLE_FILE, "is a directory, not a scene file") from None
     except OSError as e:
-        raise SceneError(source, "-", f"cannot be read: {e.strerror or e}") from None
+        raise SceneError(source, WHOLE_FILE, f"cannot be read: {e.strerror or e}") from None
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as e:
-        raise SceneError(source, "-", f"must be UTF-8 text, byte {e.start} is not") from None
+        raise SceneError(source, WHOLE_FILE, f"must be UTF-8 text, byte {e.start} is not") from None
     return parse_scene(text, source)
 
 
@@ -138,7 +140,7 @@ def parse_scene(text: str, source: str = "<string>") -> Scene:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         message = " ".join(str(e).split())  # tomllib's message carries "(at line L, column C)"
-        raise SceneError(source, "-", f"TOML syntax error: {message}") from None
+        raise SceneError(source, WHOLE_FILE, f"TOML syntax error: {message}") from None
     try:
         return _scene(data, source)
     except _Invalid as e:

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
@@ -33,7 +34,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         scene = load_scene(args.scene)
     except SceneError as error:
-        errors.print(f"[red]error:[/red] {error}")
+        errors.print(f"[red]error:[/red] {escape(str(error))}")  # a reason may hold "[x, y, z]"
         return 2
     if not (args.seconds > 0 and np.isfinite(args.seconds)):
         errors.print(f"[red]error:[/red] --seconds: must be a number > 0, got {args.seconds}")
@@ -45,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
         try:
             overrides["dt"] = args.dt if args.dt == "auto" else float(args.dt)
         except ValueError:
-            errors.print(f'[red]error:[/red] --dt: must be seconds or "auto", got {args.dt!r}')
+            errors.print(f'[red]error:[/red] --dt: must be seconds or "auto", got {escape(repr(args.dt))}')
             return 2
     if overrides:
         scene = dataclasses.replace(scene, **overrides)

@@ -155,7 +155,7 @@ def _python_without_package() -> str:
     "case, expected",
     [("wrong port", "unreachable"), ("no python", "no Python"), ("no package", "no package"),
      ("wrong router", "router unreachable from there"),
-     ("no scene", "worker tokyo exited: kites sim: /nonexistent/scene.toml: -: no such file")],
+     ("no scene", "worker tokyo exited: kites sim: /nonexistent/scene.toml: no such file")],
 )  # fmt: skip
 def test_failures_name_the_host_and_what_failed(sshd, tmp_path, case, expected):
     port, key = sshd

@@ -129,3 +129,11 @@ def test_up_rejects_bad_options_with_one_line_naming_them(tmp_path):
     bad = subprocess.run([*KITES, "up", "--exit-after", "-1", "--state-dir", str(tmp_path)], cwd=fabric.ROOT,
                          capture_output=True, text=True, timeout=60)  # fmt: skip
     assert bad.returncode == 2 and "--exit-after" in bad.stderr
+
+
+def test_up_names_a_missing_scene_file_without_a_placeholder_key(tmp_path):
+    missing = tmp_path / "nope.toml"
+    bad = subprocess.run([*KITES, "up", "--scene", str(missing), "--state-dir", str(tmp_path)], cwd=fabric.ROOT,
+                         capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert bad.returncode == 2
+    assert bad.stderr == f"kites up: {missing}: no such file\n"
