@@ -51,6 +51,9 @@ COMMANDS = [
 ]
 # fmt: on
 
+# What each group of nested commands holds, for `kites --help`; its members are read from COMMANDS.
+GROUPS = {"bench": "the benchmarks"}
+
 DESCRIPTION = """\
 Kites: cloth-like kite tails simulated by worker processes, streamed over Eclipse Zenoh and
 flown in a browser scene standing in for a CAVE (after "Kites flying in and out of space",
@@ -71,6 +74,12 @@ def _selected(argv: list[str]) -> str | None:
     return None
 
 
+def _group_help(group: str) -> str:
+    """``group``'s line in `kites --help`: what it holds, then its subcommands by name."""
+    members = [name.split()[1] for name, *_ in COMMANDS if name.startswith(f"{group} ")]
+    return f"{GROUPS[group]}: {', '.join(members)}"
+
+
 def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     """The whole command tree; only the chosen subcommand's module is imported.
 
@@ -89,7 +98,7 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
         subparsers = top
         if len(words) == 2:
             if words[0] not in groups:
-                group = top.add_parser(words[0], help=f"{words[0]} commands", formatter_class=_formatter)
+                group = top.add_parser(words[0], help=_group_help(words[0]), formatter_class=_formatter)
                 groups[words[0]] = group.add_subparsers(dest="subcommand", metavar="WHAT", required=True)
             subparsers = groups[words[0]]
         sub = subparsers.add_parser(
