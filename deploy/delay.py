@@ -27,6 +27,22 @@ POLL = 0.2  # s between looks at the control file
 MAX_HELD = 20_000  # packets; beyond this the oldest are let through early rather than the queue overflowing
 
 
+# What to say when NetfilterQueue cannot be imported: it is the `netlab` extra, and builds against the C library.
+NEEDS = (
+    "needs the netfilterqueue package for its packet delay: "
+    "pip install 'kites[netlab]' (it builds against Debian's libnetfilter-queue-dev)"
+)
+
+
+def netfilterqueue_missing() -> bool:
+    """Whether NetfilterQueue cannot be imported: not installed, or its libnetfilter_queue is not."""
+    try:
+        import netfilterqueue  # noqa: F401
+    except ImportError:
+        return True
+    return False
+
+
 def _read_delay(path: Path, current: float) -> float:
     try:
         return max(0.0, float(json.loads(path.read_text())["delay_ms"])) / 1e3
@@ -81,6 +97,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--queue", type=int, required=True, help="netfilter queue number")
     parser.add_argument("--control", type=Path, required=True, help='JSON file {"delay_ms": ...}, re-read every 0.2 s')
     args = parser.parse_args(argv)
+    if netfilterqueue_missing():
+        print(f"kites delay: {NEEDS}", file=sys.stderr)
+        return 2
     return run_queue(args.queue, args.control)
 
 

@@ -52,6 +52,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from deploy.delay import NEEDS, netfilterqueue_missing
 from piece.up import DEFAULT_SCENE, ROOT, _die_with_parent, _slug
 
 PREFIX = "kites-"
@@ -449,6 +450,11 @@ def _set(args: argparse.Namespace) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
+    # Checked before anything is built, or every delay process of the lab dies at its first import. Checked even
+    # where netem would delay instead: which one a lab uses is found out only as root, with a probe namespace.
+    if not (args.clean or args.set) and netfilterqueue_missing():
+        print(f"kites netlab: {NEEDS}", file=sys.stderr)
+        return 2
     if os.geteuid() != 0:
         print("kites netlab: needs root (network namespaces, iptables, tc)", file=sys.stderr)
         return 2

@@ -30,6 +30,33 @@ def test_a_link_is_parsed_from_its_settings_on_top_of_the_preset():
             netlab.parse_link(bad)
 
 
+# Runs the command with NetfilterQueue unimportable, as on a machine set up by `./kites up` alone.
+WITHOUT_NETFILTERQUEUE = (
+    "import sys; sys.modules['netfilterqueue'] = None; from piece.cli import main; sys.exit(main())"
+)
+
+
+@pytest.mark.parametrize("argv", [["netlab", "--preset", "igrid2002"], ["netlab", "--link", "Tokyo:delay=1ms"]])
+def test_without_netfilterqueue_netlab_says_what_to_install_in_one_line(argv):
+    done = subprocess.run([sys.executable, "-c", WITHOUT_NETFILTERQUEUE, *argv], cwd=ROOT, stdin=subprocess.DEVNULL,
+                          capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert done.returncode == 2, done.stderr
+    assert done.stderr == (
+        "kites netlab: needs the netfilterqueue package for its packet delay: "
+        "pip install 'kites[netlab]' (it builds against Debian's libnetfilter-queue-dev)\n"
+    )
+    assert done.stdout == ""
+
+
+def test_without_netfilterqueue_the_delay_process_says_what_to_install_in_one_line(tmp_path):
+    code = WITHOUT_NETFILTERQUEUE.replace("from piece.cli import main", "from deploy.delay import main")
+    done = subprocess.run([sys.executable, "-c", code, "--queue", "1", "--control", str(tmp_path / "delay-1.json")],
+                          cwd=ROOT, stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert done.returncode == 2, done.stderr
+    assert done.stderr.startswith("kites delay: needs the netfilterqueue package for its packet delay: pip install")
+    assert len(done.stderr.splitlines()) == 1
+
+
 class _Frames:
     """Frames seen from the root namespace, per worker: (seq, kite, latency ms)."""
 
