@@ -220,6 +220,9 @@ def run(args: argparse.Namespace) -> int:
         endpoint = args.listen or fabric.DEFAULT_ENDPOINT
         if args.listen is None and _port_taken(endpoint):
             endpoint = f"tcp/127.0.0.1:{_free_port()}"
+            # Said, because a viewer or worker started by hand with the default endpoint would meet whatever holds it.
+            print(f"kites up: {fabric.DEFAULT_ENDPOINT} is taken, so the router listens on {endpoint} "
+                  f"(connect to it with --connect {endpoint})", file=sys.stderr, flush=True)  # fmt: skip
         children.append(Child("router", _kites_command("router", "--listen", endpoint, "--state",
                                                         str(state_dir / "router.msgpack")), "listening"))  # fmt: skip
     for name, site, copies in workers:

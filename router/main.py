@@ -12,8 +12,10 @@ when stopping.
 from __future__ import annotations
 
 import argparse
+import errno
 import logging
 import os
+import re
 import select
 import signal
 import socket
@@ -73,6 +75,28 @@ class StopSignals:
         self._write.close()
 
 
+# In zenoh's "cannot listen" error: the endpoint it failed on, the OS error, and its own source locations.
+_BOUND_TO = re.compile(r"bound to (\S+): \[")
+_OS_ERROR = re.compile(r"\(os error (\d+)\)")
+_SOURCE_AT = re.compile(r" at \S+\.rs:\d+\.?")
+
+
+def cannot_listen(error: zenoh.ZError, listen: list[str]) -> str:
+    """One plain line for a session that could not listen, e.g. "cannot listen on tcp/127.0.0.1:7447: address in use".
+
+    zenoh's message names the endpoint and the OS error among the paths of its Rust sources; this keeps the
+    first two and drops the paths.
+    """
+    text = str(error)
+    bound, os_error = _BOUND_TO.search(text), _OS_ERROR.search(text)
+    where = bound[1] if bound else ", ".join(listen)
+    if os_error is None:
+        return f"cannot listen on {where}: {_SOURCE_AT.sub('', text)}"
+    number = int(os_error[1])
+    reason = "address in use" if number == errno.EADDRINUSE else os.strerror(number).lower()
+    return f"cannot listen on {where}: {reason}"
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--listen",
@@ -105,7 +129,7 @@ def run(args: argparse.Namespace) -> int:
         try:
             session = zenoh.open(config)
         except zenoh.ZError as error:
-            print(f"kites router: cannot listen on {', '.join(listen)}: {error}", file=sys.stderr)
+            print(f"kites router: {cannot_listen(error, listen)}", file=sys.stderr)
             return 1
         with session:
             try:

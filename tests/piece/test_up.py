@@ -6,6 +6,7 @@ import json
 import os
 import re
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -22,10 +23,11 @@ CHILD_LINE = re.compile(r"^\s+(\S+)\s+pid (\d+)\s")
 class Up:
     """A running `kites up` whose output is collected line by line."""
 
-    def __init__(self, tmp_path: Path, *extra: str):
-        self.endpoint = fabric.endpoint_at(fabric.free_port())
+    def __init__(self, tmp_path: Path, *extra: str, listen: bool = True):
+        """``listen=False`` leaves the router's endpoint to `kites up` (the default, or a free port if taken)."""
+        self.endpoint = fabric.endpoint_at(fabric.free_port()) if listen else None
         self.state_dir = tmp_path / "state"
-        argv = [*KITES, "up", "--listen", self.endpoint, "--port", str(fabric.free_port()),
+        argv = [*KITES, "up", *(["--listen", self.endpoint] if listen else []), "--port", str(fabric.free_port()),
                 "--state-dir", str(self.state_dir), *extra]  # fmt: skip
         self.proc = subprocess.Popen(argv, cwd=fabric.ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         self.lines: list[str] = []
@@ -137,3 +139,24 @@ def test_up_names_a_missing_scene_file_without_a_placeholder_key(tmp_path):
                          capture_output=True, text=True, timeout=60)  # fmt: skip
     assert bad.returncode == 2
     assert bad.stderr == f"kites up: {missing}: no such file\n"
+
+
+def test_up_says_when_the_default_endpoint_is_taken_and_which_one_the_router_uses(tmp_path):
+    holder = socket.socket()  # holds 7447 as any other program might; if one already does, it is taken all the same
+    try:
+        holder.bind(("127.0.0.1", 7447))
+        holder.listen()
+    except OSError:
+        pass
+    try:
+        up = Up(tmp_path, "--no-viewer", "--kites", "1", "--workers", "1", listen=False)
+        try:
+            line = up.wait_for(r"^kites up: tcp/127\.0\.0\.1:7447 is taken", timeout=60)
+            endpoint = re.fullmatch(r"kites up: tcp/127\.0\.0\.1:7447 is taken, so the router listens on "
+                                    r"(tcp/127\.0\.0\.1:\d+) \(connect to it with --connect \1\)", line)[1]  # fmt: skip
+            assert endpoint != "tcp/127.0.0.1:7447"
+            up.wait_for(rf"router \| kites router: listening on {re.escape(endpoint)};", timeout=60)
+        finally:
+            up.stop()
+    finally:
+        holder.close()

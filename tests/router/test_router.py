@@ -2,6 +2,7 @@
 
 import signal
 import socket
+import subprocess
 import time
 from datetime import UTC, datetime, timedelta
 
@@ -148,3 +149,15 @@ def test_a_corrupt_state_file_is_set_aside_and_the_router_starts_empty(tmp_path)
         status = fabric.stop(running.proc)
     assert status == 0
     assert keys.WIND in load_state(state)
+
+
+def test_a_taken_endpoint_is_one_plain_line_naming_it(tmp_path):
+    with socket.socket() as holder:
+        holder.bind(("127.0.0.1", 0))
+        holder.listen()
+        endpoint = fabric.endpoint_at(holder.getsockname()[1])
+        done = subprocess.run([*fabric.ROUTER_COMMAND, "--listen", fabric.endpoint_at(fabric.free_port()), endpoint,
+                               "--state", str(tmp_path / "router.msgpack")],
+                              capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert done.returncode == 1
+    assert done.stderr == f"kites router: cannot listen on {endpoint}: address in use\n"
