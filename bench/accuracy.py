@@ -368,7 +368,7 @@ def print_tables(result: dict) -> None:
     )
     ref = result["reference"]
     console.print(
-        f"reference: {ref['method']}, dt = {ref['dt'] * 1e6:.3g} us, error estimate {ref['error_estimate_m']:.2g} m"
+        f"reference: {ref['method']}; dt {ref['dt'] * 1e6:.3g} us, error about {ref['error_estimate_m']:.2g} m"
     )
     console.print(
         _pivot(
@@ -384,31 +384,28 @@ def print_tables(result: dict) -> None:
             f"rk4 through the compensated integrator (no kernel round-off): order {rk4['order_without_roundoff']:.3g} "
             f"over dt {dts[0] * 1e3:.3g} to {dts[-1] * 1e3:.3g} ms ({len(dts)} points)"
         )
-    t = release.table(
-        "Per integrator",
-        "integrator",
-        "order",
-        "theory",
-        "fitted over dt (ms)",
-        "max stable dt (ms)",
-        "found by",
-        "predicted (ms)",
-        "predicted / observed",
-        caption=caption,
-    )
+    # Two tables, not one of nine columns: that one ran to 143 columns, past a 100-column log.
+    order = release.table("Observed order per integrator", "integrator", "order", "theory", "fitted over dt (ms)",
+                          caption=caption)  # fmt: skip
+    stable = release.table("Largest stable dt per integrator (ms)", "integrator", "observed", "found by", "predicted",
+                           "predicted / observed")  # fmt: skip
     for integrator, s in result["summary"].items():
         fitted = s["order_dts"]
-        t.add_row(
+        order.add_row(
             integrator,
             fmt(s["order"], 3),
             str(s["theory_order"]),
             f"{fitted[0] * 1e3:.3g} to {fitted[-1] * 1e3:.3g} ({len(fitted)})" if fitted else "-",
+        )
+        stable.add_row(
+            integrator,
             fmt(None if s["max_stable_dt"] is None else s["max_stable_dt"] * 1e3, 4),
             s["max_stable_dt_from"].split(":")[0],
             fmt(None if s["predicted_stable_dt"] is None else s["predicted_stable_dt"] * 1e3, 4),
             fmt(s["predicted_over_observed"], 3),
         )
-    console.print(t)
+    console.print(order)
+    console.print(stable)
 
 
 def plot_frontier(result: dict, path: str) -> None:

@@ -32,6 +32,7 @@ from rich.table import Table
 
 from kite.flock import Flock
 from kite.spec import KiteSpec
+from piece.console import stdout_console
 
 HEAD = (0.0, 0.0, 3.0)  # m, the head centre
 HEADING = 0.0  # rad: the tail along +x
@@ -48,9 +49,7 @@ FRAME_S = 1 / 60  # s of simulated time per Flock.step call
 STABLE_STRETCH = 2.0
 
 # Tables go to stdout, progress bars to stderr, so `kites bench ... > table.txt` stays clean.
-console = Console()
-if not console.is_terminal:  # a file or a pipe: wide enough that tables keep their columns
-    console = Console(width=160)
+console = stdout_console()
 progress_console = Console(stderr=True)
 
 

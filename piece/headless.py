@@ -16,6 +16,7 @@ from rich.table import Table
 
 from kite.scene import SceneError, load_scene, scene_flocks
 from kite.stability import INTEGRATORS
+from piece.console import stdout_console
 from viewer.imagery import PALETTES
 
 
@@ -29,7 +30,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    console = Console()
+    console = stdout_console()
     errors = Console(stderr=True, soft_wrap=True)  # one unwrapped line on stderr, for people and scripts
     try:
         scene = load_scene(args.scene)
@@ -55,7 +56,8 @@ def run(args: argparse.Namespace) -> int:
     frames = int(np.ceil(args.seconds / frame))
     wall0, cpu0 = time.perf_counter(), time.process_time()
     with Progress(TextColumn("flying"), BarColumn(), TextColumn("{task.completed:.1f}/{task.total:.1f} s"),
-                  TimeRemainingColumn(), console=console, transient=True) as progress:  # fmt: skip
+                  TimeRemainingColumn(), console=console, transient=True,
+                  disable=not console.is_terminal) as progress:  # fmt: skip
         task = progress.add_task("fly", total=frames * frame)
         for _ in range(frames):
             for flock, _names in flocks:

@@ -1,11 +1,16 @@
-"""`kites run` as a real process: what a newcomer reads when a scene file is wrong."""
+"""`kites run` as a real process: what a newcomer reads, of a flight or of a scene file that is wrong."""
 
 from __future__ import annotations
 
+import json
+import re
 import subprocess
 import sys
 
 import pytest
+
+from piece.console import WIDTH
+from tests.fabric import ROOT
 
 KITES = [sys.executable, "-m", "piece.cli"]
 
@@ -32,3 +37,15 @@ def test_a_bad_scene_is_one_line_naming_the_file_and_the_key_as_written(tmp_path
     assert done.stderr.startswith(expected), done.stderr
     assert len(done.stderr.strip().splitlines()) == 1, done.stderr
     assert ": -:" not in done.stderr
+
+
+def test_piped_the_report_fits_100_columns_with_a_line_a_kite(tmp_path):
+    report = tmp_path / "run.json"
+    done = kites("run", "--scene", str(ROOT / "scenes" / "igrid2002.toml"), "--seconds", "0.5", "--json", str(report),
+                 cwd=tmp_path)  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    lines = done.stdout.splitlines()
+    assert WIDTH == 100 and max(map(len, lines)) <= WIDTH, done.stdout
+    rows = [line for line in lines if line.startswith("│")]
+    assert not [row for row in rows if re.match(r"│\s+│", row)], done.stdout  # no row wrapped onto a second line
+    assert len(rows) == len(json.loads(report.read_text())["kites"]) == 12
