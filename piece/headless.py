@@ -10,11 +10,13 @@ from pathlib import Path
 
 import numpy as np
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
 from kite.integrators import INTEGRATORS
 from kite.scene import SceneError, load_scene, scene_flocks
+from piece.console import stdout_console
 from viewer.imagery import PALETTES
 
 
@@ -28,12 +30,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    console = Console()
+    console = stdout_console()
     errors = Console(stderr=True, soft_wrap=True)  # one unwrapped line on stderr, for people and scripts
     try:
         scene = load_scene(args.scene)
     except SceneError as error:
-        errors.print(f"[red]error:[/red] {error}")
+        errors.print(f"[red]error:[/red] {escape(str(error))}")  # a reason may hold "[x, y, z]"
         return 2
     if not (args.seconds > 0 and np.isfinite(args.seconds)):
         errors.print(f"[red]error:[/red] --seconds: must be a number > 0, got {args.seconds}")
@@ -45,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
         try:
             overrides["dt"] = args.dt if args.dt == "auto" else float(args.dt)
         except ValueError:
-            errors.print(f'[red]error:[/red] --dt: must be seconds or "auto", got {args.dt!r}')
+            errors.print(f'[red]error:[/red] --dt: must be seconds or "auto", got {escape(repr(args.dt))}')
             return 2
     if overrides:
         scene = dataclasses.replace(scene, **overrides)
@@ -54,7 +56,8 @@ def run(args: argparse.Namespace) -> int:
     frames = int(np.ceil(args.seconds / frame))
     wall0, cpu0 = time.perf_counter(), time.process_time()
     with Progress(TextColumn("flying"), BarColumn(), TextColumn("{task.completed:.1f}/{task.total:.1f} s"),
-                  TimeRemainingColumn(), console=console, transient=True) as progress:  # fmt: skip
+                  TimeRemainingColumn(), console=console, transient=True,
+                  disable=not console.is_terminal) as progress:  # fmt: skip
         task = progress.add_task("fly", total=frames * frame)
         for _ in range(frames):
             for flock, _names in flocks:

@@ -34,7 +34,7 @@ def load_error(tmp_path: Path, text: str) -> SceneError:
         load_scene(path)
     error = info.value
     assert error.path == str(path)
-    assert str(error).startswith(f"{path}: {error.key}: ")
+    assert str(error).startswith(f"{path}: " if error.key == "-" else f"{path}: {error.key}: ")
     assert "\n" not in str(error)
     return error
 
@@ -203,7 +203,7 @@ def test_missing_file_is_a_scene_error(tmp_path):
     with pytest.raises(SceneError) as info:
         load_scene(path)
     assert (info.value.path, info.value.key, info.value.reason) == (str(path), "-", "no such file")
-    assert str(info.value) == f"{path}: -: no such file"
+    assert str(info.value) == f"{path}: no such file"
 
 
 @pytest.mark.parametrize(
