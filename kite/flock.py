@@ -298,3 +298,22 @@ class Flock:
         length = np.linalg.norm(x[:, self._g.sj] - x[:, self._g.si], axis=2)
         springs = 0.5 * np.sum(self.topology.stiffness * (length - self.topology.rest_length) ** 2, axis=1)
         return kinetic + gravity + springs
+
+
+def compile_kernels(dtype=np.float32) -> list[str]:
+    """Compile (or load from numba's cache) every kernel a flock of ``dtype`` runs, and build the
+    fast tier: one kite on the calling thread, several in parallel where there is more than one
+    thread, and a block. A kite's size does not change the compiled code, so the flocks are tiny.
+    Returns what was run, for the caller to report."""
+    spec = KiteSpec(rows=2, cols=3)
+    ran = []
+    threads = numba.get_num_threads()
+    paths = [("one kite", 1)] + ([("kites in parallel", 2)] if threads > 1 else [])
+    paths.append(("a block", threads * LANES // 2))
+    for what, n in paths:
+        flock = Flock(spec, heads=[(0.0, float(k), 1.0) for k in range(n)], dtype=dtype)
+        if what == "a block" and not flock.uses_blocks(n):
+            continue  # no fast tier here: native.status() says why
+        flock.step(2)
+        ran.append(what)
+    return ran

@@ -16,6 +16,8 @@ import sys
 COMMANDS = [
     ("up", "piece.up", "run the whole piece on this machine: router, a worker per site, the viewer",
      "kites up --scene scenes/igrid2002.toml --port 8080"),
+    ("warm", "piece.warm", "compile the physics kernels once (./kites does it after installing)",
+     "kites warm"),
     ("run", "piece.headless", "fly a scene headless and report what the kites did",
      "kites run --scene scenes/default.toml --seconds 10"),
     ("bench accuracy", "bench.accuracy", "error and cost of every integrator over a sweep of dt",

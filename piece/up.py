@@ -38,7 +38,7 @@ from piece import fabric
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_SCENE = ROOT / "scenes" / "igrid2002.toml"
 SITES = ("Chicago", "Vancouver", "Tokyo", "Virginia", "Amsterdam", "Singapore", "Fukuoka", "Paris")
-READY_TIMEOUT = 120.0  # s: a first start compiles the numba kernels
+READY_TIMEOUT = 120.0  # s a starting child may stay silent: one that prints progress (a compile) is waited for
 STOP_TIMEOUT = 10.0  # s each child gets to stop before it is killed
 # s: the first pause before a restart (doubling with each failure in a row), and the longest. Short,
 # because a killed worker's kites should fly again within 5 s and a worker takes 2 to 5 s to start.
@@ -94,6 +94,7 @@ class Child:
     next_start: float = 0.0
     ready: threading.Event = field(default_factory=threading.Event)
     lines: list[str] = field(default_factory=list)
+    last_output: float = 0.0  # time.monotonic() of its last line (or of its start)
 
 
 def _kites_command(*words: str) -> list[str]:
@@ -159,6 +160,7 @@ def _pump(child: Child, stream, out) -> None:
     for raw in iter(stream.readline, ""):
         line = raw.rstrip("\n")
         child.lines.append(line)
+        child.last_output = time.monotonic()
         del child.lines[:-200]
         if child.ready_word in line:
             child.ready.set()
@@ -167,6 +169,7 @@ def _pump(child: Child, stream, out) -> None:
 
 def _start(child: Child) -> None:
     child.ready.clear()
+    child.last_output = time.monotonic()
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     child.proc = subprocess.Popen(
         child.argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env,
@@ -239,8 +242,13 @@ def run(args: argparse.Namespace) -> int:
     errors: list[str] = []
     started = time.monotonic()
     status = 1
+    worker_names = {name for name, _, _ in workers}
+    warmed = False
     try:
         for child in children:
+            if child.name in worker_names and not warmed:
+                _warm(stop)  # before the first worker: the kernels compile once, not in every worker
+                warmed = True
             _start(child)
             if child.name == "router" and not _wait_ready(child, stop, errors):
                 return status
@@ -259,22 +267,37 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _wait_ready(child: Child, stop: threading.Event, errors: list[str]) -> bool:
-    deadline = time.monotonic() + READY_TIMEOUT
+    """Wait for ``child``'s ready line while it lives and is not silent for READY_TIMEOUT: a
+    worker compiling its kernels says so every few seconds (sim.worker), and is waited for."""
     while not child.ready.is_set():
-        if stop.is_set():
-            return False
         if stop.is_set():
             return False
         if child.proc.poll() is not None:
             errors.append(f"{child.name} exited with status {child.proc.returncode} while starting")
             print(f"kites up: {errors[-1]}; its last words:\n  " + "\n  ".join(child.lines[-5:]), file=sys.stderr)
             return False
-        if time.monotonic() > deadline:
-            errors.append(f"{child.name} was not ready after {READY_TIMEOUT:g} s")
+        if time.monotonic() > child.last_output + READY_TIMEOUT:
+            errors.append(f"{child.name} said nothing for {READY_TIMEOUT:g} s while starting")
             print(f"kites up: {errors[-1]}", file=sys.stderr)
             return False
         child.ready.wait(0.1)
     return True
+
+
+def _warm(stop: threading.Event) -> None:
+    """`kites warm` in a child process, its lines shown: compiles the kernels (or finds them in
+    the caches, in a few seconds) before the workers start. If it fails, each worker compiles
+    them itself, as it would anyway."""
+    child = Child("warm", _kites_command("warm"), "kites warm: done")
+    _start(child)
+    while child.proc.poll() is None:
+        if stop.is_set() or time.monotonic() > child.last_output + READY_TIMEOUT:
+            _stop(child)
+            break
+        stop.wait(0.1)
+    if child.proc.returncode:
+        print(f"kites up: kites warm ended with status {child.proc.returncode}: the workers compile the kernels "
+              "themselves", file=sys.stderr)  # fmt: skip
 
 
 def _announce(children, endpoint, args, scene_path, workers) -> None:

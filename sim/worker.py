@@ -138,6 +138,7 @@ FRAME_PRIORITY = zenoh.Priority.INTERACTIVE_HIGH
 COMMAND_QUEUE = 256  # samples per subscriber between two frames; older ones are dropped
 CONTROL_QUEUE = 64
 STOP_CHECK = 0.02  # s: the longest wait between two looks at the stop event
+WARM_UP_NOTE = 10.0  # s between the lines a compiling worker prints
 WIND_LATENCY_WINDOW = 1000  # applied winds that status wind_latency_ms summarizes
 UNSEEN_FPS = 4.0  # frames/s of a kite no display sees
 REST_FPS = 10.0  # frames/s of a kite at rest
@@ -300,10 +301,27 @@ class Worker:
     # -- running ---------------------------------------------------------------------------
 
     def warm_up(self) -> None:
-        """One step of every flock: compiles (or loads) the numba kernels before anything is announced."""
-        for batch in self.batches:
-            batch.flock.step(1)
-            self._frame_periods(batch)  # compiles (or loads) sim.view.sweep too
+        """One step of every flock: compiles (or loads) the numba kernels before anything is announced.
+
+        A compile takes a minute or two (numba's cache makes later starts take seconds), so while
+        it lasts a line every WARM_UP_NOTE s says what the worker is doing: whoever waits for its
+        ready line (``kites up``) sees that it is alive."""
+        done = threading.Event()
+        started = time.monotonic()
+
+        def note() -> None:
+            while not done.wait(WARM_UP_NOTE):
+                seconds = time.monotonic() - started
+                print(f"kites sim {self.name}: still compiling the physics kernels ({seconds:.0f} s; once, then "
+                      "numba's cache has them)", file=self.out, flush=True)  # fmt: skip
+
+        threading.Thread(target=note, name=f"{self.name}-warm-up-note", daemon=True).start()
+        try:
+            for batch in self.batches:
+                batch.flock.step(1)
+                self._frame_periods(batch)  # compiles (or loads) sim.view.sweep too
+        finally:
+            done.set()
         self.sim_time = max((b.flock.time for b in self.batches), default=0.0)
 
     def run(self, stop: threading.Event) -> None:
