@@ -108,7 +108,7 @@ class Flock:
         self._block_step = native.block_step(t) if use_native and self.method.fast_tier else None
         self._bg = model.block_geometry(spec, topo, t) if self._block_step is not None else None
         self._backup = (np.zeros(0, t),) * 3  # the state before a step call, for the guard
-        self._block_work = native.work_planes(0, topo.n_points, t)
+        self._block_work = np.zeros((0, 5, topo.n_points, 3, LANES), t)  # native.work_planes when first needed
         self._block_planes = np.zeros((0, 5), np.uint64)
         self._block_flags = np.zeros((0, LANES), np.uint8)
         self._block_kites = np.zeros((0, LANES), np.int64)
@@ -252,7 +252,7 @@ class Flock:
         bad = which[~self._advance(which, self.dt, n_steps)]
         caught = len(bad)
         if caught:
-            if blocks:  # the block kernel does not write back a kite that fails
+            if blocks:  # the fast tier does not write back a kite that fails
                 x0[bad], xl0[bad], v0[bad] = self._x[bad], self._xl[bad], self._v[bad]
             self.counts.events[bad] += 1
             if self.guard:

@@ -7,10 +7,11 @@
  * through a pointer, gcc reloads their fields after every vector store (__m256 may alias
  * anything); as values they stay in registers.
  *
- * The sweep (verlet_block.h) calls each per-item function in its loop: `point_forces` when
- * a point is updated, `spring_forces` for every spring from a point, `wind_force` for every
- * triangle under it. A force a scene does not use is not evaluated: the sweep is compiled
- * once with and once without spring damping, and skips the triangles without wind. */
+ * The sweep (verlet_block.h) calls one function per kind of item, and a new force goes into
+ * the one of its kind: `point_forces` when a point is updated, `spring_forces` for every
+ * spring from a point, `triangle_forces` for every triangle under it. A force a scene does not
+ * use is not evaluated: the sweep is compiled once with and once without spring damping, and
+ * skips the triangles when no triangle force is used (`triangles_used`). */
 
 /* 2 / sqrt(l2): twice the inverse length, which saves the Newton step's multiplication by
  * 1/2 (the callers halve their constants instead; exact, as scaling by 2 is). float32 takes
@@ -78,12 +79,17 @@ static inline void SFX(spring_forces)(const struct SFX(spring) *S, const int dam
     *f0 = VMUL(fs, dx), *f1 = VMUL(fs, dy), *f2 = VMUL(fs, dz);
 }
 
-/* wind, ``forces.wind``: on each corner of a triangle, given two edges from its first corner
- * and the sum of its corners' velocities,
- *   wk (n . r) / |n| n, n = e x g (twice the area), r = wind - velocities / 3;
- * a triangle without area feels none. */
-static inline void SFX(wind_force)(const struct SFX(air) *A, V e0, V e1, V e2, V g0, V g1, V g2, V vs0, V vs1, V vs2,
-                                   V *f0, V *f1, V *f2)
+/* The forces on a triangle, each corner's share: wind, ``forces.wind``,
+ *   wk (n . r) / |n| n, n = e x g (twice the area), r = wind - velocities / 3,
+ * given two edges from its first corner and the sum of its corners' velocities; a triangle
+ * without area feels none. The sweep skips the triangles where ``triangles_used`` is 0. */
+static inline int SFX(triangles_used)(const struct SFX(params) P)
+{
+    return P.wind_k != 0;
+}
+
+static inline void SFX(triangle_forces)(const struct SFX(air) *A, V e0, V e1, V e2, V g0, V g1, V g2, V vs0, V vs1,
+                                        V vs2, V *f0, V *f1, V *f2)
 {
     const V nx = VFNMA(e2, g1, VMUL(e1, g2));
     const V ny = VFNMA(e0, g2, VMUL(e2, g0));

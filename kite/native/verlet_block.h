@@ -100,7 +100,7 @@ static inline __attribute__((always_inline)) void SFX(sweep_body)(
     const struct SFX(air) air = SFX(air)(P);
     const V h = VB(P.h), hh = VB(P.half_h);
     const V kick = mode == 0 ? hh : h; /* a call's first half kick; then the two halves in one */
-    const int windy = P.wind_k != 0;
+    const int triangles = SFX(triangles_used)(P);
     /* Each plane from this pass's first lane on: point j's row d is ROW(plane, j) + d * LANES. */
     x += c, xl += c, u += c, an += c, vp += c;
 #define ROW(a, j) ((a) + (j) * (3 * LANES))
@@ -117,7 +117,7 @@ static inline __attribute__((always_inline)) void SFX(sweep_body)(
         }
         /* The bounds in registers: a vector store may alias anything (GCC's __m256 is
          * may_alias), so a bound read in the loop's test is read again after every store. */
-        const int64_t s_end = soff[i + 1], t_end = windy ? toff[i + 1] : 0;
+        const int64_t s_end = soff[i + 1], t_end = triangles ? toff[i + 1] : 0;
         for (int64_t s = soff[i]; s < s_end; s++) {
             const real *xj = ROW(x, sj[s]), *vj = ROW(vp, sj[s]);
             real *aj = ROW(an, sj[s]);
@@ -135,7 +135,7 @@ static inline __attribute__((always_inline)) void SFX(sweep_body)(
                 SFX(sub_row)(aj + k * W, f0, f1, f2);
             }
         }
-        if (windy) {
+        if (triangles) {
             for (int64_t t = toff[i]; t < t_end; t++) {
                 const int64_t ia = tris[3 * t], ib = tris[3 * t + 1], ic = tris[3 * t + 2];
                 /* i is one of the corners (a triangle is listed under its lowest point): its
@@ -150,7 +150,7 @@ static inline __attribute__((always_inline)) void SFX(sweep_body)(
                     const real *va_ = va + o, *vb_ = vb + o, *vc_ = vc + o;
                     const V xa0 = VL(xa_), xa1 = LD(xa_, 1), xa2 = LD(xa_, 2);
                     V f0, f1, f2;
-                    SFX(wind_force)(&air, VSUB(VL(xb_), xa0), VSUB(LD(xb_, 1), xa1), VSUB(LD(xb_, 2), xa2),
+                    SFX(triangle_forces)(&air, VSUB(VL(xb_), xa0), VSUB(LD(xb_, 1), xa1), VSUB(LD(xb_, 2), xa2),
                                     VSUB(VL(xc_), xa0), VSUB(LD(xc_, 1), xa1), VSUB(LD(xc_, 2), xa2),
                                     VADD(VADD(VL(va_), VL(vb_)), VL(vc_)), VADD(VADD(LD(va_, 1), LD(vb_, 1)), LD(vc_, 1)),
                                     VADD(VADD(LD(va_, 2), LD(vb_, 2)), LD(vc_, 2)), &f0, &f1, &f2);
