@@ -440,6 +440,13 @@ def test_dragging_the_wand_ring_turns_the_stored_wind_and_the_kites(tab, session
         pytest.fail(f"the tails moved {shift:.2f} m toward the wind's change (before it: {drift_before:.2f} m)")
 
 
+def azimuth_turned(before: codec.Camera, after: codec.Camera) -> float:
+    """The angle (rad, 0 to pi) the camera turned about the vertical through its look-at point."""
+    a = np.subtract(before.position, before.look_at)[:2]
+    b = np.subtract(after.position, after.look_at)[:2]
+    return float(np.arccos(np.clip(np.dot(a, b) / (np.linalg.norm(a) * np.linalg.norm(b)), -1.0, 1.0)))
+
+
 def test_two_pages_see_each_others_camera_avatars(browser, tab, viewer, session, cameras, watch):
     # In still air the tails hang below their heads, out of the sky where the cameras see each other.
     put_wind(session, (0.0, 0.0, 0.0))
@@ -454,9 +461,24 @@ def test_two_pages_see_each_others_camera_avatars(browser, tab, viewer, session,
 
         # Orbit the other tab's camera half a turn (camera-controls: a drag across half the
         # canvas height turns it by pi), so that each camera looks at the other across the CAVE.
+        # The turn is waited for, not a pause in the poses: a tab's camera moves in its animation
+        # frames, which a loaded machine spaces out, and a fresh-clone run once took a pause
+        # half way through the turn for its end (a quarter turn, the other camera off-screen).
         height = screen.SIZE[1]
-        drag(other.page, (80, height - 60), [(80 + height / 2, height - 60)])
+        start = cameras.settled(other.name)
+        other.page.bring_to_front()
+        drag(other.page, (80, height - 60), [(80 + height / 2 * k / 8, height - 60) for k in range(1, 9)])
+
+        def turn() -> float:
+            cameras.poll()
+            return azimuth_turned(start, cameras.latest[other.name])
+
+        try:
+            fabric.wait_until(lambda: turn() > np.radians(170), 20.0, 0.1)
+        except TimeoutError:
+            pytest.fail(f"the drag turned the other camera {np.degrees(turn()):.0f} deg, not half a turn")
         mine, theirs = cameras.settled(tab.name), cameras.settled(other.name)
+        assert azimuth_turned(start, theirs) > np.radians(170)
         assert np.linalg.norm(np.subtract(mine.position, theirs.position)) > 5.0, "the other camera did not move"
         other.page.wait_for_timeout(1000)  # avatars are drawn at 10 Hz
 
