@@ -553,27 +553,66 @@ def decode_map(payload) -> dict:
 SPEC_ROWS_COLS_LIMIT = 1000  # points per side of a kite a scene entry may claim
 
 
-def decode_scene_entry(payload, kite: str | None = None) -> dict:
-    """A scene entry (``kites/scene/<kite>``), checked field by field; the map itself is returned.
+@dataclass(frozen=True)
+class SceneEntry:
+    """A kite's scene entry (``kites/scene/<kite>``): what a display needs to build the kite before its first frame.
 
-    ``kite`` (the key's name) must match the entry's own ``kite`` field when it has one.
-    ``worker`` and ``site`` are names or empty, ``head`` three finite numbers, ``heading``
-    a finite angle, ``imagery`` a short string, ``spec`` a map whose ``rows`` and ``cols``
-    (if given) are positive integers.
+    ``spec`` is the map of ``kite.spec.KiteSpec`` fields the worker flies the kite with, as sent
+    (a worker sends every field); only its ``rows`` and ``cols`` are checked, since only they
+    shape what a display builds.
+    """
+
+    kite: str  # the name in the key
+    worker: str  # the worker flying it; "" if the entry does not say
+    site: str  # "" if none
+    imagery: str  # the picture on the tail: the entry's own, else its spec's, else ""
+    head: tuple[float, float, float] | None  # m, the head's centre; None if the entry does not say
+    heading: float | None  # rad about z, the direction the tail points from the head (0: +x)
+    spec: dict  # KiteSpec field -> value
+
+    @property
+    def rows(self) -> int | None:
+        return self.spec.get("rows")
+
+    @property
+    def cols(self) -> int | None:
+        return self.spec.get("cols")
+
+
+def encode_scene_entry(entry: SceneEntry) -> bytes:
+    fields = {"kite": entry.kite, "worker": entry.worker, "site": entry.site, "imagery": entry.imagery,
+              "spec": entry.spec}  # fmt: skip
+    if entry.head is not None:
+        fields["head"] = [float(c) for c in entry.head]
+    if entry.heading is not None:
+        fields["heading"] = float(entry.heading)
+    return _pack(fields)
+
+
+def decode_scene_entry(payload, kite: str) -> SceneEntry:
+    """The scene entry stored under ``kites/scene/<kite>``, checked field by field (the storage and the viewer both).
+
+    The entry's own ``kite`` field, when it has one, must be ``kite``. ``worker`` and ``site``
+    are names or empty, ``head`` three finite numbers, ``heading`` a finite angle, ``imagery``
+    a short string, ``spec`` a map whose ``rows`` and ``cols`` (if given) are integers from 1
+    to ``SPEC_ROWS_COLS_LIMIT``.
     """
     d = _unpack(payload)
     name = _name(d, "kite", optional=True)
-    if kite is not None and name is not None and name != kite:
+    if name is not None and name != kite:
         raise Rejected("field:kite", f"{name!r} under the key of {kite!r}")
+    names = []
     for field_name in ("worker", "site"):
-        if _text(d, field_name, 64) and not NAME_PATTERN.fullmatch(d[field_name]):
-            raise Rejected(f"field:{field_name}", f"{d[field_name][:40]!r} is not [A-Za-z0-9_-]{{1,64}}")
-    _vector(d, "head", 3, POSITION_LIMIT, optional=True)
-    _number(d, "heading", -100.0, 100.0, optional=True)
-    _text(d, "imagery")
+        value = _text(d, field_name, 64)
+        if value and not NAME_PATTERN.fullmatch(value):
+            raise Rejected(f"field:{field_name}", f"{value[:40]!r} is not [A-Za-z0-9_-]{{1,64}}")
+        names.append(value)
+    head = _vector(d, "head", 3, POSITION_LIMIT, optional=True)
+    heading = _number(d, "heading", -100.0, 100.0, optional=True)
     spec = _field(d, "spec", dict, optional=True) or {}
     for side in ("rows", "cols"):
         value = spec.get(side)
         if value is not None and (type(value) is not int or not 1 <= value <= SPEC_ROWS_COLS_LIMIT):
             raise Rejected("field:spec", f"{side} must be an integer in [1, {SPEC_ROWS_COLS_LIMIT}], got {value!r}")
-    return d
+    imagery = _text(d, "imagery") or _text(spec, "imagery")
+    return SceneEntry(kite, names[0], names[1], imagery, head, heading, spec)

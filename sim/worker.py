@@ -758,23 +758,15 @@ class Worker:
             reliability=zenoh.Reliability.BEST_EFFORT,
         )
 
-    def scene_entry(self, name: str) -> dict:
+    def scene_entry(self, name: str) -> codec.SceneEntry:
         kite = self.kites[name]
         spec = dataclasses.asdict(kite.batch.flock.spec.replace(imagery=kite.imagery))
-        return {
-            "kite": name,
-            "worker": self.name,
-            "site": kite.site,
-            "head": list(kite.head),
-            "heading": kite.heading,
-            "imagery": kite.imagery,
-            "spec": spec,
-        }
+        return codec.SceneEntry(name, self.name, kite.site, kite.imagery, kite.head, kite.heading, spec)
 
     def _put_entry(self, name: str) -> None:
         self._entries_dirty.discard(name)
         if self._session is not None:
-            self._session.put(keys.scene(name), codec.encode_map(self.scene_entry(name)))
+            self._session.put(keys.scene(name), codec.encode_scene_entry(self.scene_entry(name)))
 
     def _flush_entries(self) -> None:
         for name in list(self._entries_dirty):

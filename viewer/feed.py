@@ -19,7 +19,8 @@ the render loop (``viewer.main``) takes it from there at its own pace and touche
 - **Workers** (liveliness ``kites/alive/sim/*``, with history): a kite is shown while its
   worker's token lives and it has sent a frame; when the token goes, its kites go.
 - **Scene entries** (``kites/scene/*``: subscribed, plus one ``get`` at start whose replies
-  never overwrite a newer live sample): site, imagery, head, spec. A DELETE removes one.
+  never overwrite a newer live sample), decoded by ``codec.decode_scene_entry`` as the router's
+  storage decodes them: site, imagery, head, spec. A DELETE removes one.
 - **Cameras** (``kites/display/*/camera`` and liveliness ``kites/alive/display/*``): other
   clients' poses, shown as avatars while their token lives.
 - **Wind** (``kites/wind``: subscribed, and one ``get`` at start): the latest, for the wand.
@@ -88,52 +89,16 @@ def assemble(tails: dict[str, Tail], frame: codec.Frame) -> Tail:
     return tail
 
 
-@dataclass(frozen=True)
-class Entry:
-    """A kite's scene entry, validated enough to draw with."""
-
-    kite: str
-    worker: str
-    site: str
-    imagery: str
-    head: tuple[float, float, float] | None
-    rows: int | None
-    cols: int | None
-    raw: dict = field(compare=False, repr=False)
+Entry = codec.SceneEntry  # what the viewer draws a kite's entry from (viewer.main names it so)
 
 
 def parse_entry(key: str, payload: bytes) -> Entry:
-    """A scene entry from its key and payload; raises Rejected."""
+    """A scene entry from its key and payload, by the codec's rules (the storage's too); raises Rejected."""
     try:
         kite = keys.parse_scene(key)
     except keys.BadKey as e:
         raise Rejected("key", str(e)) from None
-    d = codec.decode_map(payload)
-
-    def text(name: str, default: str = "") -> str:
-        value = d.get(name, default)
-        if not isinstance(value, str) or len(value) > 200:
-            raise Rejected(f"field:{name}", f"not a short string: {type(value).__name__}")
-        return value
-
-    worker = text("worker")
-    if worker and not keys.NAME_PATTERN.fullmatch(worker):
-        raise Rejected("field:worker", f"{worker[:40]!r} is not a name")
-    head = d.get("head")
-    if head is not None:
-        ok = isinstance(head, (list, tuple)) and len(head) == 3
-        ok = ok and all(isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c) for c in head)
-        if not ok:
-            raise Rejected("field:head", "not 3 finite numbers")
-        head = tuple(float(c) for c in head)
-    spec = d.get("spec") or {}
-    if not isinstance(spec, dict):
-        raise Rejected("field:spec", f"not a map: {type(spec).__name__}")
-    rows, cols = spec.get("rows"), spec.get("cols")
-    if rows is not None and (type(rows) is not int or type(cols) is not int):
-        raise Rejected("field:spec", "rows and cols must be integers")
-    imagery = text("imagery") or str(spec.get("imagery") or "")
-    return Entry(kite, worker, text("site"), imagery, head, rows, cols, d)
+    return codec.decode_scene_entry(payload, kite)
 
 
 class Feed:

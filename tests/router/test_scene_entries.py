@@ -43,4 +43,4 @@ def test_a_real_workers_entry_passes():
     from kite.spec import KiteSpec
 
     entry = {**GOOD, "spec": dataclasses.asdict(KiteSpec())}
-    assert codec.decode_scene_entry(codec.encode_map(entry), "chicago-0")["spec"]["rows"] == KiteSpec().rows
+    assert codec.decode_scene_entry(codec.encode_map(entry), "chicago-0").rows == KiteSpec().rows
