@@ -3,7 +3,7 @@
 A `kites router` on a free 127.0.0.1 port and real `kites sim` workers; this process is one
 more client, which puts winds and subscribes to every frame. Its frame subscriber is a
 callback that stamps each arrival with ``time.time()`` and decodes only the frame's header
-(``codec.decode_map``: no positions), so thousands of frames a second stay cheap to watch.
+(``codec.decode_frame_header``: no positions), so thousands of frames a second stay cheap to watch.
 Every clock is this machine's ``time.time()``, so sender timestamps compare directly.
 
 - **Wind latency**: one worker flying scenes/default.toml (three 5 x 50 kites). ``winds``
@@ -111,8 +111,8 @@ class FrameTap:
     def __call__(self, sample: zenoh.Sample) -> None:
         arrival = time.time()
         payload = sample.payload.to_bytes()
-        head = codec.decode_map(payload)
-        self.frames.append((arrival, head["worker"], head["kite"], head["seq"], head["t_send"], len(payload)))
+        head = codec.decode_frame_header(payload)
+        self.frames.append((arrival, head.worker, head.kite, head.seq, head.t_send, head.nbytes))
 
     def of(self, workers, t0: float, t1: float) -> list[tuple[float, str, str, int, float, int]]:
         """The frames of ``workers`` that arrived between ``t0`` and ``t1``."""

@@ -389,15 +389,15 @@ class Probe:
         now = time.time()
         try:
             worker, kite = keys.parse_frame(str(sample.key_expr))
-            head = codec.decode_map(sample.payload.to_bytes())
-            seq, t_send = int(head["seq"]), float(head["t_send"])
+            head = codec.decode_frame_header(sample.payload.to_bytes())
+            seq, t_send = head.seq, head.t_send
         except Exception:  # a probe counts what it can read
             return
         with self.lock:
             self.latency.setdefault(worker, []).append(1e3 * (now - t_send))
             self.seqs.setdefault((worker, kite), set()).add(seq)
             self.first.setdefault(worker, now)
-            self.frames[worker] = self.frames.get(worker, 0) + (head.get("seg", 0) == 0)
+            self.frames[worker] = self.frames.get(worker, 0) + (head.seg == 0)
 
     def summary(self, worker: str) -> dict:
         with self.lock:

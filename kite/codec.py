@@ -39,7 +39,7 @@ from __future__ import annotations
 import logging
 import math
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import msgpack
 import numpy as np
@@ -221,15 +221,16 @@ def decode_wind(payload) -> Wind:
 
 
 @dataclass(frozen=True)
-class Frame:
+class FrameHeader:
+    """What a frame says besides its positions: enough to count, time and place it (``decode_frame_header``)."""
+
     worker: str
     kite: str
-    seq: int  # per kite, +1 a frame
+    seq: int  # per kite, +1 a frame sent
     t_sim: float  # s of simulated time
     t_send: float  # unix seconds at the sender
     rows: int
     cols: int
-    positions: np.ndarray  # (rows * cols, 3) float32, m
     encoding: str
     nbytes: int  # size on the wire
     # A segment (``encode_frame_segments``) carries columns [col0, col0 + cols) of a kite ``kite_cols`` long.
@@ -237,6 +238,16 @@ class Frame:
     nseg: int = 1
     col0: int = 0
     kite_cols: int = 0  # 0 in a whole frame: the kite is ``cols`` long
+
+    @property
+    def segmented(self) -> bool:
+        """Whether this is one segment of a frame sent in segments (even a single one)."""
+        return self.kite_cols > 0
+
+
+@dataclass(frozen=True)
+class Frame(FrameHeader):
+    positions: np.ndarray = field(kw_only=True)  # (rows * cols, 3) float32, m
 
 
 @njit(cache=True, nogil=True)
@@ -361,9 +372,7 @@ def encode_frame(
     return _pack({**head, **fields})
 
 
-def decode_frame(payload) -> Frame:
-    raw = bytes(payload)
-    d = _unpack(raw)
+def _frame_header(d: dict, nbytes: int) -> FrameHeader:
     worker, kite = _name(d, "worker"), _name(d, "kite")
     seq = _field(d, "seq", int)
     if seq < 0:
@@ -372,9 +381,36 @@ def decode_frame(payload) -> Frame:
     rows, cols = _field(d, "rows", int), _field(d, "cols", int)
     if rows < 2 or cols < 3 or rows * cols > MAX_POINTS:
         raise Rejected("shape", f"{rows} x {cols} points")
-    n = rows * cols * 3
     enc = _field(d, "enc", str)
-    if enc == "f32":
+    if enc not in ENCODINGS:
+        raise Rejected("field:enc", f"{enc[:20]!r} is not one of {', '.join(ENCODINGS)}")
+    seg, nseg, col0, kite_cols = 0, 1, 0, 0
+    if "nseg" in d:
+        seg, nseg, col0, kite_cols = (_field(d, name, int) for name in ("seg", "nseg", "col0", "kite_cols"))
+        if not (1 <= nseg <= MAX_SEGMENTS and 0 <= seg < nseg and 0 <= col0 and col0 + cols <= kite_cols):
+            raise Rejected("range:seg", f"segment {seg} of {nseg}, columns {col0}+{cols} of {kite_cols}")
+        if rows * kite_cols > MAX_POINTS:
+            raise Rejected("shape", f"{rows} x {kite_cols} points")
+    return FrameHeader(worker, kite, seq, t_sim, t_send, rows, cols, enc, nbytes, seg, nseg, col0, kite_cols)
+
+
+def decode_frame_header(payload) -> FrameHeader:
+    """A frame's header, every field checked as ``decode_frame`` checks it, without decoding the positions.
+
+    About 2 us: cheap enough for a callback that sees every frame (to count arrivals, losses and
+    latency) while positions are decoded only for the frames that are drawn.
+    """
+    raw = bytes(payload)
+    return _frame_header(_unpack(raw), len(raw))
+
+
+def decode_frame(payload) -> Frame:
+    raw = bytes(payload)
+    d = _unpack(raw)
+    head = _frame_header(d, len(raw))
+    rows, cols = head.rows, head.cols
+    n = rows * cols * 3
+    if head.encoding == "f32":
         pos = _field(d, "pos", bytes)
         if len(pos) != 4 * n:
             raise Rejected("shape", f"pos has {len(pos)} bytes, expected {4 * n}")
@@ -383,7 +419,7 @@ def decode_frame(payload) -> Frame:
             raise Rejected("non-finite:pos")
         if np.abs(positions).max() > POSITION_LIMIT:
             raise Rejected("range:pos", f"a point beyond {POSITION_LIMIT:g} m")
-    elif enc == "dpcm8":
+    else:
         quantum = _number(d, "q", 1e-6, 1.0)
         origin = np.array(_vector(d, "origin", 3, POSITION_LIMIT))
         res, ext = _field(d, "res", bytes), _field(d, "ext", bytes)
@@ -401,16 +437,7 @@ def decode_frame(payload) -> Frame:
             )
         if status == -2:
             raise Rejected("range:pos", f"a point beyond {POSITION_LIMIT:g} m")
-    else:
-        raise Rejected("field:enc", f"{str(enc)[:20]!r} is not one of {', '.join(ENCODINGS)}")
-    seg, nseg, col0, kite_cols = 0, 1, 0, 0
-    if "nseg" in d:
-        seg, nseg, col0, kite_cols = (_field(d, name, int) for name in ("seg", "nseg", "col0", "kite_cols"))
-        if not (1 <= nseg <= MAX_SEGMENTS and 0 <= seg < nseg and 0 <= col0 and col0 + cols <= kite_cols):
-            raise Rejected("range:seg", f"segment {seg} of {nseg}, columns {col0}+{cols} of {kite_cols}")
-        if rows * kite_cols > MAX_POINTS:
-            raise Rejected("shape", f"{rows} x {kite_cols} points")
-    return Frame(worker, kite, seq, t_sim, t_send, rows, cols, positions, enc, len(raw), seg, nseg, col0, kite_cols)
+    return Frame(**vars(head), positions=positions)
 
 
 def segment_columns(cols: int, segments: int) -> list[tuple[int, int]]:

@@ -351,8 +351,8 @@ class Observer:
                 frame = codec.decode_frame(payload)
                 seq, bad = frame.seq, 0 if frame.positions.size == 0 else int((~np.isfinite(frame.positions)).sum())
             else:
-                seq, bad = int(codec.decode_map(payload)["seq"]), 0
-        except (Rejected, keys.BadKey, KeyError, TypeError, ValueError) as e:
+                seq, bad = codec.decode_frame_header(payload).seq, 0
+        except (Rejected, keys.BadKey) as e:
             self._reject(f"frame: {getattr(e, 'reason', None) or e}")
             return
         with self.lock:

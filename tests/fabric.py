@@ -33,6 +33,20 @@ class Router(NamedTuple):
         return int(self.endpoint.rsplit(":", 1)[1])
 
 
+class Sample:
+    """What a Zenoh callback reads of a sample (its key and payload bytes): for driving a callback directly."""
+
+    def __init__(self, key: str, payload: bytes):
+        self.key_expr, self._payload = key, payload
+
+    @property
+    def payload(self):
+        return self
+
+    def to_bytes(self) -> bytes:
+        return self._payload
+
+
 def router_output(tmp_path: Path, port: int) -> tuple[str, str]:
     """(stdout, stderr) so far of the router ``start_router(tmp_path, ...)`` started on ``port``."""
     return (tmp_path / f"router-{port}.out").read_text(), (tmp_path / f"router-{port}.err").read_text()

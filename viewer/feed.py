@@ -3,9 +3,9 @@
 Zenoh runs the callbacks on its own threads, so they only store what arrived, under one lock;
 the render loop (``viewer.main``) takes it from there at its own pace and touches viser.
 
-- **Frames** (``kites/sim/*/*/frame``): the callback reads the frame's header (``seq``,
-  ``t_send``; ``codec.decode_map``, about 2 us), records the arrival in the kite's
-  ``LinkStats`` and keeps the payload as the kite's latest. The render loop decodes only
+- **Frames** (``kites/sim/*/*/frame``): the callback reads the frame's header
+  (``codec.decode_frame_header``, about 2 us, every field checked), records the arrival in the
+  kite's ``LinkStats`` and keeps the payload as the kite's latest. The render loop decodes only
   the latest payload of each kite (``codec.decode_frame``, about 50 to 80 us here), so a
   frame that another frame overtook before it was drawn costs nothing more, the statistics
   still count every arrival, and a viewer that cannot keep up draws less often instead of
@@ -32,7 +32,6 @@ Every bad payload is counted in ``rejections`` (per key and reason, logged once)
 from __future__ import annotations
 
 import logging
-import math
 import threading
 import time
 from dataclasses import dataclass, field
@@ -175,21 +174,14 @@ class Feed:
         except keys.BadKey as e:
             raise Rejected("key", str(e)) from None
         payload = sample.payload.to_bytes()
-        head = codec.decode_map(payload)
-        seq, t_send = head.get("seq"), head.get("t_send")
-        if type(seq) is not int or seq < 0:
-            raise Rejected("field:seq", repr(seq)[:40])
-        if not isinstance(t_send, (int, float)) or isinstance(t_send, bool) or not math.isfinite(t_send):
-            raise Rejected("field:t_send", repr(t_send)[:40])
-        seg = head.get("seg", 0) if "nseg" in head else None
-        if seg is not None and (type(seg) is not int or not 0 <= seg < codec.MAX_SEGMENTS):
-            raise Rejected("field:seg", repr(seg)[:40])
+        head = codec.decode_frame_header(payload)
+        seq, seg = head.seq, head.seg if head.segmented else None
         with self.lock:
             if not seg:
                 link = self.links.get(kite)
                 if link is None:
                     link = self.links[kite] = LinkStats()
-                link.record(seq, float(t_send), arrival)
+                link.record(seq, head.t_send, arrival)
                 self.frames_received += 1
             if seg is None:
                 self.latest[kite] = Latest(worker, key, payload, arrival, seq)

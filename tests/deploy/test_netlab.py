@@ -66,9 +66,9 @@ class _Frames:
 
     def __call__(self, sample) -> None:
         worker, kite = keys.parse_frame(str(sample.key_expr))
-        head = codec.decode_map(sample.payload.to_bytes())
+        head = codec.decode_frame_header(sample.payload.to_bytes())
         with self.lock:
-            self.seen.setdefault(worker, []).append((head["seq"], kite, 1e3 * (time.time() - head["t_send"])))
+            self.seen.setdefault(worker, []).append((head.seq, kite, 1e3 * (time.time() - head.t_send)))
 
     def workers(self) -> set[str]:
         with self.lock:

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from kite import codec, keys
+from tests.fabric import Sample
 from viewer.feed import Feed
 
 ROWS, COLS = 5, 50
@@ -50,31 +51,19 @@ def test_too_many_segments_for_the_columns_is_refused_and_a_bad_segment_rejected
         codec.decode_frame(msgpack.packb(fields, use_bin_type=True))
 
 
-class _Sample:
-    def __init__(self, key: str, payload: bytes):
-        self.key_expr, self._payload = key, payload
-
-    @property
-    def payload(self):
-        return self
-
-    def to_bytes(self) -> bytes:
-        return self._payload
-
-
 def test_the_feed_merges_the_latest_segments_so_a_lost_one_leaves_its_columns_behind():
     feed = Feed(session=None)
     feed.workers.add("w1")
     key = keys.frame("w1", "k1")
     first, second = _kite(0.0), _kite(1.0)
     for payload in codec.encode_frame_segments("w1", "k1", 0, 0.0, 1e9, ROWS, COLS, first, 5):
-        feed._on_frame(_Sample(key, payload))
+        feed._on_frame(Sample(key, payload))
     shown = codec.decode_frame(feed.take_frames()["k1"].payload).positions.reshape(ROWS, COLS, 3)
     assert np.abs(shown - first.reshape(ROWS, COLS, 3)).max() < 0.001
     segments = codec.encode_frame_segments("w1", "k1", 1, 1 / 60, 1e9, ROWS, COLS, second, 5)
     for i, payload in enumerate(segments):
         if i != 2:  # segment 2 (columns 20..29) is lost
-            feed._on_frame(_Sample(key, payload))
+            feed._on_frame(Sample(key, payload))
     shown = codec.decode_frame(feed.take_frames()["k1"].payload).positions.reshape(ROWS, COLS, 3)
     old, new = first.reshape(ROWS, COLS, 3), second.reshape(ROWS, COLS, 3)
     assert np.abs(shown[:, 20:30] - old[:, 20:30]).max() < 0.001  # the kink: last frame's columns
@@ -87,5 +76,5 @@ def test_the_feed_waits_for_every_segment_once_before_it_shows_a_kite():
     feed = Feed(session=None)
     feed.workers.add("w1")
     payloads = codec.encode_frame_segments("w1", "k1", 0, 0.0, 1e9, ROWS, COLS, _kite(0), 3)
-    feed._on_frame(_Sample(keys.frame("w1", "k1"), payloads[0]))
+    feed._on_frame(Sample(keys.frame("w1", "k1"), payloads[0]))
     assert feed.take_frames() == {}

@@ -124,6 +124,38 @@ def test_frame_header_round_trips(flown, encoding):
     assert codec.decode_frame(memoryview(payload)).seq == 7
 
 
+@pytest.mark.parametrize("encoding", codec.ENCODINGS)
+def test_the_header_alone_is_the_frame_without_its_positions(flown, encoding):
+    payload = frame_payload(flown, encoding=encoding)
+    header, frame = codec.decode_frame_header(payload), codec.decode_frame(payload)
+    assert header == codec.FrameHeader(**{f: getattr(frame, f) for f in vars(header)})
+    assert not header.segmented
+    segment = codec.decode_frame_header(codec.encode_frame_segments("w1", "k1", 7, 1.5, 1.7e9, 5, 50, flown, 2)[1])
+    assert (segment.segmented, segment.seg, segment.nseg, segment.col0, segment.kite_cols) == (True, 1, 2, 25, 50)
+
+
+@pytest.mark.parametrize(
+    ("changes", "expected"),
+    [
+        ({"worker": "a b"}, "field:worker"),
+        ({"kite": ...}, "field:kite"),
+        ({"seq": -1}, "range:seq"),
+        ({"seq": 1.0}, "field:seq"),
+        ({"t_sim": math.nan}, "non-finite:t_sim"),
+        ({"t_send": -1.0}, "range:t_send"),
+        ({"t_send": True}, "field:t_send"),
+        ({"rows": 1}, "shape"),
+        ({"enc": "png"}, "field:enc"),
+        ({"nseg": 2, "seg": 2, "col0": 0, "kite_cols": 50}, "range:seg"),
+        ({"nseg": 2, "seg": 0}, "field:col0"),
+    ],
+)
+def test_the_header_is_checked_as_the_whole_frame_is(flown, changes, expected):
+    payload = repack(frame_payload(flown), **changes)
+    assert reason(codec.decode_frame_header, payload) == expected
+    assert reason(codec.decode_frame, payload) == expected
+
+
 def test_f32_frames_are_exact(flown):
     assert np.array_equal(codec.decode_frame(frame_payload(flown, encoding="f32")).positions, flown)
     rng = np.random.default_rng(1)

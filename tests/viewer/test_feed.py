@@ -5,12 +5,15 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import msgpack
+import numpy as np
 import pytest
 
 from kite import codec, keys
 from kite.spec import KiteSpec
 from router.storage import validate
-from viewer.feed import parse_entry
+from tests.fabric import Sample
+from viewer.feed import Feed, parse_entry
 
 ENTRY = codec.SceneEntry("chicago-0", "chicago", "Chicago", "matisse-bands", (0.0, 1.0, 2.5), 0.5,
                          dataclasses.asdict(KiteSpec()))  # fmt: skip
@@ -51,3 +54,26 @@ def test_the_viewer_and_the_storage_refuse_the_same_entries_for_the_same_reason(
         except codec.Rejected as e:
             reasons.append(e.reason)
     assert reasons[0] == reasons[1], (change, reasons)
+
+
+def _frame(**changes) -> bytes:
+    grid = [[0.01 * c, 0.05 * r, 2.5] for r in range(2) for c in range(3)]
+    fields = msgpack.unpackb(codec.encode_frame("w1", "k1", 3, 1.5, 1.7e9, 2, 3, grid), raw=False)
+    return msgpack.packb({**fields, **changes}, use_bin_type=True)
+
+
+@pytest.mark.parametrize(
+    ("changes", "reason"),
+    [({"rows": 1}, "shape"), ({"t_sim": math.nan}, "non-finite:t_sim"), ({"enc": "png"}, "field:enc"),
+     ({"worker": "a b"}, "field:worker"), ({"seq": -1}, "range:seq")],
+)  # fmt: skip
+def test_a_frame_whose_header_the_codec_refuses_is_counted_and_never_kept(changes, reason):
+    feed = Feed(session=None)
+    feed.workers.add("w1")
+    key = keys.frame("w1", "k1")
+    feed._guard(keys.FRAMES_ALL, feed._on_frame)(Sample(key, _frame(**changes)))
+    assert feed.rejections.as_dict() == {keys.FRAMES_ALL: {reason: 1}}
+    assert feed.frames_received == 0 and feed.latest == {} and feed.links == {}
+    feed._guard(keys.FRAMES_ALL, feed._on_frame)(Sample(key, _frame()))
+    assert feed.frames_received == 1 and feed.latest["k1"].seq == 3
+    assert np.isfinite(codec.decode_frame(feed.latest["k1"].payload).positions).all()
