@@ -125,14 +125,19 @@ class Statuses:
 
     def __init__(self, session: zenoh.Session):
         self._subscriber = session.declare_subscriber(keys.STATUS_ALL, zenoh.handlers.RingChannel(1024))
-        self.seen: dict[str, list[dict]] = {}
+        self.seen: dict[str, list[codec.Status]] = {}
+        self.rejections = codec.Rejections()
 
     def poll(self) -> None:
         while (sample := self._subscriber.try_recv()) is not None:
-            status = codec.decode_status(sample.payload.to_bytes())
-            self.seen.setdefault(status["worker"], []).append(status)
+            try:
+                status = codec.decode_status(sample.payload.to_bytes())
+            except codec.Rejected as e:
+                self.rejections.add(str(sample.key_expr), e)
+                continue
+            self.seen.setdefault(status.worker, []).append(status)
 
-    def wait(self, worker: str, predicate=lambda s: True, timeout: float = STATUS_TIMEOUT) -> dict | None:
+    def wait(self, worker: str, predicate=lambda s: True, timeout: float = STATUS_TIMEOUT) -> codec.Status | None:
         """The first status of ``worker`` from now on that ``predicate`` holds for; None after ``timeout`` s."""
         self.poll()
         start = len(self.seen.get(worker, ()))
@@ -145,7 +150,7 @@ class Statuses:
             time.sleep(0.02)
         return None
 
-    def last(self, worker: str) -> dict | None:
+    def last(self, worker: str) -> codec.Status | None:
         self.poll()
         return (self.seen.get(worker) or [None])[-1]
 
@@ -239,25 +244,25 @@ def wind_and_frames(plan: Plan, procs: Processes, endpoint: str, session, tap: F
         time.sleep(max(0.0, start + i * WIND_GAP - time.monotonic()))
         session.put(keys.WIND, codec.encode_wind(gusts.next(WIND_GAP), origin="bench-network", time=time.time()))
         progress.advance(task)
-    wanted = first["wind_applied"] + plan.winds
-    status = statuses.wait(name, lambda s: s["wind_applied"] >= wanted) or statuses.last(name)
+    wanted = first.wind_applied + plan.winds
+    status = statuses.wait(name, lambda s: s.wind_applied >= wanted) or statuses.last(name)
     t1 = time.time()
     procs.stop(name)
     frames = tap.of([name], t0, t1)
     frame_p50, frame_p99 = _percentiles_ms([f[0] - f[4] for f in frames])
-    wind = status["wind_latency_ms"]
+    wind = status.wind_latency_ms
     size = float(np.mean([f[5] for f in frames])) if frames else math.nan
     return {
-        "wind_latency_ms_p50": wind["p50"],
-        "wind_latency_ms_p99": wind["p99"],
-        "wind_latency_ms_max": wind["max"],
+        "wind_latency_ms_p50": wind.p50,
+        "wind_latency_ms_p99": wind.p99,
+        "wind_latency_ms_max": wind.max,
         "winds_sent": plan.winds,
-        "winds_applied": status["wind_applied"] - first["wind_applied"],
-        "winds_timed": wind["n"],
+        "winds_applied": status.wind_applied - first.wind_applied,
+        "winds_timed": wind.n,
         "frame_latency_ms_p50": frame_p50,
         "frame_latency_ms_p99": frame_p99,
         "frame_latency_frames": len(frames),
-        "frame_latency_kites": len(first["kites"]),
+        "frame_latency_kites": len(first.kites),
         "bytes_per_frame": size,
         "mbit_per_s_per_kite": size * 8 * FPS / 1e6,
     }
@@ -297,7 +302,7 @@ def loss(plan: Plan, procs: Processes, endpoint: str, tap: FrameTap, statuses: S
     cpu = {name: (procs.cpu_s(name) - cpu0[name]) / (t1 - t0) for name in cpu0}
     bench_cpu = (time.process_time() - bench_cpu0) / (t1 - t0)
     for name in workers:  # the statuses that close the window
-        statuses.wait(name, lambda s: s["t_send"] > t1)
+        statuses.wait(name, lambda s: s.t_send > t1)
     for name in workers:
         procs.stop(name)
 
@@ -327,7 +332,8 @@ def loss(plan: Plan, procs: Processes, endpoint: str, tap: FrameTap, statuses: S
     }
 
 
-def _worker_row(name: str, site: str, kites: int, seen: list[dict], frames, t0: float, t1: float, cpu: float) -> dict:
+def _worker_row(name: str, site: str, kites: int, seen: list[codec.Status], frames, t0: float, t1: float,
+                cpu: float) -> dict:  # fmt: skip
     """One worker over the window [t0, t1]: seq gaps in what arrived, its statuses' view, sent against received.
 
     ``frames``: every frame of the worker that arrived; ``seen``: its statuses.
@@ -338,7 +344,7 @@ def _worker_row(name: str, site: str, kites: int, seen: list[dict], frames, t0: 
             seqs.setdefault(f[2], set()).add(f[3])
     expected = sum(max(s) - min(s) + 1 for s in seqs.values())
     received = sum(len(s) for s in seqs.values())
-    inside = [s for s in seen if t0 <= s["t_send"] <= t1 + STATUS_PERIOD + 0.1]  # the last closes the window
+    inside = [s for s in seen if t0 <= s.t_send <= t1 + STATUS_PERIOD + 0.1]  # the last closes the window
     first, last = (inside[0], inside[-1]) if len(inside) >= 2 else (None, None)
     return {
         "worker": name,
@@ -348,12 +354,12 @@ def _worker_row(name: str, site: str, kites: int, seen: list[dict], frames, t0: 
         "frames_expected": expected,
         "frames_missing": expected - received,
         "statuses": len(inside),
-        "realtime_factor_min": min((s["realtime_factor"] for s in inside), default=None),
-        "realtime_factor_mean": float(np.mean([s["realtime_factor"] for s in inside])) if inside else None,
-        "behind": any(s["behind"] for s in inside),
-        "load_mean": float(np.mean([s["load"] for s in inside])) if inside else None,
-        "frames_sent": last["frames_sent"] - first["frames_sent"] if first else 0,
-        "frames_received_of_sent": sum(1 for f in frames if first and first["t_send"] < f[4] <= last["t_send"]),
+        "realtime_factor_min": min((s.realtime_factor for s in inside), default=None),
+        "realtime_factor_mean": float(np.mean([s.realtime_factor for s in inside])) if inside else None,
+        "behind": any(s.behind for s in inside),
+        "load_mean": float(np.mean([s.load for s in inside])) if inside else None,
+        "frames_sent": last.frames_sent - first.frames_sent if first else 0,
+        "frames_received_of_sent": sum(1 for f in frames if first and first.t_send < f[4] <= last.t_send),
         "cpu_fraction": cpu,
     }
 

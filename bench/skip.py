@@ -22,6 +22,7 @@ see, the frames are counted over ``seconds``. ``reduction = 1 - half / all``; th
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import tempfile
 import threading
 import time
@@ -97,7 +98,7 @@ def count(view: str, plan: Plan, session, tap: ByteTap, statuses: Statuses, prog
     """Show the worker camera ``view``; the frames and bytes per second that follow."""
     unseen = 0 if view == "all" else plan.kites // 2
     session.put(keys.camera(CLIENT), camera_payload(view))
-    status = statuses.wait(WORKER, lambda s: s["cameras"] == [CLIENT] and s["kites_unseen"] == unseen, 10.0)
+    status = statuses.wait(WORKER, lambda s: s.cameras == (CLIENT,) and s.kites_unseen == unseen, 10.0)
     if status is None:
         raise RuntimeError(f"the worker did not take the {view!r} camera: last status {statuses.last(WORKER)}")
     time.sleep(plan.warmup_s)
@@ -114,8 +115,8 @@ def count(view: str, plan: Plan, session, tap: ByteTap, statuses: Statuses, prog
     return {
         "bytes_per_s": (bytes1 - bytes0) / wall,
         "frames_per_s": (frames1 - frames0) / wall,
-        "kites_unseen": last["kites_unseen"],
-        "realtime_factor": last["realtime_factor"],
+        "kites_unseen": last.kites_unseen,
+        "realtime_factor": last.realtime_factor,
     }
 
 
@@ -147,7 +148,7 @@ def measure(plan: Plan, progress) -> dict:
         "reduction": reduction,
         "kites": plan.kites,
         "seconds": plan.seconds,
-        "frame_rates": first["frame_rates"],
+        "frame_rates": dataclasses.asdict(first.frame_rates),
         "views": rows,
         "floors": {"reduction_ge_0_4": reduction >= FLOOR_REDUCTION},
     }

@@ -36,10 +36,12 @@ returns them; a whole frame has seg 0, nseg 1, col0 0, kite_cols 0).
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from collections import Counter
-from dataclasses import dataclass, field
+from collections.abc import Mapping
+from dataclasses import dataclass
 
 import msgpack
 import numpy as np
@@ -191,11 +193,35 @@ def _name(data: dict, name: str, optional: bool = False) -> str | None:
     return value
 
 
-def _text(data: dict, name: str, limit: int = 200) -> str:
-    value = _field(data, name, str, optional=True) or ""
+def _text(data: dict, name: str, limit: int = 200, optional: bool = True) -> str:
+    value = _field(data, name, str, optional) or ""
     if len(value) > limit:
         raise Rejected(f"range:{name}", f"longer than {limit} characters")
     return value
+
+
+def _name_or_empty(data: dict, name: str) -> str:
+    value = _text(data, name, 64)
+    if value and not NAME_PATTERN.fullmatch(value):
+        raise Rejected(f"field:{name}", f"{value[:40]!r} is not [A-Za-z0-9_-]{{1,64}}")
+    return value
+
+
+def _count(data: dict, name: str) -> int:
+    value = _field(data, name, int)
+    if not 0 <= value < 2**63:
+        raise Rejected(f"range:{name}", repr(value))
+    return value
+
+
+def _names(data: dict, name: str, limit: int) -> tuple[str, ...]:
+    value = _field(data, name, list)
+    if len(value) > limit:
+        raise Rejected("shape", f"{name} has {len(value)} entries, at most {limit}")
+    for entry in value:
+        if not isinstance(entry, str) or not NAME_PATTERN.fullmatch(entry):
+            raise Rejected(f"field:{name}", f"{str(entry)[:40]!r} is not [A-Za-z0-9_-]{{1,64}}")
+    return tuple(value)
 
 
 # -- wind ------------------------------------------------------------------------------------
@@ -247,7 +273,7 @@ class FrameHeader:
 
 @dataclass(frozen=True)
 class Frame(FrameHeader):
-    positions: np.ndarray = field(kw_only=True)  # (rows * cols, 3) float32, m
+    positions: np.ndarray = dataclasses.field(kw_only=True)  # (rows * cols, 3) float32, m
 
 
 @njit(cache=True, nogil=True)
@@ -522,19 +548,216 @@ def decode_imagery(payload) -> Imagery:
 
 # -- what a worker reports ----------------------------------------------------------------------
 
-
-def encode_status(**fields) -> bytes:
-    """A worker's status: a flat map; see the README's key space page for the fields."""
-    return _pack(fields)
+MAX_LISTED = 10_000  # names a status lists (kites, cameras): as many kites as a scene may fly
+MAX_REJECTED_KEYS = 2 * MAX_COUNTED_KEYS + 1  # what Rejections.as_dict can hold
 
 
-def decode_status(payload) -> dict:
+@dataclass(frozen=True)
+class FrameRates:
+    """frames/s a worker sends a kite at: seen and moving, unseen by every live camera, at rest."""
+
+    full: float
+    unseen: float
+    rest: float
+
+
+@dataclass(frozen=True)
+class WindLatency:
+    """ms from a wind's ``time`` to its application by the worker, over its last timestamped winds."""
+
+    p50: float | None  # None until a timestamped wind has been applied
+    p99: float | None
+    max: float | None
+    n: int  # winds summarized
+
+
+@dataclass(frozen=True)
+class GuardCount:
+    """One kite's guard counters (``kite.flock.GuardCounts``), totals since the worker started."""
+
+    events: int  # step calls in which the kite failed the check at full dt
+    unrecovered: int  # step calls after which it was frozen at its last good state
+
+
+@dataclass(frozen=True, kw_only=True)
+class Status(Mapping):
+    """A worker's report on ``kites/sim/<worker>/status``, every 0.5 s; rates are over that window.
+
+    Every field is on the wire, under its own name; docs/wire.md gives each its unit. It also
+    reads as the mapping it is on the wire (``status["lag_s"]``), for readers that index it so.
+    """
+
+    worker: str
+    site: str  # where the worker runs, free text, "" if not said
+    t: float  # s of sim time
+    t_send: float  # unix s at the sender
+    kites: tuple[str, ...]  # the kites it flies
+    dt: float  # s, the finest step of its flocks (0 without kites)
+    integrator: str
+    fps: float  # frames/s of a kite sent at the full rate
+    encoding: str  # of its frames: one of ENCODINGS
+    segments: int  # frames go out in this many segments (1: whole)
+    steps_per_s: float  # flock steps a second (each steps all of a flock's kites)
+    kite_steps_per_s: float
+    realtime_factor: float  # s of sim time flown per s of wall time
+    step_cost_ms: float  # per frame, all flocks
+    publish_cost_ms: float  # per frame, encoding and putting every kite's frame
+    frame_budget_ms: float  # one frame period
+    load: float  # fraction of wall time the loop was busy
+    lag_s: float  # how late the last frame started, at most 0.1
+    lag_max_s: float  # the latest over the window
+    behind: bool  # time was given up in this window: the kites fly in slow motion
+    dropped_s: float  # s of wall time given up, in total
+    guard_events: int  # totals since the worker started
+    unrecovered: int
+    guard: dict[str, GuardCount]  # the kites the guard ever caught
+    frames_sent: int
+    anchors: int  # anchors applied
+    kites_added: int
+    kites_removed: int
+    wind: tuple[float, float, float]  # m/s, the wind it flies in
+    wind_applied: int  # live wind samples applied
+    wind_latency_ms: WindLatency
+    connected: bool  # to a router
+    reconnects: int
+    rejected: dict[str, dict[str, int]]  # key (or key shape) -> reason -> messages dropped
+    rejected_total: int
+    frame_rates: FrameRates
+    rest_speed: float  # m/s: a kite whose points are all slower is at rest
+    cameras: tuple[str, ...]  # the display clients whose camera counts
+    kites_unseen: int  # at the last frame
+    kites_at_rest: int
+    frames_skipped: int  # kite frames left out (unseen or at rest), in total
+
+    def __getitem__(self, name: str):
+        if name not in _STATUS_FIELDS:
+            raise KeyError(name)
+        return getattr(self, name)
+
+    def __iter__(self):
+        return iter(_STATUS_FIELDS)
+
+    def __len__(self) -> int:
+        return len(_STATUS_FIELDS)
+
+
+_STATUS_FIELDS = tuple(f.name for f in dataclasses.fields(Status))
+
+
+def _positive_rate(data: dict, name: str) -> float:
+    value = _number(data, name, 0.0, 1000.0)
+    if value == 0:
+        raise Rejected(f"range:{name}", "0 frames/s")
+    return value
+
+
+def _latency(data: dict, name: str) -> float | None:
+    return _number(data, name, -1e12, 1e12, optional=True)  # across machines a sender's clock may run ahead
+
+
+def _record(data: dict, name: str, kind, read):
+    """A nested map of ``kind``'s fields, each read by ``read(map, field)``; a reason names ``name.field``."""
+    inner = _field(data, name, dict)
+    try:
+        return kind(**{f.name: read(inner, f.name) for f in dataclasses.fields(kind)})
+    except Rejected as e:
+        what, _, field_name = e.reason.partition(":")
+        raise Rejected(f"{what}:{name}.{field_name}" if field_name else e.reason, e.detail) from None
+
+
+def _guard(data: dict, name: str) -> dict[str, GuardCount]:
+    value = _field(data, name, dict)
+    if len(value) > MAX_LISTED:
+        raise Rejected("shape", f"{name} has {len(value)} kites, at most {MAX_LISTED}")
+    out = {}
+    for kite, counts in value.items():
+        if not (isinstance(kite, str) and NAME_PATTERN.fullmatch(kite) and isinstance(counts, dict)):
+            raise Rejected(f"field:{name}", f"{str(kite)[:40]!r}: expected a kite name and a map")
+        out[kite] = _record({name: counts}, name, GuardCount, _count)
+    return out
+
+
+def _rejected(data: dict, name: str) -> dict[str, dict[str, int]]:
+    value = _field(data, name, dict)
+    if len(value) > MAX_REJECTED_KEYS:
+        raise Rejected("shape", f"{name} has {len(value)} keys, at most {MAX_REJECTED_KEYS}")
+    out = {}
+    for key, reasons in value.items():
+        # A key is as long as its sender made it (an anchor for an invented kite): only the payload's size bounds it.
+        if not (isinstance(key, str) and isinstance(reasons, dict) and len(reasons) <= 1000):
+            raise Rejected(f"field:{name}", f"{str(key)[:40]!r}: expected a key and a map of reasons")
+        for why, n in reasons.items():
+            if not (isinstance(why, str) and type(n) is int and n >= 0):
+                raise Rejected(f"field:{name}", f"{key[:40]!r}: {str(why)[:40]!r}: {str(n)[:40]}")
+        out[key] = dict(reasons)
+    return out
+
+
+def _one_of(values):
+    def read(data: dict, name: str) -> str:
+        value = _field(data, name, str)
+        if value not in values:
+            raise Rejected(f"field:{name}", f"{value[:20]!r} is not one of {', '.join(values)}")
+        return value
+
+    return read
+
+
+def _segments(data: dict, name: str) -> int:
+    value = _field(data, name, int)
+    if not 1 <= value <= MAX_SEGMENTS:
+        raise Rejected(f"range:{name}", f"{value!r} not in [1, {MAX_SEGMENTS}]")
+    return value
+
+
+def _amount(data: dict, name: str) -> float:
+    return _number(data, name, 0.0, 1e12)
+
+
+def _flag(data: dict, name: str) -> bool:
+    return _field(data, name, bool)
+
+
+def _wind_latency(data: dict, name: str) -> WindLatency:
+    return _record(data, name, WindLatency, lambda m, f: _count(m, f) if f == "n" else _latency(m, f))
+
+
+# How each field of a status is read: every one required, checked for type, range and finiteness.
+_STATUS_READ = {
+    "worker": _name,
+    "site": lambda d, n: _text(d, n, optional=False),  # free text (``kites sim --site``)
+    "t": _amount,
+    "t_send": lambda d, n: _number(d, n, 0, 1e11),
+    "kites": lambda d, n: _names(d, n, MAX_LISTED),
+    "dt": lambda d, n: _number(d, n, 0.0, 10.0),
+    "integrator": lambda d, n: _text(d, n, 64, optional=False),
+    "fps": _positive_rate,
+    "encoding": _one_of(ENCODINGS),
+    "segments": _segments,
+    **dict.fromkeys(("steps_per_s", "kite_steps_per_s", "realtime_factor", "step_cost_ms", "publish_cost_ms",
+                     "frame_budget_ms", "load", "lag_s", "lag_max_s", "dropped_s", "rest_speed"), _amount),
+    **dict.fromkeys(("guard_events", "unrecovered", "frames_sent", "anchors", "kites_added", "kites_removed",
+                     "wind_applied", "reconnects", "rejected_total", "kites_unseen", "kites_at_rest",
+                     "frames_skipped"), _count),
+    "behind": _flag,
+    "connected": _flag,
+    "guard": _guard,
+    "wind": lambda d, n: _vector(d, n, 3, WIND_MAX),
+    "wind_latency_ms": _wind_latency,
+    "rejected": _rejected,
+    "frame_rates": lambda d, n: _record(d, n, FrameRates, _positive_rate),
+    "cameras": lambda d, n: _names(d, n, MAX_LISTED),
+}  # fmt: skip
+
+
+def encode_status(status: Status) -> bytes:
+    return _pack(dataclasses.asdict(status))
+
+
+def decode_status(payload) -> Status:
+    """A worker's status: every field required and checked (``_STATUS_READ``); unknown fields are ignored."""
     d = _unpack(payload)
-    _name(d, "worker")
-    for name in ("steps_per_s", "realtime_factor", "step_cost_ms", "lag_s"):
-        _number(d, name, 0, 1e12, optional=True)
-    _field(d, "kites", list)
-    return d
+    return Status(**{name: read(d, name) for name, read in _STATUS_READ.items()})
 
 
 @dataclass(frozen=True)
@@ -628,12 +851,7 @@ def decode_scene_entry(payload, kite: str) -> SceneEntry:
     name = _name(d, "kite", optional=True)
     if name is not None and name != kite:
         raise Rejected("field:kite", f"{name!r} under the key of {kite!r}")
-    names = []
-    for field_name in ("worker", "site"):
-        value = _text(d, field_name, 64)
-        if value and not NAME_PATTERN.fullmatch(value):
-            raise Rejected(f"field:{field_name}", f"{value[:40]!r} is not [A-Za-z0-9_-]{{1,64}}")
-        names.append(value)
+    worker, site = _name_or_empty(d, "worker"), _name_or_empty(d, "site")
     head = _vector(d, "head", 3, POSITION_LIMIT, optional=True)
     heading = _number(d, "heading", -100.0, 100.0, optional=True)
     spec = _field(d, "spec", dict, optional=True) or {}
@@ -642,4 +860,4 @@ def decode_scene_entry(payload, kite: str) -> SceneEntry:
         if value is not None and (type(value) is not int or not 1 <= value <= SPEC_ROWS_COLS_LIMIT):
             raise Rejected("field:spec", f"{side} must be an integer in [1, {SPEC_ROWS_COLS_LIMIT}], got {value!r}")
     imagery = _text(d, "imagery") or _text(spec, "imagery")
-    return SceneEntry(kite, names[0], names[1], imagery, head, heading, spec)
+    return SceneEntry(kite, worker, site, imagery, head, heading, spec)

@@ -53,6 +53,7 @@ from pathlib import Path
 
 import numpy as np
 
+from kite import codec
 from piece.live import Observer, Piece, ViewerWatch, cmdline, conclude, descendants, rss_bytes, send_signal
 
 FAULTS = ("worker-sigkill", "router-restart", "link-cut", "browser-frozen", "tab-unfocused")
@@ -184,8 +185,8 @@ def worker_sigkill(live: Live) -> dict:
     }
 
 
-def _wind_of(status: dict | None):
-    return None if status is None else tuple(status.get("wind") or ())
+def _wind_of(status: codec.Status | None):
+    return None if status is None else status.wind
 
 
 def router_restart(live: Live) -> dict:

@@ -23,7 +23,6 @@ Every wait is bounded; times are ``time.monotonic()``.
 from __future__ import annotations
 
 import json
-import math
 import os
 import re
 import signal
@@ -277,7 +276,7 @@ class KiteFrames:
 
 @dataclass
 class WorkerSeen:
-    status: dict | None = None
+    status: codec.Status | None = None
     guard_events: int = 0  # over every run of this worker (its status counts from its own start)
     unrecovered: int = 0
     last_guard: tuple[int, int] = (0, 0)
@@ -285,16 +284,6 @@ class WorkerSeen:
     last_frame: float = 0.0  # monotonic
     status_at: float = 0.0  # monotonic arrival of ``status``
     statuses: int = 0
-
-
-def _non_finite_numbers(value) -> int:
-    if isinstance(value, float):
-        return 0 if math.isfinite(value) else 1
-    if isinstance(value, dict):
-        return sum(_non_finite_numbers(v) for v in value.values())
-    if isinstance(value, (list, tuple)):
-        return sum(_non_finite_numbers(v) for v in value)
-    return 0
 
 
 class Observer:
@@ -310,7 +299,7 @@ class Observer:
         self.displays: set[str] = set()  # display clients (browsers) with a liveliness token
         self.events: list[tuple[float, str, str, str]] = []  # (t, "sim" | "display", name, "put" | "delete")
         self.rejected: dict[str, int] = {}  # reason -> count, frames and status that failed to decode
-        self.non_finite = 0  # non-finite numbers seen in frames (positions) and status
+        self.non_finite = 0  # non-finite positions in frames (a status with one is rejected: see ``rejected``)
         self.frames = 0
         self._session: zenoh.Session | None = None
         self._entities: list = []
@@ -384,10 +373,9 @@ class Observer:
             self._reject(f"status: {getattr(e, 'reason', None) or e}")
             return
         with self.lock:
-            self.non_finite += _non_finite_numbers(status)
             w = self.workers.setdefault(worker, WorkerSeen())
-            guard = (int(status.get("guard_events", 0)), int(status.get("unrecovered", 0)))
-            if w.status is None or guard[0] < w.last_guard[0] or status.get("t", 0) < w.status.get("t", 0):
+            guard = (status.guard_events, status.unrecovered)
+            if w.status is None or guard[0] < w.last_guard[0] or status.t < w.status.t:
                 w.runs += 1  # a new run of this worker: its counts start again
                 w.last_guard = (0, 0)
             w.guard_events += guard[0] - w.last_guard[0]
@@ -450,11 +438,11 @@ class Observer:
                 "kites_seen": len(self.kites),
             }
 
-    def status_of(self, worker: str, since: float = 0.0) -> dict | None:
+    def status_of(self, worker: str, since: float = 0.0) -> codec.Status | None:
         """The latest status of ``worker`` if it arrived after ``since`` (monotonic)."""
         with self.lock:
             w = self.workers.get(worker)
-            return dict(w.status) if w and w.status and w.status_at > since else None
+            return w.status if w and w.status and w.status_at > since else None
 
     def epochs(self) -> dict[str, int]:
         """{kite: how many sequences of its frames began}: a restarted worker begins a new one."""

@@ -155,7 +155,7 @@ def _run(piece: Piece, seen: Observer, client: ViewerWatch, seconds: float, warm
     t0 = time.monotonic()
     crashes0, restarts0 = len(piece.exits), len(piece.restarts)
     base = seen.totals()
-    sim0 = {w: (s["t"], time.monotonic()) for w in seen.workers if (s := seen.status_of(w))}
+    sim0 = {w: (s.t, time.monotonic()) for w in seen.workers if (s := seen.status_of(w))}
     load0 = os.getloadavg()
     next_sample = next_progress = t0
     try:
@@ -190,8 +190,8 @@ def _run(piece: Piece, seen: Observer, client: ViewerWatch, seconds: float, warm
     lost = totals["frames_lost"] - base["frames_lost"]
     statuses = {w: seen.status_of(w) for w in sorted(seen.workers)}
     # sim seconds flown per wall second over the run, for a worker that ran all along (its sim clock kept going)
-    pace = {w: (s["t"] - sim0[w][0]) / (time.monotonic() - sim0[w][1]) for w, s in statuses.items()
-            if s and w in sim0 and s["t"] > sim0[w][0]}  # fmt: skip
+    pace = {w: (s.t - sim0[w][0]) / (time.monotonic() - sim0[w][1]) for w, s in statuses.items()
+            if s and w in sim0 and s.t > sim0[w][0]}  # fmt: skip
     return {
         "minutes": elapsed / 60,
         "kites": kites,

@@ -85,22 +85,8 @@ Decisions:
   is why an entry names its worker: a viewer pairs it with the worker's liveliness token.
   Head moves are written at most every status period; imagery changes at once.
 
-Status (``codec.encode_status``, every 0.5 s; rates over that window):
-``worker``, ``site``; ``t`` (s of sim time), ``t_send`` (unix s); ``kites`` (names); ``dt``
-(s, the finest of the flocks), ``integrator``, ``fps``, ``encoding``; ``steps_per_s`` (flock
-steps), ``kite_steps_per_s``; ``realtime_factor`` (sim s per wall s); ``step_cost_ms`` and
-``publish_cost_ms`` (per frame, all kites) against ``frame_budget_ms``; ``load`` (busy
-fraction of the loop); ``lag_s`` (how late the last frame started, <= 0.1 s), ``lag_max_s``;
-``behind`` (time was given up in this window: slow motion), ``dropped_s`` (in total);
-``guard_events``, ``unrecovered`` (totals) and ``guard`` ({kite: {events, unrecovered}} for
-the kites caught); ``frames_sent``, ``anchors``, ``kites_added``, ``kites_removed``;
-``wind`` (m/s); ``wind_applied`` (live wind samples applied, in total) and
-``wind_latency_ms`` ({p50, p99, max, n}: ms from ``Wind.time`` to applied, over the last
-``WIND_LATENCY_WINDOW`` timestamped ones; None without any); ``connected``,
-``reconnects``; ``rejected`` ({key: {reason: count}}), ``rejected_total``; skipping:
-``frame_rates`` ({full, unseen, rest}: frames/s), ``rest_speed`` (m/s), ``cameras`` (the
-display clients whose camera counts), ``kites_unseen`` and ``kites_at_rest`` (at the last
-frame), ``frames_skipped`` (in total).
+Status: a ``codec.Status`` every 0.5 s, rates over that window; its fields and their units
+are in ``codec.Status`` and docs/wire.md.
 """
 
 from __future__ import annotations
@@ -556,13 +542,13 @@ class Worker:
         if wind.time > 0:  # 0: the sender gave no timestamp
             self._wind_latency.append(1e3 * (time.time() - wind.time))
 
-    def wind_latency_ms(self) -> dict:
-        """{p50, p99, max, n} of the last applied winds' latencies (ms; None without any)."""
+    def wind_latency_ms(self) -> codec.WindLatency:
+        """The last applied winds' latencies (ms; None without any)."""
         if not self._wind_latency:
-            return {"p50": None, "p99": None, "max": None, "n": 0}
+            return codec.WindLatency(None, None, None, 0)
         ms = np.fromiter(self._wind_latency, float)
         p50, p99 = np.percentile(ms, [50, 99])
-        return {"p50": float(p50), "p99": float(p99), "max": float(ms.max()), "n": len(ms)}
+        return codec.WindLatency(float(p50), float(p99), float(ms.max()), len(ms))
 
     # -- the router ------------------------------------------------------------------------------
 
@@ -777,56 +763,58 @@ class Worker:
         frames = max(w.frames, 1)
         dts = [b.flock.dt for b in self.batches]
         return codec.encode_status(
-            worker=self.name,
-            site=self.site,
-            t=self.sim_time,
-            t_send=time.time(),
-            kites=list(self.kites),
-            dt=min(dts) if dts else 0.0,
-            integrator=self.scene.integrator,
-            fps=self.fps,
-            encoding=self.encoding,
-            segments=self.segments,
-            steps_per_s=w.steps / wall,
-            kite_steps_per_s=w.kite_steps / wall,
-            realtime_factor=w.sim / wall,
-            step_cost_ms=1e3 * w.step_s / frames,  # per frame, all flocks
-            publish_cost_ms=1e3 * w.publish_s / frames,
-            frame_budget_ms=1e3 * self.period,
-            load=w.busy_s / wall,
-            lag_s=clock.lag,
-            lag_max_s=w.lag_max,
-            behind=clock.dropped > w.dropped0,
-            dropped_s=clock.dropped,
-            guard_events=self.counts.guard_events,
-            unrecovered=self.counts.unrecovered,
-            guard=self._guard_by_kite(),
-            frames_sent=self.counts.frames_sent,
-            anchors=self.counts.anchors,
-            kites_added=self.counts.kites_added,
-            kites_removed=self.counts.kites_removed,
-            wind=list(self.wind),
-            wind_applied=self.counts.wind_applied,
-            wind_latency_ms=self.wind_latency_ms(),
-            connected=self.connected,
-            reconnects=self.counts.reconnects,
-            rejected=self.rejections.as_dict(),
-            rejected_total=self.rejections.total,
-            frame_rates={"full": self.fps, "unseen": self.unseen_fps, "rest": self.rest_fps},
-            rest_speed=REST_SPEED,
-            cameras=self.views.counted,
-            kites_unseen=self.kites_unseen,
-            kites_at_rest=self.kites_at_rest,
-            frames_skipped=self.counts.frames_skipped,
+            codec.Status(
+                worker=self.name,
+                site=self.site,
+                t=self.sim_time,
+                t_send=time.time(),
+                kites=tuple(self.kites),
+                dt=min(dts) if dts else 0.0,
+                integrator=self.scene.integrator,
+                fps=self.fps,
+                encoding=self.encoding,
+                segments=self.segments,
+                steps_per_s=w.steps / wall,
+                kite_steps_per_s=w.kite_steps / wall,
+                realtime_factor=w.sim / wall,
+                step_cost_ms=1e3 * w.step_s / frames,  # per frame, all flocks
+                publish_cost_ms=1e3 * w.publish_s / frames,
+                frame_budget_ms=1e3 * self.period,
+                load=w.busy_s / wall,
+                lag_s=clock.lag,
+                lag_max_s=w.lag_max,
+                behind=clock.dropped > w.dropped0,
+                dropped_s=clock.dropped,
+                guard_events=self.counts.guard_events,
+                unrecovered=self.counts.unrecovered,
+                guard=self._guard_by_kite(),
+                frames_sent=self.counts.frames_sent,
+                anchors=self.counts.anchors,
+                kites_added=self.counts.kites_added,
+                kites_removed=self.counts.kites_removed,
+                wind=self.wind,
+                wind_applied=self.counts.wind_applied,
+                wind_latency_ms=self.wind_latency_ms(),
+                connected=self.connected,
+                reconnects=self.counts.reconnects,
+                rejected=self.rejections.as_dict(),
+                rejected_total=self.rejections.total,
+                frame_rates=codec.FrameRates(self.fps, self.unseen_fps, self.rest_fps),
+                rest_speed=REST_SPEED,
+                cameras=tuple(self.views.counted),
+                kites_unseen=self.kites_unseen,
+                kites_at_rest=self.kites_at_rest,
+                frames_skipped=self.counts.frames_skipped,
+            )
         )
 
-    def _guard_by_kite(self) -> dict[str, dict[str, int]]:
+    def _guard_by_kite(self) -> dict[str, codec.GuardCount]:
         """The kites the guard ever caught, with their counts (Flock.counts), so a display can point at them."""
         out = {}
         for batch in self.batches:
             counts = batch.flock.counts
             for k in map(int, counts.events.nonzero()[0]):
-                out[batch.names[k]] = {"events": int(counts.events[k]), "unrecovered": int(counts.unrecovered[k])}
+                out[batch.names[k]] = codec.GuardCount(int(counts.events[k]), int(counts.unrecovered[k]))
         return out
 
 

@@ -111,7 +111,7 @@ class Feed:
         self.links: dict[str, LinkStats] = {}  # kite -> arrivals
         self.entries: dict[str, Entry] = {}  # kite -> scene entry
         self.workers: set[str] = set()  # alive
-        self.status: dict[str, dict] = {}  # worker -> its last status
+        self.status: dict[str, codec.Status] = {}  # worker -> its last status
         self.cameras: dict[str, codec.Camera] = {}  # client -> its last pose
         self.displays: set[str] = set()  # alive display clients
         self.wind: codec.Wind | None = None
@@ -279,7 +279,7 @@ class Feed:
             return
         status = codec.decode_status(sample.payload.to_bytes())
         with self.lock:
-            self.status[status["worker"]] = status
+            self.status[status.worker] = status
 
     # -- for the render loop ------------------------------------------------------------------
 

@@ -364,7 +364,7 @@ def test_dragging_the_wand_ring_turns_the_stored_wind_and_the_kites(tab, session
     start = away_from(camera, -40.0)
     put_wind(session, start)
     tab.page.wait_for_function(f"() => document.body.innerText.includes('wind {SPEED:.1f} m/s')", timeout=10000)
-    watch.wait_status(lambda s: np.allclose(s["wind"], start, atol=1e-3), timeout=5.0)
+    watch.wait_status(lambda s: np.allclose(s.wind, start, atol=1e-3), timeout=5.0)
     time.sleep(2.0)  # the tails swing into the new wind
     tips_a = tail_tips(watch)
     time.sleep(1.5)
@@ -424,7 +424,7 @@ def test_dragging_the_wand_ring_turns_the_stored_wind_and_the_kites(tab, session
     assert -120.0 < turned < -30.0, f"the wind turned {turned:.0f} degrees on the {ring} ring, not about -75"
 
     # The worker flies in it, and the tails swing toward the change.
-    watch.wait_status(lambda s: np.allclose(s["wind"], velocity, atol=1e-3), timeout=5.0)
+    watch.wait_status(lambda s: np.allclose(s.wind, velocity, atol=1e-3), timeout=5.0)
     change = (velocity - start) * [1, 1, 0]  # a tail hangs along a vertical wind: only the level part moves it
     change /= np.linalg.norm(change)
     drift_before = abs(float((tips_b - tips_a) @ change))  # still swinging into the first wind
@@ -549,7 +549,7 @@ def test_grabbing_a_kite_moves_its_head_in_the_frames(tab, session, cameras, wat
         pytest.fail(f"{kite}'s head did not rise in its frames: {before} then {head(watch.last(kite))}")
     after = head(frame)
     assert np.linalg.norm(after[:2] - before[:2]) < 0.1, f"the z arrow moved {kite}'s head sideways: {before} {after}"
-    assert watch.wait_status(timeout=3.0)["anchors"] >= 1
+    assert watch.wait_status(timeout=3.0).anchors >= 1
 
 
 def test_a_frozen_browser_is_dropped_within_30_s_and_the_viewer_memory_stays_flat(browser, tab, viewer, session,

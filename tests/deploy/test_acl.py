@@ -10,6 +10,7 @@ the denied one's absence asserted (a session's messages at one priority arrive i
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 import subprocess
@@ -21,6 +22,7 @@ import zenoh
 
 from kite import codec, keys
 from tests import fabric
+from tests.fuzz.payloads import STATUS
 from tests.router.test_zenohd import CACHE, PLUGIN
 from tests.sim import workers
 
@@ -110,10 +112,14 @@ def stored_wind(session: zenoh.Session) -> codec.Wind | None:
     return codec.decode_wind(values[keys.WIND]) if keys.WIND in values else None
 
 
+def status_of(worker: str, *kites: str) -> bytes:
+    return codec.encode_status(dataclasses.replace(STATUS, worker=worker, kites=kites))
+
+
 def _marker(session: zenoh.Session, worker: str) -> str:
     """Put an allowed status on ``worker``'s own key; the key to wait for."""
     key = keys.status(worker)
-    session.put(key, codec.encode_status(worker=worker, kites=[]))
+    session.put(key, status_of(worker))
     return key
 
 
@@ -131,7 +137,7 @@ def test_only_the_display_sets_the_stored_wind(router):
                 if session is None:
                     with router.client("stranger") as stranger:
                         stranger.put(keys.WIND, codec.encode_wind((9.0, 0.0, 0.0), who))
-                        stranger.put(keys.status("stranger"), codec.encode_status(worker="stranger", kites=[]))
+                        stranger.put(keys.status("stranger"), status_of("stranger"))
                         time.sleep(0.5)  # the stranger may publish nothing: no marker can pass
                     continue
                 session.put(keys.WIND, codec.encode_wind((9.0, 0.0, 0.0), who))
@@ -157,7 +163,7 @@ def test_a_worker_publishes_only_under_its_own_keys(router):
             chicago.put(keys.frame("chicago", "chicago-1"), frame)
             chicago.put(keys.scene("chicago-1"), codec.encode_map({"kite": "chicago-1", "worker": "chicago"}))
             chicago.put(keys.frame("tokyo", "tokyo-1"), frame)  # as worker b: denied
-            chicago.put(keys.status("tokyo"), codec.encode_status(worker="tokyo", kites=["tokyo-1"]))
+            chicago.put(keys.status("tokyo"), status_of("tokyo", "tokyo-1"))
             chicago.put(keys.anchor("tokyo", "tokyo-1"), codec.encode_anchor((0.0, 0.0, 9.0)))
             chicago.put(keys.scene("tokyo-1"), codec.encode_map({"kite": "tokyo-1", "worker": "chicago"}))
             chicago.put(keys.camera("display-1"), codec.encode_camera((0, 0, 1), (1, 0, 0, 0), 1.0, (0, 0, 0)))
@@ -192,11 +198,11 @@ def test_a_real_worker_behind_its_site_router_flies_and_cannot_set_the_wind(rout
                 fabric.wait_until(lambda: keys.scene("tokyo-1") in fabric.get_all(display, keys.SCENE_ALL))
                 display.put(keys.WIND, codec.encode_wind((0.0, 4.0, 0.0), "display", time.time()))
                 with workers.Watch(site_endpoint, "tokyo") as watch:
-                    watch.wait_status(lambda s: s["wind"] == [0.0, 4.0, 0.0], timeout=10)
+                    watch.wait_status(lambda s: s.wind == (0.0, 4.0, 0.0), timeout=10)
                     with fabric.client(site_endpoint) as at_site:  # someone on the site's network
                         at_site.put(keys.WIND, codec.encode_wind((0.0, -7.0, 0.0), "site", time.time()))
                         # The site's own worker hears it (the site's router is not the display's) ...
-                        watch.wait_status(lambda s: s["wind"] == [0.0, -7.0, 0.0], timeout=10)
+                        watch.wait_status(lambda s: s.wind == (0.0, -7.0, 0.0), timeout=10)
                         status_key = _marker(at_site, "tokyo")
                     seen.wait_for(status_key)
                 # ... but the display's router drops it: the stored wind and the display are untouched.

@@ -38,13 +38,24 @@ def _map(payload: bytes) -> dict:
 
 
 _GRID = [[0.01 * c, 0.0, 2.5 - 0.001 * r] for r in range(2) for c in range(3)]
+# A worker's status as `kites sim` sends it, for tests that need one to send or to break.
+STATUS = codec.Status(
+    worker="w", site="Here", t=12.5, t_send=1.7e9, kites=("kite-1",), dt=0.0005, integrator="verlet", fps=60.0,
+    encoding="dpcm8", segments=1, steps_per_s=2000.0, kite_steps_per_s=2000.0, realtime_factor=1.0,
+    step_cost_ms=0.3, publish_cost_ms=0.05, frame_budget_ms=16.7, load=0.02, lag_s=0.0, lag_max_s=0.001,
+    behind=False, dropped_s=0.0, guard_events=1, unrecovered=0, guard={"kite-1": codec.GuardCount(1, 0)},
+    frames_sent=750, anchors=0, kites_added=0, kites_removed=0, wind=(1.0, 2.0, 0.0), wind_applied=2,
+    wind_latency_ms=codec.WindLatency(0.2, 0.4, 0.4, 2), connected=True, reconnects=0,
+    rejected={"kites/wind": {"range:velocity": 1}}, rejected_total=1, frame_rates=codec.FrameRates(60.0, 4.0, 10.0),
+    rest_speed=0.01, cameras=("v1-0",), kites_unseen=0, kites_at_rest=0, frames_skipped=3,
+)  # fmt: skip
 GOOD = {
     "wind": codec.encode_wind((1.0, 2.0, 0.0), "fuzz", 1.7e9),
     "frame": codec.encode_frame("w", "kite-1", 7, 1.5, 1.7e9, 2, 3, _GRID),
     "frame-f32": codec.encode_frame("w", "kite-1", 7, 1.5, 1.7e9, 2, 3, _GRID, "f32"),
     "anchor": codec.encode_anchor((0.0, 1.0, 2.5), 0.3, "fuzz", 1.7e9),
     "imagery": codec.encode_imagery("matisse-bands"),
-    "status": codec.encode_status(worker="w", kites=["kite-1"], steps_per_s=100.0, lag_s=0.0),
+    "status": codec.encode_status(STATUS),
     "camera": codec.encode_camera((1.0, 2.0, 1.7), (1.0, 0.0, 0.0, 0.0), 1.0, (0.0, 0.0, 1.5), 1.7e9),
     "control": codec.encode_map({"op": "add", "kite": {"name": "fuzz-1", "head": [0.0, 0.0, 2.5]}}),
     "scene": codec.encode_map(
@@ -70,7 +81,28 @@ FIELDS: dict[str, dict[str, str]] = {
     "frame-f32": {**_FRAME_HEAD, "pos": "blob"},
     "anchor": {"head": "vector3:1000", "heading": "number?:-1e3:1e3", "origin": "text?", "time": "number?:0:1e11"},
     "imagery": {"imagery": NAME},
-    "status": {"worker": NAME, "kites": "list", "steps_per_s": "number?:0:1e12", "lag_s": "number?:0:1e12"},
+    "status": {
+        "worker": NAME,
+        "site": TEXT,
+        "kites": "names",
+        "t": "number:0:1e12",
+        "t_send": "number:0:1e11",
+        "dt": "number:0:10",
+        "fps": "number:0:1000",
+        "encoding": "enc",
+        "segments": "segments",
+        "steps_per_s": "number:0:1e12",
+        "lag_s": "number:0:1e12",
+        "load": "number:0:1e12",
+        "behind": "bool",
+        "frames_sent": "count",
+        "wind": "vector3:100",
+        "cameras": "names",
+        "guard": "map",
+        "wind_latency_ms": "map",
+        "frame_rates": "map",
+        "rejected": "map",
+    },
     "camera": {
         "position": "vector3:1e4",
         "wxyz": "quaternion",
@@ -152,9 +184,22 @@ def bad_value(kind: str, field: str):
     if base == "ext":
         return st.one_of(st.binary(min_size=1, max_size=15).filter(lambda b: len(b) % 4), st.just(b"\0" * 4),
                          st.text(max_size=4), st.none())  # fmt: skip
-    if base == "list":
-        return st.one_of(st.text(max_size=4), _int, st.dictionaries(st.text(max_size=2), _int),
+    if base == "count":
+        return st.one_of(st.integers(-(2**63), -1), st.floats(), _not_number.filter(lambda v: not isinstance(v, int)),
                          st.none())  # fmt: skip
+    if base == "segments":
+        return st.one_of(st.integers(-(2**40), 0), st.integers(codec.MAX_SEGMENTS + 1, 2**40), st.floats(), st.none())
+    if base == "bool":
+        return st.one_of(st.integers(0, 1), st.floats(), st.text(max_size=4), st.none())
+    if base == "names":
+        return st.one_of(_not_number.filter(lambda v: not isinstance(v, list)), st.none(),
+                         st.lists(_bad_name, min_size=1, max_size=3))  # fmt: skip
+    if base == "map":  # a nested record: anything but a map, or one with its fields broken
+        return st.one_of(
+            _not_number.filter(lambda v: not isinstance(v, dict)),
+            st.none(),
+            st.just({"events": -1, "unrecovered": 0, "p50": math.nan, "full": 0.0, "kites/wind": 3}),
+        )
     if base == "op":
         return st.one_of(st.text(max_size=8).filter(lambda s: s not in ("add", "remove")), _int, st.none())
     if base == "kite-table":  # an add with a kite table the scene parser refuses

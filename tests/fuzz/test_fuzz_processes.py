@@ -244,8 +244,8 @@ def test_every_process_counts_ten_thousand_malformed_messages_a_key_and_flies_on
             token = session.liveliness().declare_token(keys.alive_sim(GHOST))
             watch = workers.Watch(router.endpoint, WORKER)
             try:
-                before = watch.wait_status(lambda s: s["kites"] == KITES, 10)
-                assert before["rejected_total"] == 0, before["rejected"]
+                before = watch.wait_status(lambda s: list(s.kites) == KITES, 10)
+                assert before.rejected_total == 0, before.rejected
                 answers: list[dict] = []
                 control = threading.Thread(target=blast_control, args=(session, corpus.control, answers))
                 t1 = time.perf_counter()
@@ -268,12 +268,12 @@ def test_every_process_counts_ten_thousand_malformed_messages_a_key_and_flies_on
                 expected = sent["wind"] + sent["anchor"] + sent["imagery"] + sent["camera"] + sent["control"]
                 expected += sent["tokens"]
                 floor = expected - QUEUE_LOSS * (expected - sent["control"])
-                status = watch.wait_status(lambda s: s["rejected_total"] >= floor, 20)
+                status = watch.wait_status(lambda s: s.rejected_total >= floor, 20)
                 time.sleep(1.0)  # a status period or two: what is still queued
                 status = watch.wait_status(timeout=5)
-                rejected = status["rejected"]
-                print(f"fuzz: the worker counted {status['rejected_total']} of {expected}: {rejected}")
-                assert status["rejected_total"] <= expected
+                rejected = status.rejected
+                print(f"fuzz: the worker counted {status.rejected_total} of {expected}: {rejected}")
+                assert status.rejected_total <= expected
                 assert _sum(rejected, lambda k: k == keys.WIND) >= (1 - QUEUE_LOSS) * sent["wind"]
                 assert _sum(rejected, lambda k: k == keys.CAMERAS_ALL) >= (1 - QUEUE_LOSS) * sent["camera"]
                 assert _sum(rejected, lambda k: k == keys.ALIVE_DISPLAYS) >= (1 - QUEUE_LOSS) * sent["tokens"]
@@ -285,7 +285,7 @@ def test_every_process_counts_ten_thousand_malformed_messages_a_key_and_flies_on
                 # Still working: a good wind reaches the storage and the kites, frames flow.
                 wind = codec.encode_wind((3.0, 1.0, 0.0), "fuzz", time.time())
                 session.put(keys.WIND, wind)
-                watch.wait_status(lambda s: s["wind"] == [3.0, 1.0, 0.0], 10)
+                watch.wait_status(lambda s: s.wind == (3.0, 1.0, 0.0), 10)
                 assert fabric.get_all(session, keys.WIND) == {keys.WIND: wind}
                 for kite in KITES:
                     watch.wait_frame(kite)

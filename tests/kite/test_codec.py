@@ -23,6 +23,7 @@ from kite import codec, keys
 from kite.codec import Rejected, Rejections
 from kite.flock import Flock
 from kite.spec import WIND_MAX, KiteSpec
+from tests.fuzz import payloads
 
 WIRE_MD = Path(__file__).resolve().parents[2] / "docs" / "wire.md"
 Q = codec.DEFAULT_QUANTUM
@@ -224,17 +225,19 @@ def test_imagery_round_trips():
     assert codec.decode_imagery(codec.encode_imagery("matisse-bands")) == codec.Imagery("matisse-bands")
 
 
-def test_status_round_trips():
-    sent = {
-        "worker": "w1",
-        "kites": ["a", "b"],
-        "steps_per_s": 1200.0,
-        "realtime_factor": 1.0,
-        "lag_s": 0,
-        "step_cost_ms": 0.8,
-        "extra": {"anything": [1, 2]},
-    }
-    assert codec.decode_status(codec.encode_status(**sent)) == {"v": 1, **sent}
+def test_status_round_trips_typed_and_reads_as_the_map_it_is_on_the_wire():
+    status = codec.decode_status(codec.encode_status(payloads.STATUS))
+    assert status == payloads.STATUS
+    assert status.guard["kite-1"].events == 1 and status.frame_rates.rest == 10.0 and status.wind_latency_ms.n == 2
+    sent = fields(codec.encode_status(payloads.STATUS))
+    assert set(sent) == {"v", *status} and len(status) == len(sent) - 1
+    assert status["lag_s"] == status.lag_s and status.get("no-such-field") is None
+    assert sent["frame_rates"] == {"full": 60.0, "unseen": 4.0, "rest": 10.0}
+    assert codec.decode_status(repack(codec.encode_status(payloads.STATUS), extra={"anything": [1]})) == status
+
+
+def test_every_status_field_has_its_reader():
+    assert set(codec._STATUS_READ) == set(codec._STATUS_FIELDS)
 
 
 def test_camera_round_trips():
@@ -444,7 +447,7 @@ def test_f32_frames_of_the_wrong_length_are_rejected(flown):
     assert reason(codec.decode_frame, repack(payload, pos=list(flown.ravel().tolist()))) == "field:pos"
 
 
-def test_bad_anchor_imagery_status_and_camera_are_rejected():
+def test_bad_anchor_and_imagery_are_rejected():
     assert reason(codec.decode_anchor, packed(head=[0, 0])) == "shape"
     assert reason(codec.decode_anchor, packed(head=[0, 0, 1001])) == "range:head"
     assert reason(codec.decode_anchor, packed(head=[0, 0, 1], heading=math.inf)) == "non-finite:heading"
@@ -452,11 +455,34 @@ def test_bad_anchor_imagery_status_and_camera_are_rejected():
     assert reason(codec.decode_imagery, packed(imagery="../../etc/passwd")) == "field:imagery"
     assert reason(codec.decode_imagery, packed(imagery="")) == "field:imagery"
     assert reason(codec.decode_imagery, packed()) == "field:imagery"
-    assert reason(codec.decode_status, packed(kites=[])) == "field:worker"
-    assert reason(codec.decode_status, packed(worker="a b", kites=[])) == "field:worker"
-    assert reason(codec.decode_status, packed(worker="w")) == "field:kites"
-    assert reason(codec.decode_status, packed(worker="w", kites=[], lag_s=-1)) == "range:lag_s"
-    assert reason(codec.decode_status, packed(worker="w", kites=[], steps_per_s=math.nan)) == "non-finite:steps_per_s"
+
+
+@pytest.mark.parametrize(
+    ("changes", "expected"),
+    [
+        ({"worker": ...}, "field:worker"),
+        ({"worker": "a b"}, "field:worker"),
+        ({"kites": ...}, "field:kites"),
+        ({"kites": ["a b"]}, "field:kites"),
+        ({"lag_s": -1}, "range:lag_s"),
+        ({"steps_per_s": math.nan}, "non-finite:steps_per_s"),
+        ({"frames_skipped": ...}, "field:frames_skipped"),  # every field is required
+        ({"frames_sent": -1}, "range:frames_sent"),
+        ({"behind": 1}, "field:behind"),
+        ({"encoding": "png"}, "field:encoding"),
+        ({"segments": 0}, "range:segments"),
+        ({"wind": [0, 0, 101]}, "range:wind"),
+        ({"frame_rates": {"full": 60.0, "unseen": 0.0, "rest": 10.0}}, "range:frame_rates.unseen"),
+        ({"frame_rates": {"full": 60.0, "rest": 10.0}}, "field:frame_rates.unseen"),
+        ({"wind_latency_ms": {"p50": math.inf, "p99": None, "max": None, "n": 0}}, "non-finite:wind_latency_ms.p50"),
+        ({"guard": {"kite-1": {"events": -2, "unrecovered": 0}}}, "range:guard.events"),
+        ({"guard": {"a b": {"events": 1, "unrecovered": 0}}}, "field:guard"),
+        ({"rejected": {"kites/wind": {"version": 1.5}}}, "field:rejected"),
+        ({"cameras": "v1-0"}, "field:cameras"),
+    ],
+)
+def test_bad_status_is_rejected_with_its_reason(changes, expected):
+    assert reason(codec.decode_status, repack(codec.encode_status(payloads.STATUS), **changes)) == expected
 
 
 @pytest.mark.parametrize(
@@ -743,3 +769,11 @@ def test_the_example_client_reads_frames_and_sets_the_wind(tmp_path, flown):
         assert match, line
         assert np.allclose([float(c) for c in match[2].split(",")], tip, atol=2e-3)
     assert [w.velocity for w in winds] == [(0.0, 5.0, 2.0)] and winds[0].origin == "kite-client"
+
+
+def test_every_status_field_is_documented_with_its_unit():
+    text = WIRE_MD.read_text()
+    section = text[text.index("### Status\n") : text.index("### Anchor\n")]
+    rows = {m.group(1): m.group(2) for m in re.finditer(r"^\| (`[^|]+`) \| [^|]+ \| ([^|]+) \|$", section, re.M)}
+    documented = {name.strip("` ") for names in rows for name in names.split(",")}
+    assert documented == {"v", *codec._STATUS_FIELDS}

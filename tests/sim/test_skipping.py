@@ -81,8 +81,8 @@ def pairs(tmp_path_factory):
 def test_without_a_camera_every_kite_flies_at_the_full_rate(pairs):
     _, watch, _ = pairs
     status = watch.wait_status()
-    assert status["cameras"] == [] and status["kites_unseen"] == 0
-    assert status["frame_rates"] == {"full": FPS, "unseen": UNSEEN_FPS, "rest": REST_FPS}
+    assert status.cameras == () and status.kites_unseen == 0
+    assert status.frame_rates == codec.FrameRates(FPS, UNSEEN_FPS, REST_FPS)
     assert_full_rate(frame_rates(watch), SEEN + HIDDEN)
 
 
@@ -91,28 +91,28 @@ def test_kites_behind_the_camera_slow_down_and_the_seen_ones_keep_the_full_rate(
     token = display.liveliness().declare_token(keys.alive_display(CLIENT))
     try:
         display.put(keys.camera(CLIENT), LOOK_AT_SEEN)
-        status = watch.wait_status(lambda s: s["cameras"] == [CLIENT] and s["kites_unseen"] == len(HIDDEN))
-        physics = status["kite_steps_per_s"]
+        status = watch.wait_status(lambda s: s.cameras == (CLIENT,) and s.kites_unseen == len(HIDDEN))
+        physics = status.kite_steps_per_s
         rates = frame_rates(watch)
         assert_full_rate(rates, SEEN)
         for kite in HIDDEN:
             assert 0.5 * UNSEEN_FPS <= rates.get(kite, 0) <= 1.5 * UNSEEN_FPS, rates  # slow, not frozen
         after = watch.wait_status()
-        assert after["frames_skipped"] > status["frames_skipped"]
-        assert after["kite_steps_per_s"] >= 0.9 * physics  # the physics steps every kite all the same
+        assert after.frames_skipped > status.frames_skipped
+        assert after.kite_steps_per_s >= 0.9 * physics  # the physics steps every kite all the same
         # The camera turns to the hidden pair: their next frame goes out at once, the others slow down.
         display.put(keys.camera(CLIENT), camera_payload((4.0, -5.0, 3.0), (4.0, -20.0, 2.0)))
         turned = time.monotonic()
         watch.wait_frame(HIDDEN[0], lambda f: True, timeout=2.0)
         assert time.monotonic() - turned < 0.2  # well under the 0.25 s between unseen frames, plus delivery
-        watch.wait_status(lambda s: s["kites_unseen"] == len(SEEN))
+        watch.wait_status(lambda s: s.kites_unseen == len(SEEN))
         rates = frame_rates(watch)
         assert_full_rate(rates, HIDDEN)
         assert all(rates.get(kite, 0) <= 1.5 * UNSEEN_FPS for kite in SEEN), rates
     finally:
         token.undeclare()
     # The display's token went: its camera stops counting, every kite is back at the full rate.
-    watch.wait_status(lambda s: s["cameras"] == [] and s["kites_unseen"] == 0)
+    watch.wait_status(lambda s: s.cameras == () and s.kites_unseen == 0)
     assert_full_rate(frame_rates(watch), SEEN + HIDDEN)
 
 
@@ -121,23 +121,23 @@ def test_a_camera_without_a_live_display_does_not_count(pairs):
     display.put(keys.camera("never-alive"), LOOK_AT_SEEN)
     time.sleep(0.3)
     status = watch.wait_status()
-    assert status["cameras"] == [] and status["kites_unseen"] == 0
+    assert status.cameras == () and status.kites_unseen == 0
 
 
 def test_a_malformed_camera_is_rejected_and_counted(pairs):
     _, watch, display = pairs
-    before = watch.wait_status()["rejected"].get(keys.CAMERAS_ALL, {})
+    before = watch.wait_status().rejected.get(keys.CAMERAS_ALL, {})
     good = msgpack.unpackb(LOOK_AT_SEEN)
     display.put(keys.camera("bad-display"), msgpack.packb({**good, "wxyz": [1.0, 1.0, 0.0, 0.0]}))
     display.put(keys.camera("bad-display"), msgpack.packb({**good, "fov": float("nan")}))
     display.put(keys.camera("bad-display"), b"\xc1 not msgpack")
 
     def counted(status: dict) -> bool:
-        now = status["rejected"].get(keys.CAMERAS_ALL, {})
+        now = status.rejected.get(keys.CAMERAS_ALL, {})
         return all(now.get(r, 0) > before.get(r, 0) for r in ("range:wxyz", "non-finite:fov", "not-msgpack"))
 
     status = watch.wait_status(counted)
-    assert status["cameras"] == [] and status["kites_unseen"] == 0
+    assert status.cameras == () and status.kites_unseen == 0
 
 
 CALM = """[scene]
@@ -165,7 +165,7 @@ def test_a_kite_at_rest_slows_down_and_a_moving_one_does_not(pairs, tmp_path):
     worker = start_worker(tmp_path, router.endpoint, "calm", scene)
     try:
         with Watch(router.endpoint, "calm") as watch:
-            watch.wait_status(lambda s: s["kites_at_rest"] == 1)
+            watch.wait_status(lambda s: s.kites_at_rest == 1)
             rates = frame_rates(watch)
             assert 0.7 * REST_FPS <= rates.get("calm-1", 0) <= 1.3 * REST_FPS, rates
             # Dragged (a new anchor about every frame), it moves: frames go out as often as it moves.
@@ -179,7 +179,7 @@ def test_a_kite_at_rest_slows_down_and_a_moving_one_does_not(pairs, tmp_path):
             assert moving >= 2.5 * REST_FPS, moving
             last = watch.wait_frame("calm-1")
             assert np.isclose(last.positions[:, 1].mean(), 60.89, atol=0.005)  # the frames followed the head
-            watch.wait_status(lambda s: s["kites_at_rest"] == 1)
+            watch.wait_status(lambda s: s.kites_at_rest == 1)
     finally:
         assert fabric.stop(worker.proc) == 0, worker.output()
 
@@ -198,8 +198,8 @@ def test_a_viewers_client_camera_reaches_the_worker_and_hides_what_it_does_not_s
         fabric.wait_until(lambda: "viewer: http://" in out.read_text() or viewer.poll() is not None, 60.0)
         assert viewer.poll() is None, err.read_text()
         with Client(f"http://127.0.0.1:{port}", (4.0, 5.0, 3.0), (4.0, 20.0, 2.0)):
-            status = watch.wait_status(lambda s: len(s["cameras"]) == 1 and s["kites_unseen"] == len(HIDDEN), 15.0)
-            assert status["cameras"][0].startswith("skiptest-")
+            status = watch.wait_status(lambda s: len(s.cameras) == 1 and s.kites_unseen == len(HIDDEN), 15.0)
+            assert status.cameras[0].startswith("skiptest-")
             # A worker that starts while the camera stands still learns it too: the viewer repeats a still pose.
             scene = tmp_path / "late.toml"
             scene.write_text('[[kites]]\nname = "late-seen"\nhead = [0.0, 20.0, 2.5]\n\n'
@@ -207,11 +207,11 @@ def test_a_viewers_client_camera_reaches_the_worker_and_hides_what_it_does_not_s
             late = start_worker(tmp_path, router.endpoint, "late", scene)
             try:
                 with Watch(router.endpoint, "late") as late_watch:
-                    late_watch.wait_status(lambda s: s["cameras"] == status["cameras"] and s["kites_unseen"] == 1)
+                    late_watch.wait_status(lambda s: s.cameras == status.cameras and s.kites_unseen == 1)
             finally:
                 assert fabric.stop(late.proc) == 0, late.output()
         # The page closed: the viewer drops its token, and everything goes out at the full rate again.
-        watch.wait_status(lambda s: s["cameras"] == [] and s["kites_unseen"] == 0, 10.0)
+        watch.wait_status(lambda s: s.cameras == () and s.kites_unseen == 0, 10.0)
     finally:
         assert fabric.stop(viewer) == 0, err.read_text()[-3000:]
 

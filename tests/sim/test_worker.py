@@ -49,8 +49,8 @@ def head_of(frame: codec.Frame) -> np.ndarray:
     return frame.positions[[0, (frame.rows - 1) * frame.cols]].astype(float).mean(axis=0)
 
 
-def rejected(status: dict, key: str) -> dict[str, int]:
-    return status["rejected"].get(key, {})
+def rejected(status: codec.Status, key: str) -> dict[str, int]:
+    return status.rejected.get(key, {})
 
 
 @dataclass
@@ -60,7 +60,7 @@ class Sky:
     router: fabric.Router
     worker: WorkerProcess
     watch: Watch
-    first_status: dict
+    first_status: codec.Status
     tmp: Path
 
 
@@ -87,37 +87,37 @@ def sky(tmp_path_factory):
 
 
 def test_a_late_joiner_flies_in_the_stored_wind(sky):
-    assert sky.first_status["wind"] == list(STORED_WIND)
-    assert sky.first_status["kites"] == ["kite-1", "kite-2", "kite-3"]
-    assert sky.first_status["connected"] is True
+    assert sky.first_status.wind == tuple(STORED_WIND)
+    assert sky.first_status.kites == ("kite-1", "kite-2", "kite-3")
+    assert sky.first_status.connected is True
 
 
 def test_the_worker_follows_every_wind_change(sky):
     with fabric.client(sky.router.endpoint) as session:
         for velocity in ((3.0, 0.0, 0.0), (0.0, -2.0, 1.0)):
             put_wind(session, velocity)
-            sky.watch.wait_status(lambda s, v=velocity: s["wind"] == list(v))
+            sky.watch.wait_status(lambda s, v=velocity: s.wind == tuple(v))
 
 
 def test_the_status_times_every_applied_wind_from_its_sender(sky):
     with fabric.client(sky.router.endpoint) as session:
         before = sky.watch.wait_status()
-        n_before = before["wind_latency_ms"]["n"]
+        n_before = before.wind_latency_ms.n
         for i in range(5):
             put_wind(session, (0.5 * i, 1.0, 0.0))  # stamped with time.time()
             time.sleep(0.01)
         session.put(keys.WIND, codec.encode_wind((0.0, 1.0, 0.0)))  # no timestamp: applied, not timed
-        status = sky.watch.wait_status(lambda s: s["wind_applied"] >= before["wind_applied"] + 6)
-    assert status["wind"] == [0.0, 1.0, 0.0]
-    latency = status["wind_latency_ms"]
-    assert latency["n"] == min(n_before + 5, 1000)
-    assert 0 < latency["p50"] <= latency["p99"] <= latency["max"]  # ms: applied after it was put, one clock
+        status = sky.watch.wait_status(lambda s: s.wind_applied >= before.wind_applied + 6)
+    assert status.wind == (0.0, 1.0, 0.0)
+    latency = status.wind_latency_ms
+    assert latency.n == min(n_before + 5, 1000)
+    assert 0 < latency.p50 <= latency.p99 <= latency.max  # ms: applied after it was put, one clock
 
 
 def test_the_wind_latency_is_empty_until_a_live_wind_arrives(sky):
     # the stored wind a worker starts in has no latency: nobody just put it
-    assert sky.first_status["wind_applied"] == 0
-    assert sky.first_status["wind_latency_ms"] == {"p50": None, "p99": None, "max": None, "n": 0}
+    assert sky.first_status.wind_applied == 0
+    assert sky.first_status.wind_latency_ms == codec.WindLatency(None, None, None, 0)
 
 
 BAD_WINDS = [
@@ -133,15 +133,15 @@ BAD_WINDS = [
 def test_bad_winds_are_counted_and_the_kites_fly_on(sky):
     with fabric.client(sky.router.endpoint) as session:
         put_wind(session, (1.0, 1.0, 0.0))
-        before = sky.watch.wait_status(lambda s: s["wind"] == [1.0, 1.0, 0.0])
+        before = sky.watch.wait_status(lambda s: s.wind == (1.0, 1.0, 0.0))
         seq = sky.watch.wait_frame("kite-1").seq
         expected = dict(rejected(before, keys.WIND))
         for reason, payload in BAD_WINDS:
             session.put(keys.WIND, payload)
             expected[reason] = expected.get(reason, 0) + 1
         status = sky.watch.wait_status(lambda s: rejected(s, keys.WIND) == expected)
-    assert status["wind"] == [1.0, 1.0, 0.0]  # the last good wind
-    assert status["guard_events"] == 0
+    assert status.wind == (1.0, 1.0, 0.0)  # the last good wind
+    assert status.guard_events == 0
     later = sky.watch.wait_frame("kite-1", lambda f: f.seq > seq + 30)
     assert np.all(np.isfinite(later.positions))
 
@@ -158,7 +158,7 @@ def test_a_grab_moves_the_kites_head(sky):
         session.put(keys.anchor("w1", "ghost"), codec.encode_anchor(target))
         status = sky.watch.wait_status(lambda s: rejected(s, keys.anchor("w1", "ghost")))
     assert rejected(status, keys.anchor("w1", "ghost")) == {"unknown-kite": 1}
-    assert status["anchors"] >= 1
+    assert status.anchors >= 1
 
 
 def test_imagery_changes_reach_the_scene_entry(sky):
@@ -186,7 +186,7 @@ def test_kites_are_added_and_removed_at_run_time(sky):
         assert sky.watch.wait_frame("kite-9").rows == 5
         assert sky.watch.wait_frame("narrow").rows == 3
         status = sky.watch.wait_status()
-        assert {"kite-9", "narrow"} <= set(status["kites"])
+        assert {"kite-9", "narrow"} <= set(status.kites)
         entry = codec.decode_map(fabric.get_all(session, keys.scene("narrow"))[keys.scene("narrow")])
         assert (entry["worker"], entry["imagery"], entry["spec"]["rows"]) == ("w1", "matisse-waves", 3)
 
@@ -198,7 +198,7 @@ def test_kites_are_added_and_removed_at_run_time(sky):
         for name in ("kite-9", "narrow"):
             assert control(session, "w1", {"op": "remove", "kite": name}) == ok
         status = sky.watch.wait_status()
-        assert status["kites"] == ["kite-1", "kite-2", "kite-3"]
+        assert status.kites == ("kite-1", "kite-2", "kite-3")
         assert keys.scene("kite-9") not in fabric.get_all(session, keys.SCENE_ALL)
         missing = control(session, "w1", {"op": "remove", "kite": "kite-9"})
         assert missing["ok"] is False and "does not fly here" in missing["error"]
@@ -308,7 +308,7 @@ def test_kites_of_flies_only_that_sites_kites(sky):
     try:
         with Watch(sky.router.endpoint, "w-tokyo") as watch:
             status = watch.wait_status()
-            assert status["kites"] == ["tokyo-1", "tokyo-2", "tokyo-3"]
+            assert status.kites == ("tokyo-1", "tokyo-2", "tokyo-3")
             assert watch.wait_frame("tokyo-2").rows == 5
         with fabric.client(sky.router.endpoint) as session:
             entries = fabric.get_all(session, keys.SCENE_ALL)
@@ -375,7 +375,7 @@ def test_workers_wait_for_the_router_and_survive_its_restart(tmp_path):
         try:
             last = []
             for watch, n in zip(watches, names, strict=True):
-                watch.wait_status(lambda s: s["wind"] == list(STORED_WIND))
+                watch.wait_status(lambda s: s.wind == tuple(STORED_WIND))
                 last.append(watch.wait_frame(f"{n}-kite"))
             assert fabric.stop(router.proc) == 0
             down = time.monotonic()
@@ -383,8 +383,8 @@ def test_workers_wait_for_the_router_and_survive_its_restart(tmp_path):
             router = fabric.start_router(tmp_path, state=state, port=port)
             outage = time.monotonic() - down
             for watch, n, before in zip(watches, names, last, strict=True):
-                status = watch.wait_status(lambda s: s["reconnects"] >= 1 and s["connected"], timeout=15.0)
-                assert status["wind"] == list(STORED_WIND)  # flown through the outage, and still stored
+                status = watch.wait_status(lambda s: s.reconnects >= 1 and s.connected, timeout=15.0)
+                assert status.wind == tuple(STORED_WIND)  # flown through the outage, and still stored
                 after = watch.wait_frame(f"{n}-kite", lambda f, seq=before.seq: f.seq > seq)
                 # it kept flying (and counting frames) while no router was there to carry them
                 assert after.t_sim - before.t_sim > outage
@@ -393,7 +393,7 @@ def test_workers_wait_for_the_router_and_survive_its_restart(tmp_path):
                 assert codec.decode_wind(fabric.get_all(session, keys.WIND)[keys.WIND]).velocity == STORED_WIND
                 put_wind(session, (0.0, 0.0, -1.0))  # the subscriptions came back with the router
                 for watch in watches:
-                    watch.wait_status(lambda s: s["wind"] == [0.0, 0.0, -1.0])
+                    watch.wait_status(lambda s: s.wind == (0.0, 0.0, -1.0))
         finally:
             for watch in watches:
                 watch.session.close()
@@ -410,17 +410,17 @@ def test_an_overloaded_worker_slows_down_instead_of_spiralling(sky):
     worker = start_worker(sky.tmp, sky.router.endpoint, "w-heavy", scene)
     try:
         with Watch(sky.router.endpoint, "w-heavy") as watch:
-            status = watch.wait_status(lambda s: s["frames_sent"] > 2)
-            assert status["behind"] is True
-            assert 0 < status["realtime_factor"] < 0.6
-            assert status["lag_s"] <= 0.1 + 1e-9
+            status = watch.wait_status(lambda s: s.frames_sent > 2)
+            assert status.behind is True
+            assert 0 < status.realtime_factor < 0.6
+            assert status.lag_s <= 0.1 + 1e-9
             frames = [watch.wait_frame("heavy-kite")]
             frames.append(watch.wait_frame("heavy-kite"))
             # each frame still flies exactly one frame period of sim time
             assert frames[1].t_sim - frames[0].t_sim == pytest.approx((frames[1].seq - frames[0].seq) / 60, abs=1e-5)
             with fabric.client(sky.router.endpoint) as session:
                 put_wind(session, (0.0, 0.0, 2.0))
-                watch.wait_status(lambda s: s["wind"] == [0.0, 0.0, 2.0], timeout=5.0)  # still obeys
+                watch.wait_status(lambda s: s.wind == (0.0, 0.0, 2.0), timeout=5.0)  # still obeys
     finally:
         assert fabric.stop(worker.proc) == 0, worker.output()
 
@@ -431,9 +431,9 @@ def test_the_guard_catches_an_unstable_kite_and_the_status_says_which(sky):
     worker = start_worker(sky.tmp, sky.router.endpoint, "w-wild", scene)
     try:
         with Watch(sky.router.endpoint, "w-wild") as watch:
-            status = watch.wait_status(lambda s: s["unrecovered"] > 0)
-            assert status["guard_events"] >= status["unrecovered"]
-            assert status["guard"]["wild-kite"]["unrecovered"] > 0
+            status = watch.wait_status(lambda s: s.unrecovered > 0)
+            assert status.guard_events >= status.unrecovered
+            assert status.guard["wild-kite"].unrecovered > 0
             frame = watch.wait_frame("wild-kite")
             assert np.all(np.isfinite(frame.positions))  # frozen at its last good state, never NaN
     finally:
@@ -468,12 +468,12 @@ def test_the_worker_flies_against_zenohd(tmp_path):
         worker = start_worker(tmp_path, endpoint, "w-zenohd", one_kite_scene(tmp_path, "zenohd-kite"))
         try:
             with Watch(endpoint, "w-zenohd") as watch:
-                assert watch.wait_status()["wind"] == list(STORED_WIND)  # zenohd's storage served it
+                assert watch.wait_status().wind == tuple(STORED_WIND)  # zenohd's storage served it
                 frame = watch.wait_frame("zenohd-kite")
                 assert math.isfinite(frame.t_sim) and frame.rows == 5
                 with fabric.client(endpoint) as session:
                     put_wind(session, (1.0, 0.0, 0.0))
-                watch.wait_status(lambda s: s["wind"] == [1.0, 0.0, 0.0])
+                watch.wait_status(lambda s: s.wind == (1.0, 0.0, 0.0))
         finally:
             assert fabric.stop(worker.proc) == 0, worker.output()
     finally:

@@ -83,7 +83,7 @@ class Watch:
         self._frames = self.session.declare_subscriber(keys.frames_of(worker), ring(4096))
         self._status = self.session.declare_subscriber(keys.status(worker), ring(256))
         self.frames: dict[str, list[codec.Frame]] = {}  # per kite, the last ones, in arrival order
-        self.status: dict | None = None
+        self.status: codec.Status | None = None
 
     def __enter__(self) -> Watch:
         return self
@@ -104,7 +104,7 @@ class Watch:
         kept = self.frames.get(kite)
         return kept[-1] if kept else None
 
-    def wait_status(self, predicate=lambda s: True, timeout: float = 5.0) -> dict:
+    def wait_status(self, predicate=lambda s: True, timeout: float = 5.0) -> codec.Status:
         """The first status (from now on) for which ``predicate`` holds."""
         self.poll()
         self.status = None
