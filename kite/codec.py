@@ -1,5 +1,9 @@
 """The wire format: every payload Kites sends, as msgpack maps with a version field ``v``.
 
+``v`` is 1 for every payload but frames, which are at 2 (``FRAME_VERSION``: ``wind_time``
+was added); a frame of v 1 is still read, with ``wind_time`` None. A decoder refuses any
+other version.
+
 Encoders take plain values and return bytes; decoders take bytes and return a frozen
 dataclass, or raise ``Rejected(reason)`` with a short reason code (``not-msgpack``,
 ``version``, ``field:<name>``, ``non-finite:<name>``, ``range:<name>``, ``shape``, ...).
@@ -51,7 +55,9 @@ from kite import keys
 from kite.keys import NAME_PATTERN
 from kite.spec import WIND_MAX
 
-VERSION = 1
+VERSION = 1  # of every payload but frames
+FRAME_VERSION = 2  # frames: 2 added wind_time; a frame of v 1 (before it) is still read, without it
+FRAME_VERSIONS = (1, FRAME_VERSION)
 MAX_PAYLOAD = 4 << 20  # bytes: nothing we send comes near this
 MAX_POINTS = 100_000
 POSITION_LIMIT = 1e4  # m: anything farther from the origin is a broken frame
@@ -121,11 +127,11 @@ class Rejections:
 # -- primitives ----------------------------------------------------------------------------
 
 
-def _pack(fields: dict) -> bytes:
-    return msgpack.packb({"v": VERSION, **fields}, use_bin_type=True)
+def _pack(fields: dict, version: int = VERSION) -> bytes:
+    return msgpack.packb({"v": version, **fields}, use_bin_type=True)
 
 
-def _unpack(payload) -> dict:
+def _unpack(payload, versions: tuple[int, ...] = (VERSION,)) -> dict:
     raw = bytes(payload)
     if len(raw) > MAX_PAYLOAD:
         raise Rejected("too-large", f"{len(raw)} bytes")
@@ -136,8 +142,8 @@ def _unpack(payload) -> dict:
     if not isinstance(data, dict):
         raise Rejected("not-a-map", type(data).__name__)
     version = data.get("v")
-    if type(version) is not int or version != VERSION:  # not True or 1.0, which equal 1
-        raise Rejected("version", f"expected v={VERSION}, got {version!r}")
+    if type(version) is not int or version not in versions:  # not True or 1.0, which equal 1
+        raise Rejected("version", f"expected v={' or '.join(map(str, versions))}, got {repr(version)[:20]}")
     return data
 
 
@@ -255,6 +261,9 @@ class FrameHeader:
     seq: int  # per kite, +1 a frame sent
     t_sim: float  # s of simulated time
     t_send: float  # unix seconds at the sender
+    # The ``time`` of the wind (kites/wind) the frame was computed in; 0 if that wind carried
+    # none; None in the scene's own wind (no wind received), and in a frame of v 1.
+    wind_time: float | None
     rows: int
     cols: int
     encoding: str
@@ -379,13 +388,15 @@ def encode_frame(
     positions: np.ndarray,
     encoding: str = "dpcm8",
     quantum: float = DEFAULT_QUANTUM,
+    wind_time: float | None = None,
 ) -> bytes:
-    """positions: (rows * cols, 3), m."""
+    """positions: (rows * cols, 3), m; ``wind_time``: ``Frame.wind_time``."""
     p = np.asarray(positions, np.float64).reshape(rows, cols, 3)
     head = {"worker": worker, "kite": kite, "seq": int(seq), "t_sim": float(t_sim), "t_send": float(t_send),
-            "rows": int(rows), "cols": int(cols), "enc": encoding}  # fmt: skip
+            "wind_time": None if wind_time is None else float(wind_time), "rows": int(rows), "cols": int(cols),
+            "enc": encoding}  # fmt: skip
     if encoding == "f32":
-        return _pack({**head, "pos": p.astype("<f4").tobytes()})
+        return _pack({**head, "pos": p.astype("<f4").tobytes()}, FRAME_VERSION)
     if encoding != "dpcm8":
         raise ValueError(f"encoding: must be one of {', '.join(ENCODINGS)}, got {encoding!r}")
     origin = p[0, 0].copy()
@@ -395,7 +406,7 @@ def encode_frame(
     if n_ext < 0:
         raise ValueError(f"positions: must be finite and within 2**28 quanta ({quantum:g} m) of point 0")
     fields = {"q": float(quantum), "origin": origin.tolist(), "res": res.tobytes(), "ext": ext[:n_ext].tobytes()}
-    return _pack({**head, **fields})
+    return _pack({**head, **fields}, FRAME_VERSION)
 
 
 def _frame_header(d: dict, nbytes: int) -> FrameHeader:
@@ -404,6 +415,11 @@ def _frame_header(d: dict, nbytes: int) -> FrameHeader:
     if seq < 0:
         raise Rejected("range:seq", repr(seq))
     t_sim, t_send = _number(d, "t_sim", 0, 1e12), _number(d, "t_send", 0, 1e11)
+    wind_time = None
+    if d["v"] >= 2:
+        if "wind_time" not in d:
+            raise Rejected("field:wind_time", "missing (nil says the scene's own wind)")
+        wind_time = _number(d, "wind_time", 0, 1e11, optional=True)
     rows, cols = _field(d, "rows", int), _field(d, "cols", int)
     if rows < 2 or cols < 3 or rows * cols > MAX_POINTS:
         raise Rejected("shape", f"{rows} x {cols} points")
@@ -417,7 +433,8 @@ def _frame_header(d: dict, nbytes: int) -> FrameHeader:
             raise Rejected("range:seg", f"segment {seg} of {nseg}, columns {col0}+{cols} of {kite_cols}")
         if rows * kite_cols > MAX_POINTS:
             raise Rejected("shape", f"{rows} x {kite_cols} points")
-    return FrameHeader(worker, kite, seq, t_sim, t_send, rows, cols, enc, nbytes, seg, nseg, col0, kite_cols)
+    return FrameHeader(worker, kite, seq, t_sim, t_send, wind_time, rows, cols, enc, nbytes, seg, nseg, col0,
+                       kite_cols)  # fmt: skip
 
 
 def decode_frame_header(payload) -> FrameHeader:
@@ -427,12 +444,12 @@ def decode_frame_header(payload) -> FrameHeader:
     latency) while positions are decoded only for the frames that are drawn.
     """
     raw = bytes(payload)
-    return _frame_header(_unpack(raw), len(raw))
+    return _frame_header(_unpack(raw, FRAME_VERSIONS), len(raw))
 
 
 def decode_frame(payload) -> Frame:
     raw = bytes(payload)
-    d = _unpack(raw)
+    d = _unpack(raw, FRAME_VERSIONS)
     head = _frame_header(d, len(raw))
     rows, cols = head.rows, head.cols
     n = rows * cols * 3
@@ -486,6 +503,7 @@ def encode_frame_segments(
     segments: int,
     encoding: str = "dpcm8",
     quantum: float = DEFAULT_QUANTUM,
+    wind_time: float | None = None,
 ) -> list[bytes]:
     """One frame as ``segments`` payloads, each a frame of its own columns (at least 3) that decodes alone.
 
@@ -498,7 +516,7 @@ def encode_frame_segments(
     out = []
     for i, (c0, c1) in enumerate(segment_columns(cols, segments)):
         part = encode_frame(worker, kite, seq, t_sim, t_send, rows, c1 - c0, p[:, c0:c1].reshape(-1, 3), encoding,
-                            quantum)  # fmt: skip
+                            quantum, wind_time)  # fmt: skip
         fields = msgpack.unpackb(part, raw=False)
         fields.update(seg=i, nseg=segments, col0=c0, kite_cols=cols)
         out.append(msgpack.packb(fields, use_bin_type=True))
@@ -796,8 +814,13 @@ def encode_map(fields: dict) -> bytes:
     return _pack(fields)
 
 
-def decode_map(payload) -> dict:
-    return _unpack(payload)
+def decode_map(payload, versions: tuple[int, ...] = FRAME_VERSIONS) -> dict:
+    """A map of a version in ``versions`` (by default any this codec writes), unchecked beyond that.
+
+    For plain records (control requests and replies, with ``(VERSION,)``) and for a sender
+    rereading its own payloads (``viewer.standin`` re-stamps recorded frames).
+    """
+    return _unpack(payload, versions)
 
 
 SPEC_ROWS_COLS_LIMIT = 1000  # points per side of a kite a scene entry may claim

@@ -41,7 +41,7 @@ class RemoveKite:
 
 def decode_control(payload, scene: Scene, kite_defaults: dict | None = None) -> AddKite | RemoveKite:
     """A validated request; raises ``codec.Rejected``. ``kite_defaults``: the scene file's raw ``[kite]`` table."""
-    d = codec.decode_map(payload)
+    d = codec.decode_map(payload, (codec.VERSION,))
     op = d.get("op")
     if op not in OPS:
         raise codec.Rejected("field:op", f"must be one of {', '.join(OPS)}, got {str(op)[:40]!r}")

@@ -55,8 +55,10 @@ Decisions:
   kite at ``fps``. A kite is sent when its own frame period has passed since its last
   frame, so one that comes into view goes out in the very next frame. With no live camera
   every kite is seen: a plain subscriber or a viewer without cameras gets the full rate.
-  Sequence numbers count frames sent, so a skipped frame is not a loss. A frame carries only
-  what drawing needs: positions (1 mm dpcm8), sequence number, sim and send times.
+  Sequence numbers count frames sent, so a skipped frame is not a loss. A frame carries what
+  drawing needs (positions, 1 mm dpcm8; sequence number; sim and send times) and the ``time``
+  of the wind it was computed in (``wind_time``: the wind applied before the frame's steps),
+  so a client can tell which frames follow a wind change.
 - **Wind.** The scene's wind until the storage says otherwise: at start the worker subscribes
   to ``kites/wind`` and then gets it from the storage (so no change can fall between the
   two), and applies what it gets before it reports ready. A live sample always wins over a
@@ -259,6 +261,7 @@ class Worker:
         self.kite_defaults = dict(kite_defaults or {})
         self.out = out or sys.stdout
         self.wind: tuple[float, float, float] = tuple(scene.wind)
+        self.wind_time: float | None = None  # the ``time`` of the wind from kites/wind flown in; None: the scene's
         self.rejections = Rejections(log)
         self.counts = Counters()
         self.batches: list[_Batch] = []
@@ -267,7 +270,7 @@ class Worker:
         self.connected = False
         self._seq: dict[str, int] = {}  # per kite name; survives a remove and re-add
         self._session: zenoh.Session | None = None
-        self._pending_wind: tuple[float, float, float] | None = None
+        self._pending_wind: codec.Wind | None = None
         self._wind_latency: deque[float] = deque(maxlen=WIND_LATENCY_WINDOW)  # ms
         self._wind_query: _WindQuery | None = None
         self._entries_dirty: set[str] = set()
@@ -440,8 +443,8 @@ class Worker:
             kite_steps += n * flock.n_kites
         return steps, kite_steps
 
-    def _apply_wind(self, velocity) -> None:
-        self.wind = tuple(float(c) for c in velocity)
+    def _apply_wind(self, wind: codec.Wind) -> None:
+        self.wind, self.wind_time = wind.velocity, wind.time
         for batch in self.batches:
             batch.flock.set_wind(self.wind)
 
@@ -485,12 +488,11 @@ class Worker:
                 if self.segments > 1:
                     for payload in codec.encode_frame_segments(self.name, name, seq, flock.time, now, spec.rows,
                                                                spec.cols, x[k], min(self.segments, spec.cols // 3),
-                                                               self.encoding):  # fmt: skip
+                                                               self.encoding, wind_time=self.wind_time):  # fmt: skip
                         self.kites[name].publisher.put(payload)
                 else:
-                    payload = codec.encode_frame(
-                        self.name, name, seq, flock.time, now, spec.rows, spec.cols, x[k], self.encoding
-                    )
+                    payload = codec.encode_frame(self.name, name, seq, flock.time, now, spec.rows, spec.cols, x[k],
+                                                 self.encoding, wind_time=self.wind_time)  # fmt: skip
                     self.kites[name].publisher.put(payload)
                 self._seq[name] = seq + 1
                 self.counts.frames_sent += 1
@@ -512,7 +514,7 @@ class Worker:
             self._guarded(keys.WIND, self._take_stored_wind, sample)
 
     def _take_stored_wind(self, sample: zenoh.Sample) -> None:
-        self._pending_wind = codec.decode_wind(sample.payload.to_bytes()).velocity
+        self._pending_wind = codec.decode_wind(sample.payload.to_bytes())
 
     def _poll_wind_query(self) -> None:
         query = self._wind_query
@@ -537,7 +539,7 @@ class Worker:
             return  # a deleted wind leaves the kites in the last one
         wind = codec.decode_wind(sample.payload.to_bytes())
         self._wind_query = None  # a live wind is newer than whatever the storage answers
-        self._apply_wind(wind.velocity)
+        self._apply_wind(wind)
         self.counts.wind_applied += 1
         if wind.time > 0:  # 0: the sender gave no timestamp
             self._wind_latency.append(1e3 * (time.time() - wind.time))

@@ -309,7 +309,8 @@ class Feed:
             if tail is not None and tail.complete:
                 latest, frame = last
                 whole = codec.encode_frame(frame.worker, kite, frame.seq, frame.t_sim, frame.t_send, tail.rows,
-                                           tail.cols, tail.positions.reshape(-1, 3), "f32")  # fmt: skip
+                                           tail.cols, tail.positions.reshape(-1, 3), "f32",
+                                           wind_time=frame.wind_time)  # fmt: skip
                 out[kite] = Latest(latest.worker, latest.key, whole, latest.arrival, frame.seq, fresh=False)
         return out
 

@@ -51,8 +51,8 @@ STATUS = codec.Status(
 )  # fmt: skip
 GOOD = {
     "wind": codec.encode_wind((1.0, 2.0, 0.0), "fuzz", 1.7e9),
-    "frame": codec.encode_frame("w", "kite-1", 7, 1.5, 1.7e9, 2, 3, _GRID),
-    "frame-f32": codec.encode_frame("w", "kite-1", 7, 1.5, 1.7e9, 2, 3, _GRID, "f32"),
+    "frame": codec.encode_frame("w", "kite-1", 7, 1.5, 1.7e9, 2, 3, _GRID, wind_time=1.7e9 - 1),
+    "frame-f32": codec.encode_frame("w", "kite-1", 7, 1.5, 1.7e9, 2, 3, _GRID, "f32", wind_time=1.7e9 - 1),
     "anchor": codec.encode_anchor((0.0, 1.0, 2.5), 0.3, "fuzz", 1.7e9),
     "imagery": codec.encode_imagery("matisse-bands"),
     "status": codec.encode_status(STATUS),
@@ -74,7 +74,7 @@ KINDS = tuple(GOOD)
 # What each field is (docs/wire.md); ``?`` marks an optional field (absent or nil is fine).
 NUMBER, INT, NAME, TEXT, BLOB = "number", "int", "name", "text", "bytes"
 _FRAME_HEAD = {"worker": NAME, "kite": NAME, "seq": "int:0", "t_sim": "number:0:1e12", "t_send": "number:0:1e11",
-               "rows": "rows", "cols": "cols", "enc": "enc"}  # fmt: skip
+               "wind_time": "number?:0:1e11", "rows": "rows", "cols": "cols", "enc": "enc"}  # fmt: skip
 FIELDS: dict[str, dict[str, str]] = {
     "wind": {"velocity": "vector3:100", "origin": "text?", "time": "number?:0:1e11"},
     "frame": {**_FRAME_HEAD, "q": "number:1e-6:1", "origin": "vector3:1e4", "res": "blob", "ext": "ext"},
@@ -240,11 +240,17 @@ def not_a_map():
                      st.lists(_int, max_size=5), st.none(), st.booleans()).map(_packb)  # fmt: skip
 
 
+def versions(kind: str) -> tuple[int, ...]:
+    """The versions the decoder of ``kind`` reads."""
+    return codec.FRAME_VERSIONS if kind.startswith("frame") else (codec.VERSION,)
+
+
 def bad_version(kind: str):
-    versions = st.one_of(_int.filter(lambda v: v != 1), st.sampled_from([1.0, True, "1", None, b"\x01"]))
+    known = versions(kind)
+    versions_ = st.one_of(_int.filter(lambda v: v not in known), st.sampled_from([1.0, 2.0, True, "1", None, b"\x01"]))
     good = _map(GOOD[kind])
     missing = st.just({k: v for k, v in good.items() if k != "v"})
-    return st.one_of(versions.map(lambda v: {**good, "v": v}), missing).map(_packb)
+    return st.one_of(versions_.map(lambda v: {**good, "v": v}), missing).map(_packb)
 
 
 def bad_field(kind: str):

@@ -87,7 +87,9 @@ def test_non_finite_numbers_are_refused_as_non_finite(kind):
 @pytest.mark.parametrize("kind", payloads.KINDS)
 def test_an_unknown_version_is_refused_as_version(kind):
     good = codec.decode_map(payloads.GOOD[kind])
-    for version in (0, 2, -1, 1.0, True, "1", None, 2**40):
+    for version in (0, 1, 2, 3, -1, 1.0, 2.0, True, "1", None, 2**40):
+        if version in payloads.versions(kind) and type(version) is int:
+            continue
         with pytest.raises(Rejected) as caught:
             DECODERS[kind](payloads._packb({**good, "v": version}))
         assert caught.value.reason == "version"

@@ -157,6 +157,29 @@ def test_the_header_is_checked_as_the_whole_frame_is(flown, changes, expected):
     assert reason(codec.decode_frame, payload) == expected
 
 
+@pytest.mark.parametrize("encoding", codec.ENCODINGS)
+def test_a_frame_says_which_wind_it_was_computed_in(flown, encoding):
+    payload = frame_payload(flown, encoding=encoding, wind_time=1.7e9 - 0.25)
+    assert fields(payload)["v"] == codec.FRAME_VERSION == 2
+    assert codec.decode_frame(payload).wind_time == codec.decode_frame_header(payload).wind_time == 1.7e9 - 0.25
+    assert codec.decode_frame(frame_payload(flown, encoding=encoding)).wind_time is None  # the scene's own wind
+    for payload in codec.encode_frame_segments("w1", "k1", 7, 1.5, 1.7e9, 5, 50, flown, 3, encoding, wind_time=5.0):
+        assert codec.decode_frame(payload).wind_time == 5.0
+    assert reason(codec.decode_frame, repack(payload, wind_time=-1.0)) == "range:wind_time"
+    assert reason(codec.decode_frame, repack(payload, wind_time=math.nan)) == "non-finite:wind_time"
+
+
+def test_a_frame_without_wind_time_is_read_only_if_its_version_is_1(flown):
+    payload = frame_payload(flown, wind_time=3.0)
+    assert reason(codec.decode_frame, repack(payload, wind_time=...)) == "field:wind_time"
+    assert reason(codec.decode_frame_header, repack(payload, wind_time=...)) == "field:wind_time"
+    old = repack(payload, v=1, wind_time=...)  # what a worker sent before frames carried it
+    assert codec.decode_frame(old).wind_time is None and codec.decode_frame_header(old).seq == 7
+    assert np.array_equal(codec.decode_frame(old).positions, codec.decode_frame(payload).positions)
+    assert codec.decode_frame(repack(payload, v=1)).wind_time is None  # v 1 has no wind_time to read
+    assert reason(codec.decode_frame, repack(payload, v=3)) == "version"
+
+
 def test_f32_frames_are_exact(flown):
     assert np.array_equal(codec.decode_frame(frame_payload(flown, encoding="f32")).positions, flown)
     rng = np.random.default_rng(1)
@@ -279,8 +302,10 @@ def test_every_decoder_rejects_what_is_not_a_versioned_map(decode):
     assert reason(decode, msgpack.packb({1: 2})) == "not-msgpack"  # a key that is not a string
     assert reason(decode, msgpack.packb([1, 2, 3])) == "not-a-map"
     assert reason(decode, msgpack.packb("v")) == "not-a-map"
-    for version in (2, 0, "1", True, 1.0, None):
-        assert reason(decode, msgpack.packb({"v": version, "velocity": [1, 2, 3]})) == "version"
+    known = codec.FRAME_VERSIONS if decode in (codec.decode_frame, codec.decode_map) else (1,)
+    for version in (1, 2, 3, 0, -1, "1", True, 1.0, 2.0, None):
+        if version not in known or type(version) is not int:
+            assert reason(decode, msgpack.packb({"v": version, "velocity": [1, 2, 3]})) == "version", version
     assert reason(decode, msgpack.packb({"velocity": [1, 2, 3]})) == "version"
     assert reason(decode, b"\x00" * (codec.MAX_PAYLOAD + 1)) == "too-large"
 
@@ -323,7 +348,7 @@ def test_wind_other_fields_are_checked():
     assert reason(codec.decode_wind, packed(velocity=[1, 2, 3], time=True)) == "field:time"
 
 
-FRAME_FIELDS = ("worker", "kite", "seq", "t_sim", "t_send", "rows", "cols", "enc")
+FRAME_FIELDS = ("worker", "kite", "seq", "t_sim", "t_send", "wind_time", "rows", "cols", "enc")
 
 
 @pytest.mark.parametrize("encoding", codec.ENCODINGS)

@@ -114,6 +114,17 @@ def test_the_status_times_every_applied_wind_from_its_sender(sky):
     assert 0 < latency.p50 <= latency.p99 <= latency.max  # ms: applied after it was put, one clock
 
 
+def test_frames_say_which_wind_they_were_computed_in(sky):
+    before = sky.watch.wait_frame("kite-1")
+    assert before.wind_time is not None  # the stored wind's time: the sky stored one, stamped, before w1 started
+    stamp = time.time()
+    with fabric.client(sky.router.endpoint) as session:
+        session.put(keys.WIND, codec.encode_wind((0.5, 2.0, 0.0), "test", stamp))
+        after = sky.watch.wait_frame("kite-1", lambda f: f.wind_time == stamp)
+    assert before.wind_time < stamp <= after.t_send  # the wind's latency, as a client measures it
+    assert after.seq > before.seq
+
+
 def test_the_wind_latency_is_empty_until_a_live_wind_arrives(sky):
     # the stored wind a worker starts in has no latency: nobody just put it
     assert sky.first_status.wind_applied == 0
@@ -250,7 +261,7 @@ def test_a_plain_zenoh_subscriber_decodes_frames(sky, encoding):
             assert fabric.stop(worker.proc) == 0
     payload = sample.payload.to_bytes()
     fields, positions = decode_frame_by_hand(payload)
-    assert (fields["v"], fields["worker"], fields["kite"], fields["enc"]) == (1, name, kite, encoding)
+    assert (fields["v"], fields["worker"], fields["kite"], fields["enc"]) == (codec.FRAME_VERSION, name, kite, encoding)
     assert (fields["rows"], fields["cols"], positions.shape) == (5, 50, (250, 3))
     assert fields["t_sim"] > 0 and abs(fields["t_send"] - time.time()) < 5
     reference = codec.decode_frame(payload)
