@@ -5,7 +5,8 @@ this module decides what is seen. ``Views`` keeps the last pose of every display
 (``kites/display/<client>/camera``) and which clients are alive (liveliness
 ``kites/alive/display/<client>``). Only a live client's camera counts, so a browser that
 closes (its token goes) stops hiding kites at once; with no live camera, everything is seen,
-so a plain subscriber or a viewer that publishes no camera always gets the full rate.
+so a plain subscriber or a viewer that publishes no camera gets every moving kite at the full
+rate (kites at rest are slowed all the same: that is ``sim.worker``'s, not a view's).
 
     views = Views()
     views.camera("v1-0", codec.decode_camera(payload))

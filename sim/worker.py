@@ -54,7 +54,8 @@ Decisions:
   frames at ``rest_fps``) at ``rest_fps`` (10), the slower of the two when both hold; every other
   kite at ``fps``. A kite is sent when its own frame period has passed since its last
   frame, so one that comes into view goes out in the very next frame. With no live camera
-  every kite is seen: a plain subscriber or a viewer without cameras gets the full rate.
+  every kite is seen: a plain subscriber or a viewer without cameras gets every moving kite at
+  the full rate, and kites at rest at ``rest_fps`` (what they lose is under a frame's quantum).
   Sequence numbers count frames sent, so a skipped frame is not a loss. A frame carries what
   drawing needs (positions, 1 mm dpcm8; sequence number; sim and send times) and the ``time``
   of the wind it was computed in (``wind_time``: the wind applied before the frame's steps),

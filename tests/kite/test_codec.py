@@ -22,7 +22,7 @@ import pytest
 from kite import codec, keys
 from kite.codec import Rejected, Rejections
 from kite.flock import Flock
-from kite.spec import WIND_MAX, KiteSpec
+from kite.spec import SPEC_FIELDS, WIND_MAX, KiteSpec
 from tests.fuzz import payloads
 
 WIRE_MD = Path(__file__).resolve().parents[2] / "docs" / "wire.md"
@@ -802,3 +802,12 @@ def test_every_status_field_is_documented_with_its_unit():
     rows = {m.group(1): m.group(2) for m in re.finditer(r"^\| (`[^|]+`) \| [^|]+ \| ([^|]+) \|$", section, re.M)}
     documented = {name.strip("` ") for names in rows for name in names.split(",")}
     assert documented == {"v", *codec._STATUS_FIELDS}
+
+
+def test_every_spec_field_of_a_scene_entry_is_documented():
+    text = WIRE_MD.read_text()
+    section = text[text.index("### Scene entry\n") : text.index("### Control, replies\n")]
+    cells = re.findall(r"^\| ((?:`[a-z_]+`(?:, )?)+) \|", section, re.M)
+    documented = {name.strip("`") for cell in cells for name in cell.split(", ")}
+    assert set(SPEC_FIELDS) <= documented
+    assert documented - set(SPEC_FIELDS) == {"v", "kite", "worker", "site", "head", "heading", "spec"}

@@ -191,3 +191,26 @@ def test_out_of_range_spec_fields_raise_spec_error_naming_the_field(changes, fie
         KiteSpec(**changes)
     assert caught.value.field == field
     assert str(caught.value).startswith(f"{field}: ")
+
+
+@pytest.mark.parametrize("heading", [0.0, 0.7, -2.5])
+def test_the_rest_pose_and_the_pins_sit_where_docs_wire_md_puts_them(heading):
+    """docs/wire.md, "Where the points sit": point (r, c) at head + R(heading) (c dx, r dy - width / 2, 0)."""
+    from kite.flock import Flock
+
+    spec = KiteSpec(rows=3, cols=7)
+    head = np.array([1.0, -2.0, 2.5])
+    flock = Flock(spec, heads=[head], headings=[heading], dt=1e-3, dtype=np.float64)
+    r, c = np.divmod(np.arange(spec.n_points), spec.cols)
+    x = c * spec.length_m / (spec.cols - 1)
+    y = r * spec.width_m / (spec.rows - 1) - spec.width_m / 2
+    h = heading
+    documented = head + np.stack([x * math.cos(h) - y * math.sin(h), x * math.sin(h) + y * math.cos(h), 0 * x], 1)
+    np.testing.assert_allclose(flock.x[0], documented, atol=1e-12)
+    corners = documented[[0, (spec.rows - 1) * spec.cols]]
+    half = spec.width_m / 2
+    sideways = half * np.array([math.sin(h), -math.cos(h), 0.0])
+    np.testing.assert_allclose(corners, [head + sideways, head - sideways], atol=1e-12)
+    np.testing.assert_allclose(corners.mean(axis=0), head, atol=1e-12)  # the head: the middle of the pinned corners
+    assert build_topology(spec).pinned.tolist() == [0, (spec.rows - 1) * spec.cols]  # "head_corners"
+    np.testing.assert_allclose(flock.anchors[0], corners, atol=1e-12)

@@ -21,7 +21,7 @@ from bench.e2e import Client
 from kite import codec, keys
 from piece.cli import main
 from sim.view import look_at_wxyz
-from sim.worker import REST_FPS, UNSEEN_FPS
+from sim.worker import REST_FPS, REST_SPEED, UNSEEN_FPS
 from tests import fabric
 from tests.sim.workers import Watch, start_worker
 
@@ -165,9 +165,11 @@ def test_a_kite_at_rest_slows_down_and_a_moving_one_does_not(pairs, tmp_path):
     worker = start_worker(tmp_path, router.endpoint, "calm", scene)
     try:
         with Watch(router.endpoint, "calm") as watch:
-            watch.wait_status(lambda s: s.kites_at_rest == 1)
+            watch.wait_status(lambda s: s.kites_at_rest == 1)  # with no display connected at all
             rates = frame_rates(watch)
             assert 0.7 * REST_FPS <= rates.get("calm-1", 0) <= 1.3 * REST_FPS, rates
+            seqs = [f.seq for f in watch.frames["calm-1"]]
+            assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))  # a skipped frame uses no seq: no gaps
             # Dragged (a new anchor about every frame), it moves: frames go out as often as it moves.
             watch.frames.clear()
             start = time.monotonic()
@@ -223,3 +225,11 @@ def test_bad_frame_rates_are_one_line_naming_the_option_and_status_2(flag, value
     assert main(["sim", "--scene", str(scene), "--name", "w", flag, value]) == 2
     err = capsys.readouterr().err
     assert err.startswith(f"kites sim: {flag}: must be a number of frames/s in (0, 1000]") and err.count("\n") == 1
+
+
+def test_wire_md_gives_the_rates_the_worker_uses():
+    text = (fabric.ROOT / "docs" / "wire.md").read_text()
+    section = text[text.index("### Frame rates\n") : text.index("### Status\n")]
+    for name, rate in (("fps", FPS), ("rest", REST_FPS), ("unseen", UNSEEN_FPS)):
+        assert f"| `{name}` | {rate:g} |" in section, name
+    assert f"`rest_speed` ({REST_SPEED * 100:g} cm/s)" in section
