@@ -244,9 +244,31 @@ def encode_wind(velocity, origin: str = "", time: float = 0.0) -> bytes:
     return _pack({"velocity": [float(c) for c in velocity], "origin": origin, "time": float(time)})
 
 
+WIND_FIELDS = ("v", "velocity", "origin", "time")
+
+
 def decode_wind(payload) -> Wind:
+    """The wind; a field it does not know is refused (``unknown-field``), so what is stored is what is flown.
+
+    A wind is stored and handed to every worker that starts later: a field some newer sender
+    means and this reader would drop cannot pass silently, so it changes ``v`` instead.
+    """
     d = _unpack(payload)
-    return Wind(_vector(d, "velocity", 3, WIND_MAX), _text(d, "origin"), _number(d, "time", 0, 1e11, True) or 0.0)
+    wind = Wind(_vector(d, "velocity", 3, WIND_MAX), _text(d, "origin"), _number(d, "time", 0, 1e11, True) or 0.0)
+    unknown = sorted(str(name)[:40] for name in d if name not in WIND_FIELDS)
+    if unknown:
+        raise Rejected("unknown-field", f"{', '.join(unknown[:5])}: a wind has only {', '.join(WIND_FIELDS[1:])}")
+    return wind
+
+
+def wind_deleted() -> Rejected:
+    """What every receiver of ``kites/wind`` counts a delete as: the wind is replaced, never deleted.
+
+    Workers fly on in the last wind whatever happens to the key, so a delete that emptied the
+    storage would only make a worker that starts later fly in its scene's wind while the others
+    fly in the last one. To calm every kite, put a wind of (0, 0, 0).
+    """
+    return Rejected("delete", "the wind is only ever replaced: put a calm wind (0, 0, 0) instead")
 
 
 # -- frames ----------------------------------------------------------------------------------

@@ -9,8 +9,9 @@ own: a subscriber and a queryable on each key expression of ``kite.keys.STORED``
   reason (``Rejections``) and dropped: it never replaces the good value already stored.
   A PUT older than the stored value (by its Zenoh timestamp) is dropped as stale, and a new
   key beyond ``MAX_VALUES`` as full.
-- A DELETE removes every stored key its key expression includes (so ``delete("kites/scene/**")``
-  clears the scene).
+- A DELETE removes every stored scene entry its key expression includes (so
+  ``delete("kites/scene/**")`` clears the scene). It never removes the wind: a delete that
+  includes ``kites/wind`` leaves the stored wind and is counted (``codec.wind_deleted``).
 - A query gets one reply per stored key that intersects its key expression, with the payload,
   encoding and timestamp the value arrived with.
 
@@ -196,8 +197,9 @@ class Storage:
         self._writer.start()
         try:
             for expr in keys.STORED:
-                self._declared.append(self.session.declare_subscriber(expr, self._on_sample))
-                answer = functools.partial(self._on_query, zenoh.KeyExpr(expr))
+                own = zenoh.KeyExpr(expr)
+                self._declared.append(self.session.declare_subscriber(expr, functools.partial(self._on_sample, own)))
+                answer = functools.partial(self._on_query, own)
                 # complete: this storage holds every value under its key expressions
                 self._declared.append(self.session.declare_queryable(expr, answer, complete=True))
         except BaseException:
@@ -220,11 +222,11 @@ class Storage:
 
     # -- zenoh callbacks (zenoh's threads) --
 
-    def _on_sample(self, sample: zenoh.Sample) -> None:
+    def _on_sample(self, own: zenoh.KeyExpr, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
         try:
             if sample.kind == zenoh.SampleKind.DELETE:
-                self._delete(sample.key_expr)
+                self._delete(own, sample.key_expr)
             else:
                 self._put(key, sample)
         except Exception:  # a bug here must not take the router down
@@ -251,9 +253,13 @@ class Storage:
             self._dirty = True
             self._wake.notify()
 
-    def _delete(self, expr: zenoh.KeyExpr) -> None:
+    def _delete(self, own: zenoh.KeyExpr, expr: zenoh.KeyExpr) -> None:
+        """A delete of ``expr`` as the subscriber on ``own`` got it (one delete of ``kites/**`` reaches each)."""
+        if own.includes(keys.WIND):
+            self.rejections.add(keys.WIND, codec.wind_deleted())
+            return
         with self._wake:
-            gone = [key for key in self._values if expr.includes(key)]
+            gone = [key for key in self._values if own.includes(key) and expr.includes(key)]
             for key in gone:
                 del self._values[key]
             if gone:

@@ -63,8 +63,9 @@ Decisions:
 - **Wind.** The scene's wind until the storage says otherwise: at start the worker subscribes
   to ``kites/wind`` and then gets it from the storage (so no change can fall between the
   two), and applies what it gets before it reports ready. A live sample always wins over a
-  stored reply still in flight. Bad wind samples are counted per key and reason (status
-  ``rejected``) and the kites fly on in the last good wind, also while the router is away.
+  stored reply still in flight. Bad wind samples, and deletes of the wind
+  (``codec.wind_deleted``), are counted per key and reason (status ``rejected``) and the kites
+  fly on in the last good wind, also while the router is away.
   A person moving the wind wand should feel it at once (the floor: p99 <= 5 ms from the put
   to the kites on loopback), but drained once a frame a wind waited up to a frame period
   (16.7 ms). So the wind subscriber's callback only queues the sample (a bounded deque, the
@@ -537,7 +538,7 @@ class Worker:
     def _on_wind(self, sample: zenoh.Sample) -> None:
         """Apply a live wind at once (between steps: this runs on the loop thread) and time it."""
         if sample.kind != zenoh.SampleKind.PUT:
-            return  # a deleted wind leaves the kites in the last one
+            raise codec.wind_deleted()  # counted; the kites fly on in the last wind
         wind = codec.decode_wind(sample.payload.to_bytes())
         self._wind_query = None  # a live wind is newer than whatever the storage answers
         self._apply_wind(wind)

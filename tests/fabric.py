@@ -34,10 +34,10 @@ class Router(NamedTuple):
 
 
 class Sample:
-    """What a Zenoh callback reads of a sample (its key and payload bytes): for driving a callback directly."""
+    """What a Zenoh callback reads of a sample (key, kind, payload bytes): for driving a callback directly."""
 
-    def __init__(self, key: str, payload: bytes):
-        self.key_expr, self._payload = key, payload
+    def __init__(self, key: str, payload: bytes, kind: zenoh.SampleKind = zenoh.SampleKind.PUT):
+        self.key_expr, self._payload, self.kind = key, payload, kind
 
     @property
     def payload(self):

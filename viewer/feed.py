@@ -260,7 +260,7 @@ class Feed:
 
     def _on_wind(self, sample: zenoh.Sample) -> None:
         if sample.kind != zenoh.SampleKind.PUT:
-            return
+            raise codec.wind_deleted()  # counted; the wand keeps the last wind, as the workers do
         wind = codec.decode_wind(sample.payload.to_bytes())
         with self.lock:
             self.wind, self.wind_fresh = wind, True

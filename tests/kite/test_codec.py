@@ -348,6 +348,14 @@ def test_wind_other_fields_are_checked():
     assert reason(codec.decode_wind, packed(velocity=[1, 2, 3], time=True)) == "field:time"
 
 
+def test_a_wind_with_a_field_it_does_not_have_is_refused():
+    with pytest.raises(Rejected, match="unknown-field: gust, turbulence"):
+        codec.decode_wind(packed(velocity=[1, 2, 3], turbulence=0.2, gust=4.0))
+    assert reason(codec.decode_wind, packed(velocity=[1, 2, 3], turbulence=0.2)) == "unknown-field"
+    assert reason(codec.decode_wind, packed(speed=3, turbulence=0.2)) == "field:velocity"  # what is wrong comes first
+    assert codec.wind_deleted().reason == "delete"
+
+
 FRAME_FIELDS = ("worker", "kite", "seq", "t_sim", "t_send", "wind_time", "rows", "cols", "enc")
 
 

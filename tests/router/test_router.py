@@ -66,6 +66,33 @@ def test_a_bad_or_stale_wind_does_not_replace_the_stored_one(router, tmp_path):
         assert f"dropped a message on kites/wind: {reason}" in err
 
 
+def test_a_wind_with_a_field_it_does_not_have_is_refused_not_stored(router, tmp_path):
+    good = codec.encode_wind((2.0, 0.0, 0.0), "good", 1.7e9)
+    with fabric.client(router.endpoint) as session:
+        put_and_settle(session, [(keys.WIND, good)], 0)
+        extra = codec.encode_map({"velocity": [5.0, 0.0, 0.0], "origin": "new", "gust_s": 3.0})
+        put_and_settle(session, [(keys.WIND, extra)], 1)
+        assert fabric.get_all(session, keys.WIND) == {keys.WIND: good}
+    assert "dropped a message on kites/wind: unknown-field: gust_s" in fabric.router_output(tmp_path, router.port)[1]
+
+
+def test_a_delete_never_takes_the_wind_away_and_is_counted(router, tmp_path):
+    good = codec.encode_wind((0.0, 3.0, 0.0), "good", 1.7e9)
+    entry = codec.encode_map({"kite": "a"})
+    with fabric.client(router.endpoint) as session:
+        put_and_settle(session, [(keys.WIND, good), (keys.scene("a"), entry)], 0)
+        session.delete(keys.WIND)
+        put_and_settle(session, [], 1)
+        assert fabric.get_all(session, keys.WIND) == {keys.WIND: good}
+        session.delete("kites/**")  # takes every scene entry (the probe's too), never the wind
+        fabric.wait_until(lambda: not fabric.get_all(session, keys.SCENE_ALL))
+        assert fabric.get_all(session, "kites/**") == {keys.WIND: good}
+    err = fabric.router_output(tmp_path, router.port)[1]
+    assert "dropped a message on kites/wind: delete: the wind is only ever replaced" in err
+    fabric.stop(router.proc)  # and what the state file keeps
+    assert set(load_state(tmp_path / "router.msgpack")) == {keys.WIND}
+
+
 def test_scene_entries_are_listed_under_the_scene_wildcard_and_deleted_by_it(router):
     entries = {keys.scene(name): codec.encode_map({"rows": 5, "cols": 50, "name": name}) for name in ("a", "b-2")}
     with fabric.client(router.endpoint) as session:

@@ -138,19 +138,24 @@ BAD_WINDS = [
     ("shape", msgpack.packb({"v": 1, "velocity": [1.0, 2.0]})),
     ("field:velocity", msgpack.packb({"v": 1, "velocity": "a gale"})),
     ("not-msgpack", b"\xc1\xc1 not msgpack"),
+    ("unknown-field", msgpack.packb({"v": 1, "velocity": [5.0, 0.0, 0.0], "gust": 9.0})),
 ]
 
 
 def test_bad_winds_are_counted_and_the_kites_fly_on(sky):
+    good = codec.encode_wind((1.0, 1.0, 0.0), "test", time.time())
     with fabric.client(sky.router.endpoint) as session:
-        put_wind(session, (1.0, 1.0, 0.0))
+        session.put(keys.WIND, good)
         before = sky.watch.wait_status(lambda s: s.wind == (1.0, 1.0, 0.0))
         seq = sky.watch.wait_frame("kite-1").seq
         expected = dict(rejected(before, keys.WIND))
         for reason, payload in BAD_WINDS:
             session.put(keys.WIND, payload)
             expected[reason] = expected.get(reason, 0) + 1
+        session.delete(keys.WIND)  # refused like a bad put: the wind is only ever replaced
+        expected["delete"] = expected.get("delete", 0) + 1
         status = sky.watch.wait_status(lambda s: rejected(s, keys.WIND) == expected)
+        assert fabric.get_all(session, keys.WIND) == {keys.WIND: good}  # the storage kept it too
     assert status.wind == (1.0, 1.0, 0.0)  # the last good wind
     assert status.guard_events == 0
     later = sky.watch.wait_frame("kite-1", lambda f: f.seq > seq + 30)

@@ -8,6 +8,7 @@ import math
 import msgpack
 import numpy as np
 import pytest
+import zenoh
 
 from kite import codec, keys
 from kite.spec import KiteSpec
@@ -77,3 +78,13 @@ def test_a_frame_whose_header_the_codec_refuses_is_counted_and_never_kept(change
     feed._guard(keys.FRAMES_ALL, feed._on_frame)(Sample(key, _frame()))
     assert feed.frames_received == 1 and feed.latest["k1"].seq == 3
     assert np.isfinite(codec.decode_frame(feed.latest["k1"].payload).positions).all()
+
+
+def test_the_viewer_counts_a_delete_of_the_wind_and_keeps_the_last_wind():
+    feed = Feed(session=None)
+    on_wind = feed._guard(keys.WIND, feed._on_wind)
+    on_wind(Sample(keys.WIND, codec.encode_wind((1.0, 2.0, 0.0), "test", 1.7e9)))
+    on_wind(Sample(keys.WIND, b"", zenoh.SampleKind.DELETE))
+    on_wind(Sample(keys.WIND, codec.encode_map({"velocity": [0.0, 0.0, 0.0], "gust": 2.0})))
+    assert feed.rejections.as_dict() == {keys.WIND: {"delete": 1, "unknown-field": 1}}
+    assert feed.take_wind() == codec.Wind((1.0, 2.0, 0.0), "test", 1.7e9)
