@@ -4,7 +4,9 @@ real), the blow-up guard, precision, grabbing a kite's head, and the automatic s
 
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
 
 import numba
 import numpy as np
@@ -534,7 +536,10 @@ def test_auto_dt_for_backward_euler_is_the_papers_5_ms():
 
 def test_verlet_at_auto_dt_flies_the_default_kite_in_wind_without_guard_events():
     flock = Flock(KiteSpec(), heads=[(0, 0, 10.0)], integrator="verlet", dt="auto", wind=(5.0, 1.0, 2.0))
-    assert flock.dt == pytest.approx(0.85 * 0.646e-3, rel=0.01)  # FACTS.md: Verlet's limit is 0.64 ms
+    # the stable step `kites bench accuracy` bisected on the flying kite: 0.646 ms
+    accuracy = json.loads((Path(__file__).resolve().parents[2] / "docs" / "bench" / "accuracy.json").read_text())
+    measured = accuracy["summary"]["verlet"]["max_stable_dt"]
+    assert flock.dt == pytest.approx(0.85 * measured, rel=0.01)
     for _ in range(4):
         flock.step(int(round(0.25 / flock.dt)))
     assert flock.counts.events[0] == 0 and np.all(np.isfinite(flock.x))
