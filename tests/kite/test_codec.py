@@ -815,7 +815,21 @@ def test_every_status_field_is_documented_with_its_unit():
 def test_every_spec_field_of_a_scene_entry_is_documented():
     text = WIRE_MD.read_text()
     section = text[text.index("### Scene entry\n") : text.index("### Control, replies\n")]
-    cells = re.findall(r"^\| ((?:`[a-z_]+`(?:, )?)+) \|", section, re.M)
+    cells = re.findall(r"^\| ((?:`[a-z_0-9]+`(?:, )?)+) \|", section, re.M)
     documented = {name.strip("`") for cell in cells for name in cell.split(", ")}
     assert set(SPEC_FIELDS) <= documented
     assert documented - set(SPEC_FIELDS) == {"v", "kite", "worker", "site", "head", "heading", "spec"}
+
+
+def test_every_field_a_frame_carries_is_documented(flown):
+    text = WIRE_MD.read_text()
+    section = text[text.index("### Frame\n") : text.index("**Which wind.**")]
+    cells = re.findall(r"^\| ((?:`[a-z_0-9]+`(?:, )?)+) \|", section, re.M)
+    documented = {name.strip("`") for cell in cells for name in cell.split(", ")}
+    for encoding in codec.ENCODINGS:
+        sent = [
+            frame_payload(flown, encoding=encoding),
+            *codec.encode_frame_segments("w1", "k1", 7, 1.5, 1.7e9, 5, 50, flown, 2, encoding),
+        ]
+        for payload in sent:
+            assert set(fields(payload)) <= documented, set(fields(payload)) - documented
