@@ -1,5 +1,9 @@
 """The wire format: every payload Kites sends, as msgpack maps with a version field ``v``.
 
+``v`` is 1 for every payload but frames, which are at 2 (``FRAME_VERSION``: ``wind_time``
+was added); a frame of v 1 is still read, with ``wind_time`` None. A decoder refuses any
+other version.
+
 Encoders take plain values and return bytes; decoders take bytes and return a frozen
 dataclass, or raise ``Rejected(reason)`` with a short reason code (``not-msgpack``,
 ``version``, ``field:<name>``, ``non-finite:<name>``, ``range:<name>``, ``shape``, ...).
@@ -36,9 +40,11 @@ returns them; a whole frame has seg 0, nseg 1, col0 0, kite_cols 0).
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from collections import Counter
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import msgpack
@@ -49,7 +55,9 @@ from kite import keys
 from kite.keys import NAME_PATTERN
 from kite.spec import WIND_MAX
 
-VERSION = 1
+VERSION = 1  # of every payload but frames
+FRAME_VERSION = 2  # frames: 2 added wind_time; a frame of v 1 (before it) is still read, without it
+FRAME_VERSIONS = (1, FRAME_VERSION)
 MAX_PAYLOAD = 4 << 20  # bytes: nothing we send comes near this
 MAX_POINTS = 100_000
 POSITION_LIMIT = 1e4  # m: anything farther from the origin is a broken frame
@@ -119,11 +127,11 @@ class Rejections:
 # -- primitives ----------------------------------------------------------------------------
 
 
-def _pack(fields: dict) -> bytes:
-    return msgpack.packb({"v": VERSION, **fields}, use_bin_type=True)
+def _pack(fields: dict, version: int = VERSION) -> bytes:
+    return msgpack.packb({"v": version, **fields}, use_bin_type=True)
 
 
-def _unpack(payload) -> dict:
+def _unpack(payload, versions: tuple[int, ...] = (VERSION,)) -> dict:
     raw = bytes(payload)
     if len(raw) > MAX_PAYLOAD:
         raise Rejected("too-large", f"{len(raw)} bytes")
@@ -134,8 +142,8 @@ def _unpack(payload) -> dict:
     if not isinstance(data, dict):
         raise Rejected("not-a-map", type(data).__name__)
     version = data.get("v")
-    if type(version) is not int or version != VERSION:  # not True or 1.0, which equal 1
-        raise Rejected("version", f"expected v={VERSION}, got {version!r}")
+    if type(version) is not int or version not in versions:  # not True or 1.0, which equal 1
+        raise Rejected("version", f"expected v={' or '.join(map(str, versions))}, got {repr(version)[:20]}")
     return data
 
 
@@ -191,11 +199,35 @@ def _name(data: dict, name: str, optional: bool = False) -> str | None:
     return value
 
 
-def _text(data: dict, name: str, limit: int = 200) -> str:
-    value = _field(data, name, str, optional=True) or ""
+def _text(data: dict, name: str, limit: int = 200, optional: bool = True) -> str:
+    value = _field(data, name, str, optional) or ""
     if len(value) > limit:
         raise Rejected(f"range:{name}", f"longer than {limit} characters")
     return value
+
+
+def _name_or_empty(data: dict, name: str) -> str:
+    value = _text(data, name, 64)
+    if value and not NAME_PATTERN.fullmatch(value):
+        raise Rejected(f"field:{name}", f"{value[:40]!r} is not [A-Za-z0-9_-]{{1,64}}")
+    return value
+
+
+def _count(data: dict, name: str) -> int:
+    value = _field(data, name, int)
+    if not 0 <= value < 2**63:
+        raise Rejected(f"range:{name}", repr(value))
+    return value
+
+
+def _names(data: dict, name: str, limit: int) -> tuple[str, ...]:
+    value = _field(data, name, list)
+    if len(value) > limit:
+        raise Rejected("shape", f"{name} has {len(value)} entries, at most {limit}")
+    for entry in value:
+        if not isinstance(entry, str) or not NAME_PATTERN.fullmatch(entry):
+            raise Rejected(f"field:{name}", f"{str(entry)[:40]!r} is not [A-Za-z0-9_-]{{1,64}}")
+    return tuple(value)
 
 
 # -- wind ------------------------------------------------------------------------------------
@@ -212,24 +244,50 @@ def encode_wind(velocity, origin: str = "", time: float = 0.0) -> bytes:
     return _pack({"velocity": [float(c) for c in velocity], "origin": origin, "time": float(time)})
 
 
+WIND_FIELDS = ("v", "velocity", "origin", "time")
+
+
 def decode_wind(payload) -> Wind:
+    """The wind; a field it does not know is refused (``unknown-field``), so what is stored is what is flown.
+
+    A wind is stored and handed to every worker that starts later: a field some newer sender
+    means and this reader would drop cannot pass silently, so it changes ``v`` instead.
+    """
     d = _unpack(payload)
-    return Wind(_vector(d, "velocity", 3, WIND_MAX), _text(d, "origin"), _number(d, "time", 0, 1e11, True) or 0.0)
+    wind = Wind(_vector(d, "velocity", 3, WIND_MAX), _text(d, "origin"), _number(d, "time", 0, 1e11, True) or 0.0)
+    unknown = sorted(str(name)[:40] for name in d if name not in WIND_FIELDS)
+    if unknown:
+        raise Rejected("unknown-field", f"{', '.join(unknown[:5])}: a wind has only {', '.join(WIND_FIELDS[1:])}")
+    return wind
+
+
+def wind_deleted() -> Rejected:
+    """What every receiver of ``kites/wind`` counts a delete as: the wind is replaced, never deleted.
+
+    Workers fly on in the last wind whatever happens to the key, so a delete that emptied the
+    storage would only make a worker that starts later fly in its scene's wind while the others
+    fly in the last one. To calm every kite, put a wind of (0, 0, 0).
+    """
+    return Rejected("delete", "the wind is only ever replaced: put a calm wind (0, 0, 0) instead")
 
 
 # -- frames ----------------------------------------------------------------------------------
 
 
 @dataclass(frozen=True)
-class Frame:
+class FrameHeader:
+    """What a frame says besides its positions: enough to count, time and place it (``decode_frame_header``)."""
+
     worker: str
     kite: str
-    seq: int  # per kite, +1 a frame
+    seq: int  # per kite, +1 a frame sent
     t_sim: float  # s of simulated time
     t_send: float  # unix seconds at the sender
+    # The ``time`` of the wind (kites/wind) the frame was computed in; 0 if that wind carried
+    # none; None in the scene's own wind (no wind received), and in a frame of v 1.
+    wind_time: float | None
     rows: int
     cols: int
-    positions: np.ndarray  # (rows * cols, 3) float32, m
     encoding: str
     nbytes: int  # size on the wire
     # A segment (``encode_frame_segments``) carries columns [col0, col0 + cols) of a kite ``kite_cols`` long.
@@ -237,6 +295,16 @@ class Frame:
     nseg: int = 1
     col0: int = 0
     kite_cols: int = 0  # 0 in a whole frame: the kite is ``cols`` long
+
+    @property
+    def segmented(self) -> bool:
+        """Whether this is one segment of a frame sent in segments (even a single one)."""
+        return self.kite_cols > 0
+
+
+@dataclass(frozen=True)
+class Frame(FrameHeader):
+    positions: np.ndarray = dataclasses.field(kw_only=True)  # (rows * cols, 3) float32, m
 
 
 @njit(cache=True, nogil=True)
@@ -342,13 +410,15 @@ def encode_frame(
     positions: np.ndarray,
     encoding: str = "dpcm8",
     quantum: float = DEFAULT_QUANTUM,
+    wind_time: float | None = None,
 ) -> bytes:
-    """positions: (rows * cols, 3), m."""
+    """positions: (rows * cols, 3), m; ``wind_time``: ``Frame.wind_time``."""
     p = np.asarray(positions, np.float64).reshape(rows, cols, 3)
     head = {"worker": worker, "kite": kite, "seq": int(seq), "t_sim": float(t_sim), "t_send": float(t_send),
-            "rows": int(rows), "cols": int(cols), "enc": encoding}  # fmt: skip
+            "wind_time": None if wind_time is None else float(wind_time), "rows": int(rows), "cols": int(cols),
+            "enc": encoding}  # fmt: skip
     if encoding == "f32":
-        return _pack({**head, "pos": p.astype("<f4").tobytes()})
+        return _pack({**head, "pos": p.astype("<f4").tobytes()}, FRAME_VERSION)
     if encoding != "dpcm8":
         raise ValueError(f"encoding: must be one of {', '.join(ENCODINGS)}, got {encoding!r}")
     origin = p[0, 0].copy()
@@ -358,23 +428,54 @@ def encode_frame(
     if n_ext < 0:
         raise ValueError(f"positions: must be finite and within 2**28 quanta ({quantum:g} m) of point 0")
     fields = {"q": float(quantum), "origin": origin.tolist(), "res": res.tobytes(), "ext": ext[:n_ext].tobytes()}
-    return _pack({**head, **fields})
+    return _pack({**head, **fields}, FRAME_VERSION)
 
 
-def decode_frame(payload) -> Frame:
-    raw = bytes(payload)
-    d = _unpack(raw)
+def _frame_header(d: dict, nbytes: int) -> FrameHeader:
     worker, kite = _name(d, "worker"), _name(d, "kite")
     seq = _field(d, "seq", int)
     if seq < 0:
         raise Rejected("range:seq", repr(seq))
     t_sim, t_send = _number(d, "t_sim", 0, 1e12), _number(d, "t_send", 0, 1e11)
+    wind_time = None
+    if d["v"] >= 2:
+        if "wind_time" not in d:
+            raise Rejected("field:wind_time", "missing (nil says the scene's own wind)")
+        wind_time = _number(d, "wind_time", 0, 1e11, optional=True)
     rows, cols = _field(d, "rows", int), _field(d, "cols", int)
     if rows < 2 or cols < 3 or rows * cols > MAX_POINTS:
         raise Rejected("shape", f"{rows} x {cols} points")
-    n = rows * cols * 3
     enc = _field(d, "enc", str)
-    if enc == "f32":
+    if enc not in ENCODINGS:
+        raise Rejected("field:enc", f"{enc[:20]!r} is not one of {', '.join(ENCODINGS)}")
+    seg, nseg, col0, kite_cols = 0, 1, 0, 0
+    if "nseg" in d:
+        seg, nseg, col0, kite_cols = (_field(d, name, int) for name in ("seg", "nseg", "col0", "kite_cols"))
+        if not (1 <= nseg <= MAX_SEGMENTS and 0 <= seg < nseg and 0 <= col0 and col0 + cols <= kite_cols):
+            raise Rejected("range:seg", f"segment {seg} of {nseg}, columns {col0}+{cols} of {kite_cols}")
+        if rows * kite_cols > MAX_POINTS:
+            raise Rejected("shape", f"{rows} x {kite_cols} points")
+    return FrameHeader(worker, kite, seq, t_sim, t_send, wind_time, rows, cols, enc, nbytes, seg, nseg, col0,
+                       kite_cols)  # fmt: skip
+
+
+def decode_frame_header(payload) -> FrameHeader:
+    """A frame's header, every field checked as ``decode_frame`` checks it, without decoding the positions.
+
+    About 2 us: cheap enough for a callback that sees every frame (to count arrivals, losses and
+    latency) while positions are decoded only for the frames that are drawn.
+    """
+    raw = bytes(payload)
+    return _frame_header(_unpack(raw, FRAME_VERSIONS), len(raw))
+
+
+def decode_frame(payload) -> Frame:
+    raw = bytes(payload)
+    d = _unpack(raw, FRAME_VERSIONS)
+    head = _frame_header(d, len(raw))
+    rows, cols = head.rows, head.cols
+    n = rows * cols * 3
+    if head.encoding == "f32":
         pos = _field(d, "pos", bytes)
         if len(pos) != 4 * n:
             raise Rejected("shape", f"pos has {len(pos)} bytes, expected {4 * n}")
@@ -383,7 +484,7 @@ def decode_frame(payload) -> Frame:
             raise Rejected("non-finite:pos")
         if np.abs(positions).max() > POSITION_LIMIT:
             raise Rejected("range:pos", f"a point beyond {POSITION_LIMIT:g} m")
-    elif enc == "dpcm8":
+    else:
         quantum = _number(d, "q", 1e-6, 1.0)
         origin = np.array(_vector(d, "origin", 3, POSITION_LIMIT))
         res, ext = _field(d, "res", bytes), _field(d, "ext", bytes)
@@ -401,16 +502,7 @@ def decode_frame(payload) -> Frame:
             )
         if status == -2:
             raise Rejected("range:pos", f"a point beyond {POSITION_LIMIT:g} m")
-    else:
-        raise Rejected("field:enc", f"{str(enc)[:20]!r} is not one of {', '.join(ENCODINGS)}")
-    seg, nseg, col0, kite_cols = 0, 1, 0, 0
-    if "nseg" in d:
-        seg, nseg, col0, kite_cols = (_field(d, name, int) for name in ("seg", "nseg", "col0", "kite_cols"))
-        if not (1 <= nseg <= MAX_SEGMENTS and 0 <= seg < nseg and 0 <= col0 and col0 + cols <= kite_cols):
-            raise Rejected("range:seg", f"segment {seg} of {nseg}, columns {col0}+{cols} of {kite_cols}")
-        if rows * kite_cols > MAX_POINTS:
-            raise Rejected("shape", f"{rows} x {kite_cols} points")
-    return Frame(worker, kite, seq, t_sim, t_send, rows, cols, positions, enc, len(raw), seg, nseg, col0, kite_cols)
+    return Frame(**vars(head), positions=positions)
 
 
 def segment_columns(cols: int, segments: int) -> list[tuple[int, int]]:
@@ -433,6 +525,7 @@ def encode_frame_segments(
     segments: int,
     encoding: str = "dpcm8",
     quantum: float = DEFAULT_QUANTUM,
+    wind_time: float | None = None,
 ) -> list[bytes]:
     """One frame as ``segments`` payloads, each a frame of its own columns (at least 3) that decodes alone.
 
@@ -445,7 +538,7 @@ def encode_frame_segments(
     out = []
     for i, (c0, c1) in enumerate(segment_columns(cols, segments)):
         part = encode_frame(worker, kite, seq, t_sim, t_send, rows, c1 - c0, p[:, c0:c1].reshape(-1, 3), encoding,
-                            quantum)  # fmt: skip
+                            quantum, wind_time)  # fmt: skip
         fields = msgpack.unpackb(part, raw=False)
         fields.update(seg=i, nseg=segments, col0=c0, kite_cols=cols)
         out.append(msgpack.packb(fields, use_bin_type=True))
@@ -495,19 +588,216 @@ def decode_imagery(payload) -> Imagery:
 
 # -- what a worker reports ----------------------------------------------------------------------
 
-
-def encode_status(**fields) -> bytes:
-    """A worker's status: a flat map; see the README's key space page for the fields."""
-    return _pack(fields)
+MAX_LISTED = 10_000  # names a status lists (kites, cameras): as many kites as a scene may fly
+MAX_REJECTED_KEYS = 2 * MAX_COUNTED_KEYS + 1  # what Rejections.as_dict can hold
 
 
-def decode_status(payload) -> dict:
+@dataclass(frozen=True)
+class FrameRates:
+    """frames/s a worker sends a kite at: seen and moving, unseen by every live camera, at rest."""
+
+    full: float
+    unseen: float
+    rest: float
+
+
+@dataclass(frozen=True)
+class WindLatency:
+    """ms from a wind's ``time`` to its application by the worker, over its last timestamped winds."""
+
+    p50: float | None  # None until a timestamped wind has been applied
+    p99: float | None
+    max: float | None
+    n: int  # winds summarized
+
+
+@dataclass(frozen=True)
+class GuardCount:
+    """One kite's guard counters (``kite.flock.GuardCounts``), totals since the worker started."""
+
+    events: int  # step calls in which the kite failed the check at full dt
+    unrecovered: int  # step calls after which it was frozen at its last good state
+
+
+@dataclass(frozen=True, kw_only=True)
+class Status(Mapping):
+    """A worker's report on ``kites/sim/<worker>/status``, every 0.5 s; rates are over that window.
+
+    Every field is on the wire, under its own name; docs/wire.md gives each its unit. It also
+    reads as the mapping it is on the wire (``status["lag_s"]``), for readers that index it so.
+    """
+
+    worker: str
+    site: str  # where the worker runs, free text, "" if not said
+    t: float  # s of sim time
+    t_send: float  # unix s at the sender
+    kites: tuple[str, ...]  # the kites it flies
+    dt: float  # s, the finest step of its flocks (0 without kites)
+    integrator: str
+    fps: float  # frames/s of a kite sent at the full rate
+    encoding: str  # of its frames: one of ENCODINGS
+    segments: int  # frames go out in this many segments (1: whole)
+    steps_per_s: float  # flock steps a second (each steps all of a flock's kites)
+    kite_steps_per_s: float
+    realtime_factor: float  # s of sim time flown per s of wall time
+    step_cost_ms: float  # per frame, all flocks
+    publish_cost_ms: float  # per frame, encoding and putting every kite's frame
+    frame_budget_ms: float  # one frame period
+    load: float  # fraction of wall time the loop was busy
+    lag_s: float  # how late the last frame started, at most 0.1
+    lag_max_s: float  # the latest over the window
+    behind: bool  # time was given up in this window: the kites fly in slow motion
+    dropped_s: float  # s of wall time given up, in total
+    guard_events: int  # totals since the worker started
+    unrecovered: int
+    guard: dict[str, GuardCount]  # the kites the guard ever caught
+    frames_sent: int
+    anchors: int  # anchors applied
+    kites_added: int
+    kites_removed: int
+    wind: tuple[float, float, float]  # m/s, the wind it flies in
+    wind_applied: int  # live wind samples applied
+    wind_latency_ms: WindLatency
+    connected: bool  # to a router
+    reconnects: int
+    rejected: dict[str, dict[str, int]]  # key (or key shape) -> reason -> messages dropped
+    rejected_total: int
+    frame_rates: FrameRates
+    rest_speed: float  # m/s: a kite whose points are all slower is at rest
+    cameras: tuple[str, ...]  # the display clients whose camera counts
+    kites_unseen: int  # at the last frame
+    kites_at_rest: int
+    frames_skipped: int  # kite frames left out (unseen or at rest), in total
+
+    def __getitem__(self, name: str):
+        if name not in _STATUS_FIELDS:
+            raise KeyError(name)
+        return getattr(self, name)
+
+    def __iter__(self):
+        return iter(_STATUS_FIELDS)
+
+    def __len__(self) -> int:
+        return len(_STATUS_FIELDS)
+
+
+_STATUS_FIELDS = tuple(f.name for f in dataclasses.fields(Status))
+
+
+def _positive_rate(data: dict, name: str) -> float:
+    value = _number(data, name, 0.0, 1000.0)
+    if value == 0:
+        raise Rejected(f"range:{name}", "0 frames/s")
+    return value
+
+
+def _latency(data: dict, name: str) -> float | None:
+    return _number(data, name, -1e12, 1e12, optional=True)  # across machines a sender's clock may run ahead
+
+
+def _record(data: dict, name: str, kind, read):
+    """A nested map of ``kind``'s fields, each read by ``read(map, field)``; a reason names ``name.field``."""
+    inner = _field(data, name, dict)
+    try:
+        return kind(**{f.name: read(inner, f.name) for f in dataclasses.fields(kind)})
+    except Rejected as e:
+        what, _, field_name = e.reason.partition(":")
+        raise Rejected(f"{what}:{name}.{field_name}" if field_name else e.reason, e.detail) from None
+
+
+def _guard(data: dict, name: str) -> dict[str, GuardCount]:
+    value = _field(data, name, dict)
+    if len(value) > MAX_LISTED:
+        raise Rejected("shape", f"{name} has {len(value)} kites, at most {MAX_LISTED}")
+    out = {}
+    for kite, counts in value.items():
+        if not (isinstance(kite, str) and NAME_PATTERN.fullmatch(kite) and isinstance(counts, dict)):
+            raise Rejected(f"field:{name}", f"{str(kite)[:40]!r}: expected a kite name and a map")
+        out[kite] = _record({name: counts}, name, GuardCount, _count)
+    return out
+
+
+def _rejected(data: dict, name: str) -> dict[str, dict[str, int]]:
+    value = _field(data, name, dict)
+    if len(value) > MAX_REJECTED_KEYS:
+        raise Rejected("shape", f"{name} has {len(value)} keys, at most {MAX_REJECTED_KEYS}")
+    out = {}
+    for key, reasons in value.items():
+        # A key is as long as its sender made it (an anchor for an invented kite): only the payload's size bounds it.
+        if not (isinstance(key, str) and isinstance(reasons, dict) and len(reasons) <= 1000):
+            raise Rejected(f"field:{name}", f"{str(key)[:40]!r}: expected a key and a map of reasons")
+        for why, n in reasons.items():
+            if not (isinstance(why, str) and type(n) is int and n >= 0):
+                raise Rejected(f"field:{name}", f"{key[:40]!r}: {str(why)[:40]!r}: {str(n)[:40]}")
+        out[key] = dict(reasons)
+    return out
+
+
+def _one_of(values):
+    def read(data: dict, name: str) -> str:
+        value = _field(data, name, str)
+        if value not in values:
+            raise Rejected(f"field:{name}", f"{value[:20]!r} is not one of {', '.join(values)}")
+        return value
+
+    return read
+
+
+def _segments(data: dict, name: str) -> int:
+    value = _field(data, name, int)
+    if not 1 <= value <= MAX_SEGMENTS:
+        raise Rejected(f"range:{name}", f"{value!r} not in [1, {MAX_SEGMENTS}]")
+    return value
+
+
+def _amount(data: dict, name: str) -> float:
+    return _number(data, name, 0.0, 1e12)
+
+
+def _flag(data: dict, name: str) -> bool:
+    return _field(data, name, bool)
+
+
+def _wind_latency(data: dict, name: str) -> WindLatency:
+    return _record(data, name, WindLatency, lambda m, f: _count(m, f) if f == "n" else _latency(m, f))
+
+
+# How each field of a status is read: every one required, checked for type, range and finiteness.
+_STATUS_READ = {
+    "worker": _name,
+    "site": lambda d, n: _text(d, n, optional=False),  # free text (``kites sim --site``)
+    "t": _amount,
+    "t_send": lambda d, n: _number(d, n, 0, 1e11),
+    "kites": lambda d, n: _names(d, n, MAX_LISTED),
+    "dt": lambda d, n: _number(d, n, 0.0, 10.0),
+    "integrator": lambda d, n: _text(d, n, 64, optional=False),
+    "fps": _positive_rate,
+    "encoding": _one_of(ENCODINGS),
+    "segments": _segments,
+    **dict.fromkeys(("steps_per_s", "kite_steps_per_s", "realtime_factor", "step_cost_ms", "publish_cost_ms",
+                     "frame_budget_ms", "load", "lag_s", "lag_max_s", "dropped_s", "rest_speed"), _amount),
+    **dict.fromkeys(("guard_events", "unrecovered", "frames_sent", "anchors", "kites_added", "kites_removed",
+                     "wind_applied", "reconnects", "rejected_total", "kites_unseen", "kites_at_rest",
+                     "frames_skipped"), _count),
+    "behind": _flag,
+    "connected": _flag,
+    "guard": _guard,
+    "wind": lambda d, n: _vector(d, n, 3, WIND_MAX),
+    "wind_latency_ms": _wind_latency,
+    "rejected": _rejected,
+    "frame_rates": lambda d, n: _record(d, n, FrameRates, _positive_rate),
+    "cameras": lambda d, n: _names(d, n, MAX_LISTED),
+}  # fmt: skip
+
+
+def encode_status(status: Status) -> bytes:
+    return _pack(dataclasses.asdict(status))
+
+
+def decode_status(payload) -> Status:
+    """A worker's status: every field required and checked (``_STATUS_READ``); unknown fields are ignored."""
     d = _unpack(payload)
-    _name(d, "worker")
-    for name in ("steps_per_s", "realtime_factor", "step_cost_ms", "lag_s"):
-        _number(d, name, 0, 1e12, optional=True)
-    _field(d, "kites", list)
-    return d
+    return Status(**{name: read(d, name) for name, read in _STATUS_READ.items()})
 
 
 @dataclass(frozen=True)
@@ -546,34 +836,73 @@ def encode_map(fields: dict) -> bytes:
     return _pack(fields)
 
 
-def decode_map(payload) -> dict:
-    return _unpack(payload)
+def decode_map(payload, versions: tuple[int, ...] = FRAME_VERSIONS) -> dict:
+    """A map of a version in ``versions`` (by default any this codec writes), unchecked beyond that.
+
+    For plain records (control requests and replies, with ``(VERSION,)``) and for a sender
+    rereading its own payloads (``viewer.standin`` re-stamps recorded frames).
+    """
+    return _unpack(payload, versions)
 
 
 SPEC_ROWS_COLS_LIMIT = 1000  # points per side of a kite a scene entry may claim
 
 
-def decode_scene_entry(payload, kite: str | None = None) -> dict:
-    """A scene entry (``kites/scene/<kite>``), checked field by field; the map itself is returned.
+@dataclass(frozen=True)
+class SceneEntry:
+    """A kite's scene entry (``kites/scene/<kite>``): what a display needs to build the kite before its first frame.
 
-    ``kite`` (the key's name) must match the entry's own ``kite`` field when it has one.
-    ``worker`` and ``site`` are names or empty, ``head`` three finite numbers, ``heading``
-    a finite angle, ``imagery`` a short string, ``spec`` a map whose ``rows`` and ``cols``
-    (if given) are positive integers.
+    ``spec`` is the map of ``kite.spec.KiteSpec`` fields the worker flies the kite with, as sent
+    (a worker sends every field); only its ``rows`` and ``cols`` are checked, since only they
+    shape what a display builds.
+    """
+
+    kite: str  # the name in the key
+    worker: str  # the worker flying it; "" if the entry does not say
+    site: str  # "" if none
+    imagery: str  # the picture on the tail: the entry's own, else its spec's, else ""
+    head: tuple[float, float, float] | None  # m, the head's centre; None if the entry does not say
+    heading: float | None  # rad about z, the direction the tail points from the head (0: +x)
+    spec: dict  # KiteSpec field -> value
+
+    @property
+    def rows(self) -> int | None:
+        return self.spec.get("rows")
+
+    @property
+    def cols(self) -> int | None:
+        return self.spec.get("cols")
+
+
+def encode_scene_entry(entry: SceneEntry) -> bytes:
+    fields = {"kite": entry.kite, "worker": entry.worker, "site": entry.site, "imagery": entry.imagery,
+              "spec": entry.spec}  # fmt: skip
+    if entry.head is not None:
+        fields["head"] = [float(c) for c in entry.head]
+    if entry.heading is not None:
+        fields["heading"] = float(entry.heading)
+    return _pack(fields)
+
+
+def decode_scene_entry(payload, kite: str) -> SceneEntry:
+    """The scene entry stored under ``kites/scene/<kite>``, checked field by field (the storage and the viewer both).
+
+    The entry's own ``kite`` field, when it has one, must be ``kite``. ``worker`` and ``site``
+    are names or empty, ``head`` three finite numbers, ``heading`` a finite angle, ``imagery``
+    a short string, ``spec`` a map whose ``rows`` and ``cols`` (if given) are integers from 1
+    to ``SPEC_ROWS_COLS_LIMIT``.
     """
     d = _unpack(payload)
     name = _name(d, "kite", optional=True)
-    if kite is not None and name is not None and name != kite:
+    if name is not None and name != kite:
         raise Rejected("field:kite", f"{name!r} under the key of {kite!r}")
-    for field_name in ("worker", "site"):
-        if _text(d, field_name, 64) and not NAME_PATTERN.fullmatch(d[field_name]):
-            raise Rejected(f"field:{field_name}", f"{d[field_name][:40]!r} is not [A-Za-z0-9_-]{{1,64}}")
-    _vector(d, "head", 3, POSITION_LIMIT, optional=True)
-    _number(d, "heading", -100.0, 100.0, optional=True)
-    _text(d, "imagery")
+    worker, site = _name_or_empty(d, "worker"), _name_or_empty(d, "site")
+    head = _vector(d, "head", 3, POSITION_LIMIT, optional=True)
+    heading = _number(d, "heading", -100.0, 100.0, optional=True)
     spec = _field(d, "spec", dict, optional=True) or {}
     for side in ("rows", "cols"):
         value = spec.get(side)
         if value is not None and (type(value) is not int or not 1 <= value <= SPEC_ROWS_COLS_LIMIT):
             raise Rejected("field:spec", f"{side} must be an integer in [1, {SPEC_ROWS_COLS_LIMIT}], got {value!r}")
-    return d
+    imagery = _text(d, "imagery") or _text(spec, "imagery")
+    return SceneEntry(kite, worker, site, imagery, head, heading, spec)

@@ -54,14 +54,18 @@ Decisions:
   frames at ``rest_fps``) at ``rest_fps`` (10), the slower of the two when both hold; every other
   kite at ``fps``. A kite is sent when its own frame period has passed since its last
   frame, so one that comes into view goes out in the very next frame. With no live camera
-  every kite is seen: a plain subscriber or a viewer without cameras gets the full rate.
-  Sequence numbers count frames sent, so a skipped frame is not a loss. A frame carries only
-  what drawing needs: positions (1 mm dpcm8), sequence number, sim and send times.
+  every kite is seen: a plain subscriber or a viewer without cameras gets every moving kite at
+  the full rate, and kites at rest at ``rest_fps`` (what they lose is under a frame's quantum).
+  Sequence numbers count frames sent, so a skipped frame is not a loss. A frame carries what
+  drawing needs (positions, 1 mm dpcm8; sequence number; sim and send times) and the ``time``
+  of the wind it was computed in (``wind_time``: the wind applied before the frame's steps),
+  so a client can tell which frames follow a wind change.
 - **Wind.** The scene's wind until the storage says otherwise: at start the worker subscribes
   to ``kites/wind`` and then gets it from the storage (so no change can fall between the
   two), and applies what it gets before it reports ready. A live sample always wins over a
-  stored reply still in flight. Bad wind samples are counted per key and reason (status
-  ``rejected``) and the kites fly on in the last good wind, also while the router is away.
+  stored reply still in flight. Bad wind samples, and deletes of the wind
+  (``codec.wind_deleted``), are counted per key and reason (status ``rejected``) and the kites
+  fly on in the last good wind, also while the router is away.
   A person moving the wind wand should feel it at once (the floor: p99 <= 5 ms from the put
   to the kites on loopback), but drained once a frame a wind waited up to a frame period
   (16.7 ms). So the wind subscriber's callback only queues the sample (a bounded deque, the
@@ -85,22 +89,8 @@ Decisions:
   is why an entry names its worker: a viewer pairs it with the worker's liveliness token.
   Head moves are written at most every status period; imagery changes at once.
 
-Status (``codec.encode_status``, every 0.5 s; rates over that window):
-``worker``, ``site``; ``t`` (s of sim time), ``t_send`` (unix s); ``kites`` (names); ``dt``
-(s, the finest of the flocks), ``integrator``, ``fps``, ``encoding``; ``steps_per_s`` (flock
-steps), ``kite_steps_per_s``; ``realtime_factor`` (sim s per wall s); ``step_cost_ms`` and
-``publish_cost_ms`` (per frame, all kites) against ``frame_budget_ms``; ``load`` (busy
-fraction of the loop); ``lag_s`` (how late the last frame started, <= 0.1 s), ``lag_max_s``;
-``behind`` (time was given up in this window: slow motion), ``dropped_s`` (in total);
-``guard_events``, ``unrecovered`` (totals) and ``guard`` ({kite: {events, unrecovered}} for
-the kites caught); ``frames_sent``, ``anchors``, ``kites_added``, ``kites_removed``;
-``wind`` (m/s); ``wind_applied`` (live wind samples applied, in total) and
-``wind_latency_ms`` ({p50, p99, max, n}: ms from ``Wind.time`` to applied, over the last
-``WIND_LATENCY_WINDOW`` timestamped ones; None without any); ``connected``,
-``reconnects``; ``rejected`` ({key: {reason: count}}), ``rejected_total``; skipping:
-``frame_rates`` ({full, unseen, rest}: frames/s), ``rest_speed`` (m/s), ``cameras`` (the
-display clients whose camera counts), ``kites_unseen`` and ``kites_at_rest`` (at the last
-frame), ``frames_skipped`` (in total).
+Status: a ``codec.Status`` every 0.5 s, rates over that window; its fields and their units
+are in ``codec.Status`` and docs/wire.md.
 """
 
 from __future__ import annotations
@@ -274,6 +264,7 @@ class Worker:
         self.kite_defaults = dict(kite_defaults or {})
         self.out = out or sys.stdout
         self.wind: tuple[float, float, float] = tuple(scene.wind)
+        self.wind_time: float | None = None  # the ``time`` of the wind from kites/wind flown in; None: the scene's
         self.rejections = Rejections(log)
         self.counts = Counters()
         self.batches: list[_Batch] = []
@@ -282,7 +273,7 @@ class Worker:
         self.connected = False
         self._seq: dict[str, int] = {}  # per kite name; survives a remove and re-add
         self._session: zenoh.Session | None = None
-        self._pending_wind: tuple[float, float, float] | None = None
+        self._pending_wind: codec.Wind | None = None
         self._wind_latency: deque[float] = deque(maxlen=WIND_LATENCY_WINDOW)  # ms
         self._wind_query: _WindQuery | None = None
         self._entries_dirty: set[str] = set()
@@ -472,8 +463,8 @@ class Worker:
             kite_steps += n * flock.n_kites
         return steps, kite_steps
 
-    def _apply_wind(self, velocity) -> None:
-        self.wind = tuple(float(c) for c in velocity)
+    def _apply_wind(self, wind: codec.Wind) -> None:
+        self.wind, self.wind_time = wind.velocity, wind.time
         for batch in self.batches:
             batch.flock.set_wind(self.wind)
 
@@ -517,12 +508,11 @@ class Worker:
                 if self.segments > 1:
                     for payload in codec.encode_frame_segments(self.name, name, seq, flock.time, now, spec.rows,
                                                                spec.cols, x[k], min(self.segments, spec.cols // 3),
-                                                               self.encoding):  # fmt: skip
+                                                               self.encoding, wind_time=self.wind_time):  # fmt: skip
                         self.kites[name].publisher.put(payload)
                 else:
-                    payload = codec.encode_frame(
-                        self.name, name, seq, flock.time, now, spec.rows, spec.cols, x[k], self.encoding
-                    )
+                    payload = codec.encode_frame(self.name, name, seq, flock.time, now, spec.rows, spec.cols, x[k],
+                                                 self.encoding, wind_time=self.wind_time)  # fmt: skip
                     self.kites[name].publisher.put(payload)
                 self._seq[name] = seq + 1
                 self.counts.frames_sent += 1
@@ -544,7 +534,7 @@ class Worker:
             self._guarded(keys.WIND, self._take_stored_wind, sample)
 
     def _take_stored_wind(self, sample: zenoh.Sample) -> None:
-        self._pending_wind = codec.decode_wind(sample.payload.to_bytes()).velocity
+        self._pending_wind = codec.decode_wind(sample.payload.to_bytes())
 
     def _poll_wind_query(self) -> None:
         query = self._wind_query
@@ -566,21 +556,21 @@ class Worker:
     def _on_wind(self, sample: zenoh.Sample) -> None:
         """Apply a live wind at once (between steps: this runs on the loop thread) and time it."""
         if sample.kind != zenoh.SampleKind.PUT:
-            return  # a deleted wind leaves the kites in the last one
+            raise codec.wind_deleted()  # counted; the kites fly on in the last wind
         wind = codec.decode_wind(sample.payload.to_bytes())
         self._wind_query = None  # a live wind is newer than whatever the storage answers
-        self._apply_wind(wind.velocity)
+        self._apply_wind(wind)
         self.counts.wind_applied += 1
         if wind.time > 0:  # 0: the sender gave no timestamp
             self._wind_latency.append(1e3 * (time.time() - wind.time))
 
-    def wind_latency_ms(self) -> dict:
-        """{p50, p99, max, n} of the last applied winds' latencies (ms; None without any)."""
+    def wind_latency_ms(self) -> codec.WindLatency:
+        """The last applied winds' latencies (ms; None without any)."""
         if not self._wind_latency:
-            return {"p50": None, "p99": None, "max": None, "n": 0}
+            return codec.WindLatency(None, None, None, 0)
         ms = np.fromiter(self._wind_latency, float)
         p50, p99 = np.percentile(ms, [50, 99])
-        return {"p50": float(p50), "p99": float(p99), "max": float(ms.max()), "n": len(ms)}
+        return codec.WindLatency(float(p50), float(p99), float(ms.max()), len(ms))
 
     # -- the router ------------------------------------------------------------------------------
 
@@ -776,23 +766,15 @@ class Worker:
             reliability=zenoh.Reliability.BEST_EFFORT,
         )
 
-    def scene_entry(self, name: str) -> dict:
+    def scene_entry(self, name: str) -> codec.SceneEntry:
         kite = self.kites[name]
         spec = dataclasses.asdict(kite.batch.flock.spec.replace(imagery=kite.imagery))
-        return {
-            "kite": name,
-            "worker": self.name,
-            "site": kite.site,
-            "head": list(kite.head),
-            "heading": kite.heading,
-            "imagery": kite.imagery,
-            "spec": spec,
-        }
+        return codec.SceneEntry(name, self.name, kite.site, kite.imagery, kite.head, kite.heading, spec)
 
     def _put_entry(self, name: str) -> None:
         self._entries_dirty.discard(name)
         if self._session is not None:
-            self._session.put(keys.scene(name), codec.encode_map(self.scene_entry(name)))
+            self._session.put(keys.scene(name), codec.encode_scene_entry(self.scene_entry(name)))
 
     def _flush_entries(self) -> None:
         for name in list(self._entries_dirty):
@@ -803,56 +785,58 @@ class Worker:
         frames = max(w.frames, 1)
         dts = [b.flock.dt for b in self.batches]
         return codec.encode_status(
-            worker=self.name,
-            site=self.site,
-            t=self.sim_time,
-            t_send=time.time(),
-            kites=list(self.kites),
-            dt=min(dts) if dts else 0.0,
-            integrator=self.scene.integrator,
-            fps=self.fps,
-            encoding=self.encoding,
-            segments=self.segments,
-            steps_per_s=w.steps / wall,
-            kite_steps_per_s=w.kite_steps / wall,
-            realtime_factor=w.sim / wall,
-            step_cost_ms=1e3 * w.step_s / frames,  # per frame, all flocks
-            publish_cost_ms=1e3 * w.publish_s / frames,
-            frame_budget_ms=1e3 * self.period,
-            load=w.busy_s / wall,
-            lag_s=clock.lag,
-            lag_max_s=w.lag_max,
-            behind=clock.dropped > w.dropped0,
-            dropped_s=clock.dropped,
-            guard_events=self.counts.guard_events,
-            unrecovered=self.counts.unrecovered,
-            guard=self._guard_by_kite(),
-            frames_sent=self.counts.frames_sent,
-            anchors=self.counts.anchors,
-            kites_added=self.counts.kites_added,
-            kites_removed=self.counts.kites_removed,
-            wind=list(self.wind),
-            wind_applied=self.counts.wind_applied,
-            wind_latency_ms=self.wind_latency_ms(),
-            connected=self.connected,
-            reconnects=self.counts.reconnects,
-            rejected=self.rejections.as_dict(),
-            rejected_total=self.rejections.total,
-            frame_rates={"full": self.fps, "unseen": self.unseen_fps, "rest": self.rest_fps},
-            rest_speed=REST_SPEED,
-            cameras=self.views.counted,
-            kites_unseen=self.kites_unseen,
-            kites_at_rest=self.kites_at_rest,
-            frames_skipped=self.counts.frames_skipped,
+            codec.Status(
+                worker=self.name,
+                site=self.site,
+                t=self.sim_time,
+                t_send=time.time(),
+                kites=tuple(self.kites),
+                dt=min(dts) if dts else 0.0,
+                integrator=self.scene.integrator,
+                fps=self.fps,
+                encoding=self.encoding,
+                segments=self.segments,
+                steps_per_s=w.steps / wall,
+                kite_steps_per_s=w.kite_steps / wall,
+                realtime_factor=w.sim / wall,
+                step_cost_ms=1e3 * w.step_s / frames,  # per frame, all flocks
+                publish_cost_ms=1e3 * w.publish_s / frames,
+                frame_budget_ms=1e3 * self.period,
+                load=w.busy_s / wall,
+                lag_s=clock.lag,
+                lag_max_s=w.lag_max,
+                behind=clock.dropped > w.dropped0,
+                dropped_s=clock.dropped,
+                guard_events=self.counts.guard_events,
+                unrecovered=self.counts.unrecovered,
+                guard=self._guard_by_kite(),
+                frames_sent=self.counts.frames_sent,
+                anchors=self.counts.anchors,
+                kites_added=self.counts.kites_added,
+                kites_removed=self.counts.kites_removed,
+                wind=self.wind,
+                wind_applied=self.counts.wind_applied,
+                wind_latency_ms=self.wind_latency_ms(),
+                connected=self.connected,
+                reconnects=self.counts.reconnects,
+                rejected=self.rejections.as_dict(),
+                rejected_total=self.rejections.total,
+                frame_rates=codec.FrameRates(self.fps, self.unseen_fps, self.rest_fps),
+                rest_speed=REST_SPEED,
+                cameras=tuple(self.views.counted),
+                kites_unseen=self.kites_unseen,
+                kites_at_rest=self.kites_at_rest,
+                frames_skipped=self.counts.frames_skipped,
+            )
         )
 
-    def _guard_by_kite(self) -> dict[str, dict[str, int]]:
+    def _guard_by_kite(self) -> dict[str, codec.GuardCount]:
         """The kites the guard ever caught, with their counts (Flock.counts), so a display can point at them."""
         out = {}
         for batch in self.batches:
             counts = batch.flock.counts
             for k in map(int, counts.events.nonzero()[0]):
-                out[batch.names[k]] = {"events": int(counts.events[k]), "unrecovered": int(counts.unrecovered[k])}
+                out[batch.names[k]] = codec.GuardCount(int(counts.events[k]), int(counts.unrecovered[k]))
         return out
 
 

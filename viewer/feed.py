@@ -3,9 +3,9 @@
 Zenoh runs the callbacks on its own threads, so they only store what arrived, under one lock;
 the render loop (``viewer.main``) takes it from there at its own pace and touches viser.
 
-- **Frames** (``kites/sim/*/*/frame``): the callback reads the frame's header (``seq``,
-  ``t_send``; ``codec.decode_map``, about 2 us), records the arrival in the kite's
-  ``LinkStats`` and keeps the payload as the kite's latest. The render loop decodes only
+- **Frames** (``kites/sim/*/*/frame``): the callback reads the frame's header
+  (``codec.decode_frame_header``, about 2 us, every field checked), records the arrival in the
+  kite's ``LinkStats`` and keeps the payload as the kite's latest. The render loop decodes only
   the latest payload of each kite (``codec.decode_frame``, about 50 to 80 us here), so a
   frame that another frame overtook before it was drawn costs nothing more, the statistics
   still count every arrival, and a viewer that cannot keep up draws less often instead of
@@ -19,7 +19,8 @@ the render loop (``viewer.main``) takes it from there at its own pace and touche
 - **Workers** (liveliness ``kites/alive/sim/*``, with history): a kite is shown while its
   worker's token lives and it has sent a frame; when the token goes, its kites go.
 - **Scene entries** (``kites/scene/*``: subscribed, plus one ``get`` at start whose replies
-  never overwrite a newer live sample): site, imagery, head, spec. A DELETE removes one.
+  never overwrite a newer live sample), decoded by ``codec.decode_scene_entry`` as the router's
+  storage decodes them: site, imagery, head, spec. A DELETE removes one.
 - **Cameras** (``kites/display/*/camera`` and liveliness ``kites/alive/display/*``): other
   clients' poses, shown as avatars while their token lives.
 - **Wind** (``kites/wind``: subscribed, and one ``get`` at start): the latest, for the wand.
@@ -31,7 +32,6 @@ Every bad payload is counted in ``rejections`` (per key and reason, logged once)
 from __future__ import annotations
 
 import logging
-import math
 import threading
 import time
 from dataclasses import dataclass, field
@@ -88,52 +88,16 @@ def assemble(tails: dict[str, Tail], frame: codec.Frame) -> Tail:
     return tail
 
 
-@dataclass(frozen=True)
-class Entry:
-    """A kite's scene entry, validated enough to draw with."""
-
-    kite: str
-    worker: str
-    site: str
-    imagery: str
-    head: tuple[float, float, float] | None
-    rows: int | None
-    cols: int | None
-    raw: dict = field(compare=False, repr=False)
+Entry = codec.SceneEntry  # what the viewer draws a kite's entry from (viewer.main names it so)
 
 
 def parse_entry(key: str, payload: bytes) -> Entry:
-    """A scene entry from its key and payload; raises Rejected."""
+    """A scene entry from its key and payload, by the codec's rules (the storage's too); raises Rejected."""
     try:
         kite = keys.parse_scene(key)
     except keys.BadKey as e:
         raise Rejected("key", str(e)) from None
-    d = codec.decode_map(payload)
-
-    def text(name: str, default: str = "") -> str:
-        value = d.get(name, default)
-        if not isinstance(value, str) or len(value) > 200:
-            raise Rejected(f"field:{name}", f"not a short string: {type(value).__name__}")
-        return value
-
-    worker = text("worker")
-    if worker and not keys.NAME_PATTERN.fullmatch(worker):
-        raise Rejected("field:worker", f"{worker[:40]!r} is not a name")
-    head = d.get("head")
-    if head is not None:
-        ok = isinstance(head, (list, tuple)) and len(head) == 3
-        ok = ok and all(isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c) for c in head)
-        if not ok:
-            raise Rejected("field:head", "not 3 finite numbers")
-        head = tuple(float(c) for c in head)
-    spec = d.get("spec") or {}
-    if not isinstance(spec, dict):
-        raise Rejected("field:spec", f"not a map: {type(spec).__name__}")
-    rows, cols = spec.get("rows"), spec.get("cols")
-    if rows is not None and (type(rows) is not int or type(cols) is not int):
-        raise Rejected("field:spec", "rows and cols must be integers")
-    imagery = text("imagery") or str(spec.get("imagery") or "")
-    return Entry(kite, worker, text("site"), imagery, head, rows, cols, d)
+    return codec.decode_scene_entry(payload, kite)
 
 
 class Feed:
@@ -147,7 +111,7 @@ class Feed:
         self.links: dict[str, LinkStats] = {}  # kite -> arrivals
         self.entries: dict[str, Entry] = {}  # kite -> scene entry
         self.workers: set[str] = set()  # alive
-        self.status: dict[str, dict] = {}  # worker -> its last status
+        self.status: dict[str, codec.Status] = {}  # worker -> its last status
         self.cameras: dict[str, codec.Camera] = {}  # client -> its last pose
         self.displays: set[str] = set()  # alive display clients
         self.wind: codec.Wind | None = None
@@ -210,21 +174,14 @@ class Feed:
         except keys.BadKey as e:
             raise Rejected("key", str(e)) from None
         payload = sample.payload.to_bytes()
-        head = codec.decode_map(payload)
-        seq, t_send = head.get("seq"), head.get("t_send")
-        if type(seq) is not int or seq < 0:
-            raise Rejected("field:seq", repr(seq)[:40])
-        if not isinstance(t_send, (int, float)) or isinstance(t_send, bool) or not math.isfinite(t_send):
-            raise Rejected("field:t_send", repr(t_send)[:40])
-        seg = head.get("seg", 0) if "nseg" in head else None
-        if seg is not None and (type(seg) is not int or not 0 <= seg < codec.MAX_SEGMENTS):
-            raise Rejected("field:seg", repr(seg)[:40])
+        head = codec.decode_frame_header(payload)
+        seq, seg = head.seq, head.seg if head.segmented else None
         with self.lock:
             if not seg:
                 link = self.links.get(kite)
                 if link is None:
                     link = self.links[kite] = LinkStats()
-                link.record(seq, float(t_send), arrival)
+                link.record(seq, head.t_send, arrival)
                 self.frames_received += 1
             if seg is None:
                 self.latest[kite] = Latest(worker, key, payload, arrival, seq)
@@ -303,7 +260,7 @@ class Feed:
 
     def _on_wind(self, sample: zenoh.Sample) -> None:
         if sample.kind != zenoh.SampleKind.PUT:
-            return
+            raise codec.wind_deleted()  # counted; the wand keeps the last wind, as the workers do
         wind = codec.decode_wind(sample.payload.to_bytes())
         with self.lock:
             self.wind, self.wind_fresh = wind, True
@@ -322,7 +279,7 @@ class Feed:
             return
         status = codec.decode_status(sample.payload.to_bytes())
         with self.lock:
-            self.status[status["worker"]] = status
+            self.status[status.worker] = status
 
     # -- for the render loop ------------------------------------------------------------------
 
@@ -352,7 +309,8 @@ class Feed:
             if tail is not None and tail.complete:
                 latest, frame = last
                 whole = codec.encode_frame(frame.worker, kite, frame.seq, frame.t_sim, frame.t_send, tail.rows,
-                                           tail.cols, tail.positions.reshape(-1, 3), "f32")  # fmt: skip
+                                           tail.cols, tail.positions.reshape(-1, 3), "f32",
+                                           wind_time=frame.wind_time)  # fmt: skip
                 out[kite] = Latest(latest.worker, latest.key, whole, latest.arrival, frame.seq, fresh=False)
         return out
 

@@ -22,7 +22,8 @@ import pytest
 from kite import codec, keys
 from kite.codec import Rejected, Rejections
 from kite.flock import Flock
-from kite.spec import WIND_MAX, KiteSpec
+from kite.spec import SPEC_FIELDS, WIND_MAX, KiteSpec
+from tests.fuzz import payloads
 
 WIRE_MD = Path(__file__).resolve().parents[2] / "docs" / "wire.md"
 Q = codec.DEFAULT_QUANTUM
@@ -124,6 +125,61 @@ def test_frame_header_round_trips(flown, encoding):
     assert codec.decode_frame(memoryview(payload)).seq == 7
 
 
+@pytest.mark.parametrize("encoding", codec.ENCODINGS)
+def test_the_header_alone_is_the_frame_without_its_positions(flown, encoding):
+    payload = frame_payload(flown, encoding=encoding)
+    header, frame = codec.decode_frame_header(payload), codec.decode_frame(payload)
+    assert header == codec.FrameHeader(**{f: getattr(frame, f) for f in vars(header)})
+    assert not header.segmented
+    segment = codec.decode_frame_header(codec.encode_frame_segments("w1", "k1", 7, 1.5, 1.7e9, 5, 50, flown, 2)[1])
+    assert (segment.segmented, segment.seg, segment.nseg, segment.col0, segment.kite_cols) == (True, 1, 2, 25, 50)
+
+
+@pytest.mark.parametrize(
+    ("changes", "expected"),
+    [
+        ({"worker": "a b"}, "field:worker"),
+        ({"kite": ...}, "field:kite"),
+        ({"seq": -1}, "range:seq"),
+        ({"seq": 1.0}, "field:seq"),
+        ({"t_sim": math.nan}, "non-finite:t_sim"),
+        ({"t_send": -1.0}, "range:t_send"),
+        ({"t_send": True}, "field:t_send"),
+        ({"rows": 1}, "shape"),
+        ({"enc": "png"}, "field:enc"),
+        ({"nseg": 2, "seg": 2, "col0": 0, "kite_cols": 50}, "range:seg"),
+        ({"nseg": 2, "seg": 0}, "field:col0"),
+    ],
+)
+def test_the_header_is_checked_as_the_whole_frame_is(flown, changes, expected):
+    payload = repack(frame_payload(flown), **changes)
+    assert reason(codec.decode_frame_header, payload) == expected
+    assert reason(codec.decode_frame, payload) == expected
+
+
+@pytest.mark.parametrize("encoding", codec.ENCODINGS)
+def test_a_frame_says_which_wind_it_was_computed_in(flown, encoding):
+    payload = frame_payload(flown, encoding=encoding, wind_time=1.7e9 - 0.25)
+    assert fields(payload)["v"] == codec.FRAME_VERSION == 2
+    assert codec.decode_frame(payload).wind_time == codec.decode_frame_header(payload).wind_time == 1.7e9 - 0.25
+    assert codec.decode_frame(frame_payload(flown, encoding=encoding)).wind_time is None  # the scene's own wind
+    for payload in codec.encode_frame_segments("w1", "k1", 7, 1.5, 1.7e9, 5, 50, flown, 3, encoding, wind_time=5.0):
+        assert codec.decode_frame(payload).wind_time == 5.0
+    assert reason(codec.decode_frame, repack(payload, wind_time=-1.0)) == "range:wind_time"
+    assert reason(codec.decode_frame, repack(payload, wind_time=math.nan)) == "non-finite:wind_time"
+
+
+def test_a_frame_without_wind_time_is_read_only_if_its_version_is_1(flown):
+    payload = frame_payload(flown, wind_time=3.0)
+    assert reason(codec.decode_frame, repack(payload, wind_time=...)) == "field:wind_time"
+    assert reason(codec.decode_frame_header, repack(payload, wind_time=...)) == "field:wind_time"
+    old = repack(payload, v=1, wind_time=...)  # what a worker sent before frames carried it
+    assert codec.decode_frame(old).wind_time is None and codec.decode_frame_header(old).seq == 7
+    assert np.array_equal(codec.decode_frame(old).positions, codec.decode_frame(payload).positions)
+    assert codec.decode_frame(repack(payload, v=1)).wind_time is None  # v 1 has no wind_time to read
+    assert reason(codec.decode_frame, repack(payload, v=3)) == "version"
+
+
 def test_f32_frames_are_exact(flown):
     assert np.array_equal(codec.decode_frame(frame_payload(flown, encoding="f32")).positions, flown)
     rng = np.random.default_rng(1)
@@ -192,17 +248,19 @@ def test_imagery_round_trips():
     assert codec.decode_imagery(codec.encode_imagery("matisse-bands")) == codec.Imagery("matisse-bands")
 
 
-def test_status_round_trips():
-    sent = {
-        "worker": "w1",
-        "kites": ["a", "b"],
-        "steps_per_s": 1200.0,
-        "realtime_factor": 1.0,
-        "lag_s": 0,
-        "step_cost_ms": 0.8,
-        "extra": {"anything": [1, 2]},
-    }
-    assert codec.decode_status(codec.encode_status(**sent)) == {"v": 1, **sent}
+def test_status_round_trips_typed_and_reads_as_the_map_it_is_on_the_wire():
+    status = codec.decode_status(codec.encode_status(payloads.STATUS))
+    assert status == payloads.STATUS
+    assert status.guard["kite-1"].events == 1 and status.frame_rates.rest == 10.0 and status.wind_latency_ms.n == 2
+    sent = fields(codec.encode_status(payloads.STATUS))
+    assert set(sent) == {"v", *status} and len(status) == len(sent) - 1
+    assert status["lag_s"] == status.lag_s and status.get("no-such-field") is None
+    assert sent["frame_rates"] == {"full": 60.0, "unseen": 4.0, "rest": 10.0}
+    assert codec.decode_status(repack(codec.encode_status(payloads.STATUS), extra={"anything": [1]})) == status
+
+
+def test_every_status_field_has_its_reader():
+    assert set(codec._STATUS_READ) == set(codec._STATUS_FIELDS)
 
 
 def test_camera_round_trips():
@@ -244,8 +302,10 @@ def test_every_decoder_rejects_what_is_not_a_versioned_map(decode):
     assert reason(decode, msgpack.packb({1: 2})) == "not-msgpack"  # a key that is not a string
     assert reason(decode, msgpack.packb([1, 2, 3])) == "not-a-map"
     assert reason(decode, msgpack.packb("v")) == "not-a-map"
-    for version in (2, 0, "1", True, 1.0, None):
-        assert reason(decode, msgpack.packb({"v": version, "velocity": [1, 2, 3]})) == "version"
+    known = codec.FRAME_VERSIONS if decode in (codec.decode_frame, codec.decode_map) else (1,)
+    for version in (1, 2, 3, 0, -1, "1", True, 1.0, 2.0, None):
+        if version not in known or type(version) is not int:
+            assert reason(decode, msgpack.packb({"v": version, "velocity": [1, 2, 3]})) == "version", version
     assert reason(decode, msgpack.packb({"velocity": [1, 2, 3]})) == "version"
     assert reason(decode, b"\x00" * (codec.MAX_PAYLOAD + 1)) == "too-large"
 
@@ -288,7 +348,15 @@ def test_wind_other_fields_are_checked():
     assert reason(codec.decode_wind, packed(velocity=[1, 2, 3], time=True)) == "field:time"
 
 
-FRAME_FIELDS = ("worker", "kite", "seq", "t_sim", "t_send", "rows", "cols", "enc")
+def test_a_wind_with_a_field_it_does_not_have_is_refused():
+    with pytest.raises(Rejected, match="unknown-field: gust, turbulence"):
+        codec.decode_wind(packed(velocity=[1, 2, 3], turbulence=0.2, gust=4.0))
+    assert reason(codec.decode_wind, packed(velocity=[1, 2, 3], turbulence=0.2)) == "unknown-field"
+    assert reason(codec.decode_wind, packed(speed=3, turbulence=0.2)) == "field:velocity"  # what is wrong comes first
+    assert codec.wind_deleted().reason == "delete"
+
+
+FRAME_FIELDS = ("worker", "kite", "seq", "t_sim", "t_send", "wind_time", "rows", "cols", "enc")
 
 
 @pytest.mark.parametrize("encoding", codec.ENCODINGS)
@@ -412,7 +480,7 @@ def test_f32_frames_of_the_wrong_length_are_rejected(flown):
     assert reason(codec.decode_frame, repack(payload, pos=list(flown.ravel().tolist()))) == "field:pos"
 
 
-def test_bad_anchor_imagery_status_and_camera_are_rejected():
+def test_bad_anchor_and_imagery_are_rejected():
     assert reason(codec.decode_anchor, packed(head=[0, 0])) == "shape"
     assert reason(codec.decode_anchor, packed(head=[0, 0, 1001])) == "range:head"
     assert reason(codec.decode_anchor, packed(head=[0, 0, 1], heading=math.inf)) == "non-finite:heading"
@@ -420,11 +488,34 @@ def test_bad_anchor_imagery_status_and_camera_are_rejected():
     assert reason(codec.decode_imagery, packed(imagery="../../etc/passwd")) == "field:imagery"
     assert reason(codec.decode_imagery, packed(imagery="")) == "field:imagery"
     assert reason(codec.decode_imagery, packed()) == "field:imagery"
-    assert reason(codec.decode_status, packed(kites=[])) == "field:worker"
-    assert reason(codec.decode_status, packed(worker="a b", kites=[])) == "field:worker"
-    assert reason(codec.decode_status, packed(worker="w")) == "field:kites"
-    assert reason(codec.decode_status, packed(worker="w", kites=[], lag_s=-1)) == "range:lag_s"
-    assert reason(codec.decode_status, packed(worker="w", kites=[], steps_per_s=math.nan)) == "non-finite:steps_per_s"
+
+
+@pytest.mark.parametrize(
+    ("changes", "expected"),
+    [
+        ({"worker": ...}, "field:worker"),
+        ({"worker": "a b"}, "field:worker"),
+        ({"kites": ...}, "field:kites"),
+        ({"kites": ["a b"]}, "field:kites"),
+        ({"lag_s": -1}, "range:lag_s"),
+        ({"steps_per_s": math.nan}, "non-finite:steps_per_s"),
+        ({"frames_skipped": ...}, "field:frames_skipped"),  # every field is required
+        ({"frames_sent": -1}, "range:frames_sent"),
+        ({"behind": 1}, "field:behind"),
+        ({"encoding": "png"}, "field:encoding"),
+        ({"segments": 0}, "range:segments"),
+        ({"wind": [0, 0, 101]}, "range:wind"),
+        ({"frame_rates": {"full": 60.0, "unseen": 0.0, "rest": 10.0}}, "range:frame_rates.unseen"),
+        ({"frame_rates": {"full": 60.0, "rest": 10.0}}, "field:frame_rates.unseen"),
+        ({"wind_latency_ms": {"p50": math.inf, "p99": None, "max": None, "n": 0}}, "non-finite:wind_latency_ms.p50"),
+        ({"guard": {"kite-1": {"events": -2, "unrecovered": 0}}}, "range:guard.events"),
+        ({"guard": {"a b": {"events": 1, "unrecovered": 0}}}, "field:guard"),
+        ({"rejected": {"kites/wind": {"version": 1.5}}}, "field:rejected"),
+        ({"cameras": "v1-0"}, "field:cameras"),
+    ],
+)
+def test_bad_status_is_rejected_with_its_reason(changes, expected):
+    assert reason(codec.decode_status, repack(codec.encode_status(payloads.STATUS), **changes)) == expected
 
 
 @pytest.mark.parametrize(
@@ -711,3 +802,34 @@ def test_the_example_client_reads_frames_and_sets_the_wind(tmp_path, flown):
         assert match, line
         assert np.allclose([float(c) for c in match[2].split(",")], tip, atol=2e-3)
     assert [w.velocity for w in winds] == [(0.0, 5.0, 2.0)] and winds[0].origin == "kite-client"
+
+
+def test_every_status_field_is_documented_with_its_unit():
+    text = WIRE_MD.read_text()
+    section = text[text.index("### Status\n") : text.index("### Anchor\n")]
+    rows = {m.group(1): m.group(2) for m in re.finditer(r"^\| (`[^|]+`) \| [^|]+ \| ([^|]+) \|$", section, re.M)}
+    documented = {name.strip("` ") for names in rows for name in names.split(",")}
+    assert documented == {"v", *codec._STATUS_FIELDS}
+
+
+def test_every_spec_field_of_a_scene_entry_is_documented():
+    text = WIRE_MD.read_text()
+    section = text[text.index("### Scene entry\n") : text.index("### Control, replies\n")]
+    cells = re.findall(r"^\| ((?:`[a-z_0-9]+`(?:, )?)+) \|", section, re.M)
+    documented = {name.strip("`") for cell in cells for name in cell.split(", ")}
+    assert set(SPEC_FIELDS) <= documented
+    assert documented - set(SPEC_FIELDS) == {"v", "kite", "worker", "site", "head", "heading", "spec"}
+
+
+def test_every_field_a_frame_carries_is_documented(flown):
+    text = WIRE_MD.read_text()
+    section = text[text.index("### Frame\n") : text.index("**Which wind.**")]
+    cells = re.findall(r"^\| ((?:`[a-z_0-9]+`(?:, )?)+) \|", section, re.M)
+    documented = {name.strip("`") for cell in cells for name in cell.split(", ")}
+    for encoding in codec.ENCODINGS:
+        sent = [
+            frame_payload(flown, encoding=encoding),
+            *codec.encode_frame_segments("w1", "k1", 7, 1.5, 1.7e9, 5, 50, flown, 2, encoding),
+        ]
+        for payload in sent:
+            assert set(fields(payload)) <= documented, set(fields(payload)) - documented

@@ -1,0 +1,90 @@
+"""What the viewer takes from the key space is read by the codec's rules, the same rules as everyone else's."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+
+from kite import codec, keys
+from kite.spec import KiteSpec
+from router.storage import validate
+from tests.fabric import Sample
+from viewer.feed import Feed, parse_entry
+
+ENTRY = codec.SceneEntry("chicago-0", "chicago", "Chicago", "matisse-bands", (0.0, 1.0, 2.5), 0.5,
+                         dataclasses.asdict(KiteSpec()))  # fmt: skip
+
+
+def test_a_workers_scene_entry_reaches_the_viewer_typed():
+    entry = parse_entry(keys.scene("chicago-0"), codec.encode_scene_entry(ENTRY))
+    assert entry == ENTRY
+    assert (entry.rows, entry.cols) == (KiteSpec().rows, KiteSpec().cols)
+
+
+def test_an_entry_without_its_own_imagery_takes_its_specs():
+    payload = codec.encode_map({"kite": "a", "spec": {"rows": 2, "cols": 3, "imagery": "matisse-stripes"}})
+    assert parse_entry(keys.scene("a"), payload).imagery == "matisse-stripes"
+
+
+@pytest.mark.parametrize(
+    "change",
+    [
+        {"kite": "tokyo-0"},  # under another kite's key
+        {"heading": math.inf},
+        {"heading": "north"},
+        {"site": "a b"},
+        {"head": [0.0, 1.0]},
+        {"spec": {"rows": 0, "cols": 50}},
+        {"spec": {"rows": 5}},
+        {"imagery": "x" * 201},
+    ],
+)
+def test_the_viewer_and_the_storage_refuse_the_same_entries_for_the_same_reason(change):
+    payload = codec.encode_map({**codec.decode_map(codec.encode_scene_entry(ENTRY)), **change})
+    key = keys.scene("chicago-0")
+    reasons = []
+    for read in (parse_entry, validate):
+        try:
+            read(key, payload)
+            reasons.append(None)
+        except codec.Rejected as e:
+            reasons.append(e.reason)
+    assert reasons[0] == reasons[1], (change, reasons)
+
+
+def _frame(**changes) -> bytes:
+    grid = [[0.01 * c, 0.05 * r, 2.5] for r in range(2) for c in range(3)]
+    fields = msgpack.unpackb(codec.encode_frame("w1", "k1", 3, 1.5, 1.7e9, 2, 3, grid), raw=False)
+    return msgpack.packb({**fields, **changes}, use_bin_type=True)
+
+
+@pytest.mark.parametrize(
+    ("changes", "reason"),
+    [({"rows": 1}, "shape"), ({"t_sim": math.nan}, "non-finite:t_sim"), ({"enc": "png"}, "field:enc"),
+     ({"worker": "a b"}, "field:worker"), ({"seq": -1}, "range:seq")],
+)  # fmt: skip
+def test_a_frame_whose_header_the_codec_refuses_is_counted_and_never_kept(changes, reason):
+    feed = Feed(session=None)
+    feed.workers.add("w1")
+    key = keys.frame("w1", "k1")
+    feed._guard(keys.FRAMES_ALL, feed._on_frame)(Sample(key, _frame(**changes)))
+    assert feed.rejections.as_dict() == {keys.FRAMES_ALL: {reason: 1}}
+    assert feed.frames_received == 0 and feed.latest == {} and feed.links == {}
+    feed._guard(keys.FRAMES_ALL, feed._on_frame)(Sample(key, _frame()))
+    assert feed.frames_received == 1 and feed.latest["k1"].seq == 3
+    assert np.isfinite(codec.decode_frame(feed.latest["k1"].payload).positions).all()
+
+
+def test_the_viewer_counts_a_delete_of_the_wind_and_keeps_the_last_wind():
+    feed = Feed(session=None)
+    on_wind = feed._guard(keys.WIND, feed._on_wind)
+    on_wind(Sample(keys.WIND, codec.encode_wind((1.0, 2.0, 0.0), "test", 1.7e9)))
+    on_wind(Sample(keys.WIND, b"", zenoh.SampleKind.DELETE))
+    on_wind(Sample(keys.WIND, codec.encode_map({"velocity": [0.0, 0.0, 0.0], "gust": 2.0})))
+    assert feed.rejections.as_dict() == {keys.WIND: {"delete": 1, "unknown-field": 1}}
+    assert feed.take_wind() == codec.Wind((1.0, 2.0, 0.0), "test", 1.7e9)
