@@ -15,19 +15,17 @@ vertices. A frame then costs one copy per kite into ``P`` and one take for all c
 
 from __future__ import annotations
 
-import dataclasses
 import functools
-import sys
 from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
 from numba import njit
-from viser import _messages
 
 from kite.spec import KiteSpec
 from kite.topology import build_topology
 from viewer import imagery
+from viewer.viser_seam import first_released, send_vertices
 
 
 @dataclass(frozen=True)
@@ -152,55 +150,6 @@ def _gather(q, gather, out):  # pragma: no cover - compiled
         out[i, 2] = q[p, 2]
 
 
-@dataclasses.dataclass
-class VerticesUpdate(_messages.SceneNodeUpdateMessage):
-    """viser's ``SceneNodeUpdateMessage`` of one mesh's ``vertices``, serialized without viser's walk.
-
-    viser's ``as_serializable_dict`` walks every field against its type hints (about 17 us a
-    message, ten messages a frame); this one knows its shape and writes the same dict
-    (``tests/viewer/test_kites_draw.py`` compares the two). On the wire it is a
-    ``SceneNodeUpdateMessage``: the browser never sees this class's name.
-    """
-
-    def as_serializable_dict(self, binary_buffers: list | None = None) -> dict:
-        vertices = self.updates["vertices"]
-        if binary_buffers is None:
-            data = vertices.data
-        else:
-            data = {"__binary_index": len(binary_buffers), "dtype": vertices.dtype.str}
-            binary_buffers.append(vertices.data)
-        return {"name": self.name, "updates": {"vertices": data}, "owner": self.owner,
-                "type": "SceneNodeUpdateMessage"}  # fmt: skip
-
-
-WIRE_DTYPES = (np.dtype(np.int16), np.dtype(np.float32))
-
-
-def send_vertices(handle, vertices: np.ndarray) -> None:
-    """``handle.vertices = vertices`` for a viser 1.1 mesh handle, without casting or copying ``vertices``.
-
-    ``vertices``: (V, 3) int16 or float32, C-contiguous, of the handle's current shape, owned
-    by the caller and never written again (viser keeps it as the handle's state and as the
-    update for clients that connect later). ``handle.vertices = ...`` queues the same
-    ``SceneNodeUpdateMessage``, but casts ``vertices`` to float32, compares it with the
-    current array, copies it into that array and copies it again for the message (a snapshot,
-    in case the caller reuses its array), about 25 us a mesh of 4,000 vertices. The browser
-    takes any typed array as a mesh's positions (viser's ``syncBufferGeometry`` reallocates
-    the GL buffer when the type changes), so int16 millimetres under a mesh scale of 1 / MM
-    draw like float32 metres at half the bytes. Unlike the setter it does not skip an
-    unchanged array (``KiteMeshes.draw`` does); like it, a removed handle raises.
-    """
-    impl = handle._impl
-    if impl.removed:
-        raise RuntimeError(f"Cannot assign to 'vertices' on a removed {type(handle).__name__}.")
-    current = impl.props.vertices
-    if current.shape != vertices.shape or vertices.dtype not in WIRE_DTYPES or not vertices.flags.c_contiguous:
-        handle.vertices = vertices  # viser's own path (casts and copies)
-        return
-    impl.props.vertices = vertices
-    impl.api._queue_scene_message(VerticesUpdate(impl.name, {"vertices": vertices}))
-
-
 class KiteMeshes:
     """The viser side of a Layout: one ``add_mesh_simple`` per colour under ``/kites``.
 
@@ -295,17 +244,14 @@ class KiteMeshes:
     def _frame_buffer(self, n: int) -> np.ndarray:
         """A (n, 3) int16 array that nothing but this pool refers to, to write a frame into.
 
-        Each frame's vertices must be a fresh array: viser keeps views of it (the handles'
-        state, the queued update, the latest update kept for clients that connect later) and
-        serializes them later from its own thread. But a fresh array a frame is page faults
-        on each first touch, and those cost more than the gather. So the pool keeps ``POOL``
-        arrays, and one is reused only once no view of it is left anywhere: every numpy view
-        holds a reference to its base array, so ``sys.getrefcount`` then counts only the
-        pool's own reference (and the call's argument).
+        Each frame's vertices must be a fresh array: viser keeps views of it and serializes
+        them later from its own thread. But a fresh array a frame is page faults on each first
+        touch, and those cost more than the gather. So the pool keeps ``POOL`` arrays, and one
+        is reused only once viser holds no view of it (``viser_seam.first_released``).
         """
-        for buffer in self._pool:
-            if buffer.shape[0] == n and sys.getrefcount(buffer) <= 3:  # the pool, `buffer`, the argument
-                return buffer
+        buffer = first_released(self._pool, n)
+        if buffer is not None:
+            return buffer
         buffer = np.empty((n, 3), np.int16)
         self._pool = [b for b in self._pool if b.shape[0] == n][-(self.POOL - 1) :] + [buffer]
         return buffer

@@ -9,9 +9,10 @@ makes that page's ``document.hasFocus()`` answer true, so the page retries every
 focused or not, and comes back by itself when a viewer serves again. viser calls
 ``hasFocus`` nowhere else; the browser's own answer stays as ``document.kitesHasFocus()``.
 
-viser serves its client from the folder it was built into, and reads that folder's path once,
-when its server thread starts; ``viser_server`` starts it on a copy of ``index.html`` (the
-build is that one file) with the script added, in a temporary folder removed by ``close_page``.
+viser serves its client from the folder it was built into and has no option for another;
+``viser_server`` serves a copy of its ``index.html`` (the build is that one file) with the
+script added, from a temporary folder removed by ``close_page`` (``viewer.viser_seam``'s
+``server_with_page`` does the serving).
 """
 
 from __future__ import annotations
@@ -19,7 +20,6 @@ from __future__ import annotations
 import shutil
 import tempfile
 from pathlib import Path
-from unittest import mock
 
 KIOSK_SCRIPT = (
     "<script>/* kites: a kiosk page reconnects without focus (viewer/page.py) */"
@@ -40,21 +40,12 @@ def patched_index(original: str) -> str:
 
 def viser_server(host: str, port: int, label: str | None = None, verbose: bool = False):
     """A ``viser.ViserServer`` whose page is ``patched_index`` of viser's; its folder is ``server.kites_page``."""
-    import viser
-    from viser import infra
+    from viewer import viser_seam
 
-    build = Path(viser.__file__).resolve().parent / "client" / "build"
     folder = Path(tempfile.mkdtemp(prefix="kites-page-"))
     try:
-        (folder / "index.html").write_text(patched_index((build / "index.html").read_text()))
-        start = infra.WebsockServer.start
-
-        def start_on_patched_page(websock) -> None:
-            websock._http_server_root = folder  # read once, by the server thread that start() begins
-            start(websock)
-
-        with mock.patch.object(infra.WebsockServer, "start", start_on_patched_page):
-            server = viser.ViserServer(host=host, port=port, label=label, verbose=verbose)
+        (folder / "index.html").write_text(patched_index((viser_seam.client_build() / "index.html").read_text()))
+        server = viser_seam.server_with_page(folder, host, port, label=label, verbose=verbose)
     except BaseException:
         shutil.rmtree(folder, ignore_errors=True)
         raise

@@ -32,6 +32,8 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from viewer import viser_seam
+
 log = logging.getLogger("kites.viewer")
 
 STALL_S = 10.0  # s with bytes waiting and none acknowledged before a client is dropped
@@ -73,7 +75,7 @@ class Watchdog:
     """
 
     def __init__(self, server, name: Callable[[int], str] = str, stall_s: float = STALL_S):
-        self._websock = server._websock_server  # viser 1.1.1 internals (pinned): the connections and their loop
+        self._server = server
         self._name = name
         self.stall_s = stall_s
         self._seen: dict[int, Progress] = {}
@@ -84,11 +86,10 @@ class Watchdog:
         if now - self._last_poll < PERIOD_S:
             return
         self._last_poll = now
-        connections = dict(self._websock._live_connections)
-        for client_id in [c for c in self._seen if c not in connections]:
+        transports = viser_seam.client_transports(self._server)
+        for client_id in [c for c in self._seen if c not in transports]:
             del self._seen[client_id]
-        for client_id, connection in connections.items():
-            transport = connection.transport
+        for client_id, transport in transports.items():
             sock = transport.get_extra_info("socket") if transport is not None else None
             if sock is None or transport.is_closing():
                 continue
@@ -112,11 +113,7 @@ class Watchdog:
         del self._seen[client_id]
         log.warning("viewer: client %s dropped: frozen, %.0f kB unsent and nothing acknowledged for %.1f s",
                     name, seen.waiting / 1e3, dropped.stalled_s)  # fmt: skip
-        loop = self._websock._background_event_loop
-        try:
-            loop.call_soon_threadsafe(transport.abort)  # asyncio transports belong to their loop's thread
-        except RuntimeError:  # the loop is closed: the server is stopping anyway
-            pass
+        viser_seam.abort(self._server, transport)
 
     def as_list(self) -> list[dict]:
         return [{"client": d.name, "unsent_bytes": d.waiting, "stalled_s": round(d.stalled_s, 2), "time": d.time}

@@ -4,10 +4,9 @@ and that it never overwrites an array viser still holds."""
 import numpy as np
 import pytest
 import viser
-from viser import _messages
 
 import viewer.kites as kites_module
-from viewer.kites import MM, KiteMeshes, VerticesUpdate, build_layout, look
+from viewer.kites import MM, KiteMeshes, build_layout, look
 
 
 @pytest.fixture
@@ -61,17 +60,6 @@ def test_a_mesh_with_a_point_beyond_the_int16_range_goes_as_float32_millimetres(
         if handle.vertices.dtype == np.int16:
             assert np.array_equal(handle.vertices, millimetres(positions, gather))
     assert any(h.vertices.dtype == np.int16 for h in meshes._handles)
-
-
-def test_the_vertices_message_serializes_as_viser_would_serialize_it():
-    vertices = np.arange(12, dtype=np.int16).reshape(4, 3)
-    ours = VerticesUpdate("/kites/colour-3", {"vertices": vertices})
-    theirs = _messages.SceneNodeUpdateMessage("/kites/colour-3", {"vertices": vertices})
-    ours.owner = theirs.owner = "scope-7"
-    for buffers in (None, []):
-        mine, viser_buffers = ours.as_serializable_dict(buffers), [] if buffers is not None else None
-        assert mine == theirs.as_serializable_dict(viser_buffers)
-    assert ours.redundancy_key() == theirs.redundancy_key()
 
 
 def test_only_the_meshes_that_moved_are_sent(server, monkeypatch):

@@ -1,0 +1,224 @@
+"""viewer/viser_seam.py, a test per touchpoint of viser's private parts: each fails if the part
+moved or behaves otherwise in another viser, and the version check stops any other viser."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import threading
+import urllib.request
+
+import numpy as np
+import pytest
+import viser
+from viser import _messages, infra
+
+from tests import fabric
+from viewer import viser_seam
+from viewer.viser_seam import VerticesUpdate, first_released, send_vertices
+
+CAMERA = viser_seam.ClientCamera(wxyz=(1.0, 0.0, 0.0, 0.0), position=(7.5, -9.0, 5.0), look_at=(0.0, 0.0, 1.2),
+                                 fov=1.0, width=1280, height=800)  # fmt: skip
+FACES = np.array([[0, 1, 2], [1, 2, 3]], np.uint32)
+
+
+@pytest.fixture
+def server():
+    s = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    yield s
+    s.stop()
+
+
+def mesh(server, name="/seam/mesh", points=4):
+    return server.scene.add_mesh_simple(name, vertices=np.zeros((points, 3), np.float32), faces=FACES)
+
+
+class Listener:
+    """A seam client on ``server`` collecting every window it receives, in a thread."""
+
+    def __init__(self, server):
+        self.url = f"http://127.0.0.1:{server.get_port()}"
+        self.windows: list[viser_seam.Window] = []
+        self._stop, self._in = threading.Event(), threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        reader = viser_seam.WindowReader()
+        for data in viser_seam.windows(self.url, CAMERA, self._in.set, self._stop):
+            self.windows.append(reader.read(data))
+
+    def __enter__(self) -> Listener:
+        self._thread.start()
+        assert self._in.wait(10.0)
+        return self
+
+    def __exit__(self, *_exc) -> None:
+        self._stop.set()
+        self._thread.join(5.0)
+
+    def updates(self, name: str) -> list[tuple[viser_seam.Window, dict]]:
+        """(window, message) of each vertex update of node ``name`` received."""
+        return [(w, m) for w in list(self.windows) for m in w.messages
+                if m.get("type") == "SceneNodeUpdateMessage" and m.get("name") == name
+                and "vertices" in m.get("updates", {})]  # fmt: skip
+
+
+# -- the version check ---------------------------------------------------------------------------
+
+
+def test_the_installed_viser_is_the_supported_one():
+    assert viser.__version__ == viser_seam.SUPPORTED == "1.1.1"
+    viser_seam.check_version()
+
+
+def test_another_viser_stops_with_one_line_naming_the_supported_release(monkeypatch):
+    monkeypatch.setattr(viser, "__version__", "1.2.0")
+    with pytest.raises(viser_seam.UnsupportedViser) as stopped:
+        viser_seam.check_version()
+    line = str(stopped.value)
+    assert "\n" not in line and "viser 1.2.0 is installed" in line and "viser 1.1.1 only" in line
+
+
+def test_kites_viewer_with_another_viser_exits_1_with_that_one_line():
+    code = "import sys, viser; viser.__version__ = '1.2.0'; from piece.cli import main; sys.exit(main(['viewer']))"
+    done = subprocess.run([sys.executable, "-c", code], cwd=fabric.ROOT, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 1
+    assert done.stderr.strip().splitlines() == [
+        "kites: viser 1.2.0 is installed, but Kites works with viser 1.1.1 only "
+        "(viewer/viser_seam.py uses its private parts): pip install viser==1.1.1"
+    ]
+
+
+# -- mesh vertices -------------------------------------------------------------------------------
+
+
+def test_the_vertices_message_serializes_as_viser_would_serialize_it():
+    vertices = np.arange(12, dtype=np.int16).reshape(4, 3)
+    ours = VerticesUpdate("/kites/colour-3", {"vertices": vertices})
+    theirs = _messages.SceneNodeUpdateMessage("/kites/colour-3", {"vertices": vertices})
+    ours.owner = theirs.owner = "scope-7"
+    for buffers in (None, []):
+        mine, viser_buffers = ours.as_serializable_dict(buffers), [] if buffers is not None else None
+        assert mine == theirs.as_serializable_dict(viser_buffers)
+    assert ours.redundancy_key() == theirs.redundancy_key()
+
+
+def test_sent_vertices_become_the_handles_state_uncopied_and_reach_a_client_as_viser_s_own_update(server):
+    handle = mesh(server)
+    with Listener(server) as client:
+        handle.vertices = np.full((4, 3), 2.0, np.float32)  # viser's setter: its own message, owner stamped
+        fabric.wait_until(lambda: client.updates(handle.name), 10.0, 0.02)
+        vertices = np.arange(12, dtype=np.int16).reshape(4, 3)
+        send_vertices(handle, vertices)
+        assert handle.vertices is vertices  # the handle's props hold the caller's array
+        fabric.wait_until(lambda: len(client.updates(handle.name)) == 2, 10.0, 0.02)
+    (_, theirs), (window, ours) = client.updates(handle.name)
+    assert ours["owner"] == theirs["owner"]  # stamped by the scene API, as the setter's
+    placeholder = ours["updates"]["vertices"]
+    assert placeholder["dtype"] == "<i2" and np.array_equal(window.array(placeholder).reshape(4, 3), vertices)
+
+
+def test_vertices_viser_must_cast_go_through_its_setter_and_a_removed_handle_raises(server):
+    handle = mesh(server)
+    send_vertices(handle, np.ones((4, 3), np.float64))
+    assert handle.vertices.dtype == np.float32 and np.all(handle.vertices == 1.0)
+    send_vertices(handle, np.ones((5, 3), np.int16))  # another shape: the setter too
+    assert handle.vertices.shape == (5, 3) and handle.vertices.dtype == np.float32
+    handle.remove()
+    with pytest.raises(RuntimeError, match="removed"):
+        send_vertices(handle, np.ones((5, 3), np.int16))
+
+
+def test_an_array_is_released_once_viser_holds_no_view_of_it(server):
+    handle = mesh(server)
+    pool = [np.zeros((8, 3), np.int16), np.zeros((8, 3), np.int16)]
+    assert first_released(pool, 8) is pool[0]
+    send_vertices(handle, pool[0][:4])  # a view: the handle and the queued update hold it
+    assert first_released(pool, 8) is pool[1]
+    send_vertices(handle, pool[1][4:])  # replaces the handle's state and the queued update
+    assert first_released(pool, 8) is pool[0]
+    held = handle.vertices  # anyone's view counts
+    send_vertices(handle, pool[0][4:])
+    assert first_released(pool, 8) is None
+    del held
+    assert first_released(pool, 8) is pool[1]
+    assert first_released(pool, 5) is None  # no array of that length
+
+
+# -- the page ------------------------------------------------------------------------------------
+
+
+def test_a_server_serves_the_page_it_is_given_and_later_servers_viser_s_own(tmp_path):
+    (tmp_path / "index.html").write_text("<html><head></head><body>the kites page</body></html>")
+    start = infra.WebsockServer.start
+    ours = viser_seam.server_with_page(tmp_path, "127.0.0.1", 0)
+    try:
+        assert infra.WebsockServer.start is start  # put back
+        with urllib.request.urlopen(f"http://127.0.0.1:{ours.get_port()}/", timeout=10) as response:
+            assert "the kites page" in response.read().decode()
+        plain = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+        try:
+            with urllib.request.urlopen(f"http://127.0.0.1:{plain.get_port()}/", timeout=10) as response:
+                assert "Viser client" in response.read().decode()
+        finally:
+            plain.stop()
+    finally:
+        ours.stop()
+    assert (viser_seam.client_build() / "index.html").is_file()
+
+
+# -- the clients' connections --------------------------------------------------------------------
+
+
+def test_each_client_s_transport_is_found_and_aborting_it_drops_the_client(server):
+    with viser_seam.connect(f"http://127.0.0.1:{server.get_port()}", CAMERA):
+        fabric.wait_until(lambda: len(server.get_clients()) == 1, 10.0, 0.02)
+        (client_id,) = server.get_clients()
+        transports = viser_seam.client_transports(server)
+        assert list(transports) == [client_id]
+        transport = transports[client_id]
+        assert transport.get_extra_info("socket") is not None and not transport.is_closing()
+        viser_seam.abort(server, transport)
+        fabric.wait_until(lambda: not server.get_clients() and not viser_seam.client_transports(server), 10.0, 0.02)
+
+
+def test_aborting_on_a_stopped_server_does_nothing():
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    with viser_seam.connect(f"http://127.0.0.1:{server.get_port()}", CAMERA):
+        fabric.wait_until(lambda: len(server.get_clients()) == 1, 10.0, 0.02)
+        transport = next(iter(viser_seam.client_transports(server).values()))
+        server.stop()
+        viser_seam.abort(server, transport)
+
+
+# -- the headless client -------------------------------------------------------------------------
+
+
+def test_the_client_counts_as_a_page_with_its_camera(server):
+    with viser_seam.connect(f"ws://127.0.0.1:{server.get_port()}", CAMERA):
+        fabric.wait_until(lambda: len(server.get_clients()) == 1, 10.0, 0.02)
+        camera = next(iter(server.get_clients().values())).camera
+        assert np.allclose(camera.position, CAMERA.position) and np.allclose(camera.look_at, CAMERA.look_at)
+        assert camera.fov == CAMERA.fov and camera.image_width == CAMERA.width
+
+
+def test_windows_are_read_into_their_gui_texts_and_vertex_updates(server):
+    markdown = server.gui.add_markdown("nothing yet")
+    handle = mesh(server)
+    with Listener(server) as client:
+        markdown.content = "12 kites in 3 meshes"
+        send_vertices(handle, np.ones((4, 3), np.int16))
+        fabric.wait_until(lambda: sum(w.vertex_updates() for w in client.windows) == 1, 10.0, 0.02)
+        fabric.wait_until(lambda: any("12 kites in 3 meshes" in t for w in client.windows for t in w.gui_texts()),
+                          10.0, 0.02)  # fmt: skip
+
+
+def test_a_broken_window_raises_and_a_lost_server_is_one_of_lost():
+    reader = viser_seam.WindowReader()
+    with pytest.raises(Exception):  # noqa: B017 (zstandard's or msgspec's error, whichever notices first)
+        reader.read(b"\x10" + bytes(40))
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    port = server.get_port()
+    server.stop()
+    with pytest.raises(viser_seam.LOST):
+        viser_seam.connect(f"ws://127.0.0.1:{port}", CAMERA, open_timeout=2.0)
