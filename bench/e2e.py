@@ -51,7 +51,7 @@ import zenoh
 from bench import release
 from bench.network import Statuses, _kites
 from bench.release import fmt
-from bench.viewer import Browser, Probe, free_port, viser_windows
+from bench.viewer import Browser, Probe, free_port
 from kite.scene import load_scene
 from piece import fabric, up
 from sim.main import kites_of, replicate
@@ -135,29 +135,15 @@ def camera_seeing_all(kites: int) -> tuple[tuple[float, ...], tuple[float, ...]]
     return position, tuple(float(c) for c in centre)
 
 
-def moves_kites(data: bytes, decompress) -> bool:
-    """Whether a viser message window (its wire format: msgpack lengths, zstd msgpack, binary buffers)
-    carries new kite vertices; ``decompress``: a ``zstandard.ZstdDecompressor``."""
-    import msgspec
-
-    inner_len, packed_len = int.from_bytes(data[:8], "little"), int.from_bytes(data[8:16], "little")
-    window = msgspec.msgpack.decode(decompress.decompress(data[16 : 16 + packed_len], inner_len))
-    return any(m.get("type") == "SceneNodeUpdateMessage" and "vertices" in m.get("updates", {})
-               for m in window["messages"])  # fmt: skip
-
-
 def _client(url: str, position, look_at, counts, connected, stop) -> None:
     """The emulated page's process: viser's handshake and camera, then count the windows with kite vertices."""
-    import zstandard
-    from viser import _messages
+    from viewer import viser_seam
 
-    camera = _messages.ViewerCameraMessage(
-        wxyz=look_at_wxyz(position, look_at), position=position, fov=CAMERA_FOV, near=0.01, far=1000.0,
-        image_height=CANVAS[1], image_width=CANVAS[0], look_at=look_at, up_direction=(0.0, 0.0, 1.0),
-    )  # fmt: skip
-    decompress = zstandard.ZstdDecompressor()
-    for data in viser_windows(url, camera, connected, stop):
-        moved = moves_kites(data, decompress)
+    camera = viser_seam.ClientCamera(wxyz=look_at_wxyz(position, look_at), position=position, look_at=look_at,
+                                     fov=CAMERA_FOV, width=CANVAS[0], height=CANVAS[1])  # fmt: skip
+    reader = viser_seam.WindowReader()
+    for data in viser_seam.windows(url, camera, connected.set, stop):
+        moved = reader.read(data).vertex_updates() > 0
         with counts.get_lock():
             counts[0] += 1
             counts[1] += moved
@@ -192,15 +178,15 @@ class Page(Browser):
     first view); ``counts()`` as ``Client``'s, from the websocket frames the page receives."""
 
     def __init__(self, url: str, *_camera):
-        import zstandard
+        from viewer import viser_seam
 
         super().__init__(url)
-        self._decompress = zstandard.ZstdDecompressor()
+        self._reader = viser_seam.WindowReader()
         self._moved = 0
 
     def _count(self, payload) -> None:
         super()._count(payload)
-        if isinstance(payload, bytes) and moves_kites(payload, self._decompress):
+        if isinstance(payload, bytes) and self._reader.read(payload).vertex_updates() > 0:
             self._moved += 1
 
     def counts(self) -> tuple[float, float, float]:

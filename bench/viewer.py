@@ -58,33 +58,13 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def viser_windows(url: str, camera, connected, stop):
-    """As a viser page does: the handshake and one camera report (a ``ViewerCameraMessage``), then
-    yield every message window received until ``stop`` is set; ``connected`` is set once it is in."""
-    import msgspec
-    import viser
-    from websockets.sync.client import connect
-
-    with connect(url, subprotocols=[f"viser-v{viser.__version__}"], max_size=None, compression=None,
-                 open_timeout=10) as ws:  # fmt: skip
-        ws.send(msgspec.msgpack.encode(camera.as_serializable_dict()))
-        connected.set()
-        while not stop.is_set():
-            try:
-                yield ws.recv(timeout=0.5)
-            except TimeoutError:
-                continue
-
-
 def _probe(url: str, received, connected, stop) -> None:
     """The probe's process: handshake, one camera report, then add every byte received to ``received``."""
-    from viser import _messages
+    from viewer import viser_seam
 
-    camera = _messages.ViewerCameraMessage(
-        wxyz=(1.0, 0.0, 0.0, 0.0), position=(7.5, -9.0, 5.0), fov=1.0, near=0.01, far=1000.0,
-        image_height=850, image_width=1400, look_at=(0.0, 0.0, 1.2), up_direction=(0.0, 0.0, 1.0),
-    )  # fmt: skip
-    for data in viser_windows(url, camera, connected, stop):
+    camera = viser_seam.ClientCamera(wxyz=(1.0, 0.0, 0.0, 0.0), position=(7.5, -9.0, 5.0), look_at=(0.0, 0.0, 1.2),
+                                     fov=1.0, width=1400, height=850)  # fmt: skip
+    for data in viser_seam.windows(url, camera, connected.set, stop):
         with received.get_lock():
             received.value += len(data)
 
@@ -92,7 +72,8 @@ def _probe(url: str, received, connected, stop) -> None:
 class Probe:
     """A headless viser client in its own process (its reading must not count as the server's CPU).
 
-    It completes viser's handshake, sends one camera report, then counts every byte received.
+    It completes viser's handshake, sends one camera report, then counts every byte received
+    (``viewer.viser_seam``'s client).
     """
 
     def __init__(self, url: str):

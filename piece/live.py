@@ -12,10 +12,11 @@
   (guard events summed over a worker's restarts), worker and display liveliness, the stored
   wind. Its session retries a lost router every 0.1 s (zenoh's default backs off to 4 s), so
   its own reconnection does not blur a measured one.
-- ``ViewerWatch`` is a headless viser client of the viewer (the handshake of ``bench.viewer``'s
-  probe) that decodes what the viewer sends: its HUD line ("N kites in M meshes") and its mesh
-  vertex updates, so "the kites vanish from the viewer" is read from the viewer's own state,
-  as a browser would get it. It reconnects by itself when the viewer restarts.
+- ``ViewerWatch`` is a headless viser client of the viewer (``viewer.viser_seam``'s, as the
+  benchmarks' probes are) that decodes what the viewer sends: its HUD line ("N kites in M
+  meshes") and its mesh vertex updates, so "the kites vanish from the viewer" is read from
+  the viewer's own state, as a browser would get it. It reconnects by itself when the viewer
+  restarts.
 
 Every wait is bounded; times are ``time.monotonic()``.
 """
@@ -533,57 +534,40 @@ class ViewerWatch:
         return next((t for t, c in list(self.history) if t > since and c <= n), None)
 
     def _run(self) -> None:
-        import msgspec
-        import viser
-        import zstandard
-        from viser import _messages
-        from websockets.exceptions import WebSocketException
-        from websockets.sync.client import connect
-
+        from viewer import viser_seam
         from viewer.scene import CAMERA_FOV, CAMERA_LOOK_AT, CAMERA_POSITION
 
-        camera = _messages.ViewerCameraMessage(
-            wxyz=looking_at(CAMERA_POSITION, CAMERA_LOOK_AT), position=tuple(CAMERA_POSITION), fov=float(CAMERA_FOV),
-            near=0.01, far=200.0, image_height=800, image_width=1280, look_at=tuple(CAMERA_LOOK_AT),
-            up_direction=(0.0, 0.0, 1.0),
+        camera = viser_seam.ClientCamera(
+            wxyz=looking_at(CAMERA_POSITION, CAMERA_LOOK_AT), position=tuple(CAMERA_POSITION),
+            look_at=tuple(CAMERA_LOOK_AT), fov=float(CAMERA_FOV), width=1280, height=800, far=200.0,
         )  # fmt: skip
-        hello = msgspec.msgpack.encode(camera.as_serializable_dict())
-        unzip = zstandard.ZstdDecompressor()
+        reader = viser_seam.WindowReader()
         while not self._stop.is_set():
             try:
-                with connect(self.url, subprotocols=[f"viser-v{viser.__version__}"], max_size=None,
-                             compression=None, open_timeout=5) as ws:  # fmt: skip
-                    ws.send(hello)
-                    self.connects += 1
-                    self._connected.set()
-                    while not self._stop.is_set():
-                        try:
-                            data = ws.recv(timeout=0.5)
-                        except TimeoutError:
-                            continue
-                        self.bytes += len(data)
-                        self._read(data, unzip, msgspec)
-            except (OSError, WebSocketException, TimeoutError) as e:
+                for data in viser_seam.windows(self.url, camera, self._connect, self._stop, open_timeout=5):
+                    self.bytes += len(data)
+                    self._read(data, reader)
+            except viser_seam.LOST as e:
                 self.error = f"{type(e).__name__}: {e}"
                 self._stop.wait(0.1)
 
-    def _read(self, data: bytes, unzip, msgspec) -> None:
-        size, packed = int.from_bytes(data[:8], "little"), int.from_bytes(data[8:16], "little")
+    def _connect(self) -> None:
+        self.connects += 1
+        self._connected.set()
+
+    def _read(self, data: bytes, reader) -> None:
         try:
-            window = msgspec.msgpack.decode(unzip.decompress(data[16 : 16 + packed], max_output_size=size))
+            window = reader.read(data)
         except Exception as e:  # noqa: BLE001 (a message we cannot read is noted, never fatal)
             self.error = f"undecodable message: {e}"
             return
         now = time.monotonic()
-        for message in window.get("messages", ()):
-            kind = message.get("type")
-            if kind == "SceneNodeUpdateMessage" and "vertices" in (message.get("updates") or {}):
-                self.last_vertices = now
-                self.vertex_updates += 1
-            elif kind == "GuiUpdateMessage":
-                text = " ".join(v for v in (message.get("updates") or {}).values() if isinstance(v, str))
-                if m := HUD_LINE.search(text):  # a markdown's "_markdown" update
-                    count = int(m[1])
-                    if count != self.kites_in:
-                        self.history.append((now, count))
-                    self.kites_in = count
+        if moved := window.vertex_updates():
+            self.last_vertices = now
+            self.vertex_updates += moved
+        for text in window.gui_texts():
+            if m := HUD_LINE.search(text):  # a markdown's "_markdown" update
+                count = int(m[1])
+                if count != self.kites_in:
+                    self.history.append((now, count))
+                self.kites_in = count

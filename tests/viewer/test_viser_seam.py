@@ -3,6 +3,7 @@ moved or behaves otherwise in another viser, and the version check stops any oth
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 import threading
@@ -61,6 +62,21 @@ class Listener:
         return [(w, m) for w in list(self.windows) for m in w.messages
                 if m.get("type") == "SceneNodeUpdateMessage" and m.get("name") == name
                 and "vertices" in m.get("updates", {})]  # fmt: skip
+
+
+# What names a private part of viser: its underscored modules, the attributes the seam uses, and
+# viser.__version__ (the seam checks it, and the handshake sends it).
+PRIVATE = re.compile(r"viser\._|from viser(\.\w+)* import _|\._impl\b|_queue_scene_message|_websock_server|"
+                     r"_live_connections|_background_event_loop|_http_server_root")  # fmt: skip
+SEAM = {"viewer/viser_seam.py", "tests/viewer/test_viser_seam.py"}
+
+
+def test_no_file_outside_the_seam_names_a_private_part_of_viser():
+    named = [f"{path.relative_to(fabric.ROOT)}:{n}: {line.strip()}"
+             for path in sorted(fabric.ROOT.rglob("*.py")) if ".venv" not in path.parts
+             and str(path.relative_to(fabric.ROOT)) not in SEAM
+             for n, line in enumerate(path.read_text().splitlines(), 1) if PRIVATE.search(line)]  # fmt: skip
+    assert named == []
 
 
 # -- the version check ---------------------------------------------------------------------------

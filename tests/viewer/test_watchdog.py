@@ -6,14 +6,12 @@ from __future__ import annotations
 import threading
 import time
 
-import msgspec
 import numpy as np
 import pytest
 import viser
-from viser import _messages
-from websockets.sync.client import connect
 
 from tests import fabric
+from viewer import viser_seam
 from viewer.kites import KiteMeshes, build_layout, look
 from viewer.watchdog import Watchdog
 
@@ -50,14 +48,9 @@ def streaming():
 
 def client(server):
     """A websocket client through viser's handshake (subprotocol and a first camera report)."""
-    ws = connect(f"ws://127.0.0.1:{server.get_port()}", subprotocols=[f"viser-v{viser.__version__}"], max_size=None,
-                 compression=None, open_timeout=10)  # fmt: skip
-    camera = _messages.ViewerCameraMessage(
-        wxyz=(1.0, 0.0, 0.0, 0.0), position=(7.5, -9.0, 5.0), fov=1.0, near=0.01, far=1000.0,
-        image_height=800, image_width=1280, look_at=(0.0, 0.0, 1.2), up_direction=(0.0, 0.0, 1.0),
-    )  # fmt: skip
-    ws.send(msgspec.msgpack.encode(camera.as_serializable_dict()))
-    return ws
+    camera = viser_seam.ClientCamera(wxyz=(1.0, 0.0, 0.0, 0.0), position=(7.5, -9.0, 5.0), look_at=(0.0, 0.0, 1.2),
+                                     fov=1.0, width=1280, height=800)  # fmt: skip
+    return viser_seam.connect(f"ws://127.0.0.1:{server.get_port()}", camera)
 
 
 def test_a_client_that_stops_reading_is_dropped_and_one_that_reads_is_not(streaming):
