@@ -52,6 +52,7 @@ from bench import release
 from bench.network import Statuses, _kites
 from bench.release import fmt
 from bench.viewer import Browser, Probe, free_port
+from kite import codec
 from kite.scene import load_scene
 from piece import fabric, up
 from sim.main import kites_of, replicate
@@ -223,7 +224,7 @@ def try_kites(kites: int, plan: Plan, folder: Path, progress, browser: bool = Fa
             statuses = Statuses(session)
             workers = [name for name, _, _ in up.plan_workers(load_scene(up.DEFAULT_SCENE), kites, WORKERS)]
             for name in workers:  # the client's camera counts in every worker
-                if statuses.wait(name, lambda s: len(s["cameras"]) == 1, timeout=20.0) is None:
+                if statuses.wait(name, lambda s: len(s.cameras) == 1, timeout=20.0) is None:
                     raise RuntimeError(f"{name} never took the client's camera: {statuses.last(name)}")
             what = f"{kites} kites: {plan.warmup_s:g} s warm-up, {plan.seconds:g} s measured"
             progress.update(task, description=what, total=plan.warmup_s + plan.seconds)
@@ -252,13 +253,15 @@ def try_kites(kites: int, plan: Plan, folder: Path, progress, browser: bool = Fa
     return _row(kites, window, counts0, counts1, wall, ended, out.read_text())
 
 
-def _row(kites: int, window: dict[str, list[dict]], counts0, counts1, wall: float, ended: dict, log: str) -> dict:
-    factors = {name: [s["realtime_factor"] for s in seen] for name, seen in window.items()}
-    behind = {name: sum(bool(s["behind"]) for s in seen) for name, seen in window.items()}
-    sent = {name: seen[-1]["frames_sent"] - seen[0]["frames_sent"] if len(seen) >= 2 else 0
+def _row(
+    kites: int, window: dict[str, list[codec.Status]], counts0, counts1, wall: float, ended: dict, log: str
+) -> dict:
+    factors = {name: [s.realtime_factor for s in seen] for name, seen in window.items()}
+    behind = {name: sum(bool(s.behind) for s in seen) for name, seen in window.items()}
+    sent = {name: seen[-1].frames_sent - seen[0].frames_sent if len(seen) >= 2 else 0
             for name, seen in window.items()}  # fmt: skip
-    spans = {name: seen[-1]["t_send"] - seen[0]["t_send"] if len(seen) >= 2 else 0.0 for name, seen in window.items()}
-    per_kite = sum(sent.values()) / max(sum(len(s[-1]["kites"]) * spans[n] for n, s in window.items() if s), 1e-9)
+    spans = {name: seen[-1].t_send - seen[0].t_send if len(seen) >= 2 else 0.0 for name, seen in window.items()}
+    per_kite = sum(sent.values()) / max(sum(len(s[-1].kites) * spans[n] for n, s in window.items() if s), 1e-9)
     realtime = min((float(np.mean(f)) if f else 0.0) for f in factors.values())
     viewer_fps = (counts1[1] - counts0[1]) / wall
     ticks = next((float(line.split(" ticks/s")[0].rsplit(" ", 1)[1]) for line in log.splitlines()
@@ -269,14 +272,14 @@ def _row(kites: int, window: dict[str, list[dict]], counts0, counts1, wall: floa
         "sim_realtime_factor": realtime,
         "viewer_fps": viewer_fps,
         "worker_frames_per_kite_s": per_kite,
-        "kites_unseen": sum(s[-1]["kites_unseen"] for s in window.values() if s),
+        "kites_unseen": sum(s[-1].kites_unseen for s in window.values() if s),
         "behind_statuses": behind,
-        "worker_load": {n: float(np.mean([s["load"] for s in seen])) if seen else None for n, seen in window.items()},
+        "worker_load": {n: float(np.mean([s.load for s in seen])) if seen else None for n, seen in window.items()},
         "step_cost_ms": {
-            n: float(np.mean([s["step_cost_ms"] for s in seen])) if seen else None for n, seen in window.items()
+            n: float(np.mean([s.step_cost_ms for s in seen])) if seen else None for n, seen in window.items()
         },  # fmt: skip
         "publish_cost_ms": {
-            n: float(np.mean([s["publish_cost_ms"] for s in seen])) if seen else None for n, seen in window.items()
+            n: float(np.mean([s.publish_cost_ms for s in seen])) if seen else None for n, seen in window.items()
         },  # fmt: skip
         "client_windows_per_s": (counts1[0] - counts0[0]) / wall,
         "client_bytes_per_s": (counts1[2] - counts0[2]) / wall,

@@ -44,7 +44,6 @@ import dataclasses
 import logging
 import math
 from collections import Counter
-from collections.abc import Mapping
 from dataclasses import dataclass
 
 import msgpack
@@ -620,11 +619,10 @@ class GuardCount:
 
 
 @dataclass(frozen=True, kw_only=True)
-class Status(Mapping):
+class Status:
     """A worker's report on ``kites/sim/<worker>/status``, every 0.5 s; rates are over that window.
 
-    Every field is on the wire, under its own name; docs/wire.md gives each its unit. It also
-    reads as the mapping it is on the wire (``status["lag_s"]``), for readers that index it so.
+    Every field is on the wire, under its own name; docs/wire.md gives each its unit.
     """
 
     worker: str
@@ -668,20 +666,6 @@ class Status(Mapping):
     kites_unseen: int  # at the last frame
     kites_at_rest: int
     frames_skipped: int  # kite frames left out (unseen or at rest), in total
-
-    def __getitem__(self, name: str):
-        if name not in _STATUS_FIELDS:
-            raise KeyError(name)
-        return getattr(self, name)
-
-    def __iter__(self):
-        return iter(_STATUS_FIELDS)
-
-    def __len__(self) -> int:
-        return len(_STATUS_FIELDS)
-
-
-_STATUS_FIELDS = tuple(f.name for f in dataclasses.fields(Status))
 
 
 def _positive_rate(data: dict, name: str) -> float:

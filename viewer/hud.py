@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from kite import codec
 from viewer.link import EMPTY, LinkSummary
 
 HISTORY_S = 30.0  # s of history in the charts
@@ -109,7 +110,7 @@ class Hud:
         self._kite_history: dict[str, _History] = {}
         self._picked_shown: str | None = None
 
-    def update(self, now: float, lines: list[KiteLine], status: dict[str, dict], picked: str | None,
+    def update(self, now: float, lines: list[KiteLine], status: dict[str, codec.Status], picked: str | None,
                viewer_line: str) -> None:  # fmt: skip
         by_worker: dict[str, list[KiteLine]] = {}
         for line in lines:
@@ -124,7 +125,7 @@ class Hud:
             mine = sorted(by_worker.get(worker, []), key=lambda x: x.kite)
             total = LinkSummary.merge([x.link for x in mine]) if mine else EMPTY
             panel.history.add(now, total)
-            panel.text.content = self._worker_text(worker, mine, total, status.get(worker, {}))
+            panel.text.content = self._worker_text(worker, mine, total, status.get(worker))
             panel.chart.data = panel.history.data(now)
         self.none_text.visible = not self._workers
         for line in lines:
@@ -153,14 +154,13 @@ class Hud:
         self.viewer_text.content = viewer_line
 
     @staticmethod
-    def _worker_text(worker: str, mine: list[KiteLine], total: LinkSummary, status: dict) -> str:
+    def _worker_text(worker: str, mine: list[KiteLine], total: LinkSummary, status: codec.Status | None) -> str:
         sites = sorted({x.site for x in mine if x.site})
         head = f"**{worker}**" + (f" at *{', '.join(sites)}*" if sites else "") + f" · {len(mine)} kites"
         parts = [head]
-        if status:
-            steps = status.get("steps_per_s")
-            factor = status.get("realtime_factor")
-            parts.append(f"reports {_num(steps, ',.0f')} steps/s, {_num(factor, '.2f')}x real time")
+        if status is not None:
+            parts.append(f"reports {_num(status.steps_per_s, ',.0f')} steps/s, "
+                         f"{_num(status.realtime_factor, '.2f')}x real time")  # fmt: skip
         parts.append(f"receiving {_num(total.fps, '.0f')} fps · latency {_num(total.latency_ms, '.1f')} ms · loss "
                      f"{_num(total.loss, '.1f', 100)} % · jitter {_num(total.jitter_ms, '.1f')} ms")  # fmt: skip
         if mine:

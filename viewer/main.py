@@ -294,7 +294,7 @@ class Viewer:
         with self.feed.lock:
             if self.feed.wind is not None:
                 return
-            flown = [s.get("wind") for w, s in sorted(self.feed.status.items()) if w in self.feed.workers]
+            flown = [s.wind for w, s in sorted(self.feed.status.items()) if w in self.feed.workers]
         flown = [w for w in flown if isinstance(w, (list, tuple)) and len(w) == 3]
         if not flown:
             return
@@ -313,7 +313,7 @@ class Viewer:
                 for kite, (worker, _, _) in sorted(self._shape.items())
                 if (link := self.feed.links.get(kite)) is not None
             ]
-            status = {w: dict(s) for w, s in self.feed.status.items() if w in self.feed.workers}
+            status = {w: s for w, s in self.feed.status.items() if w in self.feed.workers}
         elapsed = max(time.monotonic() - self.perf["started"], 1e-9)
         layout = self.meshes.layout
         meshes = len(layout.colours) if layout is not None else 0
