@@ -668,6 +668,9 @@ class Status:
     frames_skipped: int  # kite frames left out (unseen or at rest), in total
 
 
+_STATUS_FIELDS = tuple(f.name for f in dataclasses.fields(Status))
+
+
 def _positive_rate(data: dict, name: str) -> float:
     value = _number(data, name, 0.0, 1000.0)
     if value == 0:

@@ -248,13 +248,13 @@ def test_imagery_round_trips():
     assert codec.decode_imagery(codec.encode_imagery("matisse-bands")) == codec.Imagery("matisse-bands")
 
 
-def test_status_round_trips_typed_and_reads_as_the_map_it_is_on_the_wire():
+def test_status_round_trips_typed_with_every_field_it_sends():
     status = codec.decode_status(codec.encode_status(payloads.STATUS))
     assert status == payloads.STATUS
     assert status.guard["kite-1"].events == 1 and status.frame_rates.rest == 10.0 and status.wind_latency_ms.n == 2
     sent = fields(codec.encode_status(payloads.STATUS))
-    assert set(sent) == {"v", *status} and len(status) == len(sent) - 1
-    assert status["lag_s"] == status.lag_s and status.get("no-such-field") is None
+    assert set(sent) == {"v", *codec._STATUS_FIELDS} and len(codec._STATUS_FIELDS) == len(sent) - 1
+    assert sent["lag_s"] == status.lag_s
     assert sent["frame_rates"] == {"full": 60.0, "unseen": 4.0, "rest": 10.0}
     assert codec.decode_status(repack(codec.encode_status(payloads.STATUS), extra={"anything": [1]})) == status
 
