@@ -48,13 +48,14 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+import fabric
 from bench import release
 from bench.network import Statuses, _kites
 from bench.release import fmt
 from bench.viewer import Browser, Probe, free_port
 from kite import codec
 from kite.scene import load_scene
-from piece import fabric, up
+from piece import up
 from sim.main import kites_of, replicate
 from sim.view import look_at_wxyz
 

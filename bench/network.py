@@ -46,12 +46,12 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+import fabric
 from bench import release
 from bench.release import fmt
 from bench.viewer import _spawn, _stop, _wait_line, cpu_seconds, free_port
 from kite import codec, keys
 from kite.scene import load_scene
-from piece import fabric
 from sim.worker import STATUS_PERIOD
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -31,11 +31,11 @@ from pathlib import Path
 
 import zenoh
 
+import fabric
 from bench import release
 from bench.network import START_TIMEOUT, Processes, Statuses
 from bench.release import fmt
 from kite import codec, keys
-from piece import fabric
 from sim.view import look_at_wxyz
 
 FPS = 60.0

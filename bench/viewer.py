@@ -7,12 +7,12 @@ with playwright instead and counts the websocket frames it receives):
 
 - ``rows``, **the server**: what drawing costs the viser server, in this process: the room
   and the merged meshes of ``viewer.kites`` (one per colour across all kites) for N kites,
-  whose frames (flown once with ``viewer.standin.replay_tracks`` and looped) are copied
+  whose frames (flown once with ``bench.standin.replay_tracks`` and looped) are copied
   into the stacked array and pushed at 60 Hz exactly as the render loop does.
   ``server_cpu_fraction`` is ``time.process_time`` (every thread: the loop here and viser's
   event loop that serializes and sends) over the wall time; 1.0 is one core.
 - ``end_to_end``, **the whole viewer**: real processes on loopback, a `kites router`, a
-  stand-in publishing N kites at 60 fps (``viewer.standin`` in replay mode) and `kites
+  stand-in publishing N kites at 60 fps (``bench.standin`` in replay mode) and `kites
   viewer`; its CPU time (all threads: zenoh's, the render loop's decoding and drawing,
   viser's) is read from /proc. Its own line at exit adds how often it drew and what
   decoding and drawing cost (``decode_fraction``, ``draw_fraction``, of a core).
@@ -38,11 +38,10 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
+from viewer.page import CHROMIUM, CHROMIUM_ARGS
+
 SIZES = (12, 100, 500)
 FPS = 60.0
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
-                 "--disable-sync", "--no-first-run"]  # fmt: skip
 STOP_LINE = re.compile(r"([\d.]+) ticks/s, (\d+) frames decoded, decode ([\d.]+)% and draw ([\d.]+)% of a core")
 
 
@@ -193,7 +192,7 @@ def measure(kites: int, seconds: float, warmup: float, browser: bool, folder: Pa
         procs.append(router)
         _wait_line(folder / f"router-{kites}.out", "listening on", router, 30)
         workers = max(1, kites // 25)
-        standin = _spawn([python, "-m", "viewer.standin", "--connect", endpoint, "--kites", str(kites), "--workers",
+        standin = _spawn([python, "-m", "bench.standin", "--connect", endpoint, "--kites", str(kites), "--workers",
                           str(workers), "--fps", str(FPS)], folder / f"standin-{kites}.out")  # fmt: skip
         procs.append(standin)
         _wait_line(folder / f"standin-{kites}.out", "kites of", standin, 120)
@@ -225,10 +224,10 @@ def measure_draw(kites: int, seconds: float, warmup: float, browser: bool) -> di
     import numpy as np
     import viser
 
+    from bench.standin import REPLAY_KINDS, layout, placed, replay_tracks
     from viewer import imagery
     from viewer.kites import KiteMeshes, build_layout, look
     from viewer.scene import build_room
-    from viewer.standin import REPLAY_KINDS, layout, placed, replay_tracks
 
     tracks = replay_tracks(min(kites, REPLAY_KINDS), FPS)
     heads, headings = layout(kites)

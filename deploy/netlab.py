@@ -52,8 +52,9 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import fabric
 from deploy.delay import NEEDS, netfilterqueue_missing
-from piece.up import DEFAULT_SCENE, ROOT, _die_with_parent, _slug
+from kite import keys
 
 PREFIX = "kites-"
 DISPLAY = "kites-display"
@@ -130,7 +131,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--set", action="append", default=[], metavar="SITE:SETTINGS",
                         help="change links of the running lab and exit")  # fmt: skip
     parser.add_argument("--clean", action="store_true", help="remove every kites-* namespace and its processes")
-    parser.add_argument("--scene", type=Path, default=DEFAULT_SCENE, metavar="FILE", help="scene (default igrid2002)")
+    parser.add_argument(
+        "--scene", type=Path, default=fabric.DEFAULT_SCENE, metavar="FILE", help="scene (default igrid2002)"
+    )
     parser.add_argument("--transport", choices=("udp", "tcp"), default="udp", help="workers' link to the router")
     parser.add_argument("--segments", type=int, metavar="N", help="workers send each frame as N segments")
     parser.add_argument("--no-viewer", action="store_true", help="do not start the viewer")
@@ -211,7 +214,7 @@ SITE_IF = "vd"  # in each site's namespace
 class Lab:
     def __init__(self, links: list[Link], args: argparse.Namespace):
         self.args = args
-        self.sites = [Site(i + 1, link, _slug(link.site, i), f"{PREFIX}{_slug(link.site, i)}")
+        self.sites = [Site(i + 1, link, keys.name_for_site(link.site, i), f"{PREFIX}{keys.name_for_site(link.site, i)}")
                       for i, link in enumerate(links)]  # fmt: skip
         self.netem = False
         self.procs: list[tuple[str, subprocess.Popen]] = []
@@ -319,8 +322,8 @@ class Lab:
     def _spawn(self, name: str, ns: str | None, argv: list[str], ready: str) -> subprocess.Popen:
         full = (["ip", "netns", "exec", ns] if ns else []) + argv
         out = open(self.logs / f"{name}.log", "w")  # noqa: SIM115 (closed with the lab)
-        proc = subprocess.Popen(full, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, cwd=ROOT,
-                                env=dict(os.environ, PYTHONUNBUFFERED="1"), preexec_fn=_die_with_parent,
+        proc = subprocess.Popen(full, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, cwd=fabric.ROOT,
+                                env=dict(os.environ, PYTHONUNBUFFERED="1"), preexec_fn=fabric.die_with_parent,
                                 start_new_session=True)  # fmt: skip
         self.procs.append((name, proc))
         deadline = time.monotonic() + READY_TIMEOUT
@@ -503,9 +506,6 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _fly(lab: Lab, args: argparse.Namespace, stop: threading.Event) -> int:
-    from kite import keys
-    from piece import fabric
-
     started = time.monotonic()
     with fabric.open_session("client", connect=[lab.viewer_endpoint]) as session:
         probe = Probe(lab.viewer_endpoint)

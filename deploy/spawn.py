@@ -40,8 +40,8 @@ from dataclasses import asdict, dataclass
 from functools import partial
 from pathlib import Path
 
+import fabric
 from kite import keys
-from piece import fabric
 
 READY_TIMEOUT = 120.0  # s: a first start on a host compiles the numba kernels
 STOP_TIMEOUT = 10.0  # s a worker gets after SIGTERM before SIGKILL
@@ -222,7 +222,7 @@ def _last_line(done: subprocess.CompletedProcess) -> str:
 
 
 ROUTER_CHECK = (
-    "import sys; from piece import fabric\n"
+    "import sys; import fabric\n"
     "try:\n"
     "    fabric.open_session('client', connect=[sys.argv[1]], connect_timeout_ms={ms}).close()\n"
     "except Exception as e:\n"

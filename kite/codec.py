@@ -827,7 +827,7 @@ def decode_map(payload, versions: tuple[int, ...] = FRAME_VERSIONS) -> dict:
     """A map of a version in ``versions`` (by default any this codec writes), unchecked beyond that.
 
     For plain records (control requests and replies, with ``(VERSION,)``) and for a sender
-    rereading its own payloads (``viewer.standin`` re-stamps recorded frames).
+    rereading its own payloads (``bench.standin`` re-stamps recorded frames).
     """
     return _unpack(payload, versions)
 

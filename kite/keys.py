@@ -52,6 +52,13 @@ class BadKey(ValueError):
     """A name that cannot be one key chunk, or a key that is not of the expected shape."""
 
 
+def name_for_site(site: str, index: int) -> str:
+    """A worker's name made from its site ("Chicago" -> "chicago"): lower case, other characters
+    than letters, digits, - and _ as -, at most 48; ``worker-<index + 1>`` if nothing is left."""
+    slug = "".join(c if c.isalnum() or c in "-_" else "-" for c in site.lower()).strip("-")[:48]
+    return slug or f"worker-{index + 1}"
+
+
 def check_name(name: str, what: str = "name") -> str:
     if not isinstance(name, str) or not NAME_PATTERN.fullmatch(name):
         raise BadKey(f"{what}: must match [A-Za-z0-9_-]{{1,64}}, got {name!r}")

@@ -284,7 +284,7 @@ class Chromium:
     def __enter__(self) -> Chromium:
         from playwright.sync_api import sync_playwright
 
-        from bench.viewer import CHROMIUM_ARGS
+        from viewer.page import CHROMIUM_ARGS
 
         if not Path(CHROMIUM).exists():
             raise RuntimeError(f"{CHROMIUM} is missing (apt-get install -y chromium)")

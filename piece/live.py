@@ -40,9 +40,9 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+import fabric
 from kite import codec, keys
 from kite.codec import Rejected
-from piece import fabric
 
 ROOT = Path(__file__).resolve().parents[1]
 UP_READY = re.compile(r"kites up: (open (http://\S+) in a browser|running)")

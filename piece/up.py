@@ -19,7 +19,6 @@ PR_SET_PDEATHSIG), so no process is left behind.
 from __future__ import annotations
 
 import argparse
-import ctypes
 import json
 import math
 import os
@@ -32,11 +31,11 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import fabric
+from kite import keys
 from kite.scene import SceneError, load_scene
-from piece import fabric
 
-ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_SCENE = ROOT / "scenes" / "igrid2002.toml"
+ROOT, DEFAULT_SCENE = fabric.ROOT, fabric.DEFAULT_SCENE
 SITES = ("Chicago", "Vancouver", "Tokyo", "Virginia", "Amsterdam", "Singapore", "Fukuoka", "Paris")
 READY_TIMEOUT = 120.0  # s a starting child may stay silent: one that prints progress (a compile) is waited for
 STOP_TIMEOUT = 10.0  # s each child gets to stop before it is killed
@@ -118,18 +117,13 @@ def _port_taken(endpoint: str) -> bool:
     return False
 
 
-def _slug(site: str, index: int) -> str:
-    slug = "".join(c if c.isalnum() or c in "-_" else "-" for c in site.lower()).strip("-")[:48]
-    return slug or f"worker-{index + 1}"
-
-
 def plan_workers(scene, n_kites: int | None, n_workers: int | None) -> list[tuple[str, str, int | None]]:
     """(worker name, site whose kites it flies, copies of the first kite or None) per worker."""
     if n_kites is not None:
         workers = n_workers or 1
         share = [n_kites // workers + (i < n_kites % workers) for i in range(workers)]
-        return [(_slug(SITES[i % len(SITES)], i) + ("" if i < len(SITES) else f"-{i}"), SITES[i % len(SITES)], k)
-                for i, k in enumerate(share) if k > 0]  # fmt: skip
+        return [(keys.name_for_site(SITES[i % len(SITES)], i) + ("" if i < len(SITES) else f"-{i}"),
+                 SITES[i % len(SITES)], k) for i, k in enumerate(share) if k > 0]  # fmt: skip
     sites = list(dict.fromkeys(k.site for k in scene.kites))
     if n_workers is not None and n_workers != len(sites):
         raise SceneError(str(scene.source), "--workers",
@@ -137,7 +131,7 @@ def plan_workers(scene, n_kites: int | None, n_workers: int | None) -> list[tupl
                          f"use --kites N to fly N kites over {n_workers} workers")  # fmt: skip
     names, out = set(), []
     for i, site in enumerate(sites):
-        name = _slug(site, i)
+        name = keys.name_for_site(site, i)
         while name in names:
             name = f"{name}-{i}"
         names.add(name)
@@ -146,14 +140,6 @@ def plan_workers(scene, n_kites: int | None, n_workers: int | None) -> list[tupl
 
 
 # -- running them ----------------------------------------------------------------------------------------
-
-
-def _die_with_parent() -> None:
-    """In the child: get SIGTERM when the parent dies (Linux), so nothing outlives ``up``."""
-    try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except OSError:
-        pass
 
 
 def _pump(child: Child, stream, out) -> None:
@@ -173,7 +159,7 @@ def _start(child: Child) -> None:
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     child.proc = subprocess.Popen(
         child.argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env,
-        preexec_fn=_die_with_parent, start_new_session=True,
+        preexec_fn=fabric.die_with_parent, start_new_session=True,
     )  # fmt: skip
     for stream, out in ((child.proc.stdout, sys.stdout), (child.proc.stderr, sys.stderr)):
         threading.Thread(target=_pump, args=(child, stream, out), daemon=True).start()

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import zenoh
 
-from piece import fabric
+import fabric
 from router.storage import Storage
 
 log = logging.getLogger("kites.router")

@@ -23,9 +23,9 @@ from pathlib import Path
 import numba
 import zenoh
 
+import fabric
 from kite import codec, keys
 from kite.scene import MAX_KITES, Scene, SceneError, load_scene
-from piece import fabric
 from sim.worker import REST_FPS, UNSEEN_FPS, Worker
 
 log = logging.getLogger("kites.sim")

@@ -108,12 +108,12 @@ from dataclasses import dataclass
 import numpy as np
 import zenoh
 
+import fabric
 from kite import codec, keys
 from kite.codec import Rejected, Rejections
 from kite.flock import Flock
 from kite.scene import MAX_KITES, Scene, SceneKite, scene_flocks
 from kite.spec import KiteSpec
-from piece import fabric
 from sim.clock import FrameClock
 from sim.control import AddKite, decode_control
 from sim.view import Views, sweep

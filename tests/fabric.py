@@ -17,7 +17,7 @@ from typing import NamedTuple
 
 import zenoh
 
-from piece import fabric
+import fabric
 
 ROOT = Path(__file__).resolve().parents[1]
 ROUTER_COMMAND = (sys.executable, "-m", "piece.cli", "router")

@@ -31,9 +31,9 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+import fabric
 from kite import codec, keys
 from kite.codec import Rejected, Rejections
-from piece import fabric
 from viewer import imagery
 from viewer.avatars import Avatars
 from viewer.feed import Entry, Feed

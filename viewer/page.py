@@ -21,6 +21,11 @@ import shutil
 import tempfile
 from pathlib import Path
 
+# Debian's chromium, as the benchmarks, the fault harness and the browser tests drive it
+# headless (playwright with executable_path: its own browser download cannot be had here).
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
+                 "--disable-sync", "--no-first-run"]  # fmt: skip
 KIOSK_SCRIPT = (
     "<script>/* kites: a kiosk page reconnects without focus (viewer/page.py) */"
     "Document.prototype.kitesHasFocus = Document.prototype.hasFocus;"  # the browser's own answer, kept

@@ -22,9 +22,9 @@ import viser.transforms as tf
 import zenoh
 from PIL import Image
 
-from bench.viewer import CHROMIUM, CHROMIUM_ARGS
 from kite import codec, keys
 from tests import fabric
+from viewer.page import CHROMIUM, CHROMIUM_ARGS
 
 ARGS = [*CHROMIUM_ARGS, "--disable-quic"]
 SIZE = (1280, 800)  # px, the viewport: the canvas fills it, the GUI panel floats over its right side

@@ -12,9 +12,9 @@ import time
 
 import pytest
 
+import fabric
 from deploy import netlab
 from kite import codec, keys
-from piece import fabric
 from tests.fabric import ROOT, wait_until
 
 NETLAB = (sys.executable, "-m", "piece.cli", "netlab")

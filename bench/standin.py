@@ -1,7 +1,7 @@
 """A stand-in for workers, for developing, benchmarking and testing the viewer without ``sim/``.
 
-    python -m viewer.standin --connect tcp/127.0.0.1:7447 --scene scenes/igrid2002.toml
-    python -m viewer.standin --connect tcp/127.0.0.1:7447 --kites 100 --workers 4   # replayed
+    python -m bench.standin --connect tcp/127.0.0.1:7447 --scene scenes/igrid2002.toml
+    python -m bench.standin --connect tcp/127.0.0.1:7447 --kites 100 --workers 4   # replayed
 
 It puts on the key space what a worker puts (``sim.worker`` is the real one): a liveliness
 token ``kites/alive/sim/<worker>`` per worker, a scene entry per kite on ``kites/scene/<kite>``
@@ -31,11 +31,11 @@ import time
 import numpy as np
 import zenoh
 
+import fabric
 from kite import codec, keys
 from kite.flock import Flock, heading_rotation
 from kite.scene import load_scene, scene_flocks
 from kite.spec import KiteSpec
-from piece import fabric
 from viewer import imagery
 
 REPLAY_S = 1.0  # s of frames looped in replay mode
@@ -236,7 +236,7 @@ def replay_standin(session: zenoh.Session, n: int, workers: int, fps: float, los
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m viewer.standin", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m bench.standin", description=__doc__.split("\n\n")[0])
     parser.add_argument("--connect", default=fabric.DEFAULT_ENDPOINT, metavar="ENDPOINT")
     what = parser.add_mutually_exclusive_group(required=True)
     what.add_argument("--scene", help="fly this scene file's kites")

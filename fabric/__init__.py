@@ -1,16 +1,32 @@
-"""Opening a Zenoh session the Kites way: one place for the configuration every process uses.
+"""What every process of the piece shares, below all of them: how to open a Zenoh session the
+Kites way, where the checkout's files are, and how a process starts children that go with it.
 
-Keeping this in one place stops the router, the workers and the viewer from drifting apart
-on mode, endpoints, scouting and timeouts.
+Keeping the session configuration in one place stops the router, the workers and the viewer
+from drifting apart on mode, endpoints, scouting and timeouts. Everything from `sim/`,
+`router/`, `viewer/` and `deploy/` up to the command layer (`piece/`) imports this; it imports
+none of them.
 """
 
 from __future__ import annotations
 
+import ctypes
 import json
+import signal
+from pathlib import Path
 
 import zenoh
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+ROOT = Path(__file__).resolve().parents[1]  # the checkout
+DEFAULT_SCENE = ROOT / "scenes" / "igrid2002.toml"  # what `kites up` and `kites netlab` fly
+
+
+def die_with_parent() -> None:
+    """In a child (``preexec_fn``): get SIGTERM when the parent dies (Linux), so nothing outlives it."""
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
 
 
 def web_port(text: str) -> int:
