@@ -1,15 +1,15 @@
-"""Fixtures shared by every test folder; the helpers behind them live in tests/fabric.py."""
+"""Fixtures shared by every test folder; the helpers behind them live in tests/rig.py."""
 
 import pytest
 
-from tests import fabric
+from tests import rig
 
 
 @pytest.fixture
 def router(tmp_path):
-    """A real `kites router` on a free 127.0.0.1 port, state in tmp_path: a ``fabric.Router`` (proc, endpoint)."""
-    running = fabric.start_router(tmp_path)
+    """A real `kites router` on a free 127.0.0.1 port, state in tmp_path: a ``rig.Router`` (proc, endpoint)."""
+    running = rig.start_router(tmp_path)
     try:
         yield running
     finally:
-        fabric.stop(running.proc)
+        rig.stop(running.proc)

@@ -7,7 +7,7 @@ import subprocess
 import sys
 import venv
 
-from tests.fabric import ROOT
+from tests.rig import ROOT
 
 PACKAGES = ("kite", "sim", "router", "viewer", "deploy", "piece", "bench")
 WHERE = "import json, sys, importlib.util as u; print(json.dumps([u.find_spec(n).origin for n in sys.argv[1:]]))"

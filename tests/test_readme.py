@@ -9,7 +9,7 @@ import re
 import pytest
 
 from piece.cli import COMMANDS
-from tests.fabric import ROOT
+from tests.rig import ROOT
 
 README = (ROOT / "README.md").read_text()
 MODULES = {name: module for name, module, *_ in COMMANDS}

@@ -6,7 +6,7 @@ import json
 import subprocess
 
 from piece.cli import main
-from tests.fabric import ROOT
+from tests.rig import ROOT
 
 
 def _worktrees() -> set[str]:

@@ -7,7 +7,7 @@ import subprocess
 import sys
 
 from piece.console import WIDTH
-from tests.fabric import ROOT
+from tests.rig import ROOT
 
 PRINT_TABLES = "import json, sys; from bench import accuracy; accuracy.print_tables(json.load(open(sys.argv[1])))"
 

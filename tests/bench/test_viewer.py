@@ -8,7 +8,7 @@ import numpy as np
 import viser
 
 from bench.viewer import Probe
-from tests import fabric
+from tests import rig
 
 
 def test_the_probe_counts_as_a_client_and_counts_every_byte_it_receives():
@@ -18,11 +18,11 @@ def test_the_probe_counts_as_a_client_and_counts_every_byte_it_receives():
                                           faces=faces)  # fmt: skip
     try:
         with Probe(f"http://127.0.0.1:{server.get_port()}") as probe:
-            fabric.wait_until(lambda: len(server.get_clients()) == 1, 10.0)  # its camera report counted
+            rig.wait_until(lambda: len(server.get_clients()) == 1, 10.0)  # its camera report counted
             before = probe.bytes
             for step in range(1, 11):
                 handle.vertices = np.full((4000, 3), step, np.float32)
                 time.sleep(1 / 30)
-            fabric.wait_until(lambda: probe.bytes - before >= 10 * 4000 * 3 * 4 * 0.5, 10.0)  # most of 10 updates
+            rig.wait_until(lambda: probe.bytes - before >= 10 * 4000 * 3 * 4 * 0.5, 10.0)  # most of 10 updates
     finally:
         server.stop()

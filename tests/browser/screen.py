@@ -23,7 +23,7 @@ import zenoh
 from PIL import Image
 
 from kite import codec, keys
-from tests import fabric
+from tests import rig
 from viewer.page import CHROMIUM, CHROMIUM_ARGS
 
 ARGS = [*CHROMIUM_ARGS, "--disable-quic"]
@@ -54,7 +54,7 @@ class Cameras:
             self.poll()
             return name in self.arrived and time.monotonic() - self.arrived[name] > quiet_s
 
-        fabric.wait_until(still, timeout, 0.05)
+        rig.wait_until(still, timeout, 0.05)
         return self.latest[name]
 
     def close(self) -> None:
@@ -99,7 +99,7 @@ def open_tab(browser, url: str, cameras: Cameras, timeout: float = 30.0) -> Tab:
             cameras.poll()
             return next(iter(set(cameras.latest) - before), None)
 
-        name = fabric.wait_until(new_name, timeout, 0.05)
+        name = rig.wait_until(new_name, timeout, 0.05)
         page.wait_for_selector(CONNECTED)
         tab = Tab(context, page, name)
         tab.dismiss_notices()

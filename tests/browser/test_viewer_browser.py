@@ -41,7 +41,7 @@ from playwright.sync_api import TimeoutError as PlaywrightTimeout
 from kite import codec, keys
 from kite.scene import Scene, load_scene
 from piece.live import send_signal
-from tests import fabric
+from tests import rig
 from tests.browser import screen
 from tests.browser.screen import Cameras, Tab
 from tests.sim import workers
@@ -51,8 +51,8 @@ from viewer.avatars import avatar_colour
 from viewer.wand import POSITION as WAND_POSITION
 from viewer.wand import direction_wxyz
 
-SCENE = fabric.ROOT / "scenes" / "igrid2002.toml"
-DOCS_SHOT = fabric.ROOT / "docs" / "viewer.png"
+SCENE = rig.ROOT / "scenes" / "igrid2002.toml"
+DOCS_SHOT = rig.ROOT / "docs" / "viewer.png"
 VIEWER_COMMAND = (sys.executable, "-m", "piece.cli", "viewer")
 VIEWER_ID = "browser"
 WORKER = "igrid"
@@ -175,7 +175,7 @@ def put_wind(session, velocity) -> None:
 
 
 def stored_wind(session) -> codec.Wind | None:
-    stored = fabric.get_all(session, keys.WIND)
+    stored = rig.get_all(session, keys.WIND)
     return codec.decode_wind(stored[keys.WIND]) if keys.WIND in stored else None
 
 
@@ -198,7 +198,7 @@ class ViewerProcess:
     """`kites viewer` on one port, stopped and started again at will; its files in ``folder``."""
 
     def __init__(self, folder: Path, endpoint: str):
-        self.folder, self.endpoint, self.port = folder, endpoint, fabric.free_port()
+        self.folder, self.endpoint, self.port = folder, endpoint, rig.free_port()
         self.proc: subprocess.Popen | None = None
         self.starts = 0
 
@@ -216,7 +216,7 @@ class ViewerProcess:
         command = [*VIEWER_COMMAND, "--connect", self.endpoint, "--host", "127.0.0.1", "--port", str(self.port),
                    "--viewer-id", VIEWER_ID, "--report", str(self.report)]  # fmt: skip
         with open(out, "wb") as stdout, open(err, "wb") as stderr:
-            self.proc = subprocess.Popen(command, cwd=fabric.ROOT, stdin=subprocess.DEVNULL, stdout=stdout,
+            self.proc = subprocess.Popen(command, cwd=rig.ROOT, stdin=subprocess.DEVNULL, stdout=stdout,
                                          stderr=stderr)  # fmt: skip
         deadline = time.monotonic() + timeout
         try:
@@ -231,7 +231,7 @@ class ViewerProcess:
             raise
 
     def stop(self) -> int | None:
-        return fabric.stop(self.proc, timeout=10.0) if self.proc is not None else None
+        return rig.stop(self.proc, timeout=10.0) if self.proc is not None else None
 
 
 # -- the stack, once per module ---------------------------------------------------------------------
@@ -244,16 +244,16 @@ def folder(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def hub(folder):
-    running = fabric.start_router(folder)
+    running = rig.start_router(folder)
     try:
         yield running
     finally:
-        fabric.stop(running.proc)
+        rig.stop(running.proc)
 
 
 @pytest.fixture(scope="module")
 def session(hub):
-    with fabric.client(hub.endpoint) as opened:
+    with rig.client(hub.endpoint) as opened:
         yield opened
 
 
@@ -313,7 +313,7 @@ def worker(folder, hub, empty_scene):
     try:
         yield flying
     finally:
-        fabric.stop(flying.proc, timeout=10.0)
+        rig.stop(flying.proc, timeout=10.0)
 
 
 @pytest.fixture(scope="module")
@@ -324,7 +324,7 @@ def watch(hub, worker):
             watching.poll()
             return all(watching.last(kite) is not None for kite in scene_kites())
 
-        fabric.wait_until(every_kite, 10.0, 0.05)
+        rig.wait_until(every_kite, 10.0, 0.05)
         yield watching
 
 
@@ -408,7 +408,7 @@ def test_dragging_the_wand_ring_turns_the_stored_wind_and_the_kites(tab, session
             return w if w is not None and w.origin == tab.name else None
 
         try:
-            wind = fabric.wait_until(moved, 3.0, 0.1)
+            wind = rig.wait_until(moved, 3.0, 0.1)
             break
         except TimeoutError:
             continue
@@ -434,7 +434,7 @@ def test_dragging_the_wand_ring_turns_the_stored_wind_and_the_kites(tab, session
         return shift if shift > max(0.5, drift_before + 0.4) else None
 
     try:
-        fabric.wait_until(swung, 8.0, 0.2)
+        rig.wait_until(swung, 8.0, 0.2)
     except TimeoutError:
         shift = float((tail_tips(watch) - tips_b) @ change)
         pytest.fail(f"the tails moved {shift:.2f} m toward the wind's change (before it: {drift_before:.2f} m)")
@@ -451,7 +451,7 @@ def test_two_pages_see_each_others_camera_avatars(browser, tab, viewer, session,
     # In still air the tails hang below their heads, out of the sky where the cameras see each other.
     put_wind(session, (0.0, 0.0, 0.0))
     highest_head = max(k.head[2] for k in scene().kites)
-    fabric.wait_until(lambda: kite_points(watch)[:, 2].max() < highest_head + 0.1, 15.0, 0.2)
+    rig.wait_until(lambda: kite_points(watch)[:, 2].max() < highest_head + 0.1, 15.0, 0.2)
     tab.page.bring_to_front()
     alone = tab.shot()
     other = screen.open_tab(browser, viewer.url, cameras)
@@ -474,7 +474,7 @@ def test_two_pages_see_each_others_camera_avatars(browser, tab, viewer, session,
             return azimuth_turned(start, cameras.latest[other.name])
 
         try:
-            fabric.wait_until(lambda: turn() > np.radians(170), 20.0, 0.1)
+            rig.wait_until(lambda: turn() > np.radians(170), 20.0, 0.1)
         except TimeoutError:
             pytest.fail(f"the drag turned the other camera {np.degrees(turn()):.0f} deg, not half a turn")
         mine, theirs = cameras.settled(tab.name), cameras.settled(other.name)
@@ -502,7 +502,7 @@ def test_two_pages_see_each_others_camera_avatars(browser, tab, viewer, session,
         other.close()
 
     # The other client's token goes with its page, and so does its avatar.
-    fabric.wait_until(lambda: other.name not in alive_displays(session), 10.0, 0.2)
+    rig.wait_until(lambda: other.name not in alive_displays(session), 10.0, 0.2)
     tab.page.bring_to_front()
     tab.page.wait_for_timeout(1000)
     pixel = seen[tab.name][1]
@@ -527,7 +527,7 @@ def test_grabbing_a_kite_moves_its_head_in_the_frames(tab, session, cameras, wat
     time.sleep(0.3)
     options = []
     for kite in scene_kites():
-        entry = codec.decode_map(fabric.get_all(session, keys.scene(kite))[keys.scene(kite)])
+        entry = codec.decode_map(rig.get_all(session, keys.scene(kite))[keys.scene(kite)])
         grip = np.asarray(entry["head"]) + GRIP * Z  # the viewer puts the gizmo at the entry's head
         pixel, depth = screen.project(grip, camera)
         if not screen.in_scene(pixel[0], margin=80):
@@ -623,7 +623,7 @@ def test_a_restarted_viewer_is_found_again_by_a_page_without_focus(tab, viewer, 
 
     # The page keeps its last picture, frozen, and its client's token goes with the viewer.
     tab.page.wait_for_selector(screen.CONNECTED, state="detached", timeout=10000)
-    fabric.wait_until(lambda: tab.name not in alive_displays(session), 5.0, 0.1)
+    rig.wait_until(lambda: tab.name not in alive_displays(session), 5.0, 0.1)
     stale = screen.scene_part(tab.shot())
     time.sleep(0.5)
     still = screen.changed(screen.scene_part(tab.shot()), stale).mean()
@@ -633,7 +633,7 @@ def test_a_restarted_viewer_is_found_again_by_a_page_without_focus(tab, viewer, 
     viewer.start()
     assert not tab.page.evaluate("document.kitesHasFocus()"), "the page got the focus back"
     tab.page.wait_for_selector(screen.CONNECTED, timeout=30000)
-    fabric.wait_until(lambda: any(n.startswith(f"{VIEWER_ID}-") for n in alive_displays(session)), 10.0, 0.2)
+    rig.wait_until(lambda: any(n.startswith(f"{VIEWER_ID}-") for n in alive_displays(session)), 10.0, 0.2)
     first, _ = wait_for_kites(tab)
     time.sleep(0.5)
     now = screen.scene_part(tab.shot())

@@ -21,12 +21,12 @@ import pytest
 import zenoh
 
 from kite import codec, keys
-from tests import fabric
+from tests import rig
 from tests.fuzz.payloads import STATUS
 from tests.router.test_zenohd import CACHE, PLUGIN
 from tests.sim import workers
 
-DEPLOY = fabric.ROOT / "deploy" / "zenohd"
+DEPLOY = rig.ROOT / "deploy" / "zenohd"
 CONFIG = DEPLOY / "tls-display-router.json5"
 NAMES = ("display", "chicago", "tokyo", "stranger")
 
@@ -57,14 +57,14 @@ class Router:
 def router(tmp_path_factory):
     zenohd = CACHE / "bin" / "zenohd"
     if not zenohd.exists() or not (CACHE / "lib" / PLUGIN).exists():
-        fabric.missing(f"zenohd is not installed in {CACHE}: run router/install-zenohd.sh (about 20 minutes)")
+        rig.missing(f"zenohd is not installed in {CACHE}: run router/install-zenohd.sh (about 20 minutes)")
     if shutil.which("openssl") is None:
-        fabric.missing("openssl is needed for the test certificates (apt-get install openssl)")
+        rig.missing("openssl is needed for the test certificates (apt-get install openssl)")
     tmp = tmp_path_factory.mktemp("acl")
     tls_dir = tmp / "tls"
     subprocess.run(["sh", str(DEPLOY / "make-test-certs.sh"), str(tls_dir), "localhost", *NAMES],
                    check=True, capture_output=True, timeout=60)  # fmt: skip
-    tls_port, tcp_port = fabric.free_port(), fabric.free_port()
+    tls_port, tcp_port = rig.free_port(), rig.free_port()
     text = CONFIG.read_text()
     for old, new in {"/etc/kites/tls": str(tls_dir), "tls/0.0.0.0:7448": f"tls/localhost:{tls_port}",
                      "tcp/127.0.0.1:7447": f"tcp/127.0.0.1:{tcp_port}"}.items():  # fmt: skip
@@ -78,12 +78,12 @@ def router(tmp_path_factory):
                                 stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT)  # fmt: skip
     try:
         try:
-            fabric.wait_for_router(fabric.endpoint_at(tcp_port), timeout=20)
+            rig.wait_for_router(rig.endpoint_at(tcp_port), timeout=20)
         except TimeoutError:
             raise AssertionError(f"zenohd did not start:\n{log_path.read_text()[-3000:]}") from None
-        yield Router(tls_dir, f"tls/localhost:{tls_port}", fabric.endpoint_at(tcp_port))
+        yield Router(tls_dir, f"tls/localhost:{tls_port}", rig.endpoint_at(tcp_port))
     finally:
-        fabric.stop(proc)
+        rig.stop(proc)
 
 
 class Inbox:
@@ -104,11 +104,11 @@ class Inbox:
         return [k for k, _ in self.got]
 
     def wait_for(self, key: str, timeout: float = 5.0) -> None:
-        fabric.wait_until(lambda: key in self.keys(), timeout)
+        rig.wait_until(lambda: key in self.keys(), timeout)
 
 
 def stored_wind(session: zenoh.Session) -> codec.Wind | None:
-    values = fabric.get_all(session, keys.WIND)
+    values = rig.get_all(session, keys.WIND)
     return codec.decode_wind(values[keys.WIND]) if keys.WIND in values else None
 
 
@@ -131,7 +131,7 @@ def test_a_client_without_a_certificate_cannot_connect(router):
 def test_only_the_display_sets_the_stored_wind(router):
     with router.client("display") as display, router.client("chicago") as chicago, router.client("tcp") as local:
         display.put(keys.WIND, codec.encode_wind((2.0, 0.0, 0.0), "display"))
-        fabric.wait_until(lambda: (w := stored_wind(display)) is not None and w.origin == "display")
+        rig.wait_until(lambda: (w := stored_wind(display)) is not None and w.origin == "display")
         with Inbox(display, keys.WIND) as winds, Inbox(display, keys.STATUS_ALL) as status:
             for who, session in (("chicago", chicago), ("stranger", None)):
                 if session is None:
@@ -150,8 +150,8 @@ def test_only_the_display_sets_the_stored_wind(router):
             # this host (loopback TCP) count as the display.
             assert stored_wind(chicago).velocity == (2.0, 0.0, 0.0)
             local.put(keys.WIND, codec.encode_wind((0.0, 3.0, 0.0), "local"))
-            fabric.wait_until(lambda: [codec.decode_wind(p).origin for _, p in winds.got] == ["local"])
-            fabric.wait_until(lambda: stored_wind(chicago).origin == "local")
+            rig.wait_until(lambda: [codec.decode_wind(p).origin for _, p in winds.got] == ["local"])
+            rig.wait_until(lambda: stored_wind(chicago).origin == "local")
 
 
 def test_a_worker_publishes_only_under_its_own_keys(router):
@@ -170,7 +170,7 @@ def test_a_worker_publishes_only_under_its_own_keys(router):
             seen.wait_for(_marker(chicago, "chicago"))
             assert seen.keys() == [keys.frame("chicago", "chicago-1"), keys.scene("chicago-1"), keys.status("chicago")]
             assert tokyo_hears.got == []
-            stored = fabric.get_all(display, keys.SCENE_ALL)
+            stored = rig.get_all(display, keys.SCENE_ALL)
             assert set(stored) == {keys.scene("chicago-1")}, "a worker stored a scene entry of another's kite"
             # What the display sends a worker reaches it: a grab of tokyo's kite.
             display.put(keys.anchor("tokyo", "tokyo-1"), codec.encode_anchor((0.0, 0.0, 2.0), origin="display"))
@@ -183,23 +183,23 @@ def test_a_real_worker_behind_its_site_router_flies_and_cannot_set_the_wind(rout
     named tokyo behind it: its frames and scene entries reach the display, the display's wind reaches
     its kites, and a wind put at the site stops at the display's router."""
     text = (DEPLOY / "tls-site-router.json5").read_text()
-    site_port = fabric.free_port()
+    site_port = rig.free_port()
     for old, new in {"/etc/kites/tls": str(router.tls_dir), "tls/display.example.org:7448": router.tls,
-                     "tcp/0.0.0.0:7447": fabric.endpoint_at(site_port)}.items():  # fmt: skip
+                     "tcp/0.0.0.0:7447": rig.endpoint_at(site_port)}.items():  # fmt: skip
         assert old in text, old
         text = text.replace(old, new)
-    site_endpoint = fabric.endpoint_at(site_port)
+    site_endpoint = rig.endpoint_at(site_port)
     with zenoh.open(zenoh.Config.from_json5(text)), router.client("display") as display:
         with Inbox(display, "kites/**") as seen:
-            worker = workers.start_worker(tmp_path, site_endpoint, "tokyo", fabric.ROOT / "scenes" / "igrid2002.toml",
+            worker = workers.start_worker(tmp_path, site_endpoint, "tokyo", rig.ROOT / "scenes" / "igrid2002.toml",
                                           "--site", "Tokyo", "--kites-of", "Tokyo")  # fmt: skip
             try:
                 seen.wait_for(keys.frame("tokyo", "tokyo-1"), timeout=10)
-                fabric.wait_until(lambda: keys.scene("tokyo-1") in fabric.get_all(display, keys.SCENE_ALL))
+                rig.wait_until(lambda: keys.scene("tokyo-1") in rig.get_all(display, keys.SCENE_ALL))
                 display.put(keys.WIND, codec.encode_wind((0.0, 4.0, 0.0), "display", time.time()))
                 with workers.Watch(site_endpoint, "tokyo") as watch:
                     watch.wait_status(lambda s: s.wind == (0.0, 4.0, 0.0), timeout=10)
-                    with fabric.client(site_endpoint) as at_site:  # someone on the site's network
+                    with rig.client(site_endpoint) as at_site:  # someone on the site's network
                         at_site.put(keys.WIND, codec.encode_wind((0.0, -7.0, 0.0), "site", time.time()))
                         # The site's own worker hears it (the site's router is not the display's) ...
                         watch.wait_status(lambda s: s.wind == (0.0, -7.0, 0.0), timeout=10)
@@ -209,4 +209,4 @@ def test_a_real_worker_behind_its_site_router_flies_and_cannot_set_the_wind(rout
                 assert [codec.decode_wind(p).origin for k, p in seen.got if k == keys.WIND] == ["display"]
                 assert stored_wind(display).origin == "display"
             finally:
-                fabric.stop(worker.proc)
+                rig.stop(worker.proc)

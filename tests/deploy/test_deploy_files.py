@@ -10,7 +10,7 @@ import subprocess
 import pytest
 import zenoh
 
-from tests.fabric import ROOT
+from tests.rig import ROOT
 
 DEPLOY = ROOT / "deploy"
 CONFIGS = sorted((DEPLOY / "zenohd").glob("*.json5"))

@@ -15,7 +15,7 @@ import pytest
 import fabric
 from deploy import netlab
 from kite import codec, keys
-from tests.fabric import ROOT, wait_until
+from tests.rig import ROOT, wait_until
 
 NETLAB = (sys.executable, "-m", "piece.cli", "netlab")
 

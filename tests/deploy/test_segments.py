@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from kite import codec, keys
-from tests.fabric import Sample
+from tests.rig import Sample
 from viewer.feed import Feed
 
 ROWS, COLS = 5, 50

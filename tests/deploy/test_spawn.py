@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 
 from kite import codec, keys
-from tests.fabric import ROOT, client, free_port, missing, start_router, stop, wait_until
+from tests.rig import ROOT, client, free_port, missing, start_router, stop, wait_until
 
 SSHD = "/usr/sbin/sshd"
 VENV_PYTHON = str(ROOT / ".venv" / "bin" / "python")

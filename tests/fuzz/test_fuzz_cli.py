@@ -19,7 +19,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from piece.cli import COMMANDS, build_parser
-from tests.fabric import ROOT
+from tests.rig import ROOT
 
 FUZZ = settings(max_examples=50, derandomize=True, database=None, deadline=None,
                 suppress_health_check=[HealthCheck.too_slow])  # fmt: skip

@@ -51,7 +51,7 @@ from kite.codec import Rejected
 from kite.scene import load_scene
 from router.storage import validate
 from sim.control import RemoveKite, decode_control
-from tests import fabric
+from tests import rig
 from tests.fuzz import payloads
 from tests.sim import workers
 from viewer.feed import parse_entry
@@ -217,8 +217,8 @@ def start_viewer(tmp_path, endpoint: str) -> tuple[subprocess.Popen, object]:
     out = tmp_path / "viewer.out"
     with open(out, "wb") as stdout, open(tmp_path / "viewer.err", "wb") as stderr:
         proc = subprocess.Popen([sys.executable, "-m", "piece.cli", "viewer", "--connect", endpoint, "--port",
-                                 str(fabric.free_port()), "--viewer-id", "fuzz-viewer", "--report",
-                                 str(tmp_path / "viewer.json")], cwd=fabric.ROOT, stdin=subprocess.DEVNULL,
+                                 str(rig.free_port()), "--viewer-id", "fuzz-viewer", "--report",
+                                 str(tmp_path / "viewer.json")], cwd=rig.ROOT, stdin=subprocess.DEVNULL,
                                 stdout=stdout, stderr=stderr)  # fmt: skip
     return proc, out
 
@@ -228,7 +228,7 @@ def _sum(counts: dict[str, dict[str, int]], match) -> int:
 
 
 def test_every_process_counts_ten_thousand_malformed_messages_a_key_and_flies_on(tmp_path):
-    router = fabric.start_router(tmp_path)
+    router = rig.start_router(tmp_path)
     procs = [router.proc]
     try:
         worker = workers.start_worker(tmp_path, router.endpoint, WORKER, wait=False)
@@ -238,9 +238,9 @@ def test_every_process_counts_ten_thousand_malformed_messages_a_key_and_flies_on
         corpus = build_corpus()
         corpus_s = time.perf_counter() - t0
         workers.wait_ready(worker)
-        fabric.wait_until(lambda: VIEWER_READY in viewer_out.read_text() or viewer.poll() is not None, 60)
+        rig.wait_until(lambda: VIEWER_READY in viewer_out.read_text() or viewer.poll() is not None, 60)
         assert viewer.poll() is None, (tmp_path / "viewer.err").read_text()
-        with fabric.client(router.endpoint) as session:
+        with rig.client(router.endpoint) as session:
             token = session.liveliness().declare_token(keys.alive_sim(GHOST))
             watch = workers.Watch(router.endpoint, WORKER)
             try:
@@ -286,7 +286,7 @@ def test_every_process_counts_ten_thousand_malformed_messages_a_key_and_flies_on
                 wind = codec.encode_wind((3.0, 1.0, 0.0), "fuzz", time.time())
                 session.put(keys.WIND, wind)
                 watch.wait_status(lambda s: s.wind == (3.0, 1.0, 0.0), 10)
-                assert fabric.get_all(session, keys.WIND) == {keys.WIND: wind}
+                assert rig.get_all(session, keys.WIND) == {keys.WIND: wind}
                 for kite in KITES:
                     watch.wait_frame(kite)
                 session.delete(keys.scene("ghost"))  # what the router's storage let through (see the report)
@@ -296,7 +296,7 @@ def test_every_process_counts_ten_thousand_malformed_messages_a_key_and_flies_on
         for proc in procs:
             assert proc.poll() is None, f"a process died: {proc.args}"
 
-        assert fabric.stop(viewer, timeout=15) == 0
+        assert rig.stop(viewer, timeout=15) == 0
         report = json.loads((tmp_path / "viewer.json").read_text())
         seen = report["rejected"]
         assert sorted(report["kites_shown"]) == sorted(KITES)
@@ -310,9 +310,9 @@ def test_every_process_counts_ten_thousand_malformed_messages_a_key_and_flies_on
         assert corpus.frames_not_a_map <= frames_counted <= sent["frame"]
         print(f"fuzz: the viewer counted {frames_counted} of {sent['frame']} frames (the rest were overtaken)")
 
-        assert fabric.stop(worker.proc, timeout=15) == 0
-        assert fabric.stop(router.proc, timeout=15) == 0
-        _, err = fabric.router_output(tmp_path, router.port)
+        assert rig.stop(worker.proc, timeout=15) == 0
+        assert rig.stop(router.proc, timeout=15) == 0
+        _, err = rig.router_output(tmp_path, router.port)
         dropped = re.search(r"dropped (\d+) messages: (\{.*\})", err)
         assert dropped, err[-2000:]
         stored = ast.literal_eval(dropped.group(2))
@@ -320,4 +320,4 @@ def test_every_process_counts_ten_thousand_malformed_messages_a_key_and_flies_on
         assert _sum(stored, lambda k: k == keys.scene("ghost")) == corpus.scene_not_a_map
     finally:
         for proc in procs:
-            fabric.stop(proc)
+            rig.stop(proc)

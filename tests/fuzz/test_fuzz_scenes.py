@@ -13,7 +13,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from kite.scene import DTYPES, INTEGRATORS, KITE_KEYS, SceneError, _toml, load_scene, parse_scene
-from tests.fabric import ROOT
+from tests.rig import ROOT
 
 FUZZ = settings(max_examples=100, derandomize=True, database=None, deadline=None,
                 suppress_health_check=[HealthCheck.too_slow])  # fmt: skip

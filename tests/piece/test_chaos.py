@@ -18,7 +18,7 @@ import sys
 
 import pytest
 
-from tests import fabric
+from tests import rig
 
 CHAOS = [sys.executable, "-m", "piece.cli", "chaos"]
 FAULTS = ["worker-sigkill", "router-restart", "link-cut", "browser-frozen", "tab-unfocused"]
@@ -27,7 +27,7 @@ FAULTS = ["worker-sigkill", "router-restart", "link-cut", "browser-frozen", "tab
 @pytest.fixture(scope="module")
 def faults(tmp_path_factory) -> dict[str, dict]:
     out = tmp_path_factory.mktemp("chaos") / "chaos.json"
-    done = subprocess.run([*CHAOS, "--quick", "--kites", "6", "--json", str(out)], cwd=fabric.ROOT,
+    done = subprocess.run([*CHAOS, "--quick", "--kites", "6", "--json", str(out)], cwd=rig.ROOT,
                           capture_output=True, text=True, timeout=420)  # fmt: skip
     assert done.returncode == 0, done.stdout[-4000:] + done.stderr[-4000:]
     report = json.loads(out.read_text())

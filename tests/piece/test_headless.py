@@ -10,7 +10,7 @@ import sys
 import pytest
 
 from piece.console import WIDTH
-from tests.fabric import ROOT
+from tests.rig import ROOT
 
 KITES = [sys.executable, "-m", "piece.cli"]
 

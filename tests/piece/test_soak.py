@@ -13,7 +13,7 @@ import sys
 import threading
 import time
 
-from tests import fabric
+from tests import rig
 
 SOAK = [sys.executable, "-m", "piece.cli", "soak"]
 KEYS = {"minutes", "kites", "non_finite", "guard_events", "crashes", "restarts", "frames_lost_fraction",
@@ -25,7 +25,7 @@ class Soak:
     """`kites soak` as a child process whose output is collected line by line."""
 
     def __init__(self, *args: str):
-        self.proc = subprocess.Popen([*SOAK, *args], cwd=fabric.ROOT, stdout=subprocess.PIPE,
+        self.proc = subprocess.Popen([*SOAK, *args], cwd=rig.ROOT, stdout=subprocess.PIPE,
                                      stderr=subprocess.STDOUT, text=True)  # fmt: skip
         self.lines: list[str] = []
         threading.Thread(target=self._read, daemon=True).start()
@@ -58,7 +58,7 @@ class Soak:
         try:
             return self.proc.wait(timeout)
         finally:
-            fabric.stop(self.proc, timeout=60.0)
+            rig.stop(self.proc, timeout=60.0)
 
 
 def test_a_short_soak_reports_every_field_and_nothing_went_wrong(tmp_path):
@@ -105,6 +105,6 @@ def test_soak_rejects_bad_values_naming_them():
     for args, word in ((["--minutes", "0"], "--minutes"), (["--minutes", "nan"], "--minutes"),
                        (["--minutes", "1", "--kites", "0"], "--kites"),
                        (["--minutes", "1", "--kites", "4", "--workers", "5"], "--workers")):  # fmt: skip
-        bad = subprocess.run([*SOAK, *args], cwd=fabric.ROOT, capture_output=True, text=True, timeout=60)
+        bad = subprocess.run([*SOAK, *args], cwd=rig.ROOT, capture_output=True, text=True, timeout=60)
         assert bad.returncode == 2, (args, bad.stdout, bad.stderr)
         assert word in bad.stderr and "Traceback" not in bad.stderr

@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 from kite import codec, keys
-from tests import fabric
+from tests import rig
 
 KITES = [sys.executable, "-m", "piece.cli"]
 CHILD_LINE = re.compile(r"^\s+(\S+)\s+pid (\d+)\s")
@@ -25,11 +25,11 @@ class Up:
 
     def __init__(self, tmp_path: Path, *extra: str, listen: bool = True):
         """``listen=False`` leaves the router's endpoint to `kites up` (the default, or a free port if taken)."""
-        self.endpoint = fabric.endpoint_at(fabric.free_port()) if listen else None
+        self.endpoint = rig.endpoint_at(rig.free_port()) if listen else None
         self.state_dir = tmp_path / "state"
-        argv = [*KITES, "up", *(["--listen", self.endpoint] if listen else []), "--port", str(fabric.free_port()),
+        argv = [*KITES, "up", *(["--listen", self.endpoint] if listen else []), "--port", str(rig.free_port()),
                 "--state-dir", str(self.state_dir), *extra]  # fmt: skip
-        self.proc = subprocess.Popen(argv, cwd=fabric.ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        self.proc = subprocess.Popen(argv, cwd=rig.ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         self.lines: list[str] = []
         threading.Thread(target=self._read, daemon=True).start()
 
@@ -52,7 +52,7 @@ class Up:
         return {m[1]: int(m[2]) for line in self.lines if (m := CHILD_LINE.match(line))}
 
     def stop(self) -> int | None:
-        return fabric.stop(self.proc, timeout=40.0)
+        return rig.stop(self.proc, timeout=40.0)
 
 
 def alive(pid: int) -> bool:
@@ -85,7 +85,7 @@ def test_sigterm_stops_every_child_and_the_wind_survives_in_the_state_file(tmp_p
     up = Up(tmp_path, "--no-viewer")
     try:
         up.wait_for("kites up: running")
-        with fabric.client(up.endpoint) as session:
+        with rig.client(up.endpoint) as session:
             session.put(keys.WIND, codec.encode_wind((0.0, 4.5, 0.5), origin="test", time=time.time()))
             time.sleep(1.0)  # the storage writes its file at most every 0.2 s
         children = up.children()
@@ -98,13 +98,13 @@ def test_sigterm_stops_every_child_and_the_wind_survives_in_the_state_file(tmp_p
     # The workers stop before the router: no worker line comes after the router's last.
     last_router = max(i for i, line in enumerate(up.lines) if line.lstrip().startswith("router |"))
     assert not [line for line in up.lines[last_router:] if re.match(r"\s*(chicago|tokyo) \|", line)]
-    router = fabric.start_router(tmp_path, state=up.state_dir / "router.msgpack")
+    router = rig.start_router(tmp_path, state=up.state_dir / "router.msgpack")
     try:
-        with fabric.client(router.endpoint) as session:
-            stored = fabric.get_all(session, keys.WIND)
+        with rig.client(router.endpoint) as session:
+            stored = rig.get_all(session, keys.WIND)
         assert codec.decode_wind(stored[keys.WIND]).velocity == (0.0, 4.5, 0.5)
     finally:
-        fabric.stop(router.proc)
+        rig.stop(router.proc)
 
 
 def test_a_worker_that_dies_is_restarted_and_up_says_so(tmp_path):
@@ -124,18 +124,18 @@ def test_a_worker_that_dies_is_restarted_and_up_says_so(tmp_path):
 
 
 def test_up_rejects_bad_options_with_one_line_naming_them(tmp_path):
-    bad = subprocess.run([*KITES, "up", "--workers", "3", "--state-dir", str(tmp_path)], cwd=fabric.ROOT,
+    bad = subprocess.run([*KITES, "up", "--workers", "3", "--state-dir", str(tmp_path)], cwd=rig.ROOT,
                          capture_output=True, text=True, timeout=60)  # fmt: skip
     assert bad.returncode == 2
     assert "--workers" in bad.stderr and "4 sites" in bad.stderr
-    bad = subprocess.run([*KITES, "up", "--exit-after", "-1", "--state-dir", str(tmp_path)], cwd=fabric.ROOT,
+    bad = subprocess.run([*KITES, "up", "--exit-after", "-1", "--state-dir", str(tmp_path)], cwd=rig.ROOT,
                          capture_output=True, text=True, timeout=60)  # fmt: skip
     assert bad.returncode == 2 and "--exit-after" in bad.stderr
 
 
 def test_up_names_a_missing_scene_file_without_a_placeholder_key(tmp_path):
     missing = tmp_path / "nope.toml"
-    bad = subprocess.run([*KITES, "up", "--scene", str(missing), "--state-dir", str(tmp_path)], cwd=fabric.ROOT,
+    bad = subprocess.run([*KITES, "up", "--scene", str(missing), "--state-dir", str(tmp_path)], cwd=rig.ROOT,
                          capture_output=True, text=True, timeout=60)  # fmt: skip
     assert bad.returncode == 2
     assert bad.stderr == f"kites up: {missing}: no such file\n"

@@ -7,7 +7,7 @@ import numpy as np
 import viser
 
 from piece.live import ViewerWatch
-from tests import fabric
+from tests import rig
 
 FACES = np.array([[0, 1, 2], [1, 2, 3]], np.uint32)
 
@@ -20,21 +20,21 @@ def serve(port: int):
 
 
 def test_the_watch_reads_the_hud_count_and_vertex_updates_and_reconnects_after_a_restart():
-    port = fabric.free_port()
+    port = rig.free_port()
     server, hud, handle = serve(port)
     try:
         with ViewerWatch(f"http://127.0.0.1:{port}") as watch:
             hud.content = "viewer **v** · 10 kites in 3 meshes · drawing 60 Hz"
             handle.vertices = np.ones((4, 3), np.float32)
-            fabric.wait_until(lambda: watch.kites_in == 10 and watch.vertex_updates == 1, 10.0)
+            rig.wait_until(lambda: watch.kites_in == 10 and watch.vertex_updates == 1, 10.0)
             assert watch.connects == 1 and watch.last_vertices > 0 and watch.bytes > 0
             assert [count for _, count in watch.history] == [10]
             server.stop()
             server, hud, handle = serve(port)
             assert server.get_port() == port  # viser takes the next free port if this one is still taken
-            fabric.wait_until(lambda: watch.connects == 2, 15.0)
+            rig.wait_until(lambda: watch.connects == 2, 15.0)
             hud.content = "viewer **v** · 4 kites in 2 meshes"
-            fabric.wait_until(lambda: watch.kites_in == 4, 10.0)
+            rig.wait_until(lambda: watch.kites_in == 4, 10.0)
             assert [count for _, count in watch.history] == [10, 4]
             assert watch.count_at_most(4, since=0.0) is not None
     finally:

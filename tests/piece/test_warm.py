@@ -13,7 +13,7 @@ import numpy as np
 from kite.scene import parse_scene
 from piece import up
 from sim import worker as sim_worker
-from tests import fabric
+from tests import rig
 
 
 def test_warm_compiles_every_path_of_a_float32_flock_in_one_process():
@@ -22,7 +22,7 @@ def test_warm_compiles_every_path_of_a_float32_flock_in_one_process():
         "sig = lambda f: [str(s[0]) for s in f.signatures];"
         "print('SIGS', sig(kernels.advance_serial), sig(kernels.advance), sig(kernels.advance_blocks))"
     )
-    done = subprocess.run([sys.executable, "-c", code], cwd=fabric.ROOT, capture_output=True, text=True, timeout=600)
+    done = subprocess.run([sys.executable, "-c", code], cwd=rig.ROOT, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
     assert "the physics kernels (float32: one kite, kites in parallel, a block)" in done.stdout
     serial, parallel, blocks = done.stdout.split("SIGS ", 1)[1].split("] [")
@@ -32,7 +32,7 @@ def test_warm_compiles_every_path_of_a_float32_flock_in_one_process():
 
 def test_kites_warm_says_what_it_did_and_ends_with_done():
     done = subprocess.run(
-        [sys.executable, "-m", "piece.cli", "warm"], cwd=fabric.ROOT, capture_output=True, text=True, timeout=600
+        [sys.executable, "-m", "piece.cli", "warm"], cwd=rig.ROOT, capture_output=True, text=True, timeout=600
     )
     assert done.returncode == 0, done.stderr
     lines = done.stdout.splitlines()

@@ -7,11 +7,11 @@ import msgpack
 import pytest
 import zenoh
 
+import fabric as piece_fabric
 from kite import codec, keys
-from piece import fabric as piece_fabric
 from router import storage
 from router.storage import CorruptState, Stored, load_or_set_aside, load_state, save_state, validate
-from tests import fabric
+from tests import rig
 
 STAMP = "2026-12-13T10:54:00.475442023Z/62b1f40afec3aaa44a15235aa0ac8fa8"
 
@@ -92,15 +92,15 @@ def test_validation_rejects_what_the_codec_rejects(key, payload, reason):
 def test_the_storage_refuses_new_keys_when_full_and_writes_its_state_on_close(tmp_path, monkeypatch):
     monkeypatch.setattr(storage, "MAX_VALUES", 2)
     path = tmp_path / "router.msgpack"
-    endpoint = fabric.endpoint_at(fabric.free_port())
+    endpoint = rig.endpoint_at(rig.free_port())
     with piece_fabric.open_session("router", listen=[endpoint]) as session:
         # a long debounce: the first change is written at once, the next ones only on close
-        with storage.Storage(session, path, debounce=60.0) as store, fabric.client(endpoint) as client:
+        with storage.Storage(session, path, debounce=60.0) as store, rig.client(endpoint) as client:
             client.put(keys.scene("a"), codec.encode_map({"name": "a"}))
-            fabric.wait_until(lambda: path.exists() and load_state(path))
+            rig.wait_until(lambda: path.exists() and load_state(path))
             for name in ("b", "c"):
                 client.put(keys.scene(name), codec.encode_map({"name": name}))
-            fabric.wait_until(lambda: store.rejections.total == 1)
+            rig.wait_until(lambda: store.rejections.total == 1)
             assert set(store.values()) == {keys.scene("a"), keys.scene("b")}
             assert store.rejections.counts == {(keys.scene("c"), "full"): 1}
             assert set(load_state(path)) == {keys.scene("a")}
@@ -110,17 +110,17 @@ def test_the_storage_refuses_new_keys_when_full_and_writes_its_state_on_close(tm
 def test_a_state_file_that_cannot_be_written_is_logged_once_and_reported_on_close(tmp_path, caplog):
     folder = tmp_path / "state"
     path = folder / "router.msgpack"
-    endpoint = fabric.endpoint_at(fabric.free_port())
+    endpoint = rig.endpoint_at(rig.free_port())
     with piece_fabric.open_session("router", listen=[endpoint]) as session:
-        with storage.Storage(session, path, debounce=0.05) as store, fabric.client(endpoint) as client:
+        with storage.Storage(session, path, debounce=0.05) as store, rig.client(endpoint) as client:
             client.put(keys.scene("a"), codec.encode_map({}))
-            fabric.wait_until(lambda: path.exists())
+            rig.wait_until(lambda: path.exists())
             folder.rename(tmp_path / "gone")
             folder.write_text("a file where the state's folder was")
             with caplog.at_level(logging.ERROR):
                 for n in range(3):
                     client.put(keys.scene("a"), codec.encode_map({"n": n}))
-                    fabric.wait_until(lambda n=n: store.values()[keys.scene("a")].payload == codec.encode_map({"n": n}))
+                    rig.wait_until(lambda n=n: store.values()[keys.scene("a")].payload == codec.encode_map({"n": n}))
                     time.sleep(0.1)
     assert not store.saved
     assert caplog.text.count(f"cannot write the state file {path}") == 1

@@ -11,9 +11,9 @@ from pathlib import Path
 
 import zenoh
 
+import fabric as piece_fabric
 from kite import codec, keys
-from piece import fabric as piece_fabric
-from tests import fabric
+from tests import rig
 
 ROUTER = Path(__file__).resolve().parents[2] / "router"
 CONFIG = ROUTER / "zenohd.json5"
@@ -58,9 +58,9 @@ def test_the_install_script_does_nothing_when_both_are_cached(tmp_path):
 
 def test_zenohd_with_the_config_stores_the_wind_for_a_late_client(tmp_path):
     if not (CACHE / "bin" / "zenohd").exists() or not (CACHE / "lib" / PLUGIN).exists():
-        fabric.missing(f"zenohd is not installed in {CACHE}: run router/install-zenohd.sh (about 20 minutes)")
-    port = fabric.free_port()
-    endpoint = fabric.endpoint_at(port)
+        rig.missing(f"zenohd is not installed in {CACHE}: run router/install-zenohd.sh (about 20 minutes)")
+    port = rig.free_port()
+    endpoint = rig.endpoint_at(port)
     command = [
         str(CACHE / "bin" / "zenohd"),
         "-c",
@@ -73,13 +73,13 @@ def test_zenohd_with_the_config_stores_the_wind_for_a_late_client(tmp_path):
     with open(tmp_path / "zenohd.log", "wb") as log:
         proc = subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT)
     try:
-        fabric.wait_for_router(endpoint, timeout=20)
+        rig.wait_for_router(endpoint, timeout=20)
         wind = codec.encode_wind((1.0, 2.0, 0.0), "zenohd")
-        with fabric.client(endpoint) as session:
+        with rig.client(endpoint) as session:
             session.put(keys.WIND, wind)
-            fabric.wait_until(lambda: fabric.get_all(session, keys.WIND) == {keys.WIND: wind})
-        with fabric.client(endpoint) as session:  # a fresh client
-            assert fabric.get_all(session, keys.WIND) == {keys.WIND: wind}
+            rig.wait_until(lambda: rig.get_all(session, keys.WIND) == {keys.WIND: wind})
+        with rig.client(endpoint) as session:  # a fresh client
+            assert rig.get_all(session, keys.WIND) == {keys.WIND: wind}
     finally:
-        status = fabric.stop(proc)
+        status = rig.stop(proc)
     assert status is not None, "zenohd did not stop on SIGTERM"

@@ -9,7 +9,7 @@ import sys
 
 import pytest
 
-from tests import fabric
+from tests import rig
 from tests.piece.test_up import Up
 
 
@@ -47,16 +47,16 @@ def test_kites_up_says_where_the_viewer_binds_and_the_network_cannot_reach_it(tm
 
 
 def test_a_viewer_told_to_bind_every_interface_is_reachable_from_the_network(tmp_path, router):
-    port = fabric.free_port()
+    port = rig.free_port()
     out = tmp_path / "viewer.out"
     with open(out, "wb") as stdout:
         proc = subprocess.Popen([sys.executable, "-m", "piece.cli", "viewer", "--connect", router.endpoint, "--host",
-                                 "0.0.0.0", "--port", str(port)], cwd=fabric.ROOT, stdin=subprocess.DEVNULL,
+                                 "0.0.0.0", "--port", str(port)], cwd=rig.ROOT, stdin=subprocess.DEVNULL,
                                 stdout=stdout, stderr=subprocess.STDOUT)  # fmt: skip
     try:
-        fabric.wait_until(lambda: "viewer: http://" in out.read_text() or proc.poll() is not None, 60)
+        rig.wait_until(lambda: "viewer: http://" in out.read_text() or proc.poll() is not None, 60)
         assert proc.poll() is None, out.read_text()
         served = int(re.search(r"viewer: http://0\.0\.0\.0:(\d+)", out.read_text())[1])
         assert reachable(outside_address(), served)
     finally:
-        assert fabric.stop(proc, timeout=15) == 0
+        assert rig.stop(proc, timeout=15) == 0

@@ -22,7 +22,7 @@ from kite import codec, keys
 from piece.cli import main
 from sim.view import look_at_wxyz
 from sim.worker import REST_FPS, REST_SPEED, UNSEEN_FPS
-from tests import fabric
+from tests import rig
 from tests.sim.workers import Watch, start_worker
 
 FPS = 60.0
@@ -68,14 +68,14 @@ def assert_full_rate(rates: dict[str, float], kites) -> None:
 @pytest.fixture(scope="module")
 def pairs(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("skip")
-    router = fabric.start_router(tmp)
+    router = rig.start_router(tmp)
     worker = start_worker(tmp, router.endpoint, "pairs", pairs_scene(tmp))
     try:
-        with Watch(router.endpoint, "pairs") as watch, fabric.client(router.endpoint) as display:
+        with Watch(router.endpoint, "pairs") as watch, rig.client(router.endpoint) as display:
             yield router, watch, display
     finally:
-        assert fabric.stop(worker.proc) == 0, worker.output()
-        fabric.stop(router.proc)
+        assert rig.stop(worker.proc) == 0, worker.output()
+        rig.stop(router.proc)
 
 
 def test_without_a_camera_every_kite_flies_at_the_full_rate(pairs):
@@ -183,21 +183,21 @@ def test_a_kite_at_rest_slows_down_and_a_moving_one_does_not(pairs, tmp_path):
             assert np.isclose(last.positions[:, 1].mean(), 60.89, atol=0.005)  # the frames followed the head
             watch.wait_status(lambda s: s.kites_at_rest == 1)
     finally:
-        assert fabric.stop(worker.proc) == 0, worker.output()
+        assert rig.stop(worker.proc) == 0, worker.output()
 
 
 def test_a_viewers_client_camera_reaches_the_worker_and_hides_what_it_does_not_see(pairs, tmp_path):
     """The whole chain: a real `kites viewer`, a client on its page speaking viser's protocol (bench.e2e's
     emulated page) looking at the seen pair; the viewer publishes the pose and the worker culls."""
     router, watch, _ = pairs
-    port = fabric.free_port()
+    port = rig.free_port()
     out, err = tmp_path / "viewer.out", tmp_path / "viewer.err"
     command = [sys.executable, "-m", "piece.cli", "viewer", "--connect", router.endpoint, "--port", str(port),
                "--viewer-id", "skiptest"]  # fmt: skip
     with open(out, "wb") as stdout, open(err, "wb") as stderr:
-        viewer = subprocess.Popen(command, cwd=fabric.ROOT, stdin=subprocess.DEVNULL, stdout=stdout, stderr=stderr)
+        viewer = subprocess.Popen(command, cwd=rig.ROOT, stdin=subprocess.DEVNULL, stdout=stdout, stderr=stderr)
     try:
-        fabric.wait_until(lambda: "viewer: http://" in out.read_text() or viewer.poll() is not None, 60.0)
+        rig.wait_until(lambda: "viewer: http://" in out.read_text() or viewer.poll() is not None, 60.0)
         assert viewer.poll() is None, err.read_text()
         with Client(f"http://127.0.0.1:{port}", (4.0, 5.0, 3.0), (4.0, 20.0, 2.0)):
             status = watch.wait_status(lambda s: len(s.cameras) == 1 and s.kites_unseen == len(HIDDEN), 15.0)
@@ -211,24 +211,24 @@ def test_a_viewers_client_camera_reaches_the_worker_and_hides_what_it_does_not_s
                 with Watch(router.endpoint, "late") as late_watch:
                     late_watch.wait_status(lambda s: s.cameras == status.cameras and s.kites_unseen == 1)
             finally:
-                assert fabric.stop(late.proc) == 0, late.output()
+                assert rig.stop(late.proc) == 0, late.output()
         # The page closed: the viewer drops its token, and everything goes out at the full rate again.
         watch.wait_status(lambda s: s.cameras == () and s.kites_unseen == 0, 10.0)
     finally:
-        assert fabric.stop(viewer) == 0, err.read_text()[-3000:]
+        assert rig.stop(viewer) == 0, err.read_text()[-3000:]
 
 
 @pytest.mark.parametrize("flag", ["--unseen-fps", "--rest-fps"])
 @pytest.mark.parametrize("value", ["0", "-4", "nan", "2000"])
 def test_bad_frame_rates_are_one_line_naming_the_option_and_status_2(flag, value, capsys):
-    scene = fabric.ROOT / "scenes" / "default.toml"
+    scene = rig.ROOT / "scenes" / "default.toml"
     assert main(["sim", "--scene", str(scene), "--name", "w", flag, value]) == 2
     err = capsys.readouterr().err
     assert err.startswith(f"kites sim: {flag}: must be a number of frames/s in (0, 1000]") and err.count("\n") == 1
 
 
 def test_wire_md_gives_the_rates_the_worker_uses():
-    text = (fabric.ROOT / "docs" / "wire.md").read_text()
+    text = (rig.ROOT / "docs" / "wire.md").read_text()
     section = text[text.index("### Frame rates\n") : text.index("### Status\n")]
     for name, rate in (("fps", FPS), ("rest", REST_FPS), ("unseen", UNSEEN_FPS)):
         assert f"| `{name}` | {rate:g} |" in section, name

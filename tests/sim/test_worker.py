@@ -19,7 +19,7 @@ import zenoh
 from kite import codec, keys
 from kite.scene import load_scene
 from sim.main import kites_of, replicate
-from tests import fabric
+from tests import rig
 from tests.sim.workers import WORKER_COMMAND, Watch, WorkerProcess, receive, start_worker, wait_ready
 
 STORED_WIND = (-2.5, 4.0, 0.5)  # m/s; the default scene's own wind is (0, 1.5, 0)
@@ -57,7 +57,7 @@ def rejected(status: codec.Status, key: str) -> dict[str, int]:
 class Sky:
     """A router, worker w1 flying the default scene (started after the wind was stored), a watch on it."""
 
-    router: fabric.Router
+    router: rig.Router
     worker: WorkerProcess
     watch: Watch
     first_status: codec.Status
@@ -67,20 +67,20 @@ class Sky:
 @pytest.fixture(scope="module")
 def sky(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("sky")
-    router = fabric.start_router(tmp)
+    router = rig.start_router(tmp)
     try:
-        with fabric.client(router.endpoint) as session:
+        with rig.client(router.endpoint) as session:
             put_wind(session, STORED_WIND)
-            fabric.wait_until(lambda: keys.WIND in fabric.get_all(session, keys.WIND))
+            rig.wait_until(lambda: keys.WIND in rig.get_all(session, keys.WIND))
         worker = start_worker(tmp, router.endpoint, "w1")
         try:
             with Watch(router.endpoint, "w1") as watch:
                 yield Sky(router, worker, watch, watch.wait_status(), tmp)
         finally:
-            assert fabric.stop(worker.proc) == 0, worker.output()
+            assert rig.stop(worker.proc) == 0, worker.output()
             assert "Traceback" not in worker.err.read_text(), worker.output()
     finally:
-        fabric.stop(router.proc)
+        rig.stop(router.proc)
 
 
 # -- wind -----------------------------------------------------------------------------------
@@ -93,14 +93,14 @@ def test_a_late_joiner_flies_in_the_stored_wind(sky):
 
 
 def test_the_worker_follows_every_wind_change(sky):
-    with fabric.client(sky.router.endpoint) as session:
+    with rig.client(sky.router.endpoint) as session:
         for velocity in ((3.0, 0.0, 0.0), (0.0, -2.0, 1.0)):
             put_wind(session, velocity)
             sky.watch.wait_status(lambda s, v=velocity: s.wind == tuple(v))
 
 
 def test_the_status_times_every_applied_wind_from_its_sender(sky):
-    with fabric.client(sky.router.endpoint) as session:
+    with rig.client(sky.router.endpoint) as session:
         before = sky.watch.wait_status()
         n_before = before.wind_latency_ms.n
         for i in range(5):
@@ -118,7 +118,7 @@ def test_frames_say_which_wind_they_were_computed_in(sky):
     before = sky.watch.wait_frame("kite-1")
     assert before.wind_time is not None  # the stored wind's time: the sky stored one, stamped, before w1 started
     stamp = time.time()
-    with fabric.client(sky.router.endpoint) as session:
+    with rig.client(sky.router.endpoint) as session:
         session.put(keys.WIND, codec.encode_wind((0.5, 2.0, 0.0), "test", stamp))
         after = sky.watch.wait_frame("kite-1", lambda f: f.wind_time == stamp)
     assert before.wind_time < stamp <= after.t_send  # the wind's latency, as a client measures it
@@ -144,7 +144,7 @@ BAD_WINDS = [
 
 def test_bad_winds_are_counted_and_the_kites_fly_on(sky):
     good = codec.encode_wind((1.0, 1.0, 0.0), "test", time.time())
-    with fabric.client(sky.router.endpoint) as session:
+    with rig.client(sky.router.endpoint) as session:
         session.put(keys.WIND, good)
         before = sky.watch.wait_status(lambda s: s.wind == (1.0, 1.0, 0.0))
         seq = sky.watch.wait_frame("kite-1").seq
@@ -155,7 +155,7 @@ def test_bad_winds_are_counted_and_the_kites_fly_on(sky):
         session.delete(keys.WIND)  # refused like a bad put: the wind is only ever replaced
         expected["delete"] = expected.get("delete", 0) + 1
         status = sky.watch.wait_status(lambda s: rejected(s, keys.WIND) == expected)
-        assert fabric.get_all(session, keys.WIND) == {keys.WIND: good}  # the storage kept it too
+        assert rig.get_all(session, keys.WIND) == {keys.WIND: good}  # the storage kept it too
     assert status.wind == (1.0, 1.0, 0.0)  # the last good wind
     assert status.guard_events == 0
     later = sky.watch.wait_frame("kite-1", lambda f: f.seq > seq + 30)
@@ -166,7 +166,7 @@ def test_bad_winds_are_counted_and_the_kites_fly_on(sky):
 
 
 def test_a_grab_moves_the_kites_head(sky):
-    with fabric.client(sky.router.endpoint) as session:
+    with rig.client(sky.router.endpoint) as session:
         target = np.array([0.5, -1.2, 3.0])
         session.put(keys.anchor("w1", "kite-1"), codec.encode_anchor(target, origin="test"))
         frame = sky.watch.wait_frame("kite-1", lambda f: np.allclose(head_of(f), target, atol=0.002))
@@ -178,23 +178,23 @@ def test_a_grab_moves_the_kites_head(sky):
 
 
 def test_imagery_changes_reach_the_scene_entry(sky):
-    with fabric.client(sky.router.endpoint) as session:
-        entry = codec.decode_map(fabric.get_all(session, keys.scene("kite-2"))[keys.scene("kite-2")])
+    with rig.client(sky.router.endpoint) as session:
+        entry = codec.decode_map(rig.get_all(session, keys.scene("kite-2"))[keys.scene("kite-2")])
         assert (entry["worker"], entry["imagery"], entry["spec"]["rows"]) == ("w1", "matisse-confetti", 5)
         session.put(keys.imagery("w1", "kite-2"), codec.encode_imagery("matisse-stripes"))
 
         def imagery():
-            value = fabric.get_all(session, keys.scene("kite-2")).get(keys.scene("kite-2"))
+            value = rig.get_all(session, keys.scene("kite-2")).get(keys.scene("kite-2"))
             return value and codec.decode_map(value)["imagery"] == "matisse-stripes"
 
-        fabric.wait_until(imagery)
+        rig.wait_until(imagery)
         session.put(keys.imagery("w1", "kite-2"), codec.encode_map({"imagery": "no spaces, please"}))
         status = sky.watch.wait_status(lambda s: rejected(s, keys.imagery("w1", "kite-2")))
     assert rejected(status, keys.imagery("w1", "kite-2")) == {"field:imagery": 1}
 
 
 def test_kites_are_added_and_removed_at_run_time(sky):
-    with fabric.client(sky.router.endpoint) as session:
+    with rig.client(sky.router.endpoint) as session:
         ok = {"v": 1, "ok": True, "error": None}
         assert control(session, "w1", {"op": "add", "kite": {"name": "kite-9", "head": [0, 3, 2.5]}}) == ok
         narrow = {"name": "narrow", "head": [0, -3, 2.5], "rows": 3, "imagery": "matisse-waves"}
@@ -203,7 +203,7 @@ def test_kites_are_added_and_removed_at_run_time(sky):
         assert sky.watch.wait_frame("narrow").rows == 3
         status = sky.watch.wait_status()
         assert {"kite-9", "narrow"} <= set(status.kites)
-        entry = codec.decode_map(fabric.get_all(session, keys.scene("narrow"))[keys.scene("narrow")])
+        entry = codec.decode_map(rig.get_all(session, keys.scene("narrow"))[keys.scene("narrow")])
         assert (entry["worker"], entry["imagery"], entry["spec"]["rows"]) == ("w1", "matisse-waves", 3)
 
         again = control(session, "w1", {"op": "add", "kite": {"name": "kite-9", "head": [0, 3, 2.5]}})
@@ -215,7 +215,7 @@ def test_kites_are_added_and_removed_at_run_time(sky):
             assert control(session, "w1", {"op": "remove", "kite": name}) == ok
         status = sky.watch.wait_status()
         assert status.kites == ("kite-1", "kite-2", "kite-3")
-        assert keys.scene("kite-9") not in fabric.get_all(session, keys.SCENE_ALL)
+        assert keys.scene("kite-9") not in rig.get_all(session, keys.SCENE_ALL)
         missing = control(session, "w1", {"op": "remove", "kite": "kite-9"})
         assert missing["ok"] is False and "does not fly here" in missing["error"]
     counts = rejected(status, keys.control("w1"))
@@ -257,13 +257,13 @@ def test_a_plain_zenoh_subscriber_decodes_frames(sky, encoding):
         worker = start_worker(sky.tmp, sky.router.endpoint, "w-f32", scene, "--encoding", "f32")
     name, kite, head = ("w1", "kite-3", (0.0, 1.0, 2.5)) if worker is None else ("w-f32", "plain-f32", (0, 0, 2.5))
     try:
-        with fabric.client(sky.router.endpoint) as session:
+        with rig.client(sky.router.endpoint) as session:
             frames = session.declare_subscriber(keys.FRAMES_ALL, zenoh.handlers.RingChannel(64))
             while str((sample := receive(frames)).key_expr) != keys.frame(name, kite):
                 pass
     finally:
         if worker is not None:
-            assert fabric.stop(worker.proc) == 0
+            assert rig.stop(worker.proc) == 0
     payload = sample.payload.to_bytes()
     fields, positions = decode_frame_by_hand(payload)
     assert (fields["v"], fields["worker"], fields["kite"], fields["enc"]) == (codec.FRAME_VERSION, name, kite, encoding)
@@ -281,7 +281,7 @@ def test_a_plain_zenoh_subscriber_decodes_frames(sky, encoding):
 
 def test_a_killed_worker_leaves_liveliness_within_a_second(sky):
     scene = one_kite_scene(sky.tmp, "kill-kite")
-    with fabric.client(sky.router.endpoint) as session:
+    with rig.client(sky.router.endpoint) as session:
         alive = session.liveliness().declare_subscriber(keys.alive_sim("w-kill"), zenoh.handlers.RingChannel(16))
         worker = start_worker(sky.tmp, sky.router.endpoint, "w-kill", scene)
         try:
@@ -291,7 +291,7 @@ def test_a_killed_worker_leaves_liveliness_within_a_second(sky):
             gone = receive(alive)
             elapsed = time.monotonic() - killed
         finally:
-            fabric.stop(worker.proc)
+            rig.stop(worker.proc)
     assert gone.kind == zenoh.SampleKind.DELETE
     assert elapsed < 1.0, f"the token went {elapsed:.3f} s after SIGKILL"
 
@@ -300,23 +300,23 @@ def test_a_killed_worker_leaves_liveliness_within_a_second(sky):
 def test_a_signal_stops_the_worker_cleanly(sky, sig):
     kite = f"stop-{sig.name}"
     scene = one_kite_scene(sky.tmp, kite)
-    with fabric.client(sky.router.endpoint) as session:
+    with rig.client(sky.router.endpoint) as session:
         alive = session.liveliness().declare_subscriber(keys.alive_sim(kite), zenoh.handlers.RingChannel(16))
         worker = start_worker(sky.tmp, sky.router.endpoint, kite, scene)
         try:
             assert receive(alive).kind == zenoh.SampleKind.PUT
-            assert keys.scene(kite) in fabric.get_all(session, keys.SCENE_ALL)
+            assert keys.scene(kite) in rig.get_all(session, keys.SCENE_ALL)
             os.kill(worker.proc.pid, sig)
             status = worker.proc.wait(5.0)
         finally:
-            fabric.stop(worker.proc)
+            rig.stop(worker.proc)
         assert status == 0, worker.output()
         assert receive(alive).kind == zenoh.SampleKind.DELETE
-        fabric.wait_until(lambda: keys.scene(kite) not in fabric.get_all(session, keys.SCENE_ALL))
+        rig.wait_until(lambda: keys.scene(kite) not in rig.get_all(session, keys.SCENE_ALL))
     assert "Traceback" not in worker.err.read_text(), worker.output()
 
 
-IGRID = fabric.ROOT / "scenes" / "igrid2002.toml"
+IGRID = rig.ROOT / "scenes" / "igrid2002.toml"
 
 
 def test_kites_of_flies_only_that_sites_kites(sky):
@@ -326,25 +326,25 @@ def test_kites_of_flies_only_that_sites_kites(sky):
             status = watch.wait_status()
             assert status.kites == ("tokyo-1", "tokyo-2", "tokyo-3")
             assert watch.wait_frame("tokyo-2").rows == 5
-        with fabric.client(sky.router.endpoint) as session:
-            entries = fabric.get_all(session, keys.SCENE_ALL)
+        with rig.client(sky.router.endpoint) as session:
+            entries = rig.get_all(session, keys.SCENE_ALL)
         assert {k for k, v in entries.items() if codec.decode_map(v)["worker"] == "w-tokyo"} == {
             keys.scene(f"tokyo-{i}") for i in (1, 2, 3)
         }
     finally:
-        assert fabric.stop(worker.proc) == 0, worker.output()
+        assert rig.stop(worker.proc) == 0, worker.output()
 
 
 def test_kites_of_with_kites_copies_that_sites_first_kite():
     scene = replicate(kites_of(load_scene(IGRID), "Vancouver"), 2)
     assert [(k.name, k.site) for k in scene.kites] == [("vancouver-1-0", "Vancouver"), ("vancouver-1-1", "Vancouver")]
-    assert kites_of(load_scene(fabric.ROOT / "scenes" / "default.toml"), "").kites  # no site given: site ""
+    assert kites_of(load_scene(rig.ROOT / "scenes" / "default.toml"), "").kites  # no site given: site ""
 
 
 def test_kites_of_a_site_without_kites_is_one_line_naming_the_option_and_status_2():
     result = subprocess.run(
         [*WORKER_COMMAND, "--scene", str(IGRID), "--name", "w", "--kites-of", "Mars"],
-        cwd=fabric.ROOT,
+        cwd=rig.ROOT,
         capture_output=True,
         text=True,
         timeout=30,
@@ -361,7 +361,7 @@ def test_a_bad_scene_is_one_line_and_status_2(tmp_path):
     scene.write_text('[[kites]]\nname = "k"\nhead = [0, 0]\n')
     result = subprocess.run(
         [*WORKER_COMMAND, "--scene", str(scene), "--name", "w"],
-        cwd=fabric.ROOT,
+        cwd=rig.ROOT,
         capture_output=True,
         text=True,
         timeout=30,
@@ -373,30 +373,30 @@ def test_a_bad_scene_is_one_line_and_status_2(tmp_path):
 
 
 def test_workers_wait_for_the_router_and_survive_its_restart(tmp_path):
-    port = fabric.free_port()
-    endpoint = fabric.endpoint_at(port)
+    port = rig.free_port()
+    endpoint = rig.endpoint_at(port)
     state = tmp_path / "router.msgpack"
     names = ("w-r1", "w-r2")
     workers = [start_worker(tmp_path, endpoint, n, one_kite_scene(tmp_path, f"{n}-kite"), wait=False) for n in names]
     router = None
     try:
         time.sleep(1.0)  # the workers start before the router and wait for it
-        router = fabric.start_router(tmp_path, state=state, port=port)
+        router = rig.start_router(tmp_path, state=state, port=port)
         for worker in workers:
             wait_ready(worker)
-        with fabric.client(endpoint) as session:
+        with rig.client(endpoint) as session:
             put_wind(session, STORED_WIND)
-            fabric.wait_until(lambda: keys.WIND in fabric.get_all(session, keys.WIND))
+            rig.wait_until(lambda: keys.WIND in rig.get_all(session, keys.WIND))
         watches = [Watch(endpoint, n) for n in names]
         try:
             last = []
             for watch, n in zip(watches, names, strict=True):
                 watch.wait_status(lambda s: s.wind == tuple(STORED_WIND))
                 last.append(watch.wait_frame(f"{n}-kite"))
-            assert fabric.stop(router.proc) == 0
+            assert rig.stop(router.proc) == 0
             down = time.monotonic()
             time.sleep(0.5)
-            router = fabric.start_router(tmp_path, state=state, port=port)
+            router = rig.start_router(tmp_path, state=state, port=port)
             outage = time.monotonic() - down
             for watch, n, before in zip(watches, names, last, strict=True):
                 status = watch.wait_status(lambda s: s.reconnects >= 1 and s.connected, timeout=15.0)
@@ -405,8 +405,8 @@ def test_workers_wait_for_the_router_and_survive_its_restart(tmp_path):
                 # it kept flying (and counting frames) while no router was there to carry them
                 assert after.t_sim - before.t_sim > outage
                 assert after.seq - before.seq == pytest.approx((after.t_sim - before.t_sim) * 60, abs=1)
-            with fabric.client(endpoint) as session:
-                assert codec.decode_wind(fabric.get_all(session, keys.WIND)[keys.WIND]).velocity == STORED_WIND
+            with rig.client(endpoint) as session:
+                assert codec.decode_wind(rig.get_all(session, keys.WIND)[keys.WIND]).velocity == STORED_WIND
                 put_wind(session, (0.0, 0.0, -1.0))  # the subscriptions came back with the router
                 for watch in watches:
                     watch.wait_status(lambda s: s.wind == (0.0, 0.0, -1.0))
@@ -415,9 +415,9 @@ def test_workers_wait_for_the_router_and_survive_its_restart(tmp_path):
                 watch.session.close()
     finally:
         for worker in workers:
-            assert fabric.stop(worker.proc) == 0, worker.output()
+            assert rig.stop(worker.proc) == 0, worker.output()
         if router is not None:
-            fabric.stop(router.proc)
+            rig.stop(router.proc)
 
 
 def test_an_overloaded_worker_slows_down_instead_of_spiralling(sky):
@@ -434,11 +434,11 @@ def test_an_overloaded_worker_slows_down_instead_of_spiralling(sky):
             frames.append(watch.wait_frame("heavy-kite"))
             # each frame still flies exactly one frame period of sim time
             assert frames[1].t_sim - frames[0].t_sim == pytest.approx((frames[1].seq - frames[0].seq) / 60, abs=1e-5)
-            with fabric.client(sky.router.endpoint) as session:
+            with rig.client(sky.router.endpoint) as session:
                 put_wind(session, (0.0, 0.0, 2.0))
                 watch.wait_status(lambda s: s.wind == (0.0, 0.0, 2.0), timeout=5.0)  # still obeys
     finally:
-        assert fabric.stop(worker.proc) == 0, worker.output()
+        assert rig.stop(worker.proc) == 0, worker.output()
 
 
 def test_the_guard_catches_an_unstable_kite_and_the_status_says_which(sky):
@@ -453,7 +453,7 @@ def test_the_guard_catches_an_unstable_kite_and_the_status_says_which(sky):
             frame = watch.wait_frame("wild-kite")
             assert np.all(np.isfinite(frame.positions))  # frozen at its last good state, never NaN
     finally:
-        assert fabric.stop(worker.proc) == 0, worker.output()
+        assert rig.stop(worker.proc) == 0, worker.output()
 
 
 # -- zenohd -----------------------------------------------------------------------------------
@@ -469,28 +469,28 @@ def zenohd_path() -> str | None:
 def test_the_worker_flies_against_zenohd(tmp_path):
     zenohd = zenohd_path()
     if zenohd is None:
-        fabric.missing(f"zenohd is not installed (not in {ZENOHD_CACHE}/bin, nor on PATH): router/install-zenohd.sh")
-    port = fabric.free_port()
-    endpoint = fabric.endpoint_at(port)
-    config = fabric.ROOT / "router" / "zenohd.json5"  # with the storage-manager plugin, as tests/router does
+        rig.missing(f"zenohd is not installed (not in {ZENOHD_CACHE}/bin, nor on PATH): router/install-zenohd.sh")
+    port = rig.free_port()
+    endpoint = rig.endpoint_at(port)
+    config = rig.ROOT / "router" / "zenohd.json5"  # with the storage-manager plugin, as tests/router does
     command = [zenohd, "-c", str(config), "-l", endpoint, "--plugin-search-dir", str(ZENOHD_CACHE / "lib")]
     with open(tmp_path / "zenohd.log", "wb") as log:
         proc = subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT)
     try:
-        fabric.wait_for_router(endpoint, timeout=20.0)
-        with fabric.client(endpoint) as session:
+        rig.wait_for_router(endpoint, timeout=20.0)
+        with rig.client(endpoint) as session:
             put_wind(session, STORED_WIND)
-            fabric.wait_until(lambda: keys.WIND in fabric.get_all(session, keys.WIND))
+            rig.wait_until(lambda: keys.WIND in rig.get_all(session, keys.WIND))
         worker = start_worker(tmp_path, endpoint, "w-zenohd", one_kite_scene(tmp_path, "zenohd-kite"))
         try:
             with Watch(endpoint, "w-zenohd") as watch:
                 assert watch.wait_status().wind == tuple(STORED_WIND)  # zenohd's storage served it
                 frame = watch.wait_frame("zenohd-kite")
                 assert math.isfinite(frame.t_sim) and frame.rows == 5
-                with fabric.client(endpoint) as session:
+                with rig.client(endpoint) as session:
                     put_wind(session, (1.0, 0.0, 0.0))
                 watch.wait_status(lambda s: s.wind == (1.0, 0.0, 0.0))
         finally:
-            assert fabric.stop(worker.proc) == 0, worker.output()
+            assert rig.stop(worker.proc) == 0, worker.output()
     finally:
-        fabric.stop(proc)
+        rig.stop(proc)

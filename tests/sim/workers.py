@@ -16,10 +16,10 @@ from typing import NamedTuple
 import zenoh
 
 from kite import codec, keys
-from tests import fabric
+from tests import rig
 
 WORKER_COMMAND = (sys.executable, "-m", "piece.cli", "sim")
-DEFAULT_SCENE = fabric.ROOT / "scenes" / "default.toml"
+DEFAULT_SCENE = rig.ROOT / "scenes" / "default.toml"
 READY = ": ready, flying "
 START_TIMEOUT = 90.0  # s: the first run on a fresh machine compiles the numba kernels (10 to 15 s)
 
@@ -48,7 +48,7 @@ def start_worker(
     with open(out, "wb") as stdout, open(err, "wb") as stderr:
         proc = subprocess.Popen(
             [*WORKER_COMMAND, "--connect", endpoint, "--scene", str(scene), "--name", name, *args],
-            cwd=fabric.ROOT,
+            cwd=rig.ROOT,
             stdin=subprocess.DEVNULL,
             stdout=stdout,
             stderr=stderr,
@@ -58,7 +58,7 @@ def start_worker(
         try:
             wait_ready(worker, timeout)
         except BaseException:
-            fabric.stop(proc)
+            rig.stop(proc)
             raise
     return worker
 
@@ -78,7 +78,7 @@ class Watch:
 
     def __init__(self, endpoint: str, worker: str):
         self.worker = worker
-        self.session = fabric.client(endpoint)
+        self.session = rig.client(endpoint)
         ring = zenoh.handlers.RingChannel
         self._frames = self.session.declare_subscriber(keys.frames_of(worker), ring(4096))
         self._status = self.session.declare_subscriber(keys.status(worker), ring(256))
@@ -114,7 +114,7 @@ class Watch:
             return self.status if self.status is not None and predicate(self.status) else None
 
         try:
-            return fabric.wait_until(check, timeout)
+            return rig.wait_until(check, timeout)
         except TimeoutError:
             raise TimeoutError(f"no status of {self.worker} matched within {timeout} s; last: {self.status}") from None
 
@@ -128,7 +128,7 @@ class Watch:
             return next((f for f in self.frames.get(kite, ()) if predicate(f)), None)
 
         try:
-            return fabric.wait_until(check, timeout)
+            return rig.wait_until(check, timeout)
         except TimeoutError:
             raise TimeoutError(f"no frame of {self.worker}/{kite} matched within {timeout} s") from None
 

@@ -13,7 +13,7 @@ import zenoh
 from kite import codec, keys
 from kite.spec import KiteSpec
 from router.storage import validate
-from tests.fabric import Sample
+from tests.rig import Sample
 from viewer.feed import Feed, parse_entry
 
 ENTRY = codec.SceneEntry("chicago-0", "chicago", "Chicago", "matisse-bands", (0.0, 1.0, 2.5), 0.5,

@@ -14,7 +14,7 @@ import pytest
 import viser
 from viser import _messages, infra
 
-from tests import fabric
+from tests import rig
 from viewer import viser_seam
 from viewer.viser_seam import VerticesUpdate, first_released, send_vertices
 
@@ -72,9 +72,9 @@ SEAM = {"viewer/viser_seam.py", "tests/viewer/test_viser_seam.py"}
 
 
 def test_no_file_outside_the_seam_names_a_private_part_of_viser():
-    named = [f"{path.relative_to(fabric.ROOT)}:{n}: {line.strip()}"
-             for path in sorted(fabric.ROOT.rglob("*.py")) if ".venv" not in path.parts
-             and str(path.relative_to(fabric.ROOT)) not in SEAM
+    named = [f"{path.relative_to(rig.ROOT)}:{n}: {line.strip()}"
+             for path in sorted(rig.ROOT.rglob("*.py")) if ".venv" not in path.parts
+             and str(path.relative_to(rig.ROOT)) not in SEAM
              for n, line in enumerate(path.read_text().splitlines(), 1) if PRIVATE.search(line)]  # fmt: skip
     assert named == []
 
@@ -97,7 +97,7 @@ def test_another_viser_stops_with_one_line_naming_the_supported_release(monkeypa
 
 def test_kites_viewer_with_another_viser_exits_1_with_that_one_line():
     code = "import sys, viser; viser.__version__ = '1.2.0'; from piece.cli import main; sys.exit(main(['viewer']))"
-    done = subprocess.run([sys.executable, "-c", code], cwd=fabric.ROOT, capture_output=True, text=True, timeout=120)
+    done = subprocess.run([sys.executable, "-c", code], cwd=rig.ROOT, capture_output=True, text=True, timeout=120)
     assert done.returncode == 1
     assert done.stderr.strip().splitlines() == [
         "kites: viser 1.2.0 is installed, but Kites works with viser 1.1.1 only "
@@ -123,11 +123,11 @@ def test_sent_vertices_become_the_handles_state_uncopied_and_reach_a_client_as_v
     handle = mesh(server)
     with Listener(server) as client:
         handle.vertices = np.full((4, 3), 2.0, np.float32)  # viser's setter: its own message, owner stamped
-        fabric.wait_until(lambda: client.updates(handle.name), 10.0, 0.02)
+        rig.wait_until(lambda: client.updates(handle.name), 10.0, 0.02)
         vertices = np.arange(12, dtype=np.int16).reshape(4, 3)
         send_vertices(handle, vertices)
         assert handle.vertices is vertices  # the handle's props hold the caller's array
-        fabric.wait_until(lambda: len(client.updates(handle.name)) == 2, 10.0, 0.02)
+        rig.wait_until(lambda: len(client.updates(handle.name)) == 2, 10.0, 0.02)
     (_, theirs), (window, ours) = client.updates(handle.name)
     assert ours["owner"] == theirs["owner"]  # stamped by the scene API, as the setter's
     placeholder = ours["updates"]["vertices"]
@@ -188,20 +188,20 @@ def test_a_server_serves_the_page_it_is_given_and_later_servers_viser_s_own(tmp_
 
 def test_each_client_s_transport_is_found_and_aborting_it_drops_the_client(server):
     with viser_seam.connect(f"http://127.0.0.1:{server.get_port()}", CAMERA):
-        fabric.wait_until(lambda: len(server.get_clients()) == 1, 10.0, 0.02)
+        rig.wait_until(lambda: len(server.get_clients()) == 1, 10.0, 0.02)
         (client_id,) = server.get_clients()
         transports = viser_seam.client_transports(server)
         assert list(transports) == [client_id]
         transport = transports[client_id]
         assert transport.get_extra_info("socket") is not None and not transport.is_closing()
         viser_seam.abort(server, transport)
-        fabric.wait_until(lambda: not server.get_clients() and not viser_seam.client_transports(server), 10.0, 0.02)
+        rig.wait_until(lambda: not server.get_clients() and not viser_seam.client_transports(server), 10.0, 0.02)
 
 
 def test_aborting_on_a_stopped_server_does_nothing():
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     with viser_seam.connect(f"http://127.0.0.1:{server.get_port()}", CAMERA):
-        fabric.wait_until(lambda: len(server.get_clients()) == 1, 10.0, 0.02)
+        rig.wait_until(lambda: len(server.get_clients()) == 1, 10.0, 0.02)
         transport = next(iter(viser_seam.client_transports(server).values()))
         server.stop()
         viser_seam.abort(server, transport)
@@ -212,7 +212,7 @@ def test_aborting_on_a_stopped_server_does_nothing():
 
 def test_the_client_counts_as_a_page_with_its_camera(server):
     with viser_seam.connect(f"ws://127.0.0.1:{server.get_port()}", CAMERA):
-        fabric.wait_until(lambda: len(server.get_clients()) == 1, 10.0, 0.02)
+        rig.wait_until(lambda: len(server.get_clients()) == 1, 10.0, 0.02)
         camera = next(iter(server.get_clients().values())).camera
         assert np.allclose(camera.position, CAMERA.position) and np.allclose(camera.look_at, CAMERA.look_at)
         assert camera.fov == CAMERA.fov and camera.image_width == CAMERA.width
@@ -224,8 +224,8 @@ def test_windows_are_read_into_their_gui_texts_and_vertex_updates(server):
     with Listener(server) as client:
         markdown.content = "12 kites in 3 meshes"
         send_vertices(handle, np.ones((4, 3), np.int16))
-        fabric.wait_until(lambda: sum(w.vertex_updates() for w in client.windows) == 1, 10.0, 0.02)
-        fabric.wait_until(lambda: any("12 kites in 3 meshes" in t for w in client.windows for t in w.gui_texts()),
+        rig.wait_until(lambda: sum(w.vertex_updates() for w in client.windows) == 1, 10.0, 0.02)
+        rig.wait_until(lambda: any("12 kites in 3 meshes" in t for w in client.windows for t in w.gui_texts()),
                           10.0, 0.02)  # fmt: skip
 
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import viser
 
-from tests import fabric
+from tests import rig
 from viewer import viser_seam
 from viewer.kites import KiteMeshes, build_layout, look
 from viewer.watchdog import Watchdog
@@ -71,9 +71,9 @@ def test_a_client_that_stops_reading_is_dropped_and_one_that_reads_is_not(stream
     reader = threading.Thread(target=read, daemon=True)
     reader.start()
     try:
-        fabric.wait_until(lambda: len(server.get_clients()) == 2, 10.0, 0.05)
+        rig.wait_until(lambda: len(server.get_clients()) == 2, 10.0, 0.05)
         t0 = time.monotonic()
-        fabric.wait_until(lambda: len(server.get_clients()) == 1, 10.0 + STALL_S, 0.05)  # the frozen one goes
+        rig.wait_until(lambda: len(server.get_clients()) == 1, 10.0 + STALL_S, 0.05)  # the frozen one goes
         assert time.monotonic() - t0 >= STALL_S
         assert len(watchdog.dropped) == 1
         dropped = watchdog.dropped[0]
