@@ -95,7 +95,6 @@ class Views:
     def __init__(self):
         self.cameras: dict[str, codec.Camera] = {}  # client -> its last pose, alive or not, oldest first
         self.alive: set[str] = set()  # display clients whose liveliness token is up
-        self.changes = 0  # +1 whenever what counts changes
         self._planes: np.ndarray | None = None  # (C, 5, 4) of the cameras that count, cached
 
     def camera(self, client: str, camera: codec.Camera) -> None:
@@ -127,7 +126,6 @@ class Views:
     def _changed(self, counts: bool) -> None:
         if counts:
             self._planes = None
-            self.changes += 1
 
     @property
     def any(self) -> bool:

@@ -116,7 +116,6 @@ class Feed:
         self.displays: set[str] = set()  # alive display clients
         self.wind: codec.Wind | None = None
         self.wind_fresh = False
-        self.changes = 0  # +1 whenever workers or entries change: the render loop rebuilds
         self.frames_received = 0  # every frame whose header was good, ever (segment 0 of a segmented one)
         self.segments: dict[str, dict[int, Latest]] = {}  # kite -> segment -> its newest, not yet taken
         self.tails: dict[str, Tail] = {}  # kite -> assembled from segments (render loop only)
@@ -205,7 +204,6 @@ class Feed:
                 for kite in [k for k, segs in self.segments.items() if any(s.worker == worker for s in segs.values())]:
                     del self.segments[kite]
                     self.links.pop(kite, None)
-            self.changes += 1
 
     def _on_entry(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
@@ -217,13 +215,11 @@ class Feed:
                     return  # a delete of a whole subtree: forget nothing by guesswork
                 self.entries.pop(kite, None)
                 self._live_entries.add(kite)
-                self.changes += 1
                 return
         entry = parse_entry(key, sample.payload.to_bytes())
         with self.lock:
             self.entries[entry.kite] = entry
             self._live_entries.add(entry.kite)
-            self.changes += 1
 
     def _on_stored_entry(self, reply: zenoh.Reply) -> None:
         sample = reply.ok
@@ -233,7 +229,6 @@ class Feed:
         with self.lock:
             if entry.kite not in self._live_entries:
                 self.entries[entry.kite] = entry
-                self.changes += 1
 
     def _on_display(self, sample: zenoh.Sample) -> None:
         try:

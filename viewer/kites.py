@@ -261,4 +261,3 @@ class KiteMeshes:
             handle.remove()
         self._handles = []
         self.layout = None
-        self._last = None
