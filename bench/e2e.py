@@ -52,7 +52,7 @@ import fabric
 from bench import release
 from bench.network import Statuses, _kites
 from bench.release import fmt
-from bench.viewer import Browser, Probe, free_port
+from bench.viewer import Browser, Probe
 from kite import codec
 from kite.scene import load_scene
 from piece import up
@@ -211,7 +211,7 @@ def _wait_for(path: Path, text: str, proc: subprocess.Popen, timeout: float) -> 
 def try_kites(kites: int, plan: Plan, folder: Path, progress, browser: bool = False) -> dict:
     """Run the piece with ``kites`` kites and one client (``browser``: chromium); what the workers and it did."""
     task = progress.add_task(f"{kites} kites: starting kites up", total=None)
-    port, endpoint = free_port(), f"tcp/127.0.0.1:{free_port()}"
+    port, endpoint = fabric.free_port(), f"tcp/127.0.0.1:{fabric.free_port()}"
     out, report = folder / f"up-{kites}.out", folder / f"up-{kites}.json"
     argv = [*_kites("up"), "--kites", str(kites), "--workers", str(WORKERS), "--port", str(port), "--listen", endpoint,
             "--state-dir", str(folder / f"state-{kites}"), "--exit-after", "3600", "--json", str(report)]  # fmt: skip

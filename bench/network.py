@@ -49,7 +49,7 @@ import zenoh
 import fabric
 from bench import release
 from bench.release import fmt
-from bench.viewer import _spawn, _stop, _wait_line, cpu_seconds, free_port
+from bench.viewer import _spawn, _stop, _wait_line, cpu_seconds
 from kite import codec, keys
 from kite.scene import load_scene
 from sim.worker import STATUS_PERIOD
@@ -169,7 +169,7 @@ class Processes:
         _stop(list(reversed(self.procs.values())))
 
     def router(self) -> str:
-        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        endpoint = f"tcp/127.0.0.1:{fabric.free_port()}"
         out = self.folder / "router.out"
         state = self.folder / "router.msgpack"
         proc = _spawn([*_kites("router"), "--listen", endpoint, "--state", str(state)], out)

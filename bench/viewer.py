@@ -27,7 +27,6 @@ import json
 import os
 import re
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -38,17 +37,12 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
+import fabric
 from viewer.page import CHROMIUM, CHROMIUM_ARGS
 
 SIZES = (12, 100, 500)
 FPS = 60.0
 STOP_LINE = re.compile(r"([\d.]+) ticks/s, (\d+) frames decoded, decode ([\d.]+)% and draw ([\d.]+)% of a core")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def cpu_seconds(pid: int) -> float:
@@ -183,7 +177,7 @@ def _stop(procs: list[subprocess.Popen]) -> None:
 def measure(kites: int, seconds: float, warmup: float, browser: bool, folder: Path) -> dict:
     """One row: the viewer's CPU and bytes sent to one client with ``kites`` kites at FPS."""
     python = sys.executable
-    port = free_port()
+    port = fabric.free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     procs: list[subprocess.Popen] = []
     try:
@@ -196,7 +190,7 @@ def measure(kites: int, seconds: float, warmup: float, browser: bool, folder: Pa
                           str(workers), "--fps", str(FPS)], folder / f"standin-{kites}.out")  # fmt: skip
         procs.append(standin)
         _wait_line(folder / f"standin-{kites}.out", "kites of", standin, 120)
-        viewer = _spawn([python, "-m", "piece.cli", "viewer", "--connect", endpoint, "--port", str(free_port()),
+        viewer = _spawn([python, "-m", "piece.cli", "viewer", "--connect", endpoint, "--port", str(fabric.free_port()),
                          "--viewer-id", "bench"], folder / f"viewer-{kites}.out")  # fmt: skip
         procs.append(viewer)
         url = _wait_line(folder / f"viewer-{kites}.out", r"viewer: (http://\S+)", viewer, 60).group(1)
@@ -236,7 +230,7 @@ def measure_draw(kites: int, seconds: float, warmup: float, browser: bool) -> di
     names = imagery.names()
     kite_layout = build_layout([look(f"standin-kite-{k:03d}", 5, 50, names[k % len(names)]) for k in range(kites)])
     stacked = frames[:, 0].reshape(-1, 3).copy()
-    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
+    server = viser.ViserServer(host="127.0.0.1", port=fabric.free_port(), verbose=False)
     try:
         build_room(server)
         meshes = KiteMeshes(server)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import ctypes
 import json
 import signal
+import socket
 from pathlib import Path
 
 import zenoh
@@ -19,6 +20,13 @@ import zenoh
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 ROOT = Path(__file__).resolve().parents[1]  # the checkout
 DEFAULT_SCENE = ROOT / "scenes" / "igrid2002.toml"  # what `kites up` and `kites netlab` fly
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 def die_with_parent() -> None:

@@ -27,7 +27,6 @@ import json
 import os
 import re
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -138,8 +137,8 @@ class Piece:
     def __init__(self, folder: Path, *up_args: str, nice: int = 0):
         self.folder = Path(folder)
         self.folder.mkdir(parents=True, exist_ok=True)
-        self.endpoint = fabric_endpoint(free_port())
-        self.port = free_port()
+        self.endpoint = fabric_endpoint(fabric.free_port())
+        self.port = fabric.free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.argv = [sys.executable, "-m", "piece.cli", "up", "--listen", self.endpoint, "--port", str(self.port),
                      "--state-dir", str(self.folder / "state"), *up_args]  # fmt: skip
@@ -248,12 +247,6 @@ def send_signal(pid: int, sig: int) -> None:
         os.kill(pid, sig)
     except ProcessLookupError:
         pass
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def fabric_endpoint(port: int) -> str:

@@ -12,7 +12,7 @@ the viewer, then the workers, then the router, which writes the stored wind to i
 file as it stops. Children also get SIGTERM if ``up`` itself is killed (Linux
 PR_SET_PDEATHSIG), so no process is left behind.
 
-``--exit-after SECONDS --json PATH`` runs unattended for a while, stops cleanly and writes
+``--exit-after SECONDS --json PATH`` runs unattended for SECONDS once every part is up, stops cleanly and writes
 ``{"workers", "kites_seen_by_viewer", "frames_received", "errors"}`` (CI's smoke test).
 """
 
@@ -75,7 +75,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="DIR",
         help="where the router keeps the wind and the scene (default ~/.local/state/kites/up)",
     )
-    parser.add_argument("--exit-after", type=float, metavar="SECONDS", help="stop cleanly after this long")
+    parser.add_argument(
+        "--exit-after", type=float, metavar="SECONDS", help="stop cleanly this long after every part is up"
+    )
     parser.add_argument("--json", type=Path, metavar="PATH", help="with --exit-after: write what happened as JSON")
     parser.add_argument("--no-viewer", action="store_true", help="run the router and workers only")
 
@@ -98,12 +100,6 @@ class Child:
 
 def _kites_command(*words: str) -> list[str]:
     return [sys.executable, "-m", "piece.cli", *words]
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _port_taken(endpoint: str) -> bool:
@@ -208,7 +204,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         endpoint = args.listen or fabric.DEFAULT_ENDPOINT
         if args.listen is None and _port_taken(endpoint):
-            endpoint = f"tcp/127.0.0.1:{_free_port()}"
+            endpoint = f"tcp/127.0.0.1:{fabric.free_port()}"
             # Said, because a viewer or worker started by hand with the default endpoint would meet whatever holds it.
             print(f"kites up: {fabric.DEFAULT_ENDPOINT} is taken, so the router listens on {endpoint} "
                   f"(connect to it with --connect {endpoint})", file=sys.stderr, flush=True)  # fmt: skip
@@ -226,7 +222,6 @@ def run(args: argparse.Namespace) -> int:
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     errors: list[str] = []
-    started = time.monotonic()
     status = 1
     worker_names = {name for name, _, _ in workers}
     warmed = False
@@ -242,6 +237,7 @@ def run(args: argparse.Namespace) -> int:
             return status
         _announce(children, endpoint, args, scene_path, workers)
         status = 0
+        started = time.monotonic()  # --exit-after counts from here: the piece runs that long, whole
         while not stop.is_set():
             if args.exit_after is not None and time.monotonic() - started >= args.exit_after:
                 break

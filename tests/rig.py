@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -52,11 +51,7 @@ def router_output(tmp_path: Path, port: int) -> tuple[str, str]:
     return (tmp_path / f"router-{port}.out").read_text(), (tmp_path / f"router-{port}.err").read_text()
 
 
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that nothing listens on right now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+free_port = fabric.free_port
 
 
 def endpoint_at(port: int) -> str:

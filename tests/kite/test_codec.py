@@ -8,7 +8,6 @@ import json
 import logging
 import math
 import re
-import socket
 import subprocess
 import sys
 import time
@@ -19,6 +18,7 @@ import msgpack
 import numpy as np
 import pytest
 
+import fabric
 from kite import codec, keys
 from kite.codec import Rejected, Rejections
 from kite.flock import Flock
@@ -751,19 +751,13 @@ def test_the_documented_key_space_is_the_code_s():
     assert f"`{keys.NAME_PATTERN.pattern}`" in text
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def test_the_example_client_reads_frames_and_sets_the_wind(tmp_path, flown):
     """The doc's client against a real Zenoh router in this process, playing storage and worker."""
     import zenoh
 
     script = tmp_path / "kite_client.py"
     script.write_text(doc_block("example-client"))
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = f"tcp/127.0.0.1:{fabric.free_port()}"
     conf = zenoh.Config()
     conf.insert_json5("mode", '"router"')
     conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
