@@ -16,7 +16,7 @@ second, and the viewer saw all N kites (`kites up --json`). A bisection between 
 LO HI`` finds the largest N that passes, to within ``--step``.
 
 **The client is emulated, not a browser.** Headless chromium draws WebGL with SwiftShader on
-the CPU: about 2 frames/s for 100 kites (docs/FACTS), taking a core of the two this machine
+the CPU: about 2 frames/s for 100 kites (README, "End to end"), taking a core of the two this machine
 has. A browser on a visitor's machine draws on its own GPU, so counting chromium's
 software rendering would measure SwiftShader, not the piece. The emulated client is a
 separate process that speaks viser's websocket protocol the way the page does (the

@@ -1,7 +1,8 @@
 """Every kite of every worker as a few merged meshes: one per colour, across all kites.
 
-Measured (FACTS.md): updating a viser mesh's vertices costs about 27 us per mesh on the
-server, and one merged mesh of 100 kites a fifth of the CPU of 100 separate meshes. Each
+Measured on this project's machines (before the merged meshes; `kites bench viewer` measures what
+runs now): updating a viser mesh's vertices cost about 27 us per mesh on the server, and one merged
+mesh of 100 kites a fifth of the CPU of 100 separate meshes. Each
 triangle has one colour (``viewer.imagery``), so the triangles of all kites are grouped by
 colour, and each colour's mesh holds only the points its triangles use. A point on the
 border of two colours is in both meshes.

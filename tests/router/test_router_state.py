@@ -7,7 +7,7 @@ import msgpack
 import pytest
 import zenoh
 
-import fabric as piece_fabric
+import fabric as session_config
 from kite import codec, keys
 from router import storage
 from router.storage import CorruptState, Stored, load_or_set_aside, load_state, save_state, validate
@@ -93,7 +93,7 @@ def test_the_storage_refuses_new_keys_when_full_and_writes_its_state_on_close(tm
     monkeypatch.setattr(storage, "MAX_VALUES", 2)
     path = tmp_path / "router.msgpack"
     endpoint = rig.endpoint_at(rig.free_port())
-    with piece_fabric.open_session("router", listen=[endpoint]) as session:
+    with session_config.open_session("router", listen=[endpoint]) as session:
         # a long debounce: the first change is written at once, the next ones only on close
         with storage.Storage(session, path, debounce=60.0) as store, rig.client(endpoint) as client:
             client.put(keys.scene("a"), codec.encode_map({"name": "a"}))
@@ -111,7 +111,7 @@ def test_a_state_file_that_cannot_be_written_is_logged_once_and_reported_on_clos
     folder = tmp_path / "state"
     path = folder / "router.msgpack"
     endpoint = rig.endpoint_at(rig.free_port())
-    with piece_fabric.open_session("router", listen=[endpoint]) as session:
+    with session_config.open_session("router", listen=[endpoint]) as session:
         with storage.Storage(session, path, debounce=0.05) as store, rig.client(endpoint) as client:
             client.put(keys.scene("a"), codec.encode_map({}))
             rig.wait_until(lambda: path.exists())

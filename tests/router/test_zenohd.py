@@ -11,7 +11,7 @@ from pathlib import Path
 
 import zenoh
 
-import fabric as piece_fabric
+import fabric as session_config
 from kite import codec, keys
 from tests import rig
 
@@ -30,7 +30,7 @@ def test_the_zenohd_config_holds_the_stored_keys_in_memory_on_the_default_endpoi
         return json.loads(config.get_json(key))
 
     assert get("mode") == "router"
-    assert get("listen/endpoints") == [piece_fabric.DEFAULT_ENDPOINT]
+    assert get("listen/endpoints") == [session_config.DEFAULT_ENDPOINT]
     assert get("plugins_loading/enabled") is True
     assert f"{DEFAULT_CACHE}/lib" in get("plugins_loading/search_dirs")
     storages = get("plugins/storage_manager/storages").values()
