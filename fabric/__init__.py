@@ -29,6 +29,11 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def endpoint_at(port: int) -> str:
+    """The TCP endpoint of ``port`` on 127.0.0.1, as Zenoh spells it."""
+    return f"tcp/127.0.0.1:{port}"
+
+
 def die_with_parent() -> None:
     """In a child (``preexec_fn``): get SIGTERM when the parent dies (Linux), so nothing outlives it."""
     try:

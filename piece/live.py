@@ -137,7 +137,7 @@ class Piece:
     def __init__(self, folder: Path, *up_args: str, nice: int = 0):
         self.folder = Path(folder)
         self.folder.mkdir(parents=True, exist_ok=True)
-        self.endpoint = fabric_endpoint(fabric.free_port())
+        self.endpoint = fabric.endpoint_at(fabric.free_port())
         self.port = fabric.free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.argv = [sys.executable, "-m", "piece.cli", "up", "--listen", self.endpoint, "--port", str(self.port),
@@ -247,10 +247,6 @@ def send_signal(pid: int, sig: int) -> None:
         os.kill(pid, sig)
     except ProcessLookupError:
         pass
-
-
-def fabric_endpoint(port: int) -> str:
-    return f"tcp/127.0.0.1:{port}"
 
 
 # -- what travels through the router --------------------------------------------------------------

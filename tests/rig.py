@@ -54,8 +54,7 @@ def router_output(tmp_path: Path, port: int) -> tuple[str, str]:
 free_port = fabric.free_port
 
 
-def endpoint_at(port: int) -> str:
-    return f"tcp/127.0.0.1:{port}"
+endpoint_at = fabric.endpoint_at
 
 
 def client(endpoint: str) -> zenoh.Session:
