@@ -50,7 +50,7 @@ import fabric
 from bench import release
 from bench.release import fmt
 from bench.viewer import _spawn, _stop, _wait_line, cpu_seconds
-from kite import codec, keys
+from kite import codec, keys, sequence
 from kite.scene import load_scene
 from sim.worker import STATUS_PERIOD
 
@@ -338,12 +338,12 @@ def _worker_row(name: str, site: str, kites: int, seen: list[codec.Status], fram
 
     ``frames``: every frame of the worker that arrived; ``seen``: its statuses.
     """
-    seqs: dict[str, set[int]] = {}
+    seqs: dict[str, list[int]] = {}
     for f in frames:
         if t0 <= f[0] <= t1:
-            seqs.setdefault(f[2], set()).add(f[3])
-    expected = sum(max(s) - min(s) + 1 for s in seqs.values())
-    received = sum(len(s) for s in seqs.values())
+            seqs.setdefault(f[2], []).append(f[3])
+    losses = [sequence.count(s) for s in seqs.values()]
+    expected, received = sum(c.expected for c in losses), sum(c.received for c in losses)
     inside = [s for s in seen if t0 <= s.t_send <= t1 + STATUS_PERIOD + 0.1]  # the last closes the window
     first, last = (inside[0], inside[-1]) if len(inside) >= 2 else (None, None)
     return {
@@ -443,8 +443,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    plan = SMOKE if args.smoke else QUICK if args.quick else FULL
-    zenoh.init_log_from_env_or("error")
-    note = f"; {plan.kites} kites for the loss, {plan.winds} winds"
-    release.run_benchmark(args, release.full_kite(), lambda progress: measure(plan, progress), print_tables, note)
-    return 0
+    def note(plan: Plan) -> str:
+        return f"; {plan.kites} kites for the loss, {plan.winds} winds"
+
+    return release.run_planned(args, (SMOKE, QUICK, FULL), measure, print_tables, note)

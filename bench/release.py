@@ -347,6 +347,20 @@ def run_benchmark(
     return result
 
 
+def run_planned(args, plans: tuple, measure: Callable, print_tables: Callable[[dict], None],
+                note: Callable[[object], str]) -> int:  # fmt: skip
+    """A Zenoh benchmark of three plans, ``(smoke, quick, full)``: the one ``args`` ask for, run as
+    ``measure(plan, progress)`` in ``run_benchmark``'s frame with Zenoh's own log at errors only;
+    ``note(plan)`` follows the kite's line. Exit status 0."""
+    import zenoh
+
+    smoke, quick, full = plans
+    plan = smoke if args.smoke else quick if args.quick else full
+    zenoh.init_log_from_env_or("error")
+    run_benchmark(args, full_kite(), lambda progress: measure(plan, progress), print_tables, note(plan))
+    return 0
+
+
 def machine_load() -> list[float]:
     """The 1, 5 and 15 minute load averages: the machine is shared, so results record how busy it was."""
     return [round(x, 2) for x in os.getloadavg()]

@@ -173,8 +173,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    plan = SMOKE if args.smoke else QUICK if args.quick else FULL
-    zenoh.init_log_from_env_or("error")
-    note = f"; {plan.kites} kites, one worker, {plan.seconds:g} s per camera"
-    release.run_benchmark(args, release.full_kite(), lambda progress: measure(plan, progress), print_tables, note)
-    return 0
+    def note(plan: Plan) -> str:
+        return f"; {plan.kites} kites, one worker, {plan.seconds:g} s per camera"
+
+    return release.run_planned(args, (SMOKE, QUICK, FULL), measure, print_tables, note)

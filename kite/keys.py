@@ -69,36 +69,46 @@ def scene(kite: str) -> str:
     return f"{ROOT}/scene/{check_name(kite, 'kite')}"
 
 
+def _of_worker(worker: str, *rest: str) -> str:
+    """``kites/sim/<worker>/<rest...>``, the worker's name checked."""
+    return "/".join((ROOT, "sim", check_name(worker, "worker"), *rest))
+
+
+def _of_kite(worker: str, kite: str, leaf: str) -> str:
+    """``kites/sim/<worker>/<kite>/<leaf>``, both names checked."""
+    return _of_worker(worker, check_name(kite, "kite"), leaf)
+
+
 def frame(worker: str, kite: str) -> str:
-    return f"{ROOT}/sim/{check_name(worker, 'worker')}/{check_name(kite, 'kite')}/frame"
+    return _of_kite(worker, kite, "frame")
 
 
 def frames_of(worker: str) -> str:
-    return f"{ROOT}/sim/{check_name(worker, 'worker')}/*/frame"
+    return _of_worker(worker, "*", "frame")
 
 
 def status(worker: str) -> str:
-    return f"{ROOT}/sim/{check_name(worker, 'worker')}/status"
+    return _of_worker(worker, "status")
 
 
 def anchor(worker: str, kite: str) -> str:
-    return f"{ROOT}/sim/{check_name(worker, 'worker')}/{check_name(kite, 'kite')}/anchor"
+    return _of_kite(worker, kite, "anchor")
 
 
 def anchors_of(worker: str) -> str:
-    return f"{ROOT}/sim/{check_name(worker, 'worker')}/*/anchor"
+    return _of_worker(worker, "*", "anchor")
 
 
 def imagery(worker: str, kite: str) -> str:
-    return f"{ROOT}/sim/{check_name(worker, 'worker')}/{check_name(kite, 'kite')}/imagery"
+    return _of_kite(worker, kite, "imagery")
 
 
 def imagery_of(worker: str) -> str:
-    return f"{ROOT}/sim/{check_name(worker, 'worker')}/*/imagery"
+    return _of_worker(worker, "*", "imagery")
 
 
 def control(worker: str) -> str:
-    return f"{ROOT}/sim/{check_name(worker, 'worker')}/control"
+    return _of_worker(worker, "control")
 
 
 def camera(client: str) -> str:

@@ -42,6 +42,7 @@ import zenoh
 import fabric
 from kite import codec, keys
 from kite.codec import Rejected
+from kite.sequence import Sequence
 
 ROOT = Path(__file__).resolve().parents[1]
 UP_READY = re.compile(r"kites up: (open (http://\S+) in a browser|running)")
@@ -50,10 +51,6 @@ UP_RESTARTING = re.compile(r"kites up: restarting (\S+) \(restart (\d+)\)")
 UP_CHILD_LINE = re.compile(r"^\s*(\S+) \| (.*)$")
 HUD_LINE = re.compile(r"(\d+) kites in (\d+) meshes")
 START_TIMEOUT = 180.0  # s: a first start compiles the numba kernels, and the machine may be busy
-# A frame this many sequence numbers behind its kite's newest starts a new sequence (its worker
-# restarted and counts from 0 again), rather than arriving late: one router path keeps order,
-# so a best-effort frame is lost or on time, seldom late.
-RESTART_SEQ = 2
 OBSERVER_RETRY = {"period_init_ms": 100, "period_max_ms": 200, "period_increase_factor": 1.0}
 
 
@@ -257,10 +254,7 @@ class KiteFrames:
     """The frames of one kite as they arrived: sequence gaps are lost frames."""
 
     worker: str
-    last_seq: int = -1
-    received: int = 0
-    lost: int = 0
-    epochs: int = 0  # sequence restarts: a restarted worker counts from 0 again
+    seqs: Sequence = field(default_factory=Sequence)  # received, lost, runs (a restarted worker counts from 0)
     arrivals: deque = field(default_factory=lambda: deque(maxlen=16))  # monotonic times of the last frames
 
 
@@ -340,17 +334,9 @@ class Observer:
             k = self.kites.get(kite)
             if k is None:
                 k = self.kites[kite] = KiteFrames(worker)
-            if k.last_seq < 0 or seq < k.last_seq - RESTART_SEQ or worker != k.worker:
-                k.epochs += 1  # first frame, or its worker started again (sequence from 0)
-                k.worker = worker
-            elif seq > k.last_seq + 1:
-                k.lost += seq - k.last_seq - 1
-            elif seq <= k.last_seq:
-                k.lost = max(k.lost - 1, 0)  # a late one, counted as lost when its successor came
-                k.received += 1
-                return
-            k.last_seq = seq
-            k.received += 1
+            if not k.seqs.add(seq, new_run=worker != k.worker):
+                return  # a late one
+            k.worker = worker
             k.arrivals.append(now)
             w = self.workers.setdefault(worker, WorkerSeen())
             w.last_frame = now
@@ -415,8 +401,8 @@ class Observer:
 
     def totals(self) -> dict:
         with self.lock:
-            received = sum(k.received for k in self.kites.values())
-            lost = sum(k.lost for k in self.kites.values())
+            received = sum(k.seqs.received for k in self.kites.values())
+            lost = sum(k.seqs.lost for k in self.kites.values())
             return {
                 "frames_received": received,
                 "frames_lost": lost,
@@ -437,7 +423,7 @@ class Observer:
     def epochs(self) -> dict[str, int]:
         """{kite: how many sequences of its frames began}: a restarted worker begins a new one."""
         with self.lock:
-            return {k: f.epochs for k, f in self.kites.items()}
+            return {k: f.seqs.runs for k, f in self.kites.items()}
 
     def put_wind(self, velocity, origin: str = "chaos") -> codec.Wind:
         wind = codec.Wind(tuple(float(c) for c in velocity), origin, time.time())

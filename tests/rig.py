@@ -6,6 +6,7 @@ Every wait here is bounded; a router that does not come up raises with its stder
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -114,6 +115,16 @@ def start_router(tmp_path: Path, state: Path | None = None, port: int | None = N
             continue  # someone took the free port between our look and the router's bind
         raise RuntimeError(f"kites router exited with {proc.returncode}:\n{err.read_text()}")
     raise AssertionError("unreachable")
+
+
+@contextlib.contextmanager
+def router_running(tmp_path: Path, state: Path | None = None, port: int | None = None):
+    """``start_router`` as a context manager: the ``Router`` inside, stopped (SIGTERM) on leaving."""
+    running = start_router(tmp_path, state, port)
+    try:
+        yield running
+    finally:
+        stop(running.proc)
 
 
 def stop(proc: subprocess.Popen, timeout: float = 5.0, sig: int = signal.SIGTERM) -> int | None:

@@ -7,12 +7,12 @@ The HUD puts numbers beside that, all taken over the last ``WINDOW`` seconds of 
 - **fps**: frames that arrived per second.
 - **latency**: mean of (arrival time - the frame's ``t_send``), ms. Both are unix clocks, so
   between hosts it includes their clock offset.
-- **loss**: frames missing from the sequence numbers seen (``1 - unique / (max - min + 1)``);
-  a frame that arrives late still counts as arrived.
+- **loss**: frames missing from the sequence numbers seen, counted by ``kite.sequence``
+  (``1 - unique / (max - min + 1)``); a frame that arrives late still counts as arrived.
 - **jitter**: standard deviation of the intervals between arrivals, ms.
 
-A sequence number below every one in the window means the worker started again (its
-numbering restarts at 0): the statistics start afresh too.
+A sequence number that ``kite.sequence`` says begins a new run means the worker started
+again (its numbering restarts at 0): the statistics start afresh too.
 """
 
 from __future__ import annotations
@@ -20,6 +20,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from kite import sequence
 
 WINDOW = 3.0  # s of arrivals the statistics are taken over
 CAPACITY = 1024  # arrivals kept; 3 s at up to 340 frames/s
@@ -71,16 +73,16 @@ class LinkStats:
         self._seq = np.zeros(capacity, np.int64)
         self._n = 0  # arrivals recorded since the last restart
         self._first = 0.0  # arrival time of the first of them
+        self._highest = -1  # the highest sequence number since the last restart
         self.total = 0  # arrivals ever recorded
 
     def record(self, seq: int, t_send: float, arrival: float) -> None:
         n, cap = self._n, len(self._seq)
-        if n:
-            kept = min(n, cap)
-            if seq < self._seq[:kept].min() and seq < self._seq[(n - 1) % cap]:
-                n = 0  # the worker restarted: its numbering began again
+        if n and sequence.restarted(seq, self._highest):
+            n = 0  # the worker restarted: its numbering began again
         if n == 0:
-            self._first = arrival
+            self._first, self._highest = arrival, seq
+        self._highest = max(self._highest, seq)
         i = n % cap
         self._arrival[i], self._sent[i], self._seq[i] = arrival, t_send, seq
         self._n = n + 1
@@ -109,8 +111,8 @@ class LinkStats:
             fps = (frames - 1) / (arrival[-1] - arrival[0])
         else:
             fps = 0.0
-        expected = int(seq.max() - seq.min() + 1)
-        lost = expected - len(np.unique(seq))
+        expected, received = sequence.count(seq)
+        lost = expected - received
         intervals = np.diff(arrival)
         return LinkSummary(
             frames=frames,

@@ -244,11 +244,8 @@ def folder(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def hub(folder):
-    running = rig.start_router(folder)
-    try:
+    with rig.router_running(folder) as running:
         yield running
-    finally:
-        rig.stop(running.proc)
 
 
 @pytest.fixture(scope="module")

@@ -341,14 +341,13 @@ def test_kites_of_with_kites_copies_that_sites_first_kite():
     assert kites_of(load_scene(rig.ROOT / "scenes" / "default.toml"), "").kites  # no site given: site ""
 
 
+def refused_worker(*args: str) -> subprocess.CompletedProcess:
+    """`kites sim` with ``args``, run to its exit (30 s at the most), its output captured as text."""
+    return subprocess.run([*WORKER_COMMAND, *args], cwd=rig.ROOT, capture_output=True, text=True, timeout=30)
+
+
 def test_kites_of_a_site_without_kites_is_one_line_naming_the_option_and_status_2():
-    result = subprocess.run(
-        [*WORKER_COMMAND, "--scene", str(IGRID), "--name", "w", "--kites-of", "Mars"],
-        cwd=rig.ROOT,
-        capture_output=True,
-        text=True,
-        timeout=30,
-    )
+    result = refused_worker("--scene", str(IGRID), "--name", "w", "--kites-of", "Mars")
     assert result.returncode == 2
     assert result.stderr.strip().splitlines() == [
         f"kites sim: {IGRID}: --kites-of: no kite has site 'Mars'; "
@@ -359,13 +358,7 @@ def test_kites_of_a_site_without_kites_is_one_line_naming_the_option_and_status_
 def test_a_bad_scene_is_one_line_and_status_2(tmp_path):
     scene = tmp_path / "bad.toml"
     scene.write_text('[[kites]]\nname = "k"\nhead = [0, 0]\n')
-    result = subprocess.run(
-        [*WORKER_COMMAND, "--scene", str(scene), "--name", "w"],
-        cwd=rig.ROOT,
-        capture_output=True,
-        text=True,
-        timeout=30,
-    )
+    result = refused_worker("--scene", str(scene), "--name", "w")
     assert result.returncode == 2
     assert result.stderr.strip().splitlines() == [
         f"kites sim: {scene}: kites[0].head: must be 3 finite numbers [x, y, z] in m, got [0, 0]"
