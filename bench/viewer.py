@@ -248,8 +248,8 @@ def measure_draw(kites: int, seconds: float, warmup: float, browser: bool) -> di
                 if "t0" not in marks and time.monotonic() - start >= warmup:
                     marks.update(t0=time.monotonic(), cpu0=time.process_time(), bytes0=client.bytes)
                 f = i % frames.shape[1]
-                for k in range(kites):  # the render loop copies each kite's new frame into the stacked array
-                    stacked[kite_layout.offsets[k] : kite_layout.offsets[k + 1]] = frames[k, f]
+                for k, name in enumerate(kite_layout.names):  # as the render loop copies each kite's new frame
+                    stacked[kite_layout.span(name)] = frames[k, f]
                 meshes.draw(stacked)
                 i += 1
                 next_tick += period

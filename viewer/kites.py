@@ -66,13 +66,16 @@ class Layout:
     def n_points(self) -> int:
         return int(self.offsets[-1])
 
-    def index(self, name: str) -> int:
-        """Kite ``name``'s place in the stack (a dict, built once: the render loop asks for every fresh kite)."""
-        return self._indices[name]
+    def span(self, name: str) -> slice:
+        """Kite ``name``'s rows of the stack, ``P[span]``: a dict of slices of plain ints, built once
+        (the render loop asks for every fresh kite, 6,000 a second at 100 kites; slicing with
+        numpy's int64 offsets costs half as much again)."""
+        return self._spans[name]
 
     @functools.cached_property
-    def _indices(self) -> dict[str, int]:
-        return {name: k for k, name in enumerate(self.names)}
+    def _spans(self) -> dict[str, slice]:
+        bounds = self.offsets.tolist()
+        return {name: slice(bounds[k], bounds[k + 1]) for k, name in enumerate(self.names)}
 
 
 def build_layout(kites: list[KiteLook]) -> Layout:
@@ -110,6 +113,7 @@ def build_layout(kites: list[KiteLook]) -> Layout:
 
 MM = 1000.0  # vertices travel as int16 millimetres: the meshes are scaled by 1 / MM
 MM_LIMIT = 32767.0  # mm: the int16 range; a mesh with a point farther out goes as float32 millimetres
+LIMIT = np.float32(MM_LIMIT)
 
 
 @njit(cache=True, nogil=True, fastmath=True)
@@ -128,16 +132,18 @@ def _quantize(flat, q, limit):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
-def _moved(q, last, offsets, moved):  # pragma: no cover - compiled
-    """moved[k]: whether kite k's points (rows offsets[k]:offsets[k + 1] of (P, 3) q) differ from last's.
+def _changed(q, last, offsets, members, changed):  # pragma: no cover - compiled
+    """changed[c]: whether mesh c draws a kite whose points (rows offsets[k]:offsets[k + 1] of
+    (P, 3) q) differ from last's; ``members`` (C, K) says which kites mesh c draws.
 
     Stops at a kite's first difference, which for a flying kite is its first coordinate.
     """
+    changed[:] = False
     for k in range(len(offsets) - 1):
-        moved[k] = False
         for i in range(offsets[k] * 3, offsets[k + 1] * 3):
             if q[i] != last[i]:
-                moved[k] = True
+                for c in range(members.shape[0]):
+                    changed[c] |= members[c, k]
                 break
 
 
@@ -175,6 +181,7 @@ class KiteMeshes:
         self._handles: list = []
         self.layout: Layout | None = None
         self._members = np.zeros((0, 0), bool)  # (C, K): whether mesh c draws some of kite k
+        self._changed = self._narrow = np.zeros(0, bool)  # (C,)
         self._q = np.zeros(0, np.int16)  # (3P,) the stacked kites in mm as last drawn
         self._q_next = np.zeros(0, np.int16)  # (3P,) the next frame's, swapped with _q
         self._pool: list[np.ndarray] = []  # see _frame_buffer
@@ -188,9 +195,11 @@ class KiteMeshes:
         self._members = np.zeros((len(layout.colours), len(layout.names)), bool)
         for c, owner in enumerate(layout.owner):
             self._members[c, owner] = True
+        self._changed = np.zeros(len(layout.colours), bool)  # written by each draw
+        self._narrow = np.zeros(len(layout.colours), bool)  # no mesh has a point beyond int16
         self._q = np.empty(3 * layout.n_points, np.int16)
         self._q_next = np.empty_like(self._q)
-        _quantize(positions.reshape(-1), self._q, np.float32(MM_LIMIT))
+        _quantize(positions.reshape(-1), self._q, LIMIT)
         for c, colour in enumerate(layout.colours):
             handle = self._scene.add_mesh_simple(
                 f"{self.ROOT}/colour-{c}",
@@ -207,8 +216,8 @@ class KiteMeshes:
     def draw(self, positions: np.ndarray) -> None:
         """positions: (layout.n_points, 3) float32, the stacked kites, m.
 
-        Three compiled passes: the points to int16 mm (``_quantize``), which kites moved since
-        the last draw (``_moved``), and every mesh's vertices gathered end to end into an
+        Three compiled passes: the points to int16 mm (``_quantize``), which meshes draw a kite
+        that moved since the last draw (``_changed``), and every mesh's vertices gathered end to end into an
         array of ``_frame_buffer`` (``_gather``). Mesh c gets the C-contiguous row slice
         ``bounds[c]:bounds[c + 1]`` of it, which viser serializes without a copy, through
         ``send_vertices``; a mesh none of whose kites moved is not sent (as viser's setter
@@ -219,12 +228,11 @@ class KiteMeshes:
             return
         positions = np.ascontiguousarray(positions, np.float32)
         q, last = self._q_next, self._q
-        clipped = _quantize(positions.reshape(-1), q, np.float32(MM_LIMIT))
-        moved = np.empty(len(layout.names), bool)
-        _moved(q, last, layout.offsets, moved)
+        clipped = _quantize(positions.reshape(-1), q, LIMIT)
+        changed = self._changed
+        _changed(q, last, layout.offsets, self._members, changed)
         self._q, self._q_next = q, last
-        changed = (self._members & moved).any(axis=1)
-        wide = np.zeros(len(self._handles), bool)
+        wide = self._narrow
         if clipped:
             far = np.maximum.reduceat(np.abs(positions).max(axis=1), layout.offsets[:-1]) * MM > MM_LIMIT
             wide = (self._members & far).any(axis=1)
@@ -232,7 +240,7 @@ class KiteMeshes:
             return
         every = self._frame_buffer(len(layout.gather_all))
         _gather(q.reshape(-1, 3), layout.gather_all, every)
-        bounds = layout.bounds
+        bounds = layout.bounds.tolist()
         with self._server.atomic():
             for c, handle in enumerate(self._handles):
                 if wide[c]:

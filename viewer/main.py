@@ -248,8 +248,7 @@ class Viewer:
             layout = self.meshes.layout
             for kite in fresh:
                 if kite in self._positions:
-                    k = layout.index(kite)
-                    self._stacked[layout.offsets[k] : layout.offsets[k + 1]] = self._positions[kite]
+                    self._stacked[layout.span(kite)] = self._positions[kite]
             self.meshes.draw(self._stacked)
         self.perf["decode_s"] += c1 - c0
         self.perf["draw_s"] += time.thread_time() - c1
@@ -275,8 +274,8 @@ class Viewer:
         looks = [look(kite, rows, cols, name) for kite, rows, cols, name in shown]
         layout = build_layout(looks)
         stacked = np.zeros((layout.n_points, 3), np.float32)
-        for k, (kite, *_rest) in enumerate(shown):
-            stacked[layout.offsets[k] : layout.offsets[k + 1]] = self._positions[kite]
+        for kite, *_rest in shown:
+            stacked[layout.span(kite)] = self._positions[kite]
         self._stacked = stacked
         if looks:
             self.meshes.show(layout, stacked)
