@@ -205,8 +205,8 @@ def _text(data: dict, name: str, limit: int = 200, optional: bool = True) -> str
     return value
 
 
-def _name_or_empty(data: dict, name: str) -> str:
-    value = _text(data, name, 64)
+def _name_or_empty(data: dict, name: str, optional: bool = True) -> str:
+    value = _text(data, name, 64, optional)
     if value and not NAME_PATTERN.fullmatch(value):
         raise Rejected(f"field:{name}", f"{value[:40]!r} is not [A-Za-z0-9_-]{{1,64}}")
     return value
@@ -692,16 +692,21 @@ def _record(data: dict, name: str, kind, read):
         raise Rejected(f"{what}:{name}.{field_name}" if field_name else e.reason, e.detail) from None
 
 
-def _guard(data: dict, name: str) -> dict[str, GuardCount]:
-    value = _field(data, name, dict)
-    if len(value) > MAX_LISTED:
-        raise Rejected("shape", f"{name} has {len(value)} kites, at most {MAX_LISTED}")
-    out = {}
-    for kite, counts in value.items():
-        if not (isinstance(kite, str) and NAME_PATTERN.fullmatch(kite) and isinstance(counts, dict)):
-            raise Rejected(f"field:{name}", f"{str(kite)[:40]!r}: expected a kite name and a map")
-        out[kite] = _record({name: counts}, name, GuardCount, _count)
-    return out
+def _records_by_name(kind, read):
+    """A reader of a map from names (kites, workers) to records of ``kind``, each field read by ``read``."""
+
+    def records(data: dict, name: str) -> dict:
+        value = _field(data, name, dict)
+        if len(value) > MAX_LISTED:
+            raise Rejected("shape", f"{name} has {len(value)} entries, at most {MAX_LISTED}")
+        out = {}
+        for key, fields in value.items():
+            if not (isinstance(key, str) and NAME_PATTERN.fullmatch(key) and isinstance(fields, dict)):
+                raise Rejected(f"field:{name}", f"{str(key)[:40]!r}: expected a name and a map")
+            out[key] = _record({name: fields}, name, kind, read)
+        return out
+
+    return records
 
 
 def _rejected(data: dict, name: str) -> dict[str, dict[str, int]]:
@@ -768,7 +773,7 @@ _STATUS_READ = {
                      "frames_skipped"), _count),
     "behind": _flag,
     "connected": _flag,
-    "guard": _guard,
+    "guard": _records_by_name(GuardCount, _count),
     "wind": lambda d, n: _vector(d, n, 3, WIND_MAX),
     "wind_latency_ms": _wind_latency,
     "rejected": _rejected,
@@ -777,14 +782,128 @@ _STATUS_READ = {
 }  # fmt: skip
 
 
+def _report(kind, read: dict, payload):
+    """A report of ``kind`` (a worker's or a display's status): every field required and checked by its
+    reader in ``read``; fields it does not know are ignored, so a sender may add more."""
+    d = _unpack(payload)
+    return kind(**{name: reader(d, name) for name, reader in read.items()})
+
+
 def encode_status(status: Status) -> bytes:
     return _pack(dataclasses.asdict(status))
 
 
 def decode_status(payload) -> Status:
     """A worker's status: every field required and checked (``_STATUS_READ``); unknown fields are ignored."""
-    d = _unpack(payload)
-    return Status(**{name: read(d, name) for name, read in _STATUS_READ.items()})
+    return _report(Status, _STATUS_READ, payload)
+
+
+# -- what a display reports ----------------------------------------------------------------------
+
+MAX_VERSIONS = 16  # frame versions a display may say it reads
+
+
+@dataclass(frozen=True)
+class Reception:
+    """What arrived at a display over its last ``viewer.link.WINDOW`` seconds, every kite together."""
+
+    frames: int  # arrivals
+    fps: float  # frames/s received
+    latency_ms: float | None  # mean of arrival - t_send; None without arrivals
+    loss: float | None  # 0..1: sequence numbers missing of those expected; None without arrivals
+    jitter_ms: float | None  # standard deviation of the intervals between arrivals, weighted by kite
+    lost: int  # sequence numbers missing
+    expected: int  # sequence numbers spanned
+
+
+@dataclass(frozen=True)
+class WorkerDrawn:
+    """What a display draws of one worker."""
+
+    kites: int
+    site: str  # of its kites, from their scene entries; "" if they do not say
+
+
+@dataclass(frozen=True, kw_only=True)
+class DisplayStatus:
+    """A viewer's report on ``kites/display/<viewer>/status``, every 0.5 s and once as it stops.
+
+    The numbers its HUD shows, for harnesses to read instead of the HUD's text; rates are over
+    the period since the last status, totals since the viewer started. docs/wire.md gives each
+    field its unit.
+    """
+
+    viewer: str  # its name, the key's
+    t_send: float  # unix s at the sender
+    uptime_s: float  # s since the viewer started
+    final: bool  # the last status, sent as the viewer stops
+    viser: str  # the viser release serving its page (a client's websocket subprotocol is viser-v<this>)
+    frame_versions: tuple[int, ...]  # the frame ``v``s it decodes
+    kites: int  # kites drawn now
+    meshes: int  # merged meshes drawing them (one per colour)
+    kites_seen: int  # distinct kites ever drawn
+    workers: dict[str, WorkerDrawn]  # worker -> what is drawn of it
+    draws: int  # scene updates pushed to the browsers (a mesh rebuild, or vertices moved)
+    draw_hz: float  # scene updates pushed a second
+    tick_hz: float  # render loop ticks a second
+    decode_load: float  # fraction of a core spent decoding frames
+    draw_load: float  # fraction of a core spent drawing them
+    clients: int  # browsers (viser clients) connected now
+    client_names: tuple[str, ...]  # their names in the key space, ``<viewer>-<n>``
+    clients_dropped: int  # browsers dropped as frozen (viewer.watchdog)
+    frames_received: int  # frames whose header was good (a segmented frame counts once)
+    frames_decoded: int  # of those, decoded and drawn (the rest were overtaken before the render loop took them)
+    reception: Reception
+    rejected: dict[str, dict[str, int]]  # key (or key shape) -> reason -> messages dropped
+    rejected_total: int
+    wind: tuple[float, float, float]  # m/s, the wind its wand shows
+
+
+def _frame_versions(data: dict, name: str) -> tuple[int, ...]:
+    value = _field(data, name, list)
+    if not 1 <= len(value) <= MAX_VERSIONS or any(type(v) is not int or not 1 <= v < 2**31 for v in value):
+        raise Rejected(f"field:{name}", f"expected 1 to {MAX_VERSIONS} positive integers, got {str(value)[:40]}")
+    return tuple(value)
+
+
+def _by_field(readers: dict):
+    """A reader for ``_record`` that reads each field with its own reader in ``readers``."""
+    return lambda data, name: readers[name](data, name)
+
+
+_RECEPTION_READ = {"frames": _count, "fps": _amount, "latency_ms": _latency,
+                   "loss": lambda d, n: _number(d, n, 0.0, 1.0, True),
+                   "jitter_ms": lambda d, n: _number(d, n, 0.0, 1e12, True),
+                   "lost": _count, "expected": _count}  # fmt: skip
+_WORKER_DRAWN_READ = {"kites": _count, "site": lambda d, n: _name_or_empty(d, n, optional=False)}
+
+
+# How each field of a display's status is read: every one required, checked for type, range and finiteness.
+_DISPLAY_STATUS_READ = {
+    "viewer": _name,
+    "t_send": lambda d, n: _number(d, n, 0, 1e11),
+    "final": _flag,
+    "viser": lambda d, n: _text(d, n, 64, optional=False),
+    "frame_versions": _frame_versions,
+    **dict.fromkeys(("uptime_s", "draw_hz", "tick_hz", "decode_load", "draw_load"), _amount),
+    **dict.fromkeys(("kites", "meshes", "kites_seen", "draws", "clients", "clients_dropped", "frames_received",
+                     "frames_decoded", "rejected_total"), _count),
+    "workers": _records_by_name(WorkerDrawn, _by_field(_WORKER_DRAWN_READ)),
+    "client_names": lambda d, n: _names(d, n, MAX_LISTED),
+    "reception": lambda d, n: _record(d, n, Reception, _by_field(_RECEPTION_READ)),
+    "rejected": _rejected,
+    "wind": lambda d, n: _vector(d, n, 3, WIND_MAX),
+}  # fmt: skip
+_DISPLAY_STATUS_FIELDS = tuple(f.name for f in dataclasses.fields(DisplayStatus))
+
+
+def encode_display_status(status: DisplayStatus) -> bytes:
+    return _pack(dataclasses.asdict(status))
+
+
+def decode_display_status(payload) -> DisplayStatus:
+    """A display's status: every field required and checked (``_DISPLAY_STATUS_READ``); unknown fields are ignored."""
+    return _report(DisplayStatus, _DISPLAY_STATUS_READ, payload)
 
 
 @dataclass(frozen=True)

@@ -14,10 +14,13 @@ wildcards (``*`` one chunk, ``**`` any number) and storages that answer ``get``.
 | ``kites/sim/<worker>/<kite>/imagery`` | command (put)          | Imagery               |
 | ``kites/sim/<worker>/control``        | queryable (get)        | Control -> Reply      |
 | ``kites/display/<client>/camera``     | stream, <= 10 Hz       | Camera                |
+| ``kites/display/<viewer>/status``     | stream, 2 Hz           | DisplayStatus         |
 | ``kites/alive/sim/<worker>``          | liveliness token       | (none)                |
 | ``kites/alive/display/<client>``      | liveliness token       | (none)                |
 
-Worker, kite and client names are one key chunk each: ``[A-Za-z0-9_-]{1,64}``.
+Worker, kite, viewer and client names are one key chunk each: ``[A-Za-z0-9_-]{1,64}``. A viewer
+(``kites viewer --viewer-id``) names each browser connected to it ``<viewer>-<n>``: the viewer
+reports under its own name, its browsers' cameras under theirs.
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ STORED = (WIND, SCENE_ALL)
 FRAMES_ALL = f"{ROOT}/sim/*/*/frame"
 STATUS_ALL = f"{ROOT}/sim/*/status"
 CAMERAS_ALL = f"{ROOT}/display/*/camera"
+DISPLAY_STATUS_ALL = f"{ROOT}/display/*/status"
 ALIVE_SIMS = f"{ROOT}/alive/sim/*"
 ALIVE_DISPLAYS = f"{ROOT}/alive/display/*"
 
@@ -115,6 +119,10 @@ def camera(client: str) -> str:
     return f"{ROOT}/display/{check_name(client, 'client')}/camera"
 
 
+def display_status(viewer: str) -> str:
+    return f"{ROOT}/display/{check_name(viewer, 'viewer')}/status"
+
+
 def alive_sim(worker: str) -> str:
     return f"{ROOT}/alive/sim/{check_name(worker, 'worker')}"
 
@@ -160,6 +168,10 @@ def parse_scene(key: str) -> str:
 
 def parse_camera(key: str) -> str:
     return _chunks(key, (ROOT, "display", "", "camera"))[0]
+
+
+def parse_display_status(key: str) -> str:
+    return _chunks(key, (ROOT, "display", "", "status"))[0]
 
 
 def parse_alive_sim(key: str) -> str:

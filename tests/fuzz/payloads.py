@@ -49,6 +49,14 @@ STATUS = codec.Status(
     rejected={"kites/wind": {"range:velocity": 1}}, rejected_total=1, frame_rates=codec.FrameRates(60.0, 4.0, 10.0),
     rest_speed=0.01, cameras=("v1-0",), kites_unseen=0, kites_at_rest=0, frames_skipped=3,
 )  # fmt: skip
+# A viewer's status as `kites viewer` sends it.
+DISPLAY_STATUS = codec.DisplayStatus(
+    viewer="v", t_send=1.7e9, uptime_s=12.0, final=False, viser="1.1.1", frame_versions=(1, 2), kites=1, meshes=3,
+    kites_seen=1, workers={"w": codec.WorkerDrawn(1, "Here")}, draws=700, draw_hz=60.0, tick_hz=60.0,
+    decode_load=0.01, draw_load=0.02, clients=1, client_names=("v-0",), clients_dropped=0, frames_received=720,
+    frames_decoded=700, reception=codec.Reception(180, 60.0, 0.4, 0.0, 1.2, 0, 180),
+    rejected={"kites/wind": {"range:velocity": 1}}, rejected_total=1, wind=(1.0, 2.0, 0.0),
+)  # fmt: skip
 GOOD = {
     "wind": codec.encode_wind((1.0, 2.0, 0.0), "fuzz", 1.7e9),
     "frame": codec.encode_frame("w", "kite-1", 7, 1.5, 1.7e9, 2, 3, _GRID, wind_time=1.7e9 - 1),
@@ -56,6 +64,7 @@ GOOD = {
     "anchor": codec.encode_anchor((0.0, 1.0, 2.5), 0.3, "fuzz", 1.7e9),
     "imagery": codec.encode_imagery("matisse-bands"),
     "status": codec.encode_status(STATUS),
+    "display-status": codec.encode_display_status(DISPLAY_STATUS),
     "camera": codec.encode_camera((1.0, 2.0, 1.7), (1.0, 0.0, 0.0, 0.0), 1.0, (0.0, 0.0, 1.5), 1.7e9),
     "control": codec.encode_map({"op": "add", "kite": {"name": "fuzz-1", "head": [0.0, 0.0, 2.5]}}),
     "scene": codec.encode_map(
@@ -102,6 +111,26 @@ FIELDS: dict[str, dict[str, str]] = {
         "wind_latency_ms": "map",
         "frame_rates": "map",
         "rejected": "map",
+    },
+    "display-status": {
+        "viewer": NAME,
+        "t_send": "number:0:1e11",
+        "uptime_s": "number:0:1e12",
+        "final": "bool",
+        "viser": TEXT,
+        "frame_versions": "versions",
+        "kites": "count",
+        "meshes": "count",
+        "draws": "count",
+        "draw_hz": "number:0:1e12",
+        "decode_load": "number:0:1e12",
+        "clients": "count",
+        "client_names": "names",
+        "frames_received": "count",
+        "workers": "map",
+        "reception": "map",
+        "rejected": "map",
+        "wind": "vector3:100",
     },
     "camera": {
         "position": "vector3:1e4",
@@ -191,6 +220,10 @@ def bad_value(kind: str, field: str):
         return st.one_of(st.integers(-(2**40), 0), st.integers(codec.MAX_SEGMENTS + 1, 2**40), st.floats(), st.none())
     if base == "bool":
         return st.one_of(st.integers(0, 1), st.floats(), st.text(max_size=4), st.none())
+    if base == "versions":  # frame versions: 1 to MAX_VERSIONS positive integers
+        return st.one_of(_not_number.filter(lambda v: not isinstance(v, list)), st.none(), st.just([]),
+                         st.lists(st.one_of(st.integers(-(2**40), 0), st.floats(), st.text(max_size=3)), min_size=1,
+                                  max_size=3), st.just([1] * (codec.MAX_VERSIONS + 1)))  # fmt: skip
     if base == "names":
         return st.one_of(_not_number.filter(lambda v: not isinstance(v, list)), st.none(),
                          st.lists(_bad_name, min_size=1, max_size=3))  # fmt: skip

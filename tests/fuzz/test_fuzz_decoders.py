@@ -33,6 +33,7 @@ DECODERS = {
     "anchor": codec.decode_anchor,
     "imagery": codec.decode_imagery,
     "status": codec.decode_status,
+    "display-status": codec.decode_display_status,
     "camera": codec.decode_camera,
     "control": lambda payload: decode_control(payload, SCENE, {}),
     "scene": lambda payload: parse_entry(keys.scene("kite-1"), payload),
@@ -69,7 +70,7 @@ def test_a_decoder_refuses_malformed_payloads_and_raises_nothing_but_rejected(ki
     FUZZ(given(strategy(kind))(lambda payload: check(DECODERS[kind], payload)))()
 
 
-@pytest.mark.parametrize("kind", ["wind", "anchor", "camera", "frame"])
+@pytest.mark.parametrize("kind", ["wind", "anchor", "camera", "frame", "display-status"])
 def test_non_finite_numbers_are_refused_as_non_finite(kind):
     good = codec.decode_map(payloads.GOOD[kind])
     numeric = [f for f, spec in payloads.FIELDS[kind].items() if spec.split(":")[0].rstrip("?") == "number"]
@@ -112,8 +113,8 @@ def test_the_router_storage_refuses_what_no_kite_could_use(payload):
                                                                    "anchor", "imagery", "status", "scene", "a b",
                                                                    "x" * 65]), max_size=6).map("/".join)))  # fmt: skip
 def test_key_parsers_raise_only_bad_key(key):
-    for parse in (keys.parse_frame, keys.parse_kite_command, keys.parse_status, keys.parse_scene,
-                  keys.parse_camera, keys.parse_alive_sim, keys.parse_alive_display):  # fmt: skip
+    for parse in (keys.parse_frame, keys.parse_kite_command, keys.parse_status, keys.parse_scene, keys.parse_camera,
+                  keys.parse_display_status, keys.parse_alive_sim, keys.parse_alive_display):  # fmt: skip
         try:
             names = parse(key)
         except keys.BadKey:
@@ -147,7 +148,7 @@ def test_rejections_keep_a_bounded_number_of_keys_however_many_are_named(caplog)
 
 def test_the_shape_of_every_key_keeps_its_words_and_hides_its_names():
     builders = (keys.scene, keys.frame, keys.status, keys.anchor, keys.imagery, keys.control, keys.camera,
-                keys.alive_sim, keys.alive_display)  # fmt: skip
+                keys.display_status, keys.alive_sim, keys.alive_display)  # fmt: skip
     for build in builders:
         n = build.__code__.co_argcount
         shaped = keys.shape(build(*["name-x"] * n))

@@ -4,6 +4,7 @@ reference decoder and example client agree with the code."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -261,6 +262,30 @@ def test_status_round_trips_typed_with_every_field_it_sends():
 
 def test_every_status_field_has_its_reader():
     assert set(codec._STATUS_READ) == set(codec._STATUS_FIELDS)
+
+
+def test_display_status_round_trips_typed_with_every_field_it_sends():
+    status = codec.decode_display_status(codec.encode_display_status(payloads.DISPLAY_STATUS))
+    assert status == payloads.DISPLAY_STATUS
+    assert status.workers["w"] == codec.WorkerDrawn(1, "Here") and status.reception.fps == 60.0
+    assert status.frame_versions == (1, 2) and status.client_names == ("v-0",) and status.final is False
+    sent = fields(codec.encode_display_status(payloads.DISPLAY_STATUS))
+    assert set(sent) == {"v", *codec._DISPLAY_STATUS_FIELDS} and sent["v"] == codec.VERSION
+    assert sent["reception"] == {"frames": 180, "fps": 60.0, "latency_ms": 0.4, "loss": 0.0, "jitter_ms": 1.2,
+                                 "lost": 0, "expected": 180}  # fmt: skip
+    # A field it does not know is ignored (a newer viewer may add more), as in a worker's status.
+    assert codec.decode_display_status(repack(codec.encode_display_status(payloads.DISPLAY_STATUS),
+                                              extra={"anything": [1]})) == status  # fmt: skip
+
+
+def test_a_display_status_without_arrivals_says_nil_for_what_needs_them():
+    quiet = codec.Reception(0, 0.0, None, None, None, 0, 0)
+    status = dataclasses.replace(payloads.DISPLAY_STATUS, kites=0, workers={}, reception=quiet, final=True)
+    assert codec.decode_display_status(codec.encode_display_status(status)) == status
+
+
+def test_every_display_status_field_has_its_reader():
+    assert set(codec._DISPLAY_STATUS_READ) == set(codec._DISPLAY_STATUS_FIELDS)
 
 
 def test_camera_round_trips():
@@ -521,6 +546,43 @@ def test_bad_status_is_rejected_with_its_reason(changes, expected):
 @pytest.mark.parametrize(
     ("changes", "expected"),
     [
+        ({"viewer": ...}, "field:viewer"),  # every field is required
+        ({"kites": ...}, "field:kites"),
+        ({"reception": ...}, "field:reception"),
+        ({"viewer": "a/b"}, "field:viewer"),
+        ({"kites": -1}, "range:kites"),
+        ({"kites": 1.0}, "field:kites"),
+        ({"kites": "12"}, "field:kites"),
+        ({"clients": True}, "field:clients"),
+        ({"final": 0}, "field:final"),
+        ({"draw_hz": math.nan}, "non-finite:draw_hz"),
+        ({"draw_hz": -1.0}, "range:draw_hz"),
+        ({"uptime_s": math.inf}, "non-finite:uptime_s"),
+        ({"t_send": 1e12}, "range:t_send"),
+        ({"viser": 1}, "field:viser"),
+        ({"frame_versions": []}, "field:frame_versions"),
+        ({"frame_versions": [2.0]}, "field:frame_versions"),
+        ({"workers": {"w": {"kites": -1, "site": ""}}}, "range:workers.kites"),
+        ({"workers": {"w": {"kites": 1}}}, "field:workers.site"),
+        ({"workers": {"a b": {"kites": 1, "site": ""}}}, "field:workers"),
+        ({"reception": {"frames": 1, "fps": math.nan, "latency_ms": None, "loss": None, "jitter_ms": None, "lost": 0,
+                        "expected": 0}}, "non-finite:reception.fps"),
+        ({"reception": {"frames": 1, "fps": 1.0, "latency_ms": None, "loss": 2.0, "jitter_ms": None, "lost": 0,
+                        "expected": 0}}, "range:reception.loss"),
+        ({"client_names": ["v 0"]}, "field:client_names"),
+        ({"rejected": {"kites/wind": {"version": -1}}}, "field:rejected"),
+        ({"wind": [0, 0, math.nan]}, "non-finite:wind"),
+        ({"wind": [0, 0]}, "shape"),
+    ],
+)  # fmt: skip
+def test_bad_display_status_is_rejected_naming_its_field(changes, expected):
+    payload = repack(codec.encode_display_status(payloads.DISPLAY_STATUS), **changes)
+    assert reason(codec.decode_display_status, payload) == expected
+
+
+@pytest.mark.parametrize(
+    ("changes", "expected"),
+    [
         ({"wxyz": [1, 0, 0, 0.1]}, "range:wxyz"),  # norm 1.005
         ({"wxyz": [0.5, 0.5, 0.5, 0.4]}, "range:wxyz"),
         ({"wxyz": [0, 0, 0, 0]}, "range:wxyz"),
@@ -733,6 +795,7 @@ def test_the_documented_key_space_is_the_code_s():
         "kites/sim/<worker>/<kite>/imagery",
         "kites/sim/<worker>/control",
         "kites/display/<client>/camera",
+        "kites/display/<viewer>/status",
         "kites/alive/sim/<worker>",
         "kites/alive/display/<client>",
     ]
@@ -743,6 +806,7 @@ def test_the_documented_key_space_is_the_code_s():
         keys.FRAMES_ALL,
         keys.STATUS_ALL,
         keys.CAMERAS_ALL,
+        keys.DISPLAY_STATUS_ALL,
         keys.ALIVE_SIMS,
         keys.ALIVE_DISPLAYS,
         *keys.STORED,
@@ -798,12 +862,26 @@ def test_the_example_client_reads_frames_and_sets_the_wind(tmp_path, flown):
     assert [w.velocity for w in winds] == [(0.0, 5.0, 2.0)] and winds[0].origin == "kite-client"
 
 
-def test_every_status_field_is_documented_with_its_unit():
+def unit_rows(section: str, until: str) -> dict[str, str]:
+    """Field cell -> unit cell of each row of the table in docs/wire.md's ``### section`` (up to ``### until``)."""
     text = WIRE_MD.read_text()
-    section = text[text.index("### Status\n") : text.index("### Anchor\n")]
-    rows = {m.group(1): m.group(2) for m in re.finditer(r"^\| (`[^|]+`) \| [^|]+ \| ([^|]+) \|$", section, re.M)}
-    documented = {name.strip("` ") for names in rows for name in names.split(",")}
-    assert documented == {"v", *codec._STATUS_FIELDS}
+    part = text[text.index(f"### {section}\n") : text.index(f"### {until}\n")]
+    return {m.group(1): m.group(2) for m in re.finditer(r"^\| (`[^|]+`) \| [^|]+ \| ([^|]+) \|$", part, re.M)}
+
+
+@pytest.mark.parametrize(
+    ("section", "until", "names"),
+    [("Status", "Anchor", codec._STATUS_FIELDS), ("Display status", "Scene entry", codec._DISPLAY_STATUS_FIELDS)],
+)
+def test_every_field_of_a_report_is_documented_with_its_unit(section, until, names):
+    rows = unit_rows(section, until)
+    assert {name.strip("` ") for cell in rows for name in cell.split(",")} == {"v", *names}
+
+
+def test_every_field_of_what_a_display_received_is_documented():
+    reception = unit_rows("Display status", "Scene entry")["`reception`"]
+    for field in dataclasses.fields(codec.Reception):
+        assert f"`{field.name}`" in reception, field.name
 
 
 def test_every_spec_field_of_a_scene_entry_is_documented():

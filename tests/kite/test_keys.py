@@ -22,6 +22,7 @@ BUILT = [
     (keys.imagery_of, (W,), f"kites/sim/{W}/*/imagery"),
     (keys.control, (W,), f"kites/sim/{W}/control"),
     (keys.camera, (C,), f"kites/display/{C}/camera"),
+    (keys.display_status, (C,), f"kites/display/{C}/status"),
     (keys.alive_sim, (W,), f"kites/alive/sim/{W}"),
     (keys.alive_display, (C,), f"kites/alive/display/{C}"),
 ]
@@ -38,6 +39,7 @@ CONCRETE = {
     "imagery": keys.imagery(W, K),
     "control": keys.control(W),
     "camera": keys.camera(C),
+    "display_status": keys.display_status(C),
     "alive_sim": keys.alive_sim(W),
     "alive_display": keys.alive_display(C),
 }
@@ -61,9 +63,11 @@ def test_constants_are_the_documented_keys():
     assert keys.FRAMES_ALL == "kites/sim/*/*/frame"
     assert keys.STATUS_ALL == "kites/sim/*/status"
     assert keys.CAMERAS_ALL == "kites/display/*/camera"
+    assert keys.DISPLAY_STATUS_ALL == "kites/display/*/status"
     assert keys.ALIVE_SIMS == "kites/alive/sim/*"
     assert keys.ALIVE_DISPLAYS == "kites/alive/display/*"
-    for expr in (keys.WIND, *keys.STORED, keys.FRAMES_ALL, keys.STATUS_ALL, keys.CAMERAS_ALL, keys.ALIVE_SIMS):
+    for expr in (keys.WIND, *keys.STORED, keys.FRAMES_ALL, keys.STATUS_ALL, keys.CAMERAS_ALL, keys.DISPLAY_STATUS_ALL,
+                 keys.ALIVE_SIMS):  # fmt: skip
         assert str(zenoh.KeyExpr(expr)) == expr
 
 
@@ -99,6 +103,7 @@ def test_parsers_invert_the_builders():
     assert keys.parse_status(keys.status(W)) == W
     assert keys.parse_scene(keys.scene(K)) == K
     assert keys.parse_camera(keys.camera(C)) == C
+    assert keys.parse_display_status(keys.display_status(C)) == C
     assert keys.parse_alive_sim(keys.alive_sim(W)) == W
     assert keys.parse_alive_display(keys.alive_display(C)) == C
 
@@ -136,6 +141,13 @@ WRONG_SHAPES = {
     keys.parse_status: ["kites/sim/w", "kites/sim/w/k/status", "kites/sim/*/status", "kites/sim/w/control", ""],
     keys.parse_scene: ["kites/scene", "kites/scene/a/b", "kites/scene/**", "kites/wind", "kites/scenes/a"],
     keys.parse_camera: ["kites/display/c", "kites/display/c/camera/x", "kites/display/*/camera", "kites/sim/c/camera"],
+    keys.parse_display_status: [
+        "kites/display/v",
+        "kites/display/v/status/x",
+        "kites/display/*/status",
+        "kites/sim/v/status",
+        "kites/display/v/camera",
+    ],
     keys.parse_alive_sim: ["kites/alive/sim", "kites/alive/sim/w/x", "kites/alive/display/w", "kites/alive/sim/*"],
     keys.parse_alive_display: ["kites/alive/display", "kites/alive/sim/c", "kites/alive/display/c/x"],
 }
@@ -156,6 +168,7 @@ COVERAGE = {
     keys.FRAMES_ALL: {"frame"},
     keys.STATUS_ALL: {"status"},
     keys.CAMERAS_ALL: {"camera"},
+    keys.DISPLAY_STATUS_ALL: {"display_status"},
     keys.ALIVE_SIMS: {"alive_sim"},
     keys.ALIVE_DISPLAYS: {"alive_display"},
     keys.SCENE_ALL: {"scene"},
