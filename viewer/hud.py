@@ -5,7 +5,9 @@ factor), and per kite the frames per second received, latency, loss and jitter
 (``viewer.link``); a chart shows the worker's frames per second and mean latency over the
 last ``HISTORY_S`` seconds. The picked kite gets the same numbers and its own chart. The
 viewer's own line says how often it draws and what that costs, so a slow viewer is not
-mistaken for a slow link.
+mistaken for a slow link: it is written from the viewer's status (``codec.DisplayStatus``,
+which the viewer publishes on ``kites/display/<viewer>/status`` as it updates the HUD), so
+what the HUD says and what a harness reads cannot disagree.
 """
 
 from __future__ import annotations
@@ -40,6 +42,16 @@ def kite_row(line: KiteLine) -> str:
     s = line.link
     return (f"| {line.kite} | {_num(s.fps, '.0f')} | {_num(s.latency_ms, '.1f')} | {_num(s.loss, '.1f', 100)} "
             f"| {_num(s.jitter_ms, '.1f')} |")  # fmt: skip
+
+
+def viewer_line(s: codec.DisplayStatus) -> str:
+    """The viewer's own line, from its status."""
+    line = (f"viewer **{s.viewer}** · {s.kites} kites in {s.meshes} meshes · drawing {s.draw_hz:.0f} Hz"
+            f" · decode {s.decode_load * 100:.1f} % and draw {s.draw_load * 100:.1f} % of a core"
+            f" · {s.rejected_total} rejected · {s.clients} browsers")  # fmt: skip
+    if s.clients_dropped:
+        line += f" · {s.clients_dropped} dropped (frozen)"
+    return line
 
 
 TABLE_HEAD = "| kite | fps | latency ms | loss % | jitter ms |\n|---|--:|--:|--:|--:|"
@@ -111,7 +123,7 @@ class Hud:
         self._picked_shown: str | None = None
 
     def update(self, now: float, lines: list[KiteLine], status: dict[str, codec.Status], picked: str | None,
-               viewer_line: str) -> None:  # fmt: skip
+               display: codec.DisplayStatus) -> None:  # fmt: skip
         by_worker: dict[str, list[KiteLine]] = {}
         for line in lines:
             by_worker.setdefault(line.worker, []).append(line)
@@ -151,7 +163,7 @@ class Hud:
             )
             self.kite_chart.data = self._kite_history[picked_line.kite].data(now)
             self._picked_shown = picked_line.kite
-        self.viewer_text.content = viewer_line
+        self.viewer_text.content = viewer_line(display)
 
     @staticmethod
     def _worker_text(worker: str, mine: list[KiteLine], total: LinkSummary, status: codec.Status | None) -> str:

@@ -213,8 +213,8 @@ class KiteMeshes:
             )
             self._handles.append(handle)
 
-    def draw(self, positions: np.ndarray) -> None:
-        """positions: (layout.n_points, 3) float32, the stacked kites, m.
+    def draw(self, positions: np.ndarray) -> bool:
+        """positions: (layout.n_points, 3) float32, the stacked kites, m. Returns whether an update went out.
 
         Three compiled passes: the points to int16 mm (``_quantize``), which meshes draw a kite
         that moved since the last draw (``_changed``), and every mesh's vertices gathered end to end into an
@@ -225,7 +225,7 @@ class KiteMeshes:
         """
         layout = self.layout
         if not self._handles:
-            return
+            return False
         positions = np.ascontiguousarray(positions, np.float32)
         q, last = self._q_next, self._q
         clipped = _quantize(positions.reshape(-1), q, LIMIT)
@@ -237,7 +237,7 @@ class KiteMeshes:
             far = np.maximum.reduceat(np.abs(positions).max(axis=1), layout.offsets[:-1]) * MM > MM_LIMIT
             wide = (self._members & far).any(axis=1)
         if not changed.any() and not wide.any():
-            return
+            return False
         every = self._frame_buffer(len(layout.gather_all))
         _gather(q.reshape(-1, 3), layout.gather_all, every)
         bounds = layout.bounds.tolist()
@@ -247,6 +247,7 @@ class KiteMeshes:
                     send_vertices(handle, np.take(positions, layout.gather[c], axis=0) * np.float32(MM))
                 elif changed[c]:
                     send_vertices(handle, every[bounds[c] : bounds[c + 1]])
+        return True
 
     POOL = 4
 

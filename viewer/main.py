@@ -11,12 +11,16 @@ The parts, each in its own module: ``feed`` (what arrives), ``kites`` (merged me
 (tracked cameras), ``grab`` (picking and moving a kite), ``hud`` (the network made visible),
 ``watchdog`` (a frozen browser is dropped), ``page`` (viser's page, reconnecting without focus).
 ``Viewer`` wires them together and owns the render loop: one thread at ``FPS`` that takes
-the newest frames, decodes them, moves the meshes and paces everything else.
+the newest frames, decodes them, moves the meshes and paces everything else. With the HUD,
+every ``hud.PERIOD_S``, it puts its own status (``codec.DisplayStatus``: kites drawn, meshes,
+draw rate, browsers, what arrived and what was refused) on ``kites/display/<viewer>/status``,
+and once more, ``final``, as it stops: harnesses read that, not the HUD's text.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import os
@@ -34,12 +38,13 @@ import zenoh
 import fabric
 from kite import codec, keys
 from kite.codec import Rejected, Rejections
-from viewer import imagery
+from viewer import imagery, viser_seam
 from viewer.avatars import Avatars
 from viewer.feed import Entry, Feed
 from viewer.grab import PICK_RADIUS, Grab, Target, nearest_kite
 from viewer.hud import PERIOD_S, Hud, KiteLine
 from viewer.kites import KiteMeshes, build_layout, look
+from viewer.link import LinkSummary
 from viewer.scene import build_room
 from viewer.wand import Traces, Wand
 from viewer.watchdog import Watchdog
@@ -62,7 +67,7 @@ class Viewer:
     """The whole scene for one viser server and one Zenoh session; use it in a ``with`` block.
 
     For tests and tools: ``kites_shown()``, ``wind_velocity()``, ``wand_gizmo``, ``selected_kite``,
-    ``client_names()``, ``perf`` and ``rejections``.
+    ``client_names()``, ``perf``, ``rejections`` and ``status`` (the last one put).
     """
 
     def __init__(self, session: zenoh.Session, server, viewer_id: str, fps: float = FPS):
@@ -95,7 +100,11 @@ class Viewer:
         self._stacked = np.zeros((0, 3), np.float32)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self.perf = {"ticks": 0, "decoded": 0, "decode_s": 0.0, "draw_s": 0.0, "started": time.monotonic()}
+        # draws: scene updates pushed (a rebuild of the meshes, or their vertices moved)
+        self.perf = {"ticks": 0, "draws": 0, "decoded": 0, "decode_s": 0.0, "draw_s": 0.0, "started": time.monotonic()}
+        self.status_key = keys.display_status(viewer_id)
+        self.status: codec.DisplayStatus | None = None
+        self._last_status = (self.perf["started"], 0, 0, 0.0, 0.0)  # (monotonic, ticks, draws, decode_s, draw_s)
 
     # -- lifetime ------------------------------------------------------------------------------
 
@@ -109,8 +118,13 @@ class Viewer:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=5.0)
-        self.avatars.close()
-        self.feed.__exit__()
+        try:
+            with self.feed.lock:
+                entries = dict(self.feed.entries)
+            self._put_status(entries, final=True)
+        finally:  # a callback subscriber still declared at exit hangs the process
+            self.avatars.close()
+            self.feed.__exit__()
 
     # -- what tests and tools look at -----------------------------------------------------------
 
@@ -143,7 +157,8 @@ class Viewer:
                 "frames_received": self.feed.frames_received, "frames_decoded": self.perf["decoded"],
                 "ticks_per_s": self.perf["ticks"] / elapsed, "decode_fraction": self.perf["decode_s"] / elapsed,
                 "draw_fraction": self.perf["draw_s"] / elapsed, "rejected": self.rejections.as_dict(),
-                "clients_dropped": self.watchdog.as_list(), "seconds": elapsed}  # fmt: skip
+                "clients_dropped": self.watchdog.as_list(), "seconds": elapsed,
+                "status": dataclasses.asdict(self.status) if self.status is not None else None}  # fmt: skip
 
     def positions(self, kite: str) -> np.ndarray | None:
         """(N, 3) the latest drawn frame of ``kite``."""
@@ -244,12 +259,13 @@ class Viewer:
         )
         if shown != self._shown:
             self._rebuild(shown)
+            self.perf["draws"] += 1
         elif fresh and self.meshes.layout is not None:
             layout = self.meshes.layout
             for kite in fresh:
                 if kite in self._positions:
                     self._stacked[layout.span(kite)] = self._positions[kite]
-            self.meshes.draw(self._stacked)
+            self.perf["draws"] += self.meshes.draw(self._stacked)
         self.perf["decode_s"] += c1 - c0
         self.perf["draw_s"] += time.thread_time() - c1
         if wind is not None and (wind.origin, wind.time) not in self._sent_winds:
@@ -305,6 +321,14 @@ class Viewer:
             self.wand.follow(velocity, note="the scene's wind (none stored)")
 
     def _update_hud(self, entries: dict[str, Entry]) -> None:
+        wall, lines, worker_status, display = self._put_status(entries)
+        self.hud.update(wall, lines, worker_status, self.selected_kite, display)
+
+    def _put_status(
+        self, entries: dict[str, Entry], final: bool = False
+    ) -> tuple[float, list[KiteLine], dict[str, codec.Status], codec.DisplayStatus]:
+        """Put this viewer's status on ``status_key``: (wall time, the HUD's kite lines, the live workers' status,
+        the viewer's status put)."""
         wall = time.time()
         with self.feed.lock:
             lines = [
@@ -312,20 +336,39 @@ class Viewer:
                 for kite, (worker, _, _) in sorted(self._shape.items())
                 if (link := self.feed.links.get(kite)) is not None
             ]
-            status = {w: s for w, s in self.feed.status.items() if w in self.feed.workers}
-        elapsed = max(time.monotonic() - self.perf["started"], 1e-9)
+            worker_status = {w: s for w, s in self.feed.status.items() if w in self.feed.workers}
+        self.status = self._display_status(wall, lines, entries, final)
+        self.session.put(self.status_key, codec.encode_display_status(self.status))
+        return wall, lines, worker_status, self.status
+
+    def _display_status(self, wall: float, lines: list[KiteLine], entries: dict[str, Entry],
+                        final: bool) -> codec.DisplayStatus:  # fmt: skip
+        """What the HUD's viewer line shows and more; rates over the time since the last status."""
+        now = time.monotonic()
+        totals = (now, self.perf["ticks"], self.perf["draws"], self.perf["decode_s"], self.perf["draw_s"])
+        span = max(now - self._last_status[0], 1e-9)
+        tick_hz, draw_hz, decode_load, draw_load = ((b - a) / span for a, b in zip(self._last_status[1:], totals[1:],
+                                                                                    strict=True))  # fmt: skip
+        self._last_status = totals
         layout = self.meshes.layout
-        meshes = len(layout.colours) if layout is not None else 0
-        line = (
-            f"viewer **{self.viewer_id}** · {len(lines)} kites in {meshes} meshes · drawing"
-            f" {self.perf['ticks'] / elapsed:.0f} Hz · decode {self.perf['decode_s'] / elapsed * 100:.1f} %"
-            f" and draw {self.perf['draw_s'] / elapsed * 100:.1f} % of a core · {self.rejections.total} rejected"
-            f" · {len(self.client_names())} browsers"
-        )
-        if self.watchdog.dropped:
-            line += f" · {len(self.watchdog.dropped)} dropped (frozen)"
-        picked = self.selected_kite
-        self.hud.update(wall, lines, status, picked, line)
+        drawn = layout.names if layout is not None else ()
+        workers: dict[str, codec.WorkerDrawn] = {}
+        for kite in drawn:
+            worker, site = self._shape[kite][0], entries[kite].site if kite in entries else ""
+            had = workers.get(worker, codec.WorkerDrawn(0, ""))
+            workers[worker] = codec.WorkerDrawn(had.kites + 1, had.site or site)
+        received = LinkSummary.merge([line.link for line in lines])
+        clients = self.client_names()
+        return codec.DisplayStatus(
+            viewer=self.viewer_id, t_send=wall, uptime_s=now - self.perf["started"], final=final,
+            viser=viser_seam.SUPPORTED, frame_versions=codec.FRAME_VERSIONS, kites=len(drawn),
+            meshes=len(layout.colours) if layout is not None else 0, kites_seen=len(self.kites_seen), workers=workers,
+            draws=self.perf["draws"], draw_hz=draw_hz, tick_hz=tick_hz, decode_load=decode_load, draw_load=draw_load,
+            clients=len(clients), client_names=tuple(clients), clients_dropped=len(self.watchdog.dropped),
+            frames_received=self.feed.frames_received, frames_decoded=self.perf["decoded"],
+            reception=codec.Reception(**dataclasses.asdict(received)),
+            rejected=self.rejections.as_dict(), rejected_total=self.rejections.total, wind=self.wand.velocity,
+        )  # fmt: skip
 
 
 # -- the command ----------------------------------------------------------------------------------
