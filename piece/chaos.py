@@ -5,11 +5,12 @@
 One `kites up` (router, workers, viewer) runs for the whole command; each fault is done to
 it in turn, once the piece is whole again after the previous one. What is seen is read by a
 Zenoh client of the router (``piece.live.Observer``: frames, status, liveliness, the stored
-wind) and by a headless viser client of the viewer (``piece.live.ViewerWatch``: the viewer's
-HUD count "N kites in", i.e. what the viewer itself draws, and its mesh vertex updates, i.e.
-the kites moving); the browser faults drive Debian's chromium with playwright. Times are
-from the fault (or from the healing, where said) to the first observation, polled every 20 ms;
-the viewer's HUD is refreshed every 0.5 s, which bounds the resolution of what it shows.
+wind, and the viewer's own status on ``kites/display/<viewer>/status``: the kites it draws)
+and by a headless viser client of the viewer (``piece.live.ViewerWatch``: its mesh vertex
+updates, i.e. the kites moving as a browser gets them); the browser faults drive Debian's
+chromium with playwright. Times are from the fault (or from the healing, where said) to the
+first observation, polled every 20 ms; the viewer puts its status every 0.5 s, which bounds
+the resolution of what it draws.
 
 The faults, what is done, and when the piece counts as recovered:
 
@@ -115,12 +116,12 @@ class Live:
             now = time.monotonic()
             flying = self.seen.flying(now - 1.0)
             alive = set(self.seen.alive)
-            if len(flying) >= self.kites and self.client.kites_in == self.kites and set(self.workers) <= alive:
+            drawn = self.seen.kites_drawn()
+            if len(flying) >= self.kites and drawn == self.kites and set(self.workers) <= alive:
                 return
             if now > deadline:
                 raise RuntimeError(f"the piece is not whole after {timeout:g} s: {len(flying)} of {self.kites} "
-                                   f"kites fly, the viewer draws {self.client.kites_in}, workers alive "
-                                   f"{sorted(alive)}")  # fmt: skip
+                                   f"kites fly, the viewer draws {drawn}, workers alive {sorted(alive)}")  # fmt: skip
             time.sleep(0.1)
 
 
@@ -140,8 +141,8 @@ def _since(t: float | None, t0: float) -> float | None:
 
 
 def _drawing_since(live: Live, t: float) -> Callable[[], bool]:
-    """The viewer draws every kite, and has moved them since ``t``."""
-    return lambda: live.client.kites_in == live.kites and live.client.last_vertices > t
+    """The viewer says, in a status since ``t``, that it draws every kite, and has moved them since ``t``."""
+    return lambda: live.seen.kites_drawn(since=t) == live.kites and live.client.last_vertices > t
 
 
 def _frames_since(live: Live, kites: list[str], t: float) -> Callable[[], bool]:
@@ -158,12 +159,12 @@ def worker_sigkill(live: Live) -> dict:
     pid = live.pid(name)
     t0 = time.monotonic()
     os.kill(pid, signal.SIGKILL)
-    gone = until(lambda: live.client.count_at_most(live.kites - len(mine), t0) is not None, 10.0)
-    t_gone = live.client.count_at_most(live.kites - len(mine), t0) if gone else None
+    gone = until(lambda: live.seen.drawn_at_most(live.kites - len(mine), t0) is not None, 10.0)
+    t_gone = live.seen.drawn_at_most(live.kites - len(mine), t0) if gone else None
     t_token = live.seen.event_after("sim", name, "delete", t0)
     new_run = until(lambda: all(live.seen.epochs().get(k, 0) > epochs.get(k, 0) for k in mine), 60.0)
-    drawn = until(lambda: live.client.count_at_least(live.kites, t_gone or t0) is not None, 60.0)
-    t_drawn = live.client.count_at_least(live.kites, t_gone or t0) if drawn else None
+    drawn = until(lambda: live.seen.drawn_at_least(live.kites, t_gone or t0) is not None, 60.0)
+    t_drawn = live.seen.drawn_at_least(live.kites, t_gone or t0) if drawn else None
     t_back = max(new_run, t_drawn) if new_run and t_drawn else None
     restarted = live.piece.wait_line(r"ready", 0.0, since=t0, child=name)
     vanish_s, back_s = _since(t_gone, t0), _since(t_back, t0)

@@ -9,14 +9,14 @@
   restarts), its children found through /proc, and their resident memory.
 - ``Observer`` is a real Zenoh client of the piece's router: frames (``kites/sim/*/*/frame``,
   decoded and validated with ``kite.codec``; sequence gaps are lost frames), worker status
-  (guard events summed over a worker's restarts), worker and display liveliness, the stored
-  wind. Its session retries a lost router every 0.1 s (zenoh's default backs off to 4 s), so
-  its own reconnection does not blur a measured one.
+  (guard events summed over a worker's restarts), the viewer's own status
+  (``kites/display/*/status``: the kites it draws, so "the kites vanish from the viewer" is
+  read from the viewer's own count), worker and display liveliness, the stored wind. Its
+  session retries a lost router every 0.1 s (zenoh's default backs off to 4 s), so its own
+  reconnection does not blur a measured one.
 - ``ViewerWatch`` is a headless viser client of the viewer (``viewer.viser_seam``'s, as the
-  benchmarks' probes are) that decodes what the viewer sends: its HUD line ("N kites in M
-  meshes") and its mesh vertex updates, so "the kites vanish from the viewer" is read from
-  the viewer's own state, as a browser would get it. It reconnects by itself when the viewer
-  restarts.
+  benchmarks' probes are) that counts the mesh vertex updates the viewer sends: the kites
+  moving, as a browser gets them. It reconnects by itself when the viewer restarts.
 
 Every wait is bounded; times are ``time.monotonic()``.
 """
@@ -49,9 +49,11 @@ UP_READY = re.compile(r"kites up: (open (http://\S+) in a browser|running)")
 UP_EXITED = re.compile(r"kites up: (\S+) exited with status (-?\d+)")
 UP_RESTARTING = re.compile(r"kites up: restarting (\S+) \(restart (\d+)\)")
 UP_CHILD_LINE = re.compile(r"^\s*(\S+) \| (.*)$")
-HUD_LINE = re.compile(r"(\d+) kites in (\d+) meshes")
 START_TIMEOUT = 180.0  # s: a first start compiles the numba kernels, and the machine may be busy
 OBSERVER_RETRY = {"period_init_ms": 100, "period_max_ms": 200, "period_increase_factor": 1.0}
+# s: a viewer's status older than this is not the viewer's state now (it puts one every 0.5 s; one
+# that was killed leaves its last as the newest).
+VIEWER_STALE_S = 2.0
 
 
 def rss_bytes(pid: int) -> int | None:
@@ -270,6 +272,17 @@ class WorkerSeen:
     statuses: int = 0
 
 
+@dataclass
+class ViewerSeen:
+    status: codec.DisplayStatus
+    at: float  # monotonic arrival of ``status``
+
+
+def drawn_by(status: codec.DisplayStatus) -> int:
+    """The kites a viewer's status says it draws: none once it has stopped (its ``final`` status)."""
+    return 0 if status.final else status.kites
+
+
 class Observer:
     """A Zenoh client on ``endpoint`` that watches frames, status and liveliness; use it in a ``with``."""
 
@@ -279,10 +292,13 @@ class Observer:
         self.lock = threading.Lock()
         self.kites: dict[str, KiteFrames] = {}
         self.workers: dict[str, WorkerSeen] = {}
+        self.viewers: dict[str, ViewerSeen] = {}  # viewer -> its latest status
+        # (t, viewer, kites drawn) each time a viewer's count changed, by its status (0 once it stopped)
+        self.drawn: deque[tuple[float, str, int]] = deque(maxlen=10_000)
         self.alive: set[str] = set()  # workers with a liveliness token
         self.displays: set[str] = set()  # display clients (browsers) with a liveliness token
         self.events: list[tuple[float, str, str, str]] = []  # (t, "sim" | "display", name, "put" | "delete")
-        self.rejected: dict[str, int] = {}  # reason -> count, frames and status that failed to decode
+        self.rejected: dict[str, int] = {}  # reason -> count, frames and statuses that failed to decode
         self.non_finite = 0  # non-finite positions in frames (a status with one is rejected: see ``rejected``)
         self.frames = 0
         self._session: zenoh.Session | None = None
@@ -298,6 +314,7 @@ class Observer:
             alive.declare_subscriber(keys.ALIVE_DISPLAYS, self._on_alive_display, history=True),
             s.declare_subscriber(keys.FRAMES_ALL, self._on_frame),
             s.declare_subscriber(keys.STATUS_ALL, self._on_status),
+            s.declare_subscriber(keys.DISPLAY_STATUS_ALL, self._on_display_status),
         ]
         return self
 
@@ -341,13 +358,18 @@ class Observer:
             w = self.workers.setdefault(worker, WorkerSeen())
             w.last_frame = now
 
-    def _on_status(self, sample: zenoh.Sample) -> None:
+    def _read(self, sample: zenoh.Sample, what: str, parse, decode) -> tuple | None:
+        """(the name in the sample's key, its payload decoded), or None with the reason counted under ``what``."""
         try:
-            worker = keys.parse_status(str(sample.key_expr))
-            status = codec.decode_status(sample.payload.to_bytes())
+            return parse(str(sample.key_expr)), decode(sample.payload.to_bytes())
         except (Rejected, keys.BadKey) as e:
-            self._reject(f"status: {getattr(e, 'reason', None) or e}")
+            self._reject(f"{what}: {getattr(e, 'reason', None) or e}")
+            return None
+
+    def _on_status(self, sample: zenoh.Sample) -> None:
+        if (read := self._read(sample, "status", keys.parse_status, codec.decode_status)) is None:
             return
+        worker, status = read
         with self.lock:
             w = self.workers.setdefault(worker, WorkerSeen())
             guard = (status.guard_events, status.unrecovered)
@@ -360,6 +382,18 @@ class Observer:
             w.status = status
             w.status_at = time.monotonic()
             w.statuses += 1
+
+    def _on_display_status(self, sample: zenoh.Sample) -> None:
+        now = time.monotonic()
+        read = self._read(sample, "display status", keys.parse_display_status, codec.decode_display_status)
+        if read is None:
+            return
+        viewer, status = read
+        with self.lock:
+            seen = self.viewers.get(viewer)
+            if seen is None or drawn_by(seen.status) != drawn_by(status):
+                self.drawn.append((now, viewer, drawn_by(status)))
+            self.viewers[viewer] = ViewerSeen(status, now)
 
     def _on_alive(self, kind: str, parse, sample: zenoh.Sample, into: set) -> None:
         try:
@@ -420,6 +454,29 @@ class Observer:
             w = self.workers.get(worker)
             return w.status if w and w.status and w.status_at > since else None
 
+    def viewer_status(self, since: float = 0.0) -> codec.DisplayStatus | None:
+        """The newest viewer's status, if it arrived after ``since`` (monotonic) and less than
+        ``VIEWER_STALE_S`` ago; None otherwise."""
+        with self.lock:
+            newest = max(self.viewers.values(), key=lambda v: v.at, default=None)
+        if newest is None or newest.at <= since or time.monotonic() - newest.at > VIEWER_STALE_S:
+            return None
+        return newest.status
+
+    def kites_drawn(self, since: float = 0.0) -> int | None:
+        """How many kites the viewer draws now, by its own status (``viewer_status``); None without one."""
+        status = self.viewer_status(since)
+        return None if status is None else drawn_by(status)
+
+    def drawn_at_most(self, n: int, since: float) -> float | None:
+        """When a viewer's status first said it draws at most ``n`` kites after ``since``."""
+        with self.lock:
+            return next((t for t, _, kites in self.drawn if t > since and kites <= n), None)
+
+    def drawn_at_least(self, n: int, since: float) -> float | None:
+        with self.lock:
+            return next((t for t, _, kites in self.drawn if t > since and kites >= n), None)
+
     def epochs(self) -> dict[str, int]:
         """{kite: how many sequences of its frames began}: a restarted worker begins a new one."""
         with self.lock:
@@ -457,18 +514,15 @@ def looking_at(position, target) -> tuple[float, float, float, float]:
 
 
 class ViewerWatch:
-    """A headless viser client on ``url`` reading the viewer's HUD count and mesh updates; use it in a ``with``.
+    """A headless viser client on ``url`` counting the viewer's mesh updates; use it in a ``with``.
 
-    ``kites_in``: the viewer's own count of the kites it draws ("N kites in M meshes", its HUD
-    line, updated every 0.5 s), with ``history`` of (t, count) changes; ``last_vertices``: when
-    the last mesh vertex update arrived (the kites moving); ``connects``: how many times it
-    (re)connected.
+    ``last_vertices``: when the last mesh vertex update arrived (the kites moving, as a browser
+    gets them); ``vertex_updates``: how many; ``connects``: how many times it (re)connected.
+    How many kites the viewer draws is its own status's to say (``Observer.kites_drawn``).
     """
 
     def __init__(self, url: str):
         self.url = url.replace("http://", "ws://")
-        self.kites_in: int | None = None
-        self.history: deque[tuple[float, int]] = deque(maxlen=10_000)
         self.last_vertices = 0.0
         self.vertex_updates = 0
         self.connects = 0
@@ -488,13 +542,6 @@ class ViewerWatch:
     def __exit__(self, *_exc) -> None:
         self._stop.set()
         self._thread.join(10.0)
-
-    def count_at_least(self, n: int, since: float) -> float | None:
-        """When the HUD first said at least ``n`` kites after ``since``."""
-        return next((t for t, c in list(self.history) if t > since and c >= n), None)
-
-    def count_at_most(self, n: int, since: float) -> float | None:
-        return next((t for t, c in list(self.history) if t > since and c <= n), None)
 
     def _run(self) -> None:
         from viewer import viser_seam
@@ -524,13 +571,6 @@ class ViewerWatch:
         except Exception as e:  # noqa: BLE001 (a message we cannot read is noted, never fatal)
             self.error = f"undecodable message: {e}"
             return
-        now = time.monotonic()
         if moved := window.vertex_updates():
-            self.last_vertices = now
+            self.last_vertices = time.monotonic()
             self.vertex_updates += moved
-        for text in window.gui_texts():
-            if m := HUD_LINE.search(text):  # a markdown's "_markdown" update
-                count = int(m[1])
-                if count != self.kites_in:
-                    self.history.append((now, count))
-                self.kites_in = count

@@ -6,7 +6,7 @@ Runs `kites up` (router, workers, viewer) with K kites as copies of the default 
 one headless viewer client reading everything the viewer sends (``piece.live.ViewerWatch``),
 and a Zenoh client (``piece.live.Observer``) that puts a new random wind on ``kites/wind``
 twice a second (a random walk of direction and speed, 0 to 12 m/s, and a gust every 20 s or
-so) and watches every frame and status. At the end it reports:
+so) and watches every frame and status, the workers' and the viewer's. At the end it reports:
 
 - ``non_finite``: non-finite numbers in decoded frames and worker status, frames the decoder
   refused as not finite, and workers that died saying a position was not finite (a
@@ -23,7 +23,10 @@ so) and watches every frame and status. At the end it reports:
   process of the piece (`kites up` itself, the router, each worker, the viewer) between the
   end of the warm-up (a sixth of the run, at most two minutes: caches, buffers and the
   viewer's first client fill up there) and the end, each process's own start and end in
-  ``processes``.
+  ``processes``;
+- ``viewer_client``: what the headless client got (``connects``, ``bytes``, ``vertex_updates``)
+  and ``kites_in``, the kites the viewer said it draws (its status); ``viewer_status``, the
+  viewer's last status as it sent it (``codec.DisplayStatus``'s fields).
 
 Floor, for 60 minutes: 0 non-finite, 0 crashes, memory growth at most 10%.
 """
@@ -31,6 +34,7 @@ Floor, for 60 minutes: 0 non-finite, 0 crashes, memory growth at most 10%.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import os
 import re
@@ -216,8 +220,9 @@ def _run(piece: Piece, seen: Observer, client: ViewerWatch, seconds: float, warm
             "connects": client.connects,
             "bytes": client.bytes,
             "vertex_updates": client.vertex_updates,
-            "kites_in": client.kites_in,
+            "kites_in": seen.kites_drawn(),
         },  # fmt: skip
+        "viewer_status": dataclasses.asdict(viewer) if (viewer := seen.viewer_status()) else None,
         "load_average": {"start": load0[0], "end": os.getloadavg()[0]},
     }
 

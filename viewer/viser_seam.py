@@ -262,11 +262,6 @@ class Window:
         return sum(1 for m in self.messages
                    if m.get("type") == "SceneNodeUpdateMessage" and "vertices" in (m.get("updates") or {}))  # fmt: skip
 
-    def gui_texts(self) -> list[str]:
-        """Each GUI update's text values joined by spaces, in order (a markdown's ``_markdown``)."""
-        return [" ".join(v for v in (m.get("updates") or {}).values() if isinstance(v, str))
-                for m in self.messages if m.get("type") == "GuiUpdateMessage"]  # fmt: skip
-
     def array(self, placeholder: dict) -> np.ndarray:
         """The array a message's placeholder ``{"__binary_index": i, "dtype": ...}`` stands for (a view of ``data``)."""
         at = self.buffers_at
