@@ -22,7 +22,7 @@ import zenoh
 
 from kite import codec, keys
 from tests import rig
-from tests.fuzz.payloads import STATUS
+from tests.fuzz.payloads import DISPLAY_STATUS, STATUS
 from tests.router.test_zenohd import CACHE, PLUGIN
 from tests.sim import workers
 
@@ -167,6 +167,7 @@ def test_a_worker_publishes_only_under_its_own_keys(router):
             chicago.put(keys.anchor("tokyo", "tokyo-1"), codec.encode_anchor((0.0, 0.0, 9.0)))
             chicago.put(keys.scene("tokyo-1"), codec.encode_map({"kite": "tokyo-1", "worker": "chicago"}))
             chicago.put(keys.camera("display-1"), codec.encode_camera((0, 0, 1), (1, 0, 0, 0), 1.0, (0, 0, 0)))
+            chicago.put(keys.display_status("display"), codec.encode_display_status(DISPLAY_STATUS))  # as a viewer
             seen.wait_for(_marker(chicago, "chicago"))
             assert seen.keys() == [keys.frame("chicago", "chicago-1"), keys.scene("chicago-1"), keys.status("chicago")]
             assert tokyo_hears.got == []
