@@ -3,8 +3,9 @@
 It runs Zenoh's router in this process (the Python runtime has a router mode) and the
 storage of ``router.storage`` on it, prints one line saying where it listens and where the
 state lives, and runs until SIGINT or SIGTERM. Then it undeclares the storage's subscribers
-and queryables, writes the state and closes the session, in that order, and exits 0. Exit
-status 2: a --listen that is not a Zenoh endpoint; 1: it cannot listen there (the port is
+and queryables, writes the state and closes the session, in that order, and exits 0. Its session
+configuration comes from ``fabric.config`` like every other process's (``--zenoh-config``, ``--cfg``). Exit
+status 2: a --listen that is not a Zenoh endpoint, or a bad Zenoh setting; 1: it cannot listen there (the port is
 taken), or cannot read the state file (a directory, no permission), or could not write it
 when stopping.
 """
@@ -75,10 +76,9 @@ class StopSignals:
         self._write.close()
 
 
-# In zenoh's "cannot listen" error: the endpoint it failed on, the OS error, and its own source locations.
+# In zenoh's "cannot listen" error: the endpoint it failed on and the OS error.
 _BOUND_TO = re.compile(r"bound to (\S+): \[")
 _OS_ERROR = re.compile(r"\(os error (\d+)\)")
-_SOURCE_AT = re.compile(r" at \S+\.rs:\d+\.?")
 
 
 def cannot_listen(error: zenoh.ZError, listen: list[str]) -> str:
@@ -91,7 +91,7 @@ def cannot_listen(error: zenoh.ZError, listen: list[str]) -> str:
     bound, os_error = _BOUND_TO.search(text), _OS_ERROR.search(text)
     where = bound[1] if bound else ", ".join(listen)
     if os_error is None:
-        return f"cannot listen on {where}: {_SOURCE_AT.sub('', text)}"
+        return f"cannot listen on {where}: {fabric.zenoh_reason(error)}"
     number = int(os_error[1])
     reason = "address in use" if number == errno.EADDRINUSE else os.strerror(number).lower()
     return f"cannot listen on {where}: {reason}"
@@ -103,7 +103,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="extend",
         nargs="+",
         metavar="ENDPOINT",
-        help=f"Zenoh endpoint(s) to listen on (default {fabric.DEFAULT_ENDPOINT}); repeatable",
+        help=f"Zenoh endpoint(s) to listen on (default: the Zenoh settings' listen/endpoints, else "
+        f"{fabric.DEFAULT_ENDPOINT}); repeatable",
     )
     parser.add_argument(
         "--state",
@@ -111,21 +112,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="PATH",
         help=f"the storage's state file (default {default_state_path()})",
     )
+    fabric.add_zenoh_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
     if not logging.getLogger().handlers:
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     zenoh.init_log_from_env_or("error")
-    listen = args.listen or [fabric.DEFAULT_ENDPOINT]
     state = (args.state or default_state_path()).expanduser()
     # Signals are caught from here on, so a SIGTERM during start-up still stops cleanly.
     with StopSignals() as stop:
         try:
-            config = fabric.config("router", listen=listen)
+            config = fabric.config("router", listen=args.listen, settings=args.zenoh_settings)
         except zenoh.ZError as error:
-            print(f"kites router: --listen: not a Zenoh endpoint: {error}", file=sys.stderr)
+            print(f"kites router: --listen: not a Zenoh endpoint: {fabric.zenoh_reason(error)}", file=sys.stderr)
             return 2
+        listen = fabric.endpoints(config, "listen")
         try:
             session = zenoh.open(config)
         except zenoh.ZError as error:

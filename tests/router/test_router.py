@@ -188,3 +188,51 @@ def test_a_taken_endpoint_is_one_plain_line_naming_it(tmp_path):
                               capture_output=True, text=True, timeout=60)  # fmt: skip
     assert done.returncode == 1
     assert done.stderr == f"kites router: cannot listen on {endpoint}: address in use\n"
+
+
+def _router_with(tmp_path, *words: str) -> tuple[subprocess.Popen, str]:
+    """`kites router` with ``words``, its state in tmp_path: the process and its ready line, once it printed it."""
+    out, err = tmp_path / "router-with.out", tmp_path / "router-with.err"
+    with open(out, "wb") as stdout, open(err, "wb") as stderr:
+        proc = subprocess.Popen([*rig.ROUTER_COMMAND, "--state", str(tmp_path / "router.msgpack"), *words],
+                                cwd=rig.ROOT, stdin=subprocess.DEVNULL, stdout=stdout, stderr=stderr)  # fmt: skip
+    try:
+        rig.wait_until(lambda: rig.READY in out.read_text() or proc.poll() is not None, 30)
+        assert proc.poll() is None, err.read_text()
+    except BaseException:
+        rig.stop(proc)
+        raise
+    return proc, out.read_text().splitlines()[0]
+
+
+def _reachable(endpoint: str) -> bool:
+    try:
+        with rig.client(endpoint):
+            return True
+    except zenoh.ZError:
+        return False
+
+
+def test_a_router_listens_where_a_cfg_says_and_the_cfg_wins_over_listen(tmp_path):
+    flag, cfg = rig.endpoint_at(rig.free_port()), rig.endpoint_at(rig.free_port())
+    proc, line = _router_with(tmp_path, "--listen", flag, "--cfg", f'listen/endpoints:["{cfg}"]')
+    try:
+        assert line.startswith(f"{rig.READY}{cfg}; state in ")
+        rig.wait_for_router(cfg)
+        with rig.client(cfg) as session:  # and it is the router with the storage
+            put_and_settle(session, [], 1)
+        assert not _reachable(flag)
+    finally:
+        assert rig.stop(proc) == 0
+
+
+def test_a_router_listens_where_its_zenoh_config_file_says(tmp_path):
+    endpoint = rig.endpoint_at(rig.free_port())
+    config = tmp_path / "router.json5"
+    config.write_text(f'{{ listen: {{ endpoints: ["{endpoint}"] }} }}\n')
+    proc, line = _router_with(tmp_path, "--zenoh-config", str(config))
+    try:
+        assert line.startswith(f"{rig.READY}{endpoint}; state in ")
+        rig.wait_for_router(endpoint)
+    finally:
+        assert rig.stop(proc) == 0
