@@ -30,7 +30,9 @@ import json
 import re
 import signal
 import socket
-from collections.abc import Sequence
+import threading
+import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -244,3 +246,33 @@ def open_session(
 ) -> zenoh.Session:
     """``zenoh.open`` on ``config(...)``; use it as a context manager (``with open_session(...) as s:``)."""
     return zenoh.open(config(mode, connect, listen, connect_timeout_ms, settings))
+
+
+def open_with_retries(
+    conf: zenoh.Config,
+    stop: threading.Event,
+    every: float = 1.0,
+    give_up_after: float | None = None,
+    on_wait: Callable[[zenoh.ZError], None] | None = None,
+) -> zenoh.Session | None:
+    """``zenoh.open(conf)``, tried again every ``every`` s while it fails (no router there yet).
+
+    Returns the session (use it in a ``with``), or None once ``stop`` is set. ``give_up_after``: seconds after
+    which the last zenoh.ZError is raised instead (None: never give up). ``on_wait(error)`` is called once, when
+    the first attempt fails, to say that the process waits. One helper, so that the worker's and the viewer's
+    waits differ only in their policy (every, give_up_after), never in how they try.
+    """
+    deadline = None if give_up_after is None else time.monotonic() + give_up_after
+    waited = False
+    while not stop.is_set():
+        try:
+            return zenoh.open(conf)
+        except zenoh.ZError as error:
+            left = None if deadline is None else deadline - time.monotonic()
+            if left is not None and left <= 0:
+                raise
+            if not waited and on_wait is not None:
+                on_wait(error)
+            waited = True
+            stop.wait(every if left is None else min(every, left))
+    return None

@@ -2,11 +2,13 @@
 
     kites sim --connect tcp/127.0.0.1:7447 --scene scenes/default.toml --name w1
     kites sim --scene scenes/igrid2002.toml --name tokyo --site Tokyo --kites-of Tokyo   # one site's kites
+    kites sim --scene scenes/default.toml --name w1 --cfg transport/link/tx/queue/size/interactive_high:16
 
 It prints one ``ready`` line on stdout once it flies (after the numba kernels are compiled
 or loaded, the stored wind fetched and the liveliness token declared), runs until SIGINT
 or SIGTERM, then closes its session and exits 0. A bad scene, name or endpoint is one line
-on stderr and exit status 2. A router that is not up yet is waited for.
+on stderr and exit status 2 (a bad --cfg or --zenoh-config: argparse's). A router that is not up yet is
+waited for, for ever.
 """
 
 from __future__ import annotations
@@ -38,9 +40,9 @@ REPLICA_SPACING = 1.0  # m along y between the copies of --kites
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--connect",
-        default=fabric.DEFAULT_ENDPOINT,
         metavar="ENDPOINT",
-        help=f"the router's Zenoh endpoint (default {fabric.DEFAULT_ENDPOINT})",
+        help=f"the router's Zenoh endpoint (default: the Zenoh settings' connect/endpoints, else "
+        f"{fabric.DEFAULT_ENDPOINT})",
     )
     parser.add_argument("--scene", required=True, type=Path, metavar="FILE", help="scene file (TOML)")
     parser.add_argument("--name", required=True, help="this worker's name, [A-Za-z0-9_-]{1,64}")
@@ -80,6 +82,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="N",
         help="fly N copies of the scene's first kite (of SITE with --kites-of) instead, named NAME-0, NAME-1, ...",
     )
+    fabric.add_zenoh_arguments(parser)
 
 
 def kites_of(scene: Scene, site: str) -> Scene:
@@ -135,7 +138,7 @@ def run(args: argparse.Namespace) -> int:
             return _usage(f"--kites: must be 1 to {MAX_KITES}, got {args.kites}")
         scene = replicate(scene, args.kites, prefix=args.name)
     try:
-        fabric.config("client", connect=[args.connect])
+        fabric.config("client", connect=args.connect, settings=args.zenoh_settings)
     except zenoh.ZError as error:
         return _usage(f"--connect: not a Zenoh endpoint (<protocol>/<address>): {args.connect!r} ({error})")
     numba.set_num_threads(args.threads)
@@ -144,6 +147,7 @@ def run(args: argparse.Namespace) -> int:
         args.name,
         site=args.site,
         connect=args.connect,
+        zenoh_settings=args.zenoh_settings,
         fps=args.fps,
         encoding=args.encoding,
         kite_defaults=kite_defaults,

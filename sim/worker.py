@@ -228,7 +228,8 @@ class Worker:
         scene: Scene,
         name: str,
         site: str = "",
-        connect: str = fabric.DEFAULT_ENDPOINT,
+        connect: str | None = None,
+        zenoh_settings: fabric.Settings = fabric.NO_SETTINGS,
         fps: float | None = None,
         encoding: str = "dpcm8",
         kite_defaults: dict | None = None,
@@ -237,7 +238,9 @@ class Worker:
         unseen_fps: float = UNSEEN_FPS,
         rest_fps: float = REST_FPS,
     ):
-        """``kite_defaults``: the scene file's raw ``[kite]`` table, for kites added at run time.
+        """``connect``: the router's endpoint (None: ``zenoh_settings``' connect/endpoints, else
+        ``fabric.DEFAULT_ENDPOINT``); ``zenoh_settings``: see ``fabric.config``.
+        ``kite_defaults``: the scene file's raw ``[kite]`` table, for kites added at run time.
         ``unseen_fps``, ``rest_fps``: see "Skipping" in the module docstring (at most ``fps``)."""
         self.name = keys.check_name(name, "worker")
         if encoding not in codec.ENCODINGS:
@@ -245,6 +248,7 @@ class Worker:
         self.scene = scene
         self.site = site
         self.connect = connect
+        self.zenoh_settings = zenoh_settings
         self.fps = float(fps or scene.fps)
         if not 0 < self.fps <= 1000:
             raise ValueError(f"fps: must be a number of frames/s in (0, 1000], got {fps!r}")
@@ -334,16 +338,13 @@ class Worker:
                 self._session = None
 
     def _open(self, stop: threading.Event) -> zenoh.Session | None:
-        said = False
-        while not stop.is_set():
-            try:
-                return fabric.open_session("client", connect=[self.connect], connect_timeout_ms=OPEN_TIMEOUT_MS)
-            except zenoh.ZError as e:
-                if not said:
-                    log.warning("no router at %s yet (%s); retrying every %g s", self.connect, e, OPEN_RETRY)
-                    said = True
-                stop.wait(OPEN_RETRY)
-        return None
+        conf = fabric.config("client", self.connect, connect_timeout_ms=OPEN_TIMEOUT_MS, settings=self.zenoh_settings)
+        where = ", ".join(fabric.endpoints(conf, "connect"))
+
+        def on_wait(error: zenoh.ZError) -> None:
+            log.warning("no router at %s yet (%s); retrying every %g s", where, fabric.zenoh_reason(error), OPEN_RETRY)
+
+        return fabric.open_with_retries(conf, stop, every=OPEN_RETRY, on_wait=on_wait)  # never gives up
 
     def _fly(self, session: zenoh.Session, stop: threading.Event) -> None:
         winds = _WindInbox(COMMAND_QUEUE)

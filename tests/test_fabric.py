@@ -7,6 +7,8 @@ import argparse
 import json
 import subprocess
 import sys
+import threading
+import time
 
 import hypothesis
 import pytest
@@ -94,12 +96,17 @@ def test_settings_given_to_a_child_are_the_same_settings_with_the_file_made_abso
 # -- bad settings stop the command while its line is parsed --------------------------------------------
 
 
+SCENE = str(rig.ROOT / "scenes" / "default.toml")
 BAD = [  # (command line, how its one line of stderr starts); {tmp}: the test's directory
     ([*KITES, "router", "--cfg", "nocolon"], "kites router: error: argument --cfg: expected KEY:VALUE, e.g. "
      "transport/link/tx/queue/size/interactive_high:16, got 'nocolon'"),
     ([*KITES, "router", "--zenoh-config", "{tmp}"], "kites router: error: argument --zenoh-config: {tmp}: not a file"),
     ([*KITES, "router", "--zenoh-config", "{tmp}/broken.json5"], "kites router: error: argument --zenoh-config: "
      "{tmp}/broken.json5: expected array, boolean, null, number, object, or string (line 1, column 22)"),
+    ([*KITES, "sim", "--scene", SCENE, "--name", "w", "--cfg", f"{QUEUE}:lots"],
+     f"kites sim: error: argument --cfg: {QUEUE}: zenoh refuses 'lots': expected array, "),
+    ([*KITES, "viewer", "--cfg", "no/such/setting:1"],
+     "kites viewer: error: argument --cfg: no/such/setting: zenoh refuses '1': unknown key"),
 ]  # fmt: skip
 
 
@@ -131,3 +138,51 @@ def test_any_cfg_is_taken_as_given_or_refused_in_argparses_one_line(key, text):
         assert fabric.zenoh_pair(f"{key}:{text}") == (key, text)
     except argparse.ArgumentTypeError as error:  # anything else (a zenoh panic) would be a traceback
         assert "\n" not in str(error) and ".rs:" not in str(error), error
+
+
+# -- opening with retries ---------------------------------------------------------------------------------
+
+
+def test_a_session_opens_once_a_late_router_appears(tmp_path):
+    port = rig.free_port()
+    waits: list[zenoh.ZError] = []
+    started = threading.Event()
+    routers: list[rig.Router] = []
+
+    def late_router() -> None:
+        time.sleep(1.5)
+        started.set()
+        routers.append(rig.start_router(tmp_path, port=port))
+
+    thread = threading.Thread(target=late_router)
+    t0 = time.monotonic()
+    thread.start()
+    try:
+        conf = fabric.config("client", rig.endpoint_at(port))
+        session = fabric.open_with_retries(conf, threading.Event(), every=0.2, give_up_after=60, on_wait=waits.append)
+        assert session is not None
+        with session:
+            assert started.is_set() and time.monotonic() - t0 >= 1.5
+            assert list(session.info.routers_zid())  # a session on the router, not one on its own
+        assert len(waits) == 1 and isinstance(waits[0], zenoh.ZError)  # said once, however many tries
+    finally:
+        thread.join(60)
+        for router in routers:
+            rig.stop(router.proc)
+
+
+def test_with_no_router_it_gives_up_on_time_with_zenohs_error():
+    conf = fabric.config("client", rig.endpoint_at(rig.free_port()))
+    t0 = time.monotonic()
+    with pytest.raises(zenoh.ZError):
+        fabric.open_with_retries(conf, threading.Event(), every=0.3, give_up_after=1.0)
+    assert 1.0 <= time.monotonic() - t0 < 2.5
+
+
+def test_the_stop_event_ends_the_wait_promptly():
+    conf = fabric.config("client", rig.endpoint_at(rig.free_port()))
+    stop = threading.Event()
+    threading.Timer(0.5, stop.set).start()
+    t0 = time.monotonic()
+    assert fabric.open_with_retries(conf, stop, every=30.0) is None  # never gives up by itself
+    assert 0.5 <= time.monotonic() - t0 < 1.5

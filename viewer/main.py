@@ -332,26 +332,28 @@ class Viewer:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--connect", default=fabric.DEFAULT_ENDPOINT, metavar="ENDPOINT",
-                        help=f"the router's Zenoh endpoint (default {fabric.DEFAULT_ENDPOINT})")  # fmt: skip
+    parser.add_argument("--connect", metavar="ENDPOINT", help="the router's Zenoh endpoint (default: the Zenoh "
+                        f"settings' connect/endpoints, else {fabric.DEFAULT_ENDPOINT})")  # fmt: skip
     parser.add_argument("--host", default="127.0.0.1", help="address the web server binds (default 127.0.0.1)")
     parser.add_argument("--port", type=int, default=8080, help="web server port; the next free one if taken (8080)")
     parser.add_argument("--viewer-id", metavar="NAME", help="this viewer's name in the key space (default host-pid)")
     parser.add_argument("--report", type=Path, metavar="PATH", help="at exit, write what this viewer saw as JSON")
+    fabric.add_zenoh_arguments(parser)
 
 
-def _open(endpoint: str, stop: threading.Event) -> zenoh.Session | None:
-    """A client session on ``endpoint``, retrying every second for CONNECT_WAIT_S; None if stopped or given up."""
-    deadline = time.monotonic() + CONNECT_WAIT_S
-    while not stop.is_set():
-        try:
-            return fabric.open_session("client", connect=[endpoint])
-        except zenoh.ZError as error:
-            if time.monotonic() > deadline:
-                print(f"kites viewer: cannot reach the router at {endpoint}: {error}", file=sys.stderr)
-                return None
-            stop.wait(1.0)
-    return None
+def _open(args: argparse.Namespace, stop: threading.Event) -> zenoh.Session | None:
+    """A client session on the router, retrying every second for CONNECT_WAIT_S; None if stopped or given up."""
+    try:
+        conf = fabric.config("client", args.connect, settings=args.zenoh_settings)
+    except zenoh.ZError as error:
+        print(f"kites viewer: --connect: not a Zenoh endpoint: {fabric.zenoh_reason(error)}", file=sys.stderr)
+        return None
+    try:
+        return fabric.open_with_retries(conf, stop, every=1.0, give_up_after=CONNECT_WAIT_S)
+    except zenoh.ZError as error:
+        where = ", ".join(fabric.endpoints(conf, "connect"))
+        print(f"kites viewer: cannot reach the router at {where}: {fabric.zenoh_reason(error)}", file=sys.stderr)
+        return None
 
 
 def run(args: argparse.Namespace) -> int:
@@ -370,7 +372,7 @@ def run(args: argparse.Namespace) -> int:
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        session = _open(args.connect, stop)
+        session = _open(args, stop)
         if session is None:
             return 0 if stop.is_set() else 1
         with session:
