@@ -237,7 +237,8 @@ def replay_standin(session: zenoh.Session, n: int, workers: int, fps: float, los
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m bench.standin", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--connect", default=fabric.DEFAULT_ENDPOINT, metavar="ENDPOINT")
+    parser.add_argument("--connect", metavar="ENDPOINT",
+                        help=f"the router (default: the Zenoh settings', else {fabric.DEFAULT_ENDPOINT})")  # fmt: skip
     what = parser.add_mutually_exclusive_group(required=True)
     what.add_argument("--scene", help="fly this scene file's kites")
     what.add_argument("--kites", type=int, help="replay this many kites")
@@ -246,12 +247,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seconds", type=float, help="stop after this long (default: at SIGINT or SIGTERM)")
     parser.add_argument("--name", default="standin", help="workers are NAME-0, NAME-1, ...; replayed kites NAME-kite-N")
     parser.add_argument("--loss", type=float, default=0.0, help="fraction of frames every other worker drops")
+    fabric.add_zenoh_arguments(parser)
     args = parser.parse_args(argv)
     zenoh.init_log_from_env_or("error")
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    with fabric.open_session("client", connect=[args.connect]) as session:
+    with fabric.open_session("client", args.connect, settings=args.zenoh_settings) as session:
         if args.scene:
             standin = scene_standin(session, args.scene, args.workers, args.fps, args.loss, args.name)
         else:

@@ -31,6 +31,7 @@ lab itself, ``--clean`` removes every namespace named ``kites-*`` and what runs 
 The lab measures what the display receives with a probe in this namespace (a zenoh client
 on the root link, subscribed to every frame): per site the latency (arrival minus the
 frame's ``t_send``: the namespaces share one clock), loss (sequence gaps) and frames/s.
+``--zenoh-config FILE`` and ``--cfg KEY:VALUE`` go to the router, every worker, the viewer and the probe.
 ``--exit-after S --json PATH`` writes them against the configured links:
 ``{"sites": [{"site", "delay_ms", "loss", "rate_mbit", "measured_latency_ms", "measured_loss",
 "measured_fps"}], "delay_mechanism"}``.
@@ -141,6 +142,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--state-dir", type=Path, default=STATE_DIR, help=f"control files (default {STATE_DIR})")
     parser.add_argument("--exit-after", type=float, metavar="SECONDS", help="stop cleanly after this long")
     parser.add_argument("--json", type=Path, metavar="PATH", help="with --exit-after: configured against measured")
+    fabric.add_zenoh_arguments(parser)
 
 
 # -- commands --------------------------------------------------------------------------------------
@@ -336,19 +338,21 @@ class Lab:
 
     def start(self) -> None:
         kites = [sys.executable, "-m", "piece.cli"]
+        zenoh_flags = self.args.zenoh_settings.argv()
         listen = [f"tcp/0.0.0.0:{PORT}", f"udp/0.0.0.0:{PORT}"]
         self._spawn("router", DISPLAY, kites + ["router", "--listen", *listen, "--state",
-                                                 str(self.state / "router.msgpack")], "listening")  # fmt: skip
+                                                 str(self.state / "router.msgpack"), *zenoh_flags],
+                    "listening")  # fmt: skip
         for site in self.sites:
             argv = kites + ["sim", "--connect", f"{self.args.transport}/{site.router_addr}:{PORT}", "--scene",
                             str(self.args.scene), "--name", site.worker, "--site", site.link.site,
-                            "--kites-of", site.link.site]  # fmt: skip
+                            "--kites-of", site.link.site, *zenoh_flags]  # fmt: skip
             if self.args.segments:
                 argv += ["--segments", str(self.args.segments)]
             self._spawn(site.worker, site.ns, argv, "ready")
         if not self.args.no_viewer:
             self._spawn("viewer", None, kites + ["viewer", "--connect", self.viewer_endpoint, "--host", "127.0.0.1",
-                                                 "--port", str(self.args.port)], "http://")  # fmt: skip
+                                                 "--port", str(self.args.port), *zenoh_flags], "http://")  # fmt: skip
 
     @property
     def viewer_endpoint(self) -> str:
@@ -507,7 +511,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _fly(lab: Lab, args: argparse.Namespace, stop: threading.Event) -> int:
     started = time.monotonic()
-    with fabric.open_session("client", connect=[lab.viewer_endpoint]) as session:
+    with fabric.open_session("client", lab.viewer_endpoint, settings=args.zenoh_settings) as session:
         probe = Probe(lab.viewer_endpoint)
         subscriber = session.declare_subscriber(keys.FRAMES_ALL, probe.on_frame)
         try:

@@ -12,6 +12,10 @@ the viewer, then the workers, then the router, which writes the stored wind to i
 file as it stops. Children also get SIGTERM if ``up`` itself is killed (Linux
 PR_SET_PDEATHSIG), so no process is left behind.
 
+``--zenoh-config FILE`` and every ``--cfg KEY:VALUE`` (``fabric.add_zenoh_arguments``) go to every child that
+opens a session: the router, the workers and the viewer. Where the router listens and the others connect is
+``up``'s own ``--listen``/``--connect``: a ``--cfg`` that moves endpoints moves them for every child alike.
+
 ``--exit-after SECONDS --json PATH`` runs unattended for SECONDS once every part is up, stops cleanly and writes
 ``{"workers", "kites_seen_by_viewer", "frames_received", "errors"}`` (CI's smoke test).
 """
@@ -22,6 +26,7 @@ import argparse
 import json
 import math
 import os
+import shlex
 import signal
 import socket
 import subprocess
@@ -80,6 +85,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--json", type=Path, metavar="PATH", help="with --exit-after: write what happened as JSON")
     parser.add_argument("--no-viewer", action="store_true", help="run the router and workers only")
+    fabric.add_zenoh_arguments(parser)
 
 
 # -- the plan: which processes, with which arguments ------------------------------------------------
@@ -199,6 +205,7 @@ def run(args: argparse.Namespace) -> int:
     report_path = state_dir / f"viewer-report-{os.getpid()}.json"
 
     children: list[Child] = []
+    zenoh_flags = args.zenoh_settings.argv()  # every child that opens a session gets the same settings
     if args.connect:
         endpoint = args.connect
     else:
@@ -209,15 +216,16 @@ def run(args: argparse.Namespace) -> int:
             print(f"kites up: {fabric.DEFAULT_ENDPOINT} is taken, so the router listens on {endpoint} "
                   f"(connect to it with --connect {endpoint})", file=sys.stderr, flush=True)  # fmt: skip
         children.append(Child("router", _kites_command("router", "--listen", endpoint, "--state",
-                                                        str(state_dir / "router.msgpack")), "listening"))  # fmt: skip
+                                                        str(state_dir / "router.msgpack"), *zenoh_flags),
+                              "listening"))  # fmt: skip
     for name, site, copies in workers:
         argv = _kites_command("sim", "--connect", endpoint, "--scene", str(scene_path), "--name", name, "--site", site)
         argv += ["--kites", str(copies)] if copies is not None else ["--kites-of", site]  # copies: <name>-<i>
-        children.append(Child(name, argv, "ready"))
+        children.append(Child(name, [*argv, *zenoh_flags], "ready"))
     if not args.no_viewer:
         children.append(Child("viewer", _kites_command("viewer", "--connect", endpoint, "--host", args.host,
-                                                        "--port", str(args.port), "--report", str(report_path)),
-                              "http://"))  # fmt: skip
+                                                        "--port", str(args.port), "--report", str(report_path),
+                                                        *zenoh_flags), "http://"))  # fmt: skip
 
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
@@ -285,7 +293,7 @@ def _warm(stop: threading.Event) -> None:
 def _announce(children, endpoint, args, scene_path, workers) -> None:
     print("kites up: running", flush=True)
     for child in children:
-        print(f"  {child.name:<12} pid {child.proc.pid:<8} {' '.join(child.argv[3:])}", flush=True)
+        print(f"  {child.name:<12} pid {child.proc.pid:<8} {shlex.join(child.argv[3:])}", flush=True)
     print(f"  router endpoint {endpoint}; scene {scene_path}; {len(workers)} workers", flush=True)
     if not args.no_viewer:
         host = "127.0.0.1" if args.host in ("0.0.0.0", "") else args.host

@@ -97,6 +97,7 @@ def test_settings_given_to_a_child_are_the_same_settings_with_the_file_made_abso
 
 
 SCENE = str(rig.ROOT / "scenes" / "default.toml")
+STANDIN = [sys.executable, "-m", "bench.standin"]
 BAD = [  # (command line, how its one line of stderr starts); {tmp}: the test's directory
     ([*KITES, "router", "--cfg", "nocolon"], "kites router: error: argument --cfg: expected KEY:VALUE, e.g. "
      "transport/link/tx/queue/size/interactive_high:16, got 'nocolon'"),
@@ -107,6 +108,10 @@ BAD = [  # (command line, how its one line of stderr starts); {tmp}: the test's 
      f"kites sim: error: argument --cfg: {QUEUE}: zenoh refuses 'lots': expected array, "),
     ([*KITES, "viewer", "--cfg", "no/such/setting:1"],
      "kites viewer: error: argument --cfg: no/such/setting: zenoh refuses '1': unknown key"),
+    ([*KITES, "up", "--zenoh-config", "{tmp}/missing.json5"],
+     "kites up: error: argument --zenoh-config: {tmp}/missing.json5: no such file"),
+    ([*KITES, "netlab", "--cfg", f"{QUEUE}:"], "kites netlab: error: argument --cfg: expected KEY:VALUE"),
+    ([*STANDIN, "--kites", "1", "--cfg", "nocolon"], "python -m bench.standin: error: argument --cfg: expected"),
 ]  # fmt: skip
 
 

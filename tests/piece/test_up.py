@@ -15,6 +15,7 @@ from pathlib import Path
 
 from kite import codec, keys
 from tests import rig
+from tests.sim.workers import Watch
 
 KITES = [sys.executable, "-m", "piece.cli"]
 CHILD_LINE = re.compile(r"^\s+(\S+)\s+pid (\d+)\s")
@@ -23,13 +24,13 @@ CHILD_LINE = re.compile(r"^\s+(\S+)\s+pid (\d+)\s")
 class Up:
     """A running `kites up` whose output is collected line by line."""
 
-    def __init__(self, tmp_path: Path, *extra: str, listen: bool = True):
+    def __init__(self, tmp_path: Path, *extra: str, listen: bool = True, cwd: Path = rig.ROOT):
         """``listen=False`` leaves the router's endpoint to `kites up` (the default, or a free port if taken)."""
         self.endpoint = rig.endpoint_at(rig.free_port()) if listen else None
         self.state_dir = tmp_path / "state"
         argv = [*KITES, "up", *(["--listen", self.endpoint] if listen else []), "--port", str(rig.free_port()),
                 "--state-dir", str(self.state_dir), *extra]  # fmt: skip
-        self.proc = subprocess.Popen(argv, cwd=rig.ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        self.proc = subprocess.Popen(argv, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         self.lines: list[str] = []
         threading.Thread(target=self._read, daemon=True).start()
 
@@ -160,3 +161,42 @@ def test_up_says_when_the_default_endpoint_is_taken_and_which_one_the_router_use
             up.stop()
     finally:
         holder.close()
+
+
+def command_line(pid: int) -> list[str]:
+    return Path(f"/proc/{pid}/cmdline").read_bytes().decode().split("\0")[:-1]
+
+
+def given(words: list[str], *flags: str) -> bool:
+    """Whether ``flags`` stand in ``words`` one after the other."""
+    return any(words[i : i + len(flags)] == list(flags) for i in range(len(words)))
+
+
+def test_up_hands_its_cfg_to_the_workers_and_the_viewer(tmp_path, router):
+    # --connect names no router; only a --cfg that reached a child takes it to the test's router.
+    cfg = f'connect/endpoints:["{router.endpoint}"]'
+    up = Up(tmp_path, "--connect", rig.endpoint_at(rig.free_port()), "--kites", "1", "--workers", "1",
+            "--cfg", cfg, listen=False)  # fmt: skip
+    try:
+        up.wait_for("kites up: running")  # the viewer and the worker each opened a session
+        children = up.children()
+        assert set(children) == {"chicago", "viewer"}
+        assert all(given(command_line(pid), "--cfg", cfg) for pid in children.values())
+        with Watch(router.endpoint, "chicago") as watch:
+            watch.wait_frame("chicago-0")
+    finally:
+        assert up.stop() == 0, "\n".join(up.lines)
+
+
+def test_up_hands_its_zenoh_config_file_to_the_router_and_the_workers_wherever_they_run(tmp_path):
+    config = tmp_path / "zenoh.json5"
+    config.write_text("{ transport: { link: { tx: { queue: { size: { interactive_high: 16 } } } } } }\n")
+    # Named relative to up's own directory; the children run in the checkout, so only an absolute path reaches them.
+    up = Up(tmp_path, "--no-viewer", "--kites", "1", "--workers", "1", "--zenoh-config", config.name, cwd=tmp_path)
+    try:
+        up.wait_for("kites up: running")
+        children = up.children()
+        assert set(children) == {"router", "chicago"}
+        assert all(given(command_line(pid), "--zenoh-config", str(config)) for pid in children.values())
+    finally:
+        assert up.stop() == 0, "\n".join(up.lines)
