@@ -22,6 +22,10 @@ reachable, is there a Python, does it import the package, can it open a Zenoh se
 router; then the worker is started detached (setsid nohup) with its pid and log in
 ``~/.local/state/kites/spawn/`` there, and its ``ready`` line waited for. What was started is
 recorded in ``~/.local/state/kites/spawn.json`` here, for ``--logs`` and ``--stop``.
+
+Zenoh settings: every ``--cfg KEY:VALUE`` goes to the router check and to every worker. ``--zenoh-config FILE``
+is refused with one line: the file is on this host, the workers run on others, and what a configuration file
+holds is often of its host (certificates, interfaces); its settings can travel as ``--cfg``.
 """
 
 from __future__ import annotations
@@ -118,6 +122,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="FILE",
         help="the record of what was started (default ~/.local/state/kites/spawn.json)",
     )
+    fabric.add_zenoh_arguments(parser)
 
 
 # -- the hosts file ------------------------------------------------------------------------------------
@@ -218,19 +223,39 @@ def ssh(target: Host | Spawned, options: list[str], command: str, timeout: float
 
 def _last_line(done: subprocess.CompletedProcess) -> str:
     lines = (done.stderr or done.stdout).strip().splitlines()
-    return re.sub(r" at \S+\.rs:\d+\.?$", "", lines[-1]) if lines else f"exit status {done.returncode}"
+    return fabric.zenoh_reason(lines[-1]) if lines else f"exit status {done.returncode}"
 
 
+# Run there as `python -c ROUTER_CHECK ENDPOINT [--cfg KEY:VALUE ...]`: the host's own zenoh checks the settings
+# (exit status 2, argparse's) and then opens a session with them, as the worker will.
 ROUTER_CHECK = (
-    "import sys; import fabric\n"
+    "import argparse, sys; import fabric\n"
+    "parser = argparse.ArgumentParser(prog='kites spawn check')\n"
+    "parser.add_argument('endpoint')\n"
+    "fabric.add_zenoh_arguments(parser)\n"
+    "args = parser.parse_args()\n"
     "try:\n"
-    "    fabric.open_session('client', connect=[sys.argv[1]], connect_timeout_ms={ms}).close()\n"
+    "    fabric.open_session('client', args.endpoint, connect_timeout_ms={ms}, settings=args.zenoh_settings).close()\n"
     "except Exception as e:\n"
-    "    sys.exit(f'cannot open a Zenoh session on {{sys.argv[1]}}: {{e}}')\n"
+    "    sys.exit(f'cannot open a Zenoh session on {{args.endpoint}}: {{e}}')\n"
 )
 
 
-def start(host: Host, endpoint: str, options: list[str], ready_timeout: float) -> Spawned:
+def worker_command(host: Host, endpoint: str, zenoh_settings: fabric.Settings = fabric.NO_SETTINGS) -> list[str]:
+    """The `kites sim` command line a host runs: its worker, on ``endpoint``, with the --cfg settings."""
+    sim = [host.python, "-m", "piece.cli", "sim", "--connect", endpoint, "--scene", host.scene,
+           "--name", host.name, "--site", host.site]  # fmt: skip
+    sim += ["--kites", str(host.kites)] if host.kites is not None else ["--kites-of", host.site]
+    return sim + zenoh_settings.argv()
+
+
+def start(
+    host: Host,
+    endpoint: str,
+    options: list[str],
+    ready_timeout: float,
+    zenoh_settings: fabric.Settings = fabric.NO_SETTINGS,
+) -> Spawned:
     """Probe ``host``, check the router from there, start its worker and wait for ready."""
     py = shlex.quote(host.python)
     done = ssh(host, options, f"{py} -c 'import sys; print(sys.version)'")
@@ -239,13 +264,13 @@ def start(host: Host, endpoint: str, options: list[str], ready_timeout: float) -
     done = ssh(host, options, f"{py} -c 'import kite, sim, piece'")
     if done.returncode != 0:
         raise SpawnError(f"{host.host}: no package: {host.python} cannot import kite, sim, piece: {_last_line(done)}")
-    check = ROUTER_CHECK.format(ms=ROUTER_TIMEOUT_MS)
-    done = ssh(host, options, f"{py} -c {shlex.quote(check)} {shlex.quote(endpoint)}")
+    check = [ROUTER_CHECK.format(ms=ROUTER_TIMEOUT_MS), endpoint, *zenoh_settings.argv()]
+    done = ssh(host, options, f"{py} -c {shlex.join(check)}")
+    if done.returncode == 2:
+        raise SpawnError(f"{host.host}: Zenoh settings refused there: {_last_line(done)}")
     if done.returncode != 0:
         raise SpawnError(f"{host.host}: router unreachable from there: {_last_line(done)}")
-    sim = [host.python, "-m", "piece.cli", "sim", "--connect", endpoint, "--scene", host.scene,
-           "--name", host.name, "--site", host.site]  # fmt: skip
-    sim += ["--kites", str(host.kites)] if host.kites is not None else ["--kites-of", host.site]
+    sim = worker_command(host, endpoint, zenoh_settings)
     log, pid = f"{REMOTE_DIR}/{host.name}.log", f"{REMOTE_DIR}/{host.name}.pid"
     # No job control in a non-interactive shell: the background job is not a group leader, so
     # setsid calls setsid() and execs nohup, which execs Python: $! is the worker's pid.
@@ -368,6 +393,11 @@ def run(args: argparse.Namespace) -> int:
     if not args.hosts:
         print("kites spawn: --hosts HOSTS.toml is needed (or --stop, --logs)", file=sys.stderr)
         return 2
+    if args.zenoh_settings.file:
+        print(f"kites spawn: --zenoh-config: {args.zenoh_settings.file} is a file on this host and the workers run "
+              "on others: pass its settings as --cfg KEY:VALUE (each goes to every worker)",
+              file=sys.stderr)  # fmt: skip
+        return 2
     try:
         hosts = load_hosts(args.hosts)
     except HostsError as error:
@@ -382,7 +412,7 @@ def run(args: argparse.Namespace) -> int:
             if running:
                 raise SpawnError(f"{host.host}: {host.name} already spawned (pid {running[0].pid}); "
                                  "kites spawn --stop first")  # fmt: skip
-            s = start(host, args.connect, options, args.ready_timeout)
+            s = start(host, args.connect, options, args.ready_timeout, args.zenoh_settings)
         except SpawnError as error:
             failed += 1
             print(f"kites spawn: {error}", file=sys.stderr, flush=True)

@@ -112,6 +112,7 @@ BAD = [  # (command line, how its one line of stderr starts); {tmp}: the test's 
      "kites up: error: argument --zenoh-config: {tmp}/missing.json5: no such file"),
     ([*KITES, "netlab", "--cfg", f"{QUEUE}:"], "kites netlab: error: argument --cfg: expected KEY:VALUE"),
     ([*STANDIN, "--kites", "1", "--cfg", "nocolon"], "python -m bench.standin: error: argument --cfg: expected"),
+    ([*KITES, "spawn", "--cfg", ":16"], "kites spawn: error: argument --cfg: expected KEY:VALUE"),
 ]  # fmt: skip
 
 

@@ -144,6 +144,28 @@ def test_spawned_workers_stream_frames_to_the_router_and_stop_ends_them(sshd, tm
         stop(router.proc)
 
 
+def test_spawned_workers_take_the_cfg_settings_and_reach_the_router_through_them(sshd, tmp_path):
+    port, key = sshd
+    router = start_router(tmp_path)
+    cfg = f'connect/endpoints:["{router.endpoint}"]'
+    try:
+        with client(router.endpoint) as session:
+            frames = []
+            sub = session.declare_subscriber(keys.frames_of("tokyo"), lambda s: frames.append(s))
+            # --connect names no router: the check there and the worker reach one only through the --cfg.
+            done = _spawn(tmp_path, "--hosts", str(_hosts(tmp_path, _host(port, key))),
+                          "--connect", f"tcp/127.0.0.1:{free_port()}", "--cfg", cfg)  # fmt: skip
+            assert done.returncode == 0, done.stdout + done.stderr
+            (record,) = json.loads((tmp_path / "spawn.json").read_text())
+            words = Path(f"/proc/{record['pid']}/cmdline").read_bytes().decode().split("\0")
+            assert words[words.index("--cfg") + 1] == cfg
+            wait_until(lambda: frames, 30)
+            assert _spawn(tmp_path, "--stop").returncode == 0
+            sub.undeclare()
+    finally:
+        stop(router.proc)
+
+
 def _python_without_package() -> str:
     python = shutil.which("python3", path="/usr/bin:/bin")
     if python is None or subprocess.run([python, "-c", "import kite"], capture_output=True, cwd="/").returncode == 0:
@@ -190,3 +212,14 @@ def test_a_bad_hosts_file_is_one_line_naming_the_key(tmp_path):
     assert done.stderr.strip() == f"kites spawn: {path}: hosts[0].kites: must be an integer 1 to 10000, got 0"
     path.write_text('[[hosts]]\nhost = "h"\nflavour = 1\n')
     assert "hosts[0].flavour: unknown key; allowed: " in _spawn(tmp_path, "--hosts", str(path)).stderr
+
+
+def test_a_zenoh_config_file_is_refused_in_one_line_before_any_host_is_tried(tmp_path):
+    config = tmp_path / "zenoh.json5"
+    config.write_text("{ scouting: { multicast: { enabled: false } } }\n")
+    hosts = _hosts(tmp_path, '[[hosts]]\nhost = "h"\nuser = "u"\npython = "p"\nsite = "S"\nscene = "s"\n')
+    done = _spawn(tmp_path, "--hosts", str(hosts), "--zenoh-config", str(config))
+    assert done.returncode == 2
+    assert done.stderr == (f"kites spawn: --zenoh-config: {config} is a file on this host and the workers run "
+                           "on others: pass its settings as --cfg KEY:VALUE (each goes to every worker)\n")  # fmt: skip
+    assert done.stdout == "" and not (tmp_path / "spawn.json").exists()
