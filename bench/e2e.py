@@ -251,12 +251,10 @@ def try_kites(kites: int, plan: Plan, folder: Path, progress, browser: bool = Fa
             proc.wait(10.0)
         progress.remove_task(task)
     ended = json.loads(report.read_text()) if report.exists() else {}
-    return _row(kites, window, counts0, counts1, wall, ended, out.read_text())
+    return _row(kites, window, counts0, counts1, wall, ended)
 
 
-def _row(
-    kites: int, window: dict[str, list[codec.Status]], counts0, counts1, wall: float, ended: dict, log: str
-) -> dict:
+def _row(kites: int, window: dict[str, list[codec.Status]], counts0, counts1, wall: float, ended: dict) -> dict:
     factors = {name: [s.realtime_factor for s in seen] for name, seen in window.items()}
     behind = {name: sum(bool(s.behind) for s in seen) for name, seen in window.items()}
     sent = {name: seen[-1].frames_sent - seen[0].frames_sent if len(seen) >= 2 else 0
@@ -265,8 +263,7 @@ def _row(
     per_kite = sum(sent.values()) / max(sum(len(s[-1].kites) * spans[n] for n, s in window.items() if s), 1e-9)
     realtime = min((float(np.mean(f)) if f else 0.0) for f in factors.values())
     viewer_fps = (counts1[1] - counts0[1]) / wall
-    ticks = next((float(line.split(" ticks/s")[0].rsplit(" ", 1)[1]) for line in log.splitlines()
-                  if "kites viewer: stopping after" in line), None)  # fmt: skip
+    ticks = ended.get("viewer_ticks_per_s")  # the viewer's own report, through kites up --json
     seen_by_viewer = ended.get("kites_seen_by_viewer")
     row = {
         "kites": kites,

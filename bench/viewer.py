@@ -14,7 +14,7 @@ with playwright instead and counts the websocket frames it receives):
 - ``end_to_end``, **the whole viewer**: real processes on loopback, a `kites router`, a
   stand-in publishing N kites at 60 fps (``bench.standin`` in replay mode) and `kites
   viewer`; its CPU time (all threads: zenoh's, the render loop's decoding and drawing,
-  viser's) is read from /proc. Its own line at exit adds how often it drew and what
+  viser's) is read from /proc. Its ``--report`` at exit adds how often it drew and what
   decoding and drawing cost (``decode_fraction``, ``draw_fraction``, of a core).
 
     kites bench viewer [--quick] [--json PATH] [--browser] [--sizes N ...]
@@ -42,7 +42,6 @@ from viewer.page import CHROMIUM, CHROMIUM_ARGS
 
 SIZES = (12, 100, 500)
 FPS = 60.0
-STOP_LINE = re.compile(r"([\d.]+) ticks/s, (\d+) frames decoded, decode ([\d.]+)% and draw ([\d.]+)% of a core")
 
 
 def cpu_seconds(pid: int) -> float:
@@ -191,7 +190,8 @@ def measure(kites: int, seconds: float, warmup: float, browser: bool, folder: Pa
         procs.append(standin)
         _wait_line(folder / f"standin-{kites}.out", "kites of", standin, 120)
         viewer = _spawn([python, "-m", "piece.cli", "viewer", "--connect", endpoint, "--port", str(fabric.free_port()),
-                         "--viewer-id", "bench"], folder / f"viewer-{kites}.out")  # fmt: skip
+                         "--viewer-id", "bench", "--report", str(folder / f"viewer-{kites}.json")],
+                        folder / f"viewer-{kites}.out")  # fmt: skip
         procs.append(viewer)
         url = _wait_line(folder / f"viewer-{kites}.out", r"viewer: (http://\S+)", viewer, 60).group(1)
         client = Browser(url) if browser else Probe(url)
@@ -201,15 +201,18 @@ def measure(kites: int, seconds: float, warmup: float, browser: bool, folder: Pa
             time.sleep(seconds)
             cpu1, bytes1, t1 = cpu_seconds(viewer.pid), client.bytes, time.monotonic()
         _stop([viewer])
-        stats = STOP_LINE.search((folder / f"viewer-{kites}.err").read_text())
+        report_path = folder / f"viewer-{kites}.json"
+        report = json.loads(report_path.read_text()) if report_path.exists() else None
     finally:
         _stop(list(reversed(procs)))
     wall = t1 - t0
     row = {"kites": kites, "clients": 1, "server_cpu_fraction": (cpu1 - cpu0) / wall,
            "bytes_per_s": (bytes1 - bytes0) / wall, "client": "chromium" if browser else "probe"}  # fmt: skip
-    if stats:
-        row.update(draw_hz=float(stats.group(1)), decode_fraction=float(stats.group(3)) / 100,
-                   draw_fraction=float(stats.group(4)) / 100)  # fmt: skip
+    if report:  # the viewer's own account (``--report``), over its whole run
+        row.update(draw_hz=report["ticks_per_s"], decode_fraction=report["decode_fraction"],
+                   draw_fraction=report["draw_fraction"])  # fmt: skip
+        if report.get("status"):
+            row["scene_updates_hz"] = report["status"]["draws"] / max(report["seconds"], 1e-9)
     return row
 
 

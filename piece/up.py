@@ -17,7 +17,7 @@ opens a session: the router, the workers and the viewer. Where the router listen
 ``up``'s own ``--listen``/``--connect``: a ``--cfg`` that moves endpoints moves them for every child alike.
 
 ``--exit-after SECONDS --json PATH`` runs unattended for SECONDS once every part is up, stops cleanly and writes
-``{"workers", "kites_seen_by_viewer", "frames_received", "errors"}`` (CI's smoke test).
+``{"workers", "kites_seen_by_viewer", "frames_received", "viewer_ticks_per_s", "errors"}`` (CI's smoke test).
 """
 
 from __future__ import annotations
@@ -338,14 +338,16 @@ def _finish(children, previous, errors, args, report_path: Path, workers) -> Non
         signal.signal(sig, handler)
     print("kites up: stopped", flush=True)
     if args.json:
-        seen, frames = 0, 0
+        seen, frames, ticks = 0, 0, None
         try:
             report = json.loads(report_path.read_text())
             seen, frames = len(report["kites_seen"]), int(report["frames_received"])
+            ticks = float(report["ticks_per_s"])
         except (OSError, ValueError, KeyError, TypeError) as e:
             if not args.no_viewer:
                 errors.append(f"no viewer report at {report_path}: {e}")
-        out = {"workers": len(workers), "kites_seen_by_viewer": seen, "frames_received": frames, "errors": errors}
+        out = {"workers": len(workers), "kites_seen_by_viewer": seen, "frames_received": frames,
+               "viewer_ticks_per_s": ticks, "errors": errors}  # fmt: skip
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(out, indent=2))
     report_path.unlink(missing_ok=True)

@@ -57,6 +57,7 @@ def test_one_try_of_the_whole_piece_reports_the_workers_and_the_client(tmp_path)
     assert row["kites_unseen"] == 0  # the client's camera counts and sees them all: nothing skipped
     assert row["sim_realtime_factor"] > 0.5 and row["worker_frames_per_kite_s"] > 30
     assert row["viewer_fps"] > 10 and row["client_bytes_per_s"] > 0
+    assert row["viewer_ticks_per_s"] > 10  # from the viewer's --report, through kites up --json
     assert row["passed"] == (result["kites"] == 4)
 
 

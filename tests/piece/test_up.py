@@ -77,6 +77,7 @@ def test_up_flies_igrid2002_unattended_and_reports_what_the_viewer_saw(tmp_path)
     assert result["kites_seen_by_viewer"] == 12
     assert result["frames_received"] > 12 * 60 * 5  # at least five seconds' worth of 60 fps
     assert result["errors"] == []
+    assert 10 < result["viewer_ticks_per_s"] <= 61  # the viewer's own account of its render loop (60 Hz)
     children = up.children()
     assert set(children) == {"router", "chicago", "vancouver", "tokyo", "virginia", "viewer"}
     assert not [name for name, pid in children.items() if alive(pid)]
