@@ -52,7 +52,7 @@ from bench.release import fmt
 from bench.viewer import _spawn, _stop, _wait_line, cpu_seconds
 from kite import codec, keys
 from kite.scene import load_scene
-from sim.worker import STATUS_PERIOD
+from sim.status import STATUS_PERIOD
 
 ROOT = Path(__file__).resolve().parents[1]
 WIND_SCENE = ROOT / "scenes" / "default.toml"

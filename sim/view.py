@@ -1,12 +1,12 @@
 """What the displays can see: the live clients' tracked cameras, and which kites fall in their views.
 
-A worker lowers the frame rate of kites that no camera sees (``sim.worker``, "Skipping");
+A worker lowers the frame rate of kites that no camera sees (``sim.frames``, "Skipping");
 this module decides what is seen. ``Views`` keeps the last pose of every display client
 (``kites/display/<client>/camera``) and which clients are alive (liveliness
 ``kites/alive/display/<client>``). Only a live client's camera counts, so a browser that
 closes (its token goes) stops hiding kites at once; with no live camera, everything is seen,
 so a plain subscriber or a viewer that publishes no camera gets every moving kite at the full
-rate (kites at rest are slowed all the same: that is ``sim.worker``'s, not a view's).
+rate (kites at rest are slowed all the same: ``sim.frames`` decides that, not a view).
 
     views = Views()
     views.camera("v1-0", codec.decode_camera(payload))

@@ -75,7 +75,7 @@ def test_a_compiling_worker_says_so_every_few_seconds(monkeypatch):
     out = io.StringIO()
     w = sim_worker.Worker(scene, "w1", out=out)
     monkeypatch.setattr(sim_worker, "WARM_UP_NOTE", 0.1)
-    flock = w.batches[0].flock
+    flock = w.fleet.batches[0].flock
     real_step = flock.step
 
     def slow_step(n: int = 1) -> int:  # a compile that lasts half a second

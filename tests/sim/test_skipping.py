@@ -20,10 +20,10 @@ import pytest
 from bench.e2e import Client
 from kite import codec, keys
 from piece.cli import main
+from sim.frames import REST_FPS, REST_SPEED, UNSEEN_FPS
 from sim.view import look_at_wxyz
-from sim.worker import REST_FPS, REST_SPEED, UNSEEN_FPS
 from tests import rig
-from tests.sim.workers import Watch, start_worker
+from tests.sim.workers import CALM, Watch, start_worker
 
 FPS = 60.0
 SEEN = ("seen-1", "seen-2")
@@ -138,24 +138,6 @@ def test_a_malformed_camera_is_rejected_and_counted(pairs):
 
     status = watch.wait_status(counted)
     assert status.cameras == () and status.kites_unseen == 0
-
-
-CALM = """[scene]
-name = "calm"
-dt = 0.0005
-
-[wind]
-velocity = [0.0, 0.0, 0.0]
-
-[kite]  # every point pinned: at rest until its head is moved
-rows = 2
-cols = 3
-pinned = [[0, 0], [0, 1], [0, 2], [1, 0], [1, 1], [1, 2]]
-
-[[kites]]
-name = "calm-1"
-head = [0.0, 60.0, 2.5]
-"""
 
 
 def test_a_kite_at_rest_slows_down_and_a_moving_one_does_not(pairs, tmp_path):

@@ -1,4 +1,5 @@
-"""`kites sim` workers as real processes for tests: start one, wait until it flies, watch what it sends.
+"""`kites sim` workers for tests: as real processes (start one, wait until it flies, watch what it
+sends), and as a ``Worker`` that never opens a session, for tests of its pieces (``idle_worker``).
 
 Every wait is bounded. A worker's stdout and stderr go to files in the test's tmp_path, and
 its ``ready`` line is what ``start_worker`` waits for (printed once it flies: kernels
@@ -16,12 +17,52 @@ from typing import NamedTuple
 import zenoh
 
 from kite import codec, keys
+from kite.scene import parse_scene
 from tests import rig
 
 WORKER_COMMAND = (sys.executable, "-m", "piece.cli", "sim")
 DEFAULT_SCENE = rig.ROOT / "scenes" / "default.toml"
 READY = ": ready, flying "
 START_TIMEOUT = 90.0  # s: the first run on a fresh machine compiles the numba kernels (10 to 15 s)
+
+# Two small kites of two specs: two flocks, quick to build.
+TWO_FLOCKS = """[kite]
+rows = 2
+cols = 3
+
+[[kites]]
+name = "a"
+head = [0.0, 0.0, 3.0]
+
+[[kites]]
+name = "b"
+head = [0.0, 2.0, 3.0]
+rows = 3
+"""
+
+CALM = """[scene]
+name = "calm"
+dt = 0.0005
+
+[wind]
+velocity = [0.0, 0.0, 0.0]
+
+[kite]  # every point pinned: at rest until its head is moved
+rows = 2
+cols = 3
+pinned = [[0, 0], [0, 1], [0, 2], [1, 0], [1, 1], [1, 2]]
+
+[[kites]]
+name = "calm-1"
+head = [0.0, 60.0, 2.5]
+"""
+
+
+def idle_worker(scene: str = TWO_FLOCKS, **options):
+    """A ``sim.worker.Worker`` on the scene file text ``scene`` that never opens a session: its pieces, by hand."""
+    from sim.worker import Worker  # here: the process tests need not import the physics
+
+    return Worker(parse_scene(scene, "idle.toml"), "w1", **options)
 
 
 class WorkerProcess(NamedTuple):

@@ -1,0 +1,153 @@
+"""Every kite's frames: which are due this display frame, encoded (``kite.codec``) and put on the
+kite's own publisher (``kites/sim/<worker>/<kite>/frame``). Runs on the loop thread, after the steps.
+
+    frames = Frames("w1", fps=60, encoding="dpcm8", segments=1, unseen_fps=4, rest_fps=10, views=Views())
+    frames.declare(session, "kite-1")
+    frames.publish(fleet)   # each kite whose own period has passed
+
+- **Frames** are published best effort with congestion control DROP (a stale frame is worth
+  nothing), at priority INTERACTIVE_HIGH: above bulk data (status, stored values at DATA),
+  below REAL_TIME, which stays free for the commands a person is waiting on (a grab). Not
+  express: measured on loopback through a router, express did not lower the latency
+  (median 0.12 to 0.2 ms either way) but made each put cost 60 us in the loop instead of
+  2 us, which 100 kites would feel. A frame carries what drawing needs (positions, 1 mm
+  dpcm8; sequence number; sim and send times) and the ``time`` of the wind it was computed in
+  (``Fleet.wind_time``: the wind applied before the frame's steps), so a client can tell which
+  frames follow a wind change.
+- **Skipping what no one sees.** The physics steps every kite at the full rate, always; only
+  frames are left out. The worker keeps every display client's tracked camera
+  (``kites/display/<client>/camera``, counted while the client's liveliness token is up:
+  ``sim.view.Views``) and, each frame, tests every kite's bounding sphere against their
+  views. A kite no camera sees goes out at ``unseen_fps`` (4 by default: not frozen when a
+  camera swings back, at 1/15 of the bytes), a kite at rest (no point moved faster than
+  ``REST_SPEED`` over the last frame: it moves under 1 mm, the frame's quantum, between two
+  frames at ``rest_fps``) at ``rest_fps`` (10), the slower of the two when both hold; every other
+  kite at ``fps``. A kite is sent when its own frame period has passed since its last
+  frame, so one that comes into view goes out in the very next frame. With no live camera
+  every kite is seen: a plain subscriber or a viewer without cameras gets every moving kite at
+  the full rate, and kites at rest at ``rest_fps`` (what they lose is under a frame's quantum).
+  Sequence numbers count frames sent, so a skipped frame is not a loss.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import zenoh
+
+from kite import codec, keys
+from sim.fleet import Batch, Fleet
+from sim.view import Views, sweep
+
+FRAME_PRIORITY = zenoh.Priority.INTERACTIVE_HIGH
+UNSEEN_FPS = 4.0  # frames/s of a kite no display sees
+REST_FPS = 10.0  # frames/s of a kite at rest
+REST_SPEED = 0.01  # m/s: a kite whose points are all slower is at rest (< 1 mm between frames at REST_FPS)
+
+
+class Frames:
+    """The frames of a worker's kites; see the module docstring. Rates in frames/s, at most ``fps``."""
+
+    def __init__(
+        self, worker: str, fps: float, encoding: str, segments: int, unseen_fps: float, rest_fps: float, views: Views
+    ):
+        self.worker = worker
+        self.fps = fps
+        self.period = 1.0 / fps  # s: one display frame
+        self.unseen_fps, self.rest_fps = min(unseen_fps, fps), min(rest_fps, fps)
+        self.encoding = encoding
+        self.segments = segments  # frames go out as this many segments (fewer for a kite under 3 columns each)
+        self.views = views
+        self.publishers: dict[str, zenoh.Publisher] = {}  # per kite, while the worker is on a session
+        self.sent = 0  # kite frames sent (a segmented frame counts once)
+        self.skipped = 0  # kite frames left out: unseen or at rest
+        self.unseen = 0  # kites, at the last frame
+        self.at_rest = 0
+        self._seq: dict[str, int] = {}  # per kite name; survives a remove and re-add
+        self._sent_at: dict[str, float] = {}  # kite -> sim time of its last frame
+
+    @property
+    def rates(self) -> codec.FrameRates:
+        return codec.FrameRates(self.fps, self.unseen_fps, self.rest_fps)
+
+    # -- publishers ---------------------------------------------------------------------------
+
+    def declare(self, session: zenoh.Session, kite: str) -> None:
+        self.publishers[kite] = session.declare_publisher(
+            keys.frame(self.worker, kite),
+            congestion_control=zenoh.CongestionControl.DROP,
+            priority=FRAME_PRIORITY,
+            express=False,  # see "Frames" in the module docstring
+            reliability=zenoh.Reliability.BEST_EFFORT,
+        )
+
+    def forget(self, kite: str) -> None:
+        """``kite`` stopped flying: its publisher goes; its sequence number is kept for a re-add."""
+        self._sent_at.pop(kite, None)
+        publisher = self.publishers.pop(kite, None)
+        if publisher is not None:
+            publisher.undeclare()
+
+    def undeclare(self) -> None:
+        """Every publisher, before the session closes."""
+        for publisher in self.publishers.values():
+            publisher.undeclare()
+        self.publishers.clear()
+
+    # -- each frame ---------------------------------------------------------------------------
+
+    def periods(self, batch: Batch) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(periods (K,) s between frames, unseen (K,) bool, at rest (K,) bool) of ``batch``'s kites now.
+
+        At rest: no point moved faster than ``REST_SPEED`` over the last frame (by its
+        positions, so a grabbed kite whose pinned points jump between frames is moving)."""
+        planes = batch.flock.x.transpose(0, 2, 1)  # (K, 3, N): the flock's own layout, no copy
+        k, cameras = len(planes), self.views.any
+        moved2, centres, radii = np.empty(k), np.empty((k, 3)), np.empty(k)
+        if batch.previous is not None and batch.previous.shape == planes.shape:
+            sweep(planes, batch.previous, moved2, centres, radii, cameras)
+            at_rest = moved2 < (REST_SPEED * self.period) ** 2
+        else:  # the first frame, or kites came or went: moving until the next frame says otherwise
+            batch.previous = planes.copy()
+            sweep(planes, batch.previous, moved2, centres, radii, cameras)
+            at_rest = np.zeros(k, bool)
+        unseen = ~self.views.visible(centres, radii) if cameras else np.zeros(k, bool)
+        periods = np.full(k, self.period)
+        periods[at_rest] = 1.0 / self.rest_fps
+        periods[unseen] = np.maximum(periods[unseen], 1.0 / self.unseen_fps)
+        return periods, unseen, at_rest
+
+    def publish(self, fleet: Fleet) -> None:
+        """Put the frame of every kite of ``fleet`` whose own period has passed, at its sim time."""
+        now = time.time()
+        sim_time, wind_time = fleet.sim_time, fleet.wind_time
+        seqs, sent_at, publishers = self._seq, self._sent_at, self.publishers
+        unseen_total = at_rest_total = sent = skipped = 0
+        for batch in fleet.batches:
+            flock, spec = batch.flock, batch.flock.spec
+            x = flock.x
+            periods, unseen, at_rest = self.periods(batch)
+            unseen_total += int(unseen.sum())
+            at_rest_total += int(at_rest.sum())
+            due = sim_time - periods + self.period / 2  # sent at or before this: due now
+            for k, name in enumerate(batch.names):
+                if sent_at.get(name, -np.inf) > due[k]:
+                    skipped += 1
+                    continue
+                sent_at[name] = sim_time
+                seq = seqs.get(name, 0)
+                if self.segments > 1:
+                    for payload in codec.encode_frame_segments(self.worker, name, seq, flock.time, now, spec.rows,
+                                                               spec.cols, x[k], min(self.segments, spec.cols // 3),
+                                                               self.encoding, wind_time=wind_time):  # fmt: skip
+                        publishers[name].put(payload)
+                else:
+                    payload = codec.encode_frame(self.worker, name, seq, flock.time, now, spec.rows, spec.cols, x[k],
+                                                 self.encoding, wind_time=wind_time)  # fmt: skip
+                    publishers[name].put(payload)
+                seqs[name] = seq + 1
+                sent += 1
+        self.sent += sent
+        self.skipped += skipped
+        self.unseen, self.at_rest = unseen_total, at_rest_total
