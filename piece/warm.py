@@ -40,7 +40,7 @@ def warm(dtypes=("float32",), say=print) -> float:
         say(f"the physics kernels ({dtype}: {', '.join(ran)}) in {time.monotonic() - t0:.0f} s")
     t0 = time.monotonic()
     x = np.zeros((2, 3, 6), np.float32)
-    sweep(x, x.copy(), np.empty(2), np.empty((2, 3)), np.empty(2), True)  # the worker's types (sim.worker)
+    sweep(x, x.copy(), np.empty(2), np.empty((2, 3)), np.empty(2), True)  # the worker's types (sim.frames)
     frame = codec.encode_frame("warm", "warm", 0, 0.0, 0.0, 2, 3, np.zeros((6, 3)))
     codec.decode_frame(frame)
     say(f"the frame codec and the worker's view pass in {time.monotonic() - t0:.0f} s")
