@@ -54,29 +54,18 @@ class Window:
         self.lag_max = max(self.lag_max, lag)
 
 
+@dataclass(frozen=True, kw_only=True)
 class Report:
     """Builds a worker's status from the pieces that know each field."""
 
-    def __init__(
-        self,
-        *,
-        worker: str,
-        site: str,
-        integrator: str,
-        fleet: Fleet,
-        frames: Frames,
-        winds: WindFeed,
-        router: Router,
-        rejections: Rejections,
-    ):
-        self.worker = worker
-        self.site = site
-        self.integrator = integrator
-        self.fleet = fleet
-        self.frames = frames
-        self.winds = winds
-        self.router = router
-        self.rejections = rejections
+    worker: str
+    site: str
+    integrator: str
+    fleet: Fleet
+    frames: Frames
+    winds: WindFeed
+    router: Router
+    rejections: Rejections
 
     def status(self, w: Window, clock: FrameClock, now: float) -> codec.Status:
         """The status at ``now`` (perf_counter s) over window ``w``."""
