@@ -1,6 +1,6 @@
 """A worker's Zenoh session: opening it, what the worker declares on it, and whether a router is there.
 
-    session = open_client("tcp/127.0.0.1:7447", settings, stop)   # None once ``stop`` is set
+    session = open_client(client_config("tcp/127.0.0.1:7447", settings), stop)   # None once stopped
     link = Link(session, "w1")       # command subscribers, the control queryable, the status publisher
     link.announce()                  # the liveliness token, once the worker flies
     for sample in drain(link.anchors): ...
@@ -41,11 +41,15 @@ COMMAND_QUEUE = 256  # samples per subscriber between two frames; older ones are
 CONTROL_QUEUE = 64
 
 
-def open_client(connect: str | None, settings: fabric.Settings, stop: threading.Event) -> zenoh.Session | None:
-    """A client session on the router at ``connect`` (None: where ``settings`` say, else
-    ``fabric.DEFAULT_ENDPOINT``), retried every ``OPEN_RETRY`` s and never given up; None once
-    ``stop`` is set. The first failure is logged once, naming the endpoints really tried."""
-    conf = fabric.config("client", connect, connect_timeout_ms=OPEN_TIMEOUT_MS, settings=settings)
+def client_config(connect: str | None, settings: fabric.Settings) -> zenoh.Config:
+    """The worker's session configuration: the router at ``connect`` (None: where ``settings``
+    say, else ``fabric.DEFAULT_ENDPOINT``), each attempt waiting ``OPEN_TIMEOUT_MS``."""
+    return fabric.config("client", connect, connect_timeout_ms=OPEN_TIMEOUT_MS, settings=settings)
+
+
+def open_client(conf: zenoh.Config, stop: threading.Event) -> zenoh.Session | None:
+    """A client session on ``conf`` (``client_config``), retried every ``OPEN_RETRY`` s and never
+    given up; None once ``stop`` is set. The first failure is logged once, naming the endpoints."""
     where = ", ".join(fabric.endpoints(conf, "connect"))
 
     def on_wait(error: zenoh.ZError) -> None:

@@ -75,7 +75,7 @@ from sim.entries import SceneEntries
 from sim.fleet import Fleet
 from sim.frames import REST_FPS, UNSEEN_FPS, Frames
 from sim.heartbeat import Heartbeat
-from sim.link import Link, Router, drain, open_client
+from sim.link import Link, Router, client_config, drain, open_client
 from sim.status import STATUS_PERIOD, Report, Window
 from sim.view import Views
 from sim.wind import WindFeed
@@ -113,8 +113,6 @@ class Worker:
             raise ValueError(f"encoding: must be one of {', '.join(codec.ENCODINGS)}, got {encoding!r}")
         self.scene = scene
         self.site = site
-        self.connect = connect
-        self.zenoh_settings = zenoh_settings
         self.fps = float(fps or scene.fps)
         if not 0 < self.fps <= 1000:
             raise ValueError(f"fps: must be a number of frames/s in (0, 1000], got {fps!r}")
@@ -132,8 +130,9 @@ class Worker:
         self.frames = Frames(self.name, self.fps, encoding, segments, float(unseen_fps), float(rest_fps), self.views)
         self.winds = WindFeed(self.fleet, self._guarded)
         self.entries = SceneEntries(self.name, self.fleet)
-        where = fabric.endpoints(fabric.config("client", connect, settings=zenoh_settings), "connect")
-        self.router = Router(self.name, ", ".join(where))  # for its log lines
+        self._conf = client_config(connect, zenoh_settings)
+        self.where = ", ".join(fabric.endpoints(self._conf, "connect"))  # the endpoints it tries, for its lines
+        self.router = Router(self.name, self.where)
         self.control = Control(
             self.name, scene, self.kite_defaults, self.fleet, self.rejections, self._fly_kite, self.remove_kite
         )
@@ -171,7 +170,7 @@ class Worker:
     def run(self, stop: threading.Event) -> None:
         """Fly until ``stop`` is set; the session is closed when this returns."""
         self.warm_up()
-        session = open_client(self.connect, self.zenoh_settings, stop)
+        session = open_client(self._conf, stop)
         if session is None:
             return
         with session, self.control:  # the control queries still waiting are answered before the session closes
@@ -197,7 +196,7 @@ class Worker:
                 )
                 print(
                     f"kites sim {self.name}: ready, flying {len(self.fleet.kites)} kites ({kinds}) at {self.fps:g} "
-                    f"fps via {self.connect}, wind {list(self.fleet.wind)} m/s",
+                    f"fps via {self.where}, wind {list(self.fleet.wind)} m/s",
                     file=self.out,
                     flush=True,
                 )

@@ -22,6 +22,7 @@ def test_a_worker_reaches_the_router_its_cfg_names_and_waits_for_it(tmp_path):
         assert worker.proc.poll() is None, worker.output()
         router = rig.start_router(tmp_path, port=port)
         wait_ready(worker)
+        assert f"fps via {endpoint}, wind" in worker.out.read_text(), worker.output()  # where it is, not --connect
         with Watch(endpoint, "w-cfg") as watch:
             watch.wait_frame("cfg-kite")
         time.sleep(0.2)
