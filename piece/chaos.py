@@ -322,6 +322,12 @@ class Chromium:
         page.wait_for_selector(CONNECTED)
         if until(lambda: set(live.seen.displays) - before, 60.0) is None:
             raise RuntimeError("the viewer published no liveliness token for the page within 60 s")
+        # ... and has drawn the piece: its HUD counts every kite, and three animation frames went by
+        # after (each waits for the frame before it). The first frames compile the scene's shaders: in
+        # a software-rendered page on a loaded machine one such frame took 18 s, and a fault made
+        # meanwhile measured the page's start, not the fault (its script stalls for all of it).
+        page.wait_for_function(f"() => document.body.innerText.includes('{live.kites} kites in')")
+        page.wait_for_function("() => (window.kitesFrames = (window.kitesFrames || 0) + 1) >= 3", polling="raf")
         return page, sorted(set(live.seen.displays) - before)[0]
 
 

@@ -1,18 +1,24 @@
-"""The page a browser loads: viser's client, with one change for a kiosk or CAVE browser.
+"""The page a browser loads: viser's client, with a script of ours for a kiosk or CAVE browser.
 
-viser 1.1.1's page retries a lost connection only while ``document.hasFocus()`` is true
-(``WebsocketInterface.tsx``: ``shouldRetry = !isConnected && document.hasFocus()``, and the
-retry timer starts on a disconnect or a focus event). A display whose browser window is not
-the active one (a kiosk, a CAVE wall driven by one machine, a second monitor) therefore stays
-dark for ever after the viewer restarts. ``KIOSK_SCRIPT`` runs before viser's own script and
-makes that page's ``document.hasFocus()`` answer true, so the page retries every second,
-focused or not, and comes back by itself when a viewer serves again. viser calls
-``hasFocus`` nowhere else; the browser's own answer stays as ``document.kitesHasFocus()``.
+``viewer/kiosk.js`` runs before viser's own script and changes two things of viser 1.1.1's
+page (``WebsocketInterface.tsx`` and ``WebsocketClientWorker.ts``):
+
+- viser's page retries a lost connection only while ``document.hasFocus()`` is true
+  (``shouldRetry = !isConnected && document.hasFocus()``). A display whose browser window is
+  not the active one (a kiosk, a CAVE wall driven by one machine, a second monitor) would
+  stay dark for ever after the viewer restarts. The script makes the page's
+  ``document.hasFocus()`` answer true (viser calls it nowhere else); the browser's own answer
+  stays as ``document.kitesHasFocus()``.
+- viser's page opens a new socket every second while disconnected and closes the one before,
+  opened or not. On a loaded machine a handshake can take longer than a second, so no try
+  ever opened, and chromium, counting every closed try as failed, then held each new socket
+  back for seconds: the page stayed dark beside a viewer that served (a chaos run in CI). The
+  script lets one try out at a time, made once a plain request for ``PROBE`` is answered.
 
 viser serves its client from the folder it was built into and has no option for another;
 ``viser_server`` serves a copy of its ``index.html`` (the build is that one file) with the
-script added, from a temporary folder removed by ``close_page`` (``viewer.viser_seam``'s
-``server_with_page`` does the serving).
+script added, and ``PROBE``, from a temporary folder removed by ``close_page``
+(``viewer.viser_seam``'s ``server_with_page`` does the serving).
 """
 
 from __future__ import annotations
@@ -26,11 +32,8 @@ from pathlib import Path
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
                  "--disable-sync", "--no-first-run"]  # fmt: skip
-KIOSK_SCRIPT = (
-    "<script>/* kites: a kiosk page reconnects without focus (viewer/page.py) */"
-    "Document.prototype.kitesHasFocus = Document.prototype.hasFocus;"  # the browser's own answer, kept
-    "Document.prototype.hasFocus = function () { return true; };</script>"
-)
+KIOSK_SCRIPT = "<script>" + (Path(__file__).with_name("kiosk.js")).read_text() + "</script>"
+PROBE = "kites-alive"  # what kiosk.js asks for before it lets a socket be tried (a small file, 200)
 MARK = "<head>"
 
 
@@ -50,6 +53,7 @@ def viser_server(host: str, port: int, label: str | None = None, verbose: bool =
     folder = Path(tempfile.mkdtemp(prefix="kites-page-"))
     try:
         (folder / "index.html").write_text(patched_index((viser_seam.client_build() / "index.html").read_text()))
+        (folder / PROBE).write_text("kites viewer\n")
         server = viser_seam.server_with_page(folder, host, port, label=label, verbose=verbose)
     except BaseException:
         shutil.rmtree(folder, ignore_errors=True)
