@@ -26,7 +26,7 @@ from numba import njit
 from kite.spec import KiteSpec
 from kite.topology import build_topology
 from viewer import imagery
-from viewer.viser_seam import first_released, send_vertices
+from viewer.viser_seam import VertexStream, first_released
 
 
 @dataclass(frozen=True)
@@ -167,11 +167,11 @@ class KiteMeshes:
     """The viser side of a Layout: one ``add_mesh_simple`` per colour under ``/kites``.
 
     ``show`` replaces the meshes (a new set of kites or imageries); ``draw`` moves their
-    vertices to ``P``, all meshes in one atomic update (``server.atomic``) so that the browser
-    never shows a kite with some colours moved and others not, and viser's event loop is
-    woken once a frame instead of once a mesh. The meshes take no pointer events: in the
-    browser a node with a click handler is hit-tested and stops the press, so a kite in front
-    of a gizmo would take it; the viewer picks kites from scene-level clicks instead.
+    vertices to ``P``, all meshes in one websocket message a frame (``viser_seam.VertexStream``),
+    so that the browser never shows a kite with some colours moved and others not. The meshes
+    take no pointer events: in the browser a node with a click handler is hit-tested and stops
+    the press, so a kite in front of a gizmo would take it; the viewer picks kites from
+    scene-level clicks instead.
 
     Vertices are millimetres (each mesh is scaled by 1 / MM), sent as int16: frames arrive on
     a 1 mm grid (``kite.codec``'s dpcm8), so nothing is lost, and a frame of 100 kites is
@@ -191,8 +191,10 @@ class KiteMeshes:
         self._q = np.zeros(0, np.int16)  # (3P,) the stacked kites in mm as last drawn
         self._q_next = np.zeros(0, np.int16)  # (3P,) the next frame's, swapped with _q
         self._pool: list[np.ndarray] = []  # see _frame_buffer
+        self._stream = VertexStream(server)
 
     def show(self, layout: Layout, positions: np.ndarray) -> None:
+        self._stream.replacing()
         for handle in self._handles:
             handle.remove()
         self._handles = []
@@ -218,6 +220,7 @@ class KiteMeshes:
                 receive_shadow=False,
             )
             self._handles.append(handle)
+        self._stream.created(self._handles)
 
     def draw(self, positions: np.ndarray) -> bool:
         """positions: (layout.n_points, 3) float32, the stacked kites, m. Returns whether an update went out.
@@ -225,8 +228,8 @@ class KiteMeshes:
         One compiled call (``_frame``): the points to int16 mm, which meshes draw a kite that
         moved since the last draw, and every mesh's vertices gathered end to end into an array of
         ``_frame_buffer``. Mesh c gets the C-contiguous row slice
-        ``bounds[c]:bounds[c + 1]`` of it, which viser serializes without a copy, through
-        ``send_vertices``; a mesh none of whose kites moved is not sent (as viser's setter
+        ``bounds[c]:bounds[c + 1]`` of it, and the stream sends the slices of the meshes that
+        changed as one message; a mesh none of whose kites moved is not sent (as viser's setter
         skips an equal array, but decided per kite instead of one ``np.array_equal`` a mesh).
         """
         layout = self.layout
@@ -243,16 +246,19 @@ class KiteMeshes:
             far = np.maximum.reduceat(np.abs(positions).max(axis=1), layout.offsets[:-1]) * MM > MM_LIMIT
             wide = (self._members & far).any(axis=1)
             if not moved and not wide.any():
+                self._stream.send([])
                 return False
         elif not moved:
+            self._stream.send([])
             return False
         bounds = layout.bounds.tolist()
-        with self._server.atomic():
-            for c, handle in enumerate(self._handles):
-                if wide[c]:
-                    send_vertices(handle, np.take(positions, layout.gather[c], axis=0) * np.float32(MM))
-                elif changed[c]:
-                    send_vertices(handle, every[bounds[c] : bounds[c + 1]])
+        updates = []
+        for c, handle in enumerate(self._handles):
+            if wide[c]:
+                updates.append((handle, np.take(positions, layout.gather[c], axis=0) * np.float32(MM)))
+            elif changed[c]:
+                updates.append((handle, every[bounds[c] : bounds[c + 1]]))
+        self._stream.send(updates)
         return True
 
     POOL = 4
@@ -260,10 +266,11 @@ class KiteMeshes:
     def _frame_buffer(self, n: int) -> np.ndarray:
         """A (n, 3) int16 array that nothing but this pool refers to, to write a frame into.
 
-        Each frame's vertices must be a fresh array: viser keeps views of it and serializes
-        them later from its own thread. But a fresh array a frame is page faults on each first
-        touch, and those cost more than the gather. So the pool keeps ``POOL`` arrays, and one
-        is reused only once viser holds no view of it (``viser_seam.first_released``).
+        Each frame's vertices must be a fresh array: viser keeps views of it as the meshes'
+        state, and serializes them from its own thread for a client that connects. But a fresh
+        array a frame is page faults on each first touch, and those cost more than the gather. So
+        the pool keeps ``POOL`` arrays, and one is reused only once viser holds no view of it
+        (``viser_seam.first_released``).
         """
         buffer = first_released(self._pool, n)
         if buffer is not None:
@@ -273,6 +280,7 @@ class KiteMeshes:
         return buffer
 
     def clear(self) -> None:
+        self._stream.replacing()
         for handle in self._handles:
             handle.remove()
         self._handles = []

@@ -9,11 +9,11 @@ instead of failing later somewhere inside viser.
 
 The server side:
 
-- ``send_vertices``: a mesh's new vertices as viser's own update message, without the
-  handle setter's cast and two copies (the handle's ``_impl``, its props and its scene
-  API's ``_queue_scene_message``); ``VerticesUpdate`` is that message, serialized without
-  viser's walk over type hints; ``first_released`` says when viser holds no view of an
-  array any more, so the array may be written again.
+- ``VertexStream``: the meshes' new vertices, a frame's worth as one websocket message in
+  viser's wire format, written by viser's event loop to each client's connection (the
+  handle's ``_impl`` and props, the scene API's owner id, the ``WebsockServer``'s broadcast
+  buffer cursors, live connections and event loop); ``first_released`` says when viser
+  holds no view of an array any more, so the array may be written again.
 - ``server_with_page``: a ``ViserServer`` serving another copy of its client
   (``WebsockServer._http_server_root``, which viser sets to its own build folder).
 - ``client_transports`` and ``abort``: each client's TCP connection, for the frozen-client
@@ -27,8 +27,10 @@ probes and ``kites soak``'s and ``kites chaos``'s watch on the viewer are all th
 
 from __future__ import annotations
 
+import struct
 import sys
 import threading
+import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -64,70 +66,191 @@ from websockets.sync.client import connect as open_websocket  # noqa: E402
 # -- mesh vertices -------------------------------------------------------------------------------
 
 
-@dataclass
-class VerticesUpdate(_messages.SceneNodeUpdateMessage):
-    """viser's ``SceneNodeUpdateMessage`` of one mesh's ``vertices``, serialized without viser's walk.
-
-    viser's ``as_serializable_dict`` walks every field against its type hints (about 17 us a
-    message, ten messages a frame); this one knows its shape and writes the same dict
-    (``tests/viewer/test_viser_seam.py`` compares the two). On the wire it is a
-    ``SceneNodeUpdateMessage``: the browser never sees this class's name.
-    """
-
-    def as_serializable_dict(self, binary_buffers: list | None = None) -> dict:
-        vertices = self.updates["vertices"]
-        if binary_buffers is None:
-            data = vertices.data
-        else:
-            data = {"__binary_index": len(binary_buffers), "dtype": vertices.dtype.str}
-            binary_buffers.append(vertices.data)
-        return {"name": self.name, "updates": {"vertices": data}, "owner": self.owner,
-                "type": "SceneNodeUpdateMessage"}  # fmt: skip
-
-
-WIRE_DTYPES = (np.dtype(np.int16), np.dtype(np.float32))
-
-
-def send_vertices(handle, vertices: np.ndarray) -> None:
-    """``handle.vertices = vertices`` for a viser mesh handle, without casting or copying ``vertices``.
-
-    ``vertices``: (V, 3) int16 or float32, C-contiguous, of the handle's current shape, owned
-    by the caller and never written again while viser holds it (``first_released``): viser
-    keeps it as the handle's state and as the update for clients that connect later.
-    ``handle.vertices = ...`` queues the same ``SceneNodeUpdateMessage``, but casts
-    ``vertices`` to float32, compares it with the current array, copies it into that array
-    and copies it again for the message (a snapshot, in case the caller reuses its array),
-    about 25 us a mesh of 4,000 vertices. The browser takes any typed array as a mesh's
-    positions (viser's ``syncBufferGeometry`` reallocates the GL buffer when the type
-    changes), so int16 millimetres under a mesh scale of 1/1000 draw like float32 metres at
-    half the bytes. Unlike the setter it does not skip an unchanged array (the caller
-    decides); like it, a removed handle raises. The message goes through the scene API's
-    ``_queue_scene_message``, which stamps its owner (the scope it was added in).
-    """
-    impl = handle._impl
-    if impl.removed:
-        raise RuntimeError(f"Cannot assign to 'vertices' on a removed {type(handle).__name__}.")
-    current = impl.props.vertices
-    if current.shape != vertices.shape or vertices.dtype not in WIRE_DTYPES or not vertices.flags.c_contiguous:
-        handle.vertices = vertices  # viser's own path (casts and copies)
-        return
-    impl.props.vertices = vertices
-    impl.api._queue_scene_message(VerticesUpdate(impl.name, {"vertices": vertices}))
+WIRE_DTYPES = (np.dtype(np.int16), np.dtype(np.float32))  # what a page takes as a mesh's positions
 
 
 def first_released(pool: list[np.ndarray], rows: int) -> np.ndarray | None:
     """The first array of ``pool`` with ``rows`` rows that viser holds no view of any more, or None.
 
-    viser keeps what ``send_vertices`` gives it as numpy views (the handle's props, the queued
-    message, the latest update kept for clients that connect later) and serializes them later
-    from its own thread; it never copies them. Every view holds a reference to its base array,
-    so an array nothing else refers to has ``sys.getrefcount`` 3: the pool's reference, the
-    loop's ``array`` and getrefcount's argument.
+    viser keeps what ``VertexStream.send`` gives it as numpy views (the handle's props) and
+    serializes them from its own thread for a client that connects; it never copies them.
+    Every view holds a reference to its base array, so an array nothing else refers to has
+    ``sys.getrefcount`` 3: the pool's reference, the loop's ``array`` and getrefcount's argument.
     """
     for array in pool:
         if array.shape[0] == rows and sys.getrefcount(array) <= 3:
             return array
     return None
+
+
+TIMESTAMP = 1.2345678901234567e300  # stands for a frame's timestampSec in a template, where it is found again
+
+
+class _FrameTemplate:
+    """What every frame of one set of mesh updates shares, so that a frame is two joins.
+
+    A frame's message pack differs only in ``timestampSec`` (float64 in msgpack: 0xcb and eight
+    big-endian bytes), and its binary part only in the arrays' bytes. The pack goes out as a
+    zstd frame of one raw (stored) block: any zstd decoder reads it (RFC 8878, Raw_Block), it
+    has a fixed length, so every offset after it is fixed too, and it costs nothing to make
+    (a ~700 byte pack barely compresses, and compressing it cold, every 1/60 s, took 50 us).
+    """
+
+    def __init__(self, impls: list, arrays: list[np.ndarray]):
+        messages = [{"name": impl.name, "owner": impl.api._owner_id, "type": "SceneNodeUpdateMessage",
+                     "updates": {"vertices": {"__binary_index": i, "dtype": vertices.dtype.str}}}
+                    for i, (impl, vertices) in enumerate(zip(impls, arrays, strict=True))]  # fmt: skip
+        lengths = [vertices.nbytes for vertices in arrays]
+        packed = msgspec.msgpack.encode({"messages": messages, "timestampSec": TIMESTAMP,
+                                         "binaryBufferLengths": lengths})  # fmt: skip
+        self._before, self._after = packed.split(b"\xcb" + struct.pack(">d", TIMESTAMP))
+        size = len(packed)
+        stored = b"\x28\xb5\x2f\xfd\xa0" + size.to_bytes(4, "little") + (1 | size << 3).to_bytes(3, "little")
+        self._head = size.to_bytes(8, "little") + (len(stored) + size).to_bytes(8, "little") + stored + self._before
+        offset = 16 + len(stored) + size
+        self._pads = []
+        for length in lengths:
+            self._pads.append(bytes(-offset % 8))
+            offset += -offset % 8 + length
+
+    def frame(self, arrays: list[np.ndarray]) -> bytes:
+        parts = [self._head + b"\xcb" + struct.pack(">d", time.perf_counter()) + self._after]
+        for pad, vertices in zip(self._pads, arrays, strict=True):
+            if pad:
+                parts.append(pad)
+            parts.append(vertices)
+        return b"".join(parts)
+
+
+class VertexStream:
+    """Mesh vertex updates written straight to each client's websocket: one message a frame.
+
+    viser's own path for an update (``handle.vertices = ...``: a message pushed into its
+    broadcast buffer, viser's event loop woken, the message windowed on a 1/60 s timer,
+    serialized and sent by that buffer's producer for each client) has a fixed cost a message
+    and a window that, at 60 frames a second of ten meshes, was most of the viewer's server
+    CPU (and the setter casts and copies the array twice). ``send``
+    builds the frame's updates as one websocket message in viser's wire format (what
+    ``_message_producer`` sends: 16 bytes of sizes, zstd msgpack of ``SceneNodeUpdateMessage``
+    dicts as viser serializes them, then the vertex arrays 8-byte aligned), in the
+    caller's thread, and hands it to viser's event loop, which writes it to each client that
+
+    - has been sent the meshes' creation: its cursor in the broadcast buffer
+      (``generator_cursors``) is past ``created``'s mark, so no update reaches a page before
+      the mesh it moves;
+    - has no frame of this stream still being written: a slow or frozen client skips frames
+      instead of queueing them (its websocket's ``send`` waits while its buffer is full), and
+      the watchdog (``client_transports``) still sees its bytes wait.
+
+    A frame carries only the meshes that moved, so a client that has not had every frame since
+    the meshes were created (one that just connected or just skipped one) is sent the current
+    vertices of every mesh instead (the handles' props, which ``send`` keeps: viser sends a
+    client that connects later the vertices a mesh was created with). ``replacing`` (before the
+    meshes are removed) stops the frames until ``created`` (after the new ones were added): a
+    frame made for the old meshes is dropped unwritten, so a reused name never gets another
+    mesh's vertices.
+    """
+
+    CATCH_UP_S = 0.1  # with nothing moving, how often a client that has not got every mesh is looked for
+
+    def __init__(self, server: viser.ViserServer):
+        self._websock = server._websock_server
+        self._loop = self._websock._background_event_loop
+        self._templates: dict[tuple, _FrameTemplate] = {}  # by the frame's (mesh, dtype); the shapes are the meshes'
+        self._handles: list = []
+        self._mark: int | None = None  # the broadcast buffer's last message id of the meshes' creation
+        self._generation = 0
+        self._dispatched = 0.0  # time.monotonic() of the last frame handed to the loop
+        # the loop's thread only:
+        self._busy: set[int] = set()  # clients with a frame of ours being written
+        self._current: set[int] = set()  # clients sent every frame of ``_current_generation``
+        self._current_generation = -1
+
+    def replacing(self) -> None:
+        """Call before the meshes are removed or replaced: no frame goes out until ``created``."""
+        self._mark = None
+        self._generation += 1
+
+    def created(self, handles: list) -> None:
+        """Call after the meshes (``handles``) were added: frames go to a client once it was sent them."""
+        self._handles = list(handles)
+        self._templates.clear()
+        self._generation += 1
+        self._mark = self._websock._broadcast_buffer.message_counter - 1
+
+    def send(self, updates: list[tuple[object, np.ndarray]]) -> None:
+        """One frame: each (mesh handle, (V, 3) int16 or float32 C-contiguous vertices of its shape).
+
+        Call it every frame, with ``[]`` when nothing moved (a client that connected meanwhile is
+        then sent every mesh, at most every ``CATCH_UP_S``). The arrays are the handles' state
+        afterwards: the caller must not write them again while viser may hold them
+        (``first_released``).
+        """
+        for handle, vertices in updates:
+            impl = handle._impl
+            if impl.removed:
+                raise RuntimeError(f"Cannot assign to 'vertices' on a removed {type(handle).__name__}.")
+            current = impl.props.vertices
+            if current.shape != vertices.shape or vertices.dtype not in WIRE_DTYPES or not vertices.flags.c_contiguous:
+                raise ValueError(f"{impl.name}: vertices {vertices.shape} {vertices.dtype} for a mesh of "
+                                 f"{current.shape}: a frame carries int16 or float32 of the mesh's shape")  # fmt: skip
+        for handle, vertices in updates:
+            handle._impl.props.vertices = vertices
+        if self._mark is None:
+            return
+        now = time.monotonic()
+        if updates:
+            frame = self._encode([handle._impl for handle, _ in updates], [vertices for _, vertices in updates])
+        elif now - self._dispatched < self.CATCH_UP_S:
+            return
+        else:
+            frame = None  # nothing moved: only a client that has not got every mesh is sent them
+        self._dispatched = now
+        try:
+            self._loop.call_soon_threadsafe(self._dispatch, frame, self._generation, self._mark)
+        except RuntimeError:  # the loop is closed: the server is stopping
+            pass
+
+    def _encode(self, impls: list, arrays: list[np.ndarray]) -> bytes:
+        """One websocket message in viser's wire format: each mesh's ``SceneNodeUpdateMessage`` of ``arrays``."""
+        key = tuple((impl.name, vertices.dtype.char) for impl, vertices in zip(impls, arrays, strict=True))
+        template = self._templates.get(key)
+        if template is None:
+            template = self._templates[key] = _FrameTemplate(impls, arrays)
+        return template.frame(arrays)
+
+    def _dispatch(self, frame: bytes | None, generation: int, mark: int) -> None:
+        if generation != self._current_generation:
+            self._current, self._current_generation = set(), generation
+        cursors = self._websock._broadcast_buffer.generator_cursors
+        whole = None
+        for client_id, connection in tuple(self._websock._live_connections.items()):
+            if cursors.get(client_id, -1) < mark:
+                continue
+            if client_id in self._busy:  # skips this frame: sent every mesh when it is free again
+                if frame is not None:
+                    self._current.discard(client_id)
+                continue
+            data = frame
+            if client_id not in self._current:
+                if whole is None:
+                    impls = [handle._impl for handle in self._handles]
+                    whole = self._encode(impls, [impl.props.vertices for impl in impls])
+                data = whole
+            if data is None:  # nothing moved, and this client has every mesh
+                continue
+            self._busy.add(client_id)
+            self._current.add(client_id)
+            self._loop.create_task(self._write(client_id, connection, data, generation))
+
+    async def _write(self, client_id: int, connection, frame: bytes, generation: int) -> None:
+        try:
+            if generation == self._generation:  # checked and written in one step of the loop
+                await connection.send(frame)
+        except Exception:  # a closing connection: viser's handler tears it down
+            pass
+        finally:
+            self._busy.discard(client_id)
 
 
 # -- the page ------------------------------------------------------------------------------------

@@ -5,7 +5,6 @@ import numpy as np
 import pytest
 import viser
 
-import viewer.kites as kites_module
 from viewer.kites import MM, KiteMeshes, build_layout, look
 
 
@@ -67,13 +66,13 @@ def test_only_the_meshes_that_moved_are_sent(server, monkeypatch):
     meshes = KiteMeshes(server)
     meshes.show(layout, positions)
     sent = []
-    real = kites_module.send_vertices
+    real = meshes._stream.send
 
-    def recording(handle, vertices):
-        sent.append(next(c for c, h in enumerate(meshes._handles) if h is handle))
-        real(handle, vertices)
+    def recording(updates):
+        sent.extend(next(c for c, h in enumerate(meshes._handles) if h is handle) for handle, _ in updates)
+        real(updates)
 
-    monkeypatch.setattr(kites_module, "send_vertices", recording)
+    monkeypatch.setattr(meshes._stream, "send", recording)
     meshes.draw(positions)
     assert sent == []  # nothing moved since show
     moved = positions.copy()

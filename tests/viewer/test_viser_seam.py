@@ -7,6 +7,7 @@ import re
 import subprocess
 import sys
 import threading
+import time
 import urllib.request
 
 import numpy as np
@@ -16,7 +17,7 @@ from viser import _messages, infra
 
 from tests import rig
 from viewer import viser_seam
-from viewer.viser_seam import VerticesUpdate, first_released, send_vertices
+from viewer.viser_seam import VertexStream, first_released
 
 CAMERA = viser_seam.ClientCamera(wxyz=(1.0, 0.0, 0.0, 0.0), position=(7.5, -9.0, 5.0), look_at=(0.0, 0.0, 1.2),
                                  fov=1.0, width=1280, height=800)  # fmt: skip
@@ -108,53 +109,104 @@ def test_kites_viewer_with_another_viser_exits_1_with_that_one_line():
 # -- mesh vertices -------------------------------------------------------------------------------
 
 
-def test_the_vertices_message_serializes_as_viser_would_serialize_it():
+def streaming(server, *handles) -> VertexStream:
+    stream = VertexStream(server)
+    stream.created(list(handles))
+    return stream
+
+
+def test_a_stream_frame_s_messages_are_viser_s_own_update_serialized(server):
+    handle = mesh(server, "/kites/colour-3")
     vertices = np.arange(12, dtype=np.int16).reshape(4, 3)
-    ours = VerticesUpdate("/kites/colour-3", {"vertices": vertices})
-    theirs = _messages.SceneNodeUpdateMessage("/kites/colour-3", {"vertices": vertices})
-    ours.owner = theirs.owner = "scope-7"
-    for buffers in (None, []):
-        mine, viser_buffers = ours.as_serializable_dict(buffers), [] if buffers is not None else None
-        assert mine == theirs.as_serializable_dict(viser_buffers)
-    assert ours.redundancy_key() == theirs.redundancy_key()
+    frame = streaming(server, handle)._encode([handle._impl], [vertices])
+    window = viser_seam.WindowReader().read(frame)
+    theirs = _messages.SceneNodeUpdateMessage(handle.name, {"vertices": vertices})
+    theirs.owner = handle._impl.api._owner_id  # as the scene API stamps it
+    buffers: list = []
+    assert window.messages == [theirs.as_serializable_dict(buffers)]
+    assert window.buffer_lengths == (vertices.nbytes,) and buffers[0].nbytes == vertices.nbytes
+    assert np.array_equal(window.array(window.messages[0]["updates"]["vertices"]).reshape(4, 3), vertices)
 
 
-def test_sent_vertices_become_the_handles_state_uncopied_and_reach_a_client_as_viser_s_own_update(server):
-    handle = mesh(server)
+def test_a_stream_frame_reaches_a_client_as_one_message_like_the_setter_s_updates(server):
+    a, b = mesh(server, "/seam/a"), mesh(server, "/seam/b", 4)
+    stream = streaming(server, a, b)
     with Listener(server) as client:
-        handle.vertices = np.full((4, 3), 2.0, np.float32)  # viser's setter: its own message, owner stamped
-        rig.wait_until(lambda: client.updates(handle.name), 10.0, 0.02)
-        vertices = np.arange(12, dtype=np.int16).reshape(4, 3)
-        send_vertices(handle, vertices)
-        assert handle.vertices is vertices  # the handle's props hold the caller's array
-        rig.wait_until(lambda: len(client.updates(handle.name)) == 2, 10.0, 0.02)
-    (_, theirs), (window, ours) = client.updates(handle.name)
-    assert ours["owner"] == theirs["owner"]  # stamped by the scene API, as the setter's
-    placeholder = ours["updates"]["vertices"]
-    assert placeholder["dtype"] == "<i2" and np.array_equal(window.array(placeholder).reshape(4, 3), vertices)
+        a.vertices = np.full((4, 3), 2.0, np.float32)  # viser's setter: its own message, owner stamped
+        rig.wait_until(lambda: client.updates(a.name), 10.0, 0.02)
+        ints, floats = np.arange(12, dtype=np.int16).reshape(4, 3), np.full((4, 3), -1.5, np.float32)
+        stream.send([(a, ints), (b, floats)])
+        assert a.vertices is ints and b.vertices is floats  # the handles' state, for a client that comes later
+        rig.wait_until(lambda: len(client.updates(a.name)) == 2 and client.updates(b.name), 10.0, 0.02)
+    (_, theirs), (window, ours) = client.updates(a.name)
+    ((window_b, ours_b),) = client.updates(b.name)
+    assert window_b is window and window.vertex_updates() == 2  # one websocket message for the frame
+    assert {k: v for k, v in ours.items() if k != "updates"} == {k: v for k, v in theirs.items() if k != "updates"}
+    assert np.array_equal(window.array(ours["updates"]["vertices"]).reshape(4, 3), ints)
+    assert np.array_equal(window.array(ours_b["updates"]["vertices"]).reshape(4, 3), floats)
 
 
-def test_vertices_viser_must_cast_go_through_its_setter_and_a_removed_handle_raises(server):
+def test_a_stream_sends_nothing_between_replacing_and_created_nor_for_a_mesh_of_another_shape(server):
     handle = mesh(server)
-    send_vertices(handle, np.ones((4, 3), np.float64))
-    assert handle.vertices.dtype == np.float32 and np.all(handle.vertices == 1.0)
-    send_vertices(handle, np.ones((5, 3), np.int16))  # another shape: the setter too
-    assert handle.vertices.shape == (5, 3) and handle.vertices.dtype == np.float32
+    stream = VertexStream(server)
+    with Listener(server) as client:
+        stream.send([(handle, np.ones((4, 3), np.int16))])  # before created: the handle's state only
+        stream.created([handle])
+        stream.replacing()
+        stream.send([(handle, np.full((4, 3), 2, np.int16))])
+        stream.created([handle])
+        stream.send([(handle, np.full((4, 3), 3, np.int16))])
+        rig.wait_until(lambda: client.updates(handle.name), 10.0, 0.02)
+        ((window, update),) = client.updates(handle.name)
+        assert np.all(window.array(update["updates"]["vertices"]) == 3)
+    with pytest.raises(ValueError, match="/seam/mesh: vertices \\(5, 3\\)"):
+        stream.send([(handle, np.ones((5, 3), np.int16))])
     handle.remove()
     with pytest.raises(RuntimeError, match="removed"):
-        send_vertices(handle, np.ones((5, 3), np.int16))
+        stream.send([(handle, np.ones((4, 3), np.int16))])
+
+
+def test_a_stream_frame_waits_for_a_client_to_have_the_mesh_and_a_late_client_gets_the_latest(server):
+    stream = VertexStream(server)
+    with Listener(server) as early:
+        handle = mesh(server, "/seam/late")
+        stream.created([handle])
+        latest = np.full((4, 3), 7, np.int16)
+
+        def frame_arrived():  # a frame made before the page has the mesh is not sent it: send again, as a loop
+            stream.send([(handle, latest)])
+            return early.updates(handle.name)
+
+        rig.wait_until(frame_arrived, 10.0, 0.02)
+        created = [i for i, w in enumerate(early.windows) for m in w.messages if m.get("name") == handle.name
+                   and m.get("type") != "SceneNodeUpdateMessage"]  # fmt: skip
+        moved = [i for i, w in enumerate(early.windows) if w.vertex_updates()]
+        assert created and moved and created[0] < moved[0]  # the mesh reached the page before its frame
+    with Listener(server) as late:  # a page that connects while nothing moves is sent the latest vertices
+
+        def caught_up():
+            stream.send([])  # nothing moved
+            return late.updates(handle.name)
+
+        ((window, update),) = rig.wait_until(caught_up, 10.0, 0.02)
+        assert np.all(window.array(update["updates"]["vertices"]) == 7)
+        time.sleep(0.3)
+        stream.send([])
+        time.sleep(0.1)
+        assert len(late.updates(handle.name)) == 1  # once: it has them now
 
 
 def test_an_array_is_released_once_viser_holds_no_view_of_it(server):
     handle = mesh(server)
+    stream = streaming(server, handle)
     pool = [np.zeros((8, 3), np.int16), np.zeros((8, 3), np.int16)]
     assert first_released(pool, 8) is pool[0]
-    send_vertices(handle, pool[0][:4])  # a view: the handle and the queued update hold it
+    stream.send([(handle, pool[0][:4])])  # a view: the handle holds it
     assert first_released(pool, 8) is pool[1]
-    send_vertices(handle, pool[1][4:])  # replaces the handle's state and the queued update
+    stream.send([(handle, pool[1][4:])])  # replaces the handle's state
     assert first_released(pool, 8) is pool[0]
     held = handle.vertices  # anyone's view counts
-    send_vertices(handle, pool[0][4:])
+    stream.send([(handle, pool[0][4:])])
     assert first_released(pool, 8) is None
     del held
     assert first_released(pool, 8) is pool[1]
@@ -223,7 +275,7 @@ def test_windows_are_read_into_their_vertex_updates(server):
     handle = mesh(server)
     with Listener(server) as client:
         markdown.content = "12 kites in 3 meshes"  # a GUI update in the same stream is not a vertex update
-        send_vertices(handle, np.ones((4, 3), np.int16))
+        handle.vertices = np.ones((4, 3), np.float32)
         rig.wait_until(lambda: sum(w.vertex_updates() for w in client.windows) == 1, 10.0, 0.02)
         assert any(m.get("type") == "GuiUpdateMessage" for w in client.windows for m in w.messages)
 
