@@ -38,7 +38,9 @@
       const out = this.kitesTryAt !== null && performance.now() - this.kitesTryAt < TRY_MS;
       if (this.kitesProbing || out) return undefined;
       this.kitesProbing = true;
-      fetch(`${PROBE}?t=${Date.now()}`, { cache: "no-store", signal: AbortSignal.timeout(PROBE_MS) })
+      // (a browser without AbortSignal.timeout, an older phone's, asks without a time limit)
+      const signal = AbortSignal.timeout ? AbortSignal.timeout(PROBE_MS) : undefined;
+      fetch(`${PROBE}?t=${Date.now()}`, { cache: "no-store", signal })
         .then((answer) => {
           if (answer.ok) {
             this.kitesTryAt = performance.now();
