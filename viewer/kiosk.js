@@ -11,13 +11,13 @@
 
   // 2. One try at a time, made when the viewer answers. While disconnected, viser's
   // page asks its websocket worker for a new socket every second, and the worker closes
-  // the one before, opened or not. On a loaded machine a handshake can take longer than
-  // that second, so every try was closed before it opened; and chromium counts each as
-  // failed, and once they outnumber the opened ones sixteen to one holds every new
-  // socket back one to five seconds (services/network/websocket_throttler.cc,
-  // CalculateDelay), so the page stayed dark beside a viewer that served. Here a retry
-  // reaches the worker only when no try is out and a plain request to the viewer was
-  // answered (its folder serves PROBE); requests are not counted against sockets.
+  // the one before, opened or not. Chromium counts each closed try as failed, and once
+  // they outnumber the opened ones sixteen to one holds every new socket back one to five
+  // seconds (services/network/websocket_throttler.cc, CalculateDelay), so each was closed
+  // before it opened: a page whose viewer was gone 35 s stayed dark for 167 s beside a
+  // viewer that served. Here a retry reaches the worker only when no try is out and a
+  // plain request to the viewer was answered (its folder serves PROBE); requests are not
+  // counted against sockets.
   const PROBE = "kites-alive"; // viewer/page.py PROBE
   const PROBE_MS = 3000; // a request unanswered this long: the viewer is not there
   const TRY_MS = 10000; // a try with no word this long is taken for lost (the worker gives up at 5 s)

@@ -245,21 +245,16 @@ class KiteMeshes:
         if clipped:
             far = np.maximum.reduceat(np.abs(positions).max(axis=1), layout.offsets[:-1]) * MM > MM_LIMIT
             wide = (self._members & far).any(axis=1)
-            if not moved and not wide.any():
-                self._stream.send([])
-                return False
-        elif not moved:
-            self._stream.send([])
-            return False
-        bounds = layout.bounds.tolist()
         updates = []
-        for c, handle in enumerate(self._handles):
-            if wide[c]:
-                updates.append((handle, np.take(positions, layout.gather[c], axis=0) * np.float32(MM)))
-            elif changed[c]:
-                updates.append((handle, every[bounds[c] : bounds[c + 1]]))
-        self._stream.send(updates)
-        return True
+        if moved or wide.any():
+            bounds = layout.bounds.tolist()
+            for c, handle in enumerate(self._handles):
+                if wide[c]:
+                    updates.append((handle, np.take(positions, layout.gather[c], axis=0) * np.float32(MM)))
+                elif changed[c]:
+                    updates.append((handle, every[bounds[c] : bounds[c + 1]]))
+        self._stream.send(updates)  # also when nothing moved: a page that just connected is sent every mesh
+        return bool(updates)
 
     POOL = 4
 

@@ -10,10 +10,10 @@ page (``WebsocketInterface.tsx`` and ``WebsocketClientWorker.ts``):
   ``document.hasFocus()`` answer true (viser calls it nowhere else); the browser's own answer
   stays as ``document.kitesHasFocus()``.
 - viser's page opens a new socket every second while disconnected and closes the one before,
-  opened or not. On a loaded machine a handshake can take longer than a second, so no try
-  ever opened, and chromium, counting every closed try as failed, then held each new socket
-  back for seconds: the page stayed dark beside a viewer that served (a chaos run in CI). The
-  script lets one try out at a time, made once a plain request for ``PROBE`` is answered.
+  opened or not. Chromium counts every closed try as failed and, after about thirty, holds
+  each new socket back one to five seconds, longer than the second it is given: a page whose
+  viewer was gone 35 s stayed dark for 167 s after the viewer served again. The script lets
+  one try out at a time, made once a plain request for ``PROBE`` is answered.
 
 viser serves its client from the folder it was built into and has no option for another;
 ``viser_server`` serves a copy of its ``index.html`` (the build is that one file) with the

@@ -206,10 +206,7 @@ class VertexStream:
         else:
             frame = None  # nothing moved: only a client that has not got every mesh is sent them
         self._dispatched = now
-        try:
-            self._loop.call_soon_threadsafe(self._dispatch, frame, self._generation, self._mark)
-        except RuntimeError:  # the loop is closed: the server is stopping
-            pass
+        _call_soon(self._loop, self._dispatch, frame, self._generation, self._mark)
 
     def _encode(self, impls: list, arrays: list[np.ndarray]) -> bytes:
         """One websocket message in viser's wire format: each mesh's ``SceneNodeUpdateMessage`` of ``arrays``."""
@@ -247,7 +244,7 @@ class VertexStream:
         try:
             if generation == self._generation:  # checked and written in one step of the loop
                 await connection.send(frame)
-        except Exception:  # a closing connection: viser's handler tears it down
+        except (WebSocketException, OSError):  # a closing connection: viser's handler tears it down
             pass
         finally:
             self._busy.discard(client_id)
@@ -306,9 +303,14 @@ def abort(server: viser.ViserServer, transport) -> None:
 
     viser's own disconnect path then runs. Nothing happens if the loop is closed (the server stops).
     """
+    _call_soon(server._websock_server._background_event_loop, transport.abort)
+
+
+def _call_soon(loop, callback, *args) -> None:
+    """``callback(*args)`` in the thread of viser's event loop ``loop``; nothing once the loop is closed."""
     try:
-        server._websock_server._background_event_loop.call_soon_threadsafe(transport.abort)
-    except RuntimeError:  # the loop is closed: the server is stopping anyway
+        loop.call_soon_threadsafe(callback, *args)
+    except RuntimeError:  # the loop is closed: the server is stopping
         pass
 
 
