@@ -6,7 +6,9 @@
 It puts on the key space what a worker puts (``sim.worker`` is the real one): a liveliness
 token ``kites/alive/sim/<worker>`` per worker, a scene entry per kite on ``kites/scene/<kite>``
 (``kite``, ``worker``, ``site``, ``spec``, ``head``, ``heading``, ``imagery``), and every
-display frame ``codec.encode_frame`` on ``kites/sim/<worker>/<kite>/frame``.
+display frame its kites as batches (``codec.StreamEncoder``) on ``kites/sim/<worker>/stream``,
+which is what a viewer reads (the per-kite keys, which a worker feeds only for subscribers, are
+left out).
 
 - With ``--scene`` it flies the scene's kites with ``kite.flock`` in real time and obeys the
   wind (``kites/wind``), grabs (``.../anchor``) and imagery changes (``.../imagery``).
@@ -15,7 +17,7 @@ display frame ``codec.encode_frame`` on ``kites/sim/<worker>/<kite>/frame``.
   ``t_send``), so that hundreds of kites cost the publisher almost nothing but the puts. It
   obeys imagery changes only.
 
-``--loss F`` drops a fraction F of the frames of every other worker (a lossy link, for the HUD).
+``--loss F`` drops a fraction F of the batches of every other worker (a lossy link, for the HUD).
 """
 
 from __future__ import annotations
@@ -82,7 +84,9 @@ class StandIn:
         self._rng = np.random.default_rng(7)
         self.frames_sent = 0
         self.flocks: list[tuple[Flock, list[str]]] = []  # simulated mode
-        self.replay: dict[str, list[dict]] = {}  # replay mode: kite -> frames as maps
+        # replay mode: worker -> (its kites' names, their looped positions (K, F, N, 3) float32, m)
+        self.replay: dict[str, tuple[list[str], np.ndarray]] = {}
+        self._encoders: dict[tuple[str, int, int], codec.StreamEncoder] = {}  # (worker, rows, cols) -> its stream
         self._commands: list[zenoh.Sample] = []
         self._lock = threading.Lock()
 
@@ -119,30 +123,33 @@ class StandIn:
             except (codec.Rejected, keys.BadKey, ValueError) as e:
                 print(f"standin: dropped a message on {key}: {e}", file=sys.stderr)
 
-    def _put_frame(self, kite: StandInKite, payload: bytes) -> None:
-        kite.seq += 1
-        if kite.worker in self._lossy and self._rng.random() < self.loss:
+    def _put_batches(self, worker: str, names: list[str], x: np.ndarray, t_sim: float, now: float) -> None:
+        """The frames of ``worker``'s kites ``names`` (positions x (K, N, 3), m) on its stream."""
+        spec = self.kites[names[0]].spec
+        encoder = self._encoders.get((worker, spec.rows, spec.cols))
+        if encoder is None:
+            encoder = self._encoders[worker, spec.rows, spec.cols] = codec.StreamEncoder(worker, spec.rows, spec.cols)
+        kites = [self.kites[n] for n in names]
+        payloads = encoder.encode(x, np.arange(len(names)), names, [k.seq for k in kites], t_sim, now, None)
+        for kite in kites:
+            kite.seq += 1
+        if worker in self._lossy and self._rng.random() < self.loss:
             return
-        self.session.put(keys.frame(kite.worker, kite.name), payload, express=True,
-                         congestion_control=zenoh.CongestionControl.DROP)  # fmt: skip
-        self.frames_sent += 1
+        for payload in payloads:
+            self.session.put(keys.stream(worker), payload, congestion_control=zenoh.CongestionControl.DROP)
+        self.frames_sent += len(names)
 
     def _publish(self, frame_index: int) -> None:
         now = time.time()
         if self.flocks:
             for flock, names in self.flocks:
-                x = flock.x
-                for k, name in enumerate(names):
-                    kite = self.kites[name]
-                    payload = codec.encode_frame(kite.worker, name, kite.seq, flock.time, now, kite.spec.rows,
-                                                 kite.spec.cols, x[k])  # fmt: skip
-                    self._put_frame(kite, payload)
+                for worker in sorted({self.kites[n].worker for n in names}):
+                    mine = [k for k, n in enumerate(names) if self.kites[n].worker == worker]
+                    self._put_batches(worker, [names[k] for k in mine], flock.x[mine], flock.time, now)
             return
-        for name, frames in self.replay.items():
-            kite = self.kites[name]
-            fields = frames[(frame_index + sum(name.encode())) % len(frames)]
-            fields["seq"], fields["t_send"], fields["t_sim"] = kite.seq, now, frame_index / self.fps
-            self._put_frame(kite, codec.encode_map(fields))
+        for worker, (names, tracks) in self.replay.items():
+            frames = (frame_index + np.arange(len(names)) * 7) % tracks.shape[1]
+            self._put_batches(worker, names, tracks[np.arange(len(names)), frames], frame_index / self.fps, now)
 
     def run(self, stop: threading.Event, seconds: float | None = None) -> None:
         alive = self.session.liveliness()
@@ -216,20 +223,17 @@ def replay_standin(session: zenoh.Session, n: int, workers: int, fps: float, los
     track = replay_tracks(min(n, REPLAY_KINDS), fps)
     heads, headings = layout(n)
     names = imagery.names()
-    kites, replay = [], {}
+    kites, tracks = [], {}
     for k in range(n):
         worker = f"{prefix}-{k % workers}"
         kite = StandInKite(f"{prefix}-kite-{k:03d}", worker, SITES[k % workers % len(SITES)], tuple(heads[k]),
                            float(headings[k]), names[k % len(names)], spec)  # fmt: skip
-        frames = []
-        for positions in track[k % len(track)]:
-            p = placed(positions, heads[k], headings[k])
-            payload = codec.encode_frame(worker, kite.name, 0, 0.0, 0.0, spec.rows, spec.cols, p)
-            fields = codec.decode_map(payload)
-            del fields["v"]
-            frames.append(fields)
         kites.append(kite)
-        replay[kite.name] = frames
+        looped = np.stack([placed(p, heads[k], headings[k]) for p in track[k % len(track)]]).astype(np.float32)
+        tracks.setdefault(worker, ([], []))
+        tracks[worker][0].append(kite.name)
+        tracks[worker][1].append(looped)
+    replay = {w: (kite_names, np.stack(looped)) for w, (kite_names, looped) in tracks.items()}
     standin = StandIn(session, kites, fps, loss)
     standin.replay = replay
     return standin

@@ -43,11 +43,13 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import zlib
 from collections import Counter
 from dataclasses import dataclass
 
 import msgpack
 import numpy as np
+import zstandard
 from numba import njit
 
 from kite import keys
@@ -542,6 +544,410 @@ def encode_frame_segments(
         fields.update(seg=i, nseg=segments, col0=c0, kite_cols=cols)
         out.append(msgpack.packb(fields, use_bin_type=True))
     return out
+
+
+# -- the display stream: a worker's frames in batches, coded against the frame before -------------
+
+STREAM_VERSION = 1
+STREAM_ENCODING = "tdpcm8"
+KEY_EVERY = 10  # frames of a kite between two of its key frames (a loss costs at most this many)
+MAX_KEY_EVERY = 600
+BATCH_KITES = 64  # kites a batch holds at most: a frame of more kites goes out as several batches
+MAX_BATCH_KITES = 4096
+MAX_RESIDUALS = 8 << 20  # bytes a batch's residuals may decompress to (64 kites of 5 x 50: 48 kB)
+GRID_LIMIT = 2**28  # quanta: |Q| below this keeps every residual (at most 4 |Q|) inside int32
+ZSTD_LEVEL = 1  # measured on 64 gusty 5 x 50 kites: level 3 is no smaller and 1.6x slower
+
+
+@dataclass(frozen=True)
+class BatchHeader:
+    """What a batch says besides its residuals (``decode_batch_header``): enough to count and time its frames."""
+
+    worker: str
+    t_sim: float  # s of simulated time, of every frame in the batch
+    t_send: float  # unix seconds at the sender
+    wind_time: float | None  # as ``FrameHeader.wind_time``
+    rows: int
+    cols: int  # columns in this batch: [col0, col0 + cols) of kites ``kite_cols`` long
+    kite_cols: int
+    col0: int
+    seg: int
+    nseg: int
+    quantum: float  # m
+    key_every: int  # the sender's spacing of key frames, in frames of a kite
+    kites: tuple[str, ...]
+    seqs: tuple[int, ...]  # each kite's frame seq (as ``FrameHeader.seq``)
+    key: np.ndarray  # (K,) bool: the kite's frame is a key frame (coded alone)
+    nbytes: int  # size on the wire
+
+
+@njit(cache=True, nogil=True)
+def _spatial_residuals(e, d):
+    """dpcm8's residuals (see the module docstring) of e (R, W, 3) int64 into d (R, W, 3) int64."""
+    rows, width = e.shape[0], e.shape[1]
+    for a in range(3):
+        d[0, 0, a] = e[0, 0, a]
+        d[0, 1, a] = e[0, 1, a] - e[0, 0, a]
+        d[1, 0, a] = e[1, 0, a] - e[0, 0, a]
+    for c in range(2, width):
+        for a in range(3):
+            d[0, c, a] = e[0, c, a] - 2 * e[0, c - 1, a] + e[0, c - 2, a]
+    for r in range(2, rows):
+        for a in range(3):
+            d[r, 0, a] = e[r, 0, a] - 2 * e[r - 1, 0, a] + e[r - 2, 0, a]
+    for r in range(1, rows):
+        for c in range(1, width):
+            for a in range(3):
+                d[r, c, a] = e[r, c, a] - e[r, c - 1, a] - e[r - 1, c, a] + e[r - 1, c - 1, a]
+
+
+@njit(cache=True, nogil=True)
+def _encode_batch(x, due, slots, key, c0, c1, inv_q, state, res, ext):
+    """Code columns [c0, c1) of the kites ``due`` of x (K, R*C, 3) positions, m, into res (int8) and ext (int32).
+
+    slots (M,): each due kite's row in state (S, R, C, 3) int32, the grid point Q it was last
+    sent at, which becomes this frame's Q. A key frame codes Q itself, any other Q minus the
+    state, both by dpcm8's spatial prediction restarted at column c0 (so W = c1 - c0 >= 2).
+    Returns the number of escapes, or -1 - m if due kite m has a point that is not finite or
+    not within GRID_LIMIT quanta of the world origin (and then nothing was written to state).
+    """
+    m_count = due.shape[0]
+    rows, cols = state.shape[1], state.shape[2]
+    width = c1 - c0
+    for m in range(m_count):  # check every kite first: a bad one leaves the state as it was
+        for r in range(rows):
+            for c in range(c0, c1):
+                for a in range(3):
+                    if not (abs(np.float64(x[due[m], r * cols + c, a]) * inv_q) < GRID_LIMIT):  # also NaN
+                        return -1 - m
+    e = np.empty((rows, width, 3), np.int64)
+    d = np.empty((rows, width, 3), np.int64)
+    n_ext = 0
+    k = 0
+    for m in range(m_count):
+        s, i = slots[m], due[m]
+        for r in range(rows):
+            for c in range(width):
+                for a in range(3):
+                    q = np.int64(np.rint(np.float64(x[i, r * cols + c0 + c, a]) * inv_q))
+                    e[r, c, a] = q if key[m] else q - state[s, r, c0 + c, a]
+                    state[s, r, c0 + c, a] = q
+        _spatial_residuals(e, d)
+        for r in range(rows):
+            for c in range(width):
+                for a in range(3):
+                    v = d[r, c, a]
+                    if -127 <= v <= 127:
+                        res[k] = v
+                    else:
+                        res[k] = ESCAPE
+                        ext[n_ext] = v
+                        n_ext += 1
+                    k += 1
+    return n_ext
+
+
+@njit(cache=True, nogil=True)
+def _decode_batch(res, ext, slots, key, take, c0, width, quantum, state):
+    """The inverse of ``_encode_batch`` for the kites with take[m]: their Q into state (S, R, C, 3) int32.
+
+    A kite with take[m] false (a frame coded against one this receiver does not have) is
+    passed over. Returns 0; -1 if the escapes and ext disagree; -2 - m if kite m would land
+    beyond POSITION_LIMIT or the grid. On an error nothing was written to state.
+    """
+    m_count = slots.shape[0]
+    rows = state.shape[1]
+    per_kite = rows * width * 3
+    if res.shape[0] != m_count * per_kite:
+        return -1
+    d = np.empty((rows, width, 3), np.int64)
+    q = np.empty((m_count, rows, width, 3), np.int64)
+    n_ext = 0
+    k = 0
+    for m in range(m_count):
+        for r in range(rows):
+            for c in range(width):
+                for a in range(3):
+                    v = np.int64(res[k])
+                    if v == ESCAPE:
+                        if n_ext >= ext.shape[0]:
+                            return -1
+                        v = np.int64(ext[n_ext])
+                        n_ext += 1
+                    d[r, c, a] = v
+                    k += 1
+        if not take[m]:
+            continue
+        s = slots[m]
+        for a in range(3):  # the running sums of _decode_dpcm8, then the reference added back
+            e = q[m, :, :, a]
+            e[0, 0] = d[0, 0, a]
+            f = d[0, 1, a]
+            e[0, 1] = e[0, 0] + f
+            for c in range(2, width):
+                f += d[0, c, a]
+                e[0, c] = e[0, c - 1] + f
+            f = d[1, 0, a]
+            e[1, 0] = e[0, 0] + f
+            for r in range(2, rows):
+                f += d[r, 0, a]
+                e[r, 0] = e[r - 1, 0] + f
+            for r in range(1, rows):
+                for c in range(1, width):
+                    e[r, c] = d[r, c, a] + e[r, c - 1] + e[r - 1, c] - e[r - 1, c - 1]
+            if not key[m]:
+                for r in range(rows):
+                    for c in range(width):
+                        e[r, c] += state[s, r, c0 + c, a]
+            for r in range(rows):
+                for c in range(width):
+                    if not (abs(e[r, c]) < GRID_LIMIT and abs(quantum * e[r, c]) <= POSITION_LIMIT):
+                        return -2 - m
+    if n_ext != ext.shape[0]:
+        return -1
+    for m in range(m_count):
+        if take[m]:
+            s = slots[m]
+            for r in range(rows):
+                for c in range(width):
+                    for a in range(3):
+                        state[s, r, c0 + c, a] = q[m, r, c, a]
+    return 0
+
+
+class _Slots:
+    """Rows of a (S, R, C, 3) int32 grid-point array, one per kite name, grown as kites come."""
+
+    def __init__(self, rows: int, cols: int):
+        self.of: dict[str, int] = {}
+        self.free: list[int] = []
+        self.state = np.zeros((4, rows, cols, 3), np.int32)
+
+    def get(self, name: str) -> int:
+        slot = self.of.get(name)
+        if slot is None:
+            if not self.free:
+                old = self.state
+                self.state = np.zeros((2 * len(old), *old.shape[1:]), np.int32)
+                self.state[: len(old)] = old
+                self.free = list(range(2 * len(old) - 1, len(old) - 1, -1))
+            slot = self.of[name] = self.free.pop()
+        return slot
+
+    def forget(self, name: str) -> None:
+        slot = self.of.pop(name, None)
+        if slot is not None:
+            self.free.append(slot)
+
+
+def key_phase(name: str, key_every: int) -> int:
+    """The seq (modulo ``key_every``) of a kite's key frames: spread by name so that batches stay level."""
+    return zlib.crc32(name.encode()) % key_every
+
+
+class StreamEncoder:
+    """A worker's frames of kites of one shape (``rows`` x ``cols``) as batches for ``kites/sim/<worker>/stream``.
+
+    Each kite's frame is coded against the frame of it sent before (a key frame, every
+    ``key_every`` of the kite's frames and whenever the encoder has none, against nothing),
+    so a receiver that lost a frame of a kite waits for its next key frame. With
+    ``segments`` > 1 each batch holds one run of columns of its kites, coded alone (a lost
+    batch leaves that stretch of its kites as it was: a kink). The residuals of a batch go
+    zstd-compressed as one block.
+    """
+
+    def __init__(self, worker: str, rows: int, cols: int, segments: int = 1, quantum: float = DEFAULT_QUANTUM,
+                 key_every: int = KEY_EVERY, batch_kites: int = BATCH_KITES):  # fmt: skip
+        if not 1 <= key_every <= MAX_KEY_EVERY:
+            raise ValueError(f"key_every: must be 1 to {MAX_KEY_EVERY}, got {key_every}")
+        if not 1 <= batch_kites <= MAX_BATCH_KITES:
+            raise ValueError(f"batch_kites: must be 1 to {MAX_BATCH_KITES}, got {batch_kites}")
+        self.worker, self.rows, self.cols = keys.check_name(worker, "worker"), rows, cols
+        self.columns = segment_columns(cols, segments)
+        self.quantum, self.key_every, self.batch_kites = float(quantum), key_every, batch_kites
+        self.slots = _Slots(rows, cols)
+        self._phase: dict[str, int] = {}
+        self._zstd = zstandard.ZstdCompressor(level=ZSTD_LEVEL)
+
+    def forget(self, name: str) -> None:
+        """``name`` stopped flying (or changed shape): its next frame is a key frame."""
+        self.slots.forget(name)
+
+    def encode(self, x: np.ndarray, due: np.ndarray, names: list[str], seqs: list[int], t_sim: float,
+               t_send: float, wind_time: float | None) -> list[bytes]:  # fmt: skip
+        """Batches of the kites ``due`` (indices into x (K, rows*cols, 3), m; ``names`` and ``seqs`` theirs).
+
+        ValueError (naming the kite) if a kite's positions are not finite or beyond the grid;
+        then no kite's state has changed.
+        """
+        out = []
+        for start in range(0, len(due), self.batch_kites):
+            part = slice(start, start + self.batch_kites)
+            out += self._encode(x, np.asarray(due[part], np.int64), names[part], seqs[part], t_sim, t_send, wind_time)
+        return out
+
+    def _encode(self, x, due, names, seqs, t_sim, t_send, wind_time) -> list[bytes]:
+        fresh = [n not in self.slots.of for n in names]
+        phases = [self._phase.get(n) for n in names]
+        for i, n in enumerate(names):
+            if phases[i] is None:
+                phases[i] = self._phase[n] = key_phase(n, self.key_every)
+        key = np.array([f or (s - p) % self.key_every == 0 for f, s, p in zip(fresh, seqs, phases, strict=True)])
+        slots = np.array([self.slots.get(n) for n in names], np.int64)
+        state = self.slots.state
+        saved = state[slots].copy() if len(self.columns) > 1 else None  # a later segment's failure undoes the earlier
+        head = {"worker": self.worker, "t_sim": float(t_sim), "t_send": float(t_send),
+                "wind_time": None if wind_time is None else float(wind_time), "rows": self.rows,
+                "kite_cols": self.cols, "nseg": len(self.columns), "q": self.quantum, "key_every": self.key_every,
+                "enc": STREAM_ENCODING, "kites": list(names), "seq": [int(s) for s in seqs],
+                "key": key.astype(np.uint8).tobytes()}  # fmt: skip
+        out = []
+        for seg, (c0, c1) in enumerate(self.columns):
+            n = len(due) * self.rows * (c1 - c0) * 3
+            res, ext = np.empty(n, np.int8), np.empty(n, "<i4")
+            n_ext = _encode_batch(x, due, slots, key, c0, c1, 1.0 / self.quantum, state, res, ext)
+            if n_ext < 0:
+                if saved is not None:
+                    state[slots] = saved
+                for n_ in [names[i] for i, f in enumerate(fresh) if f]:
+                    self.slots.forget(n_)
+                raise ValueError(f"positions of kite {names[-1 - n_ext]!r}: must be finite and within "
+                                 f"{GRID_LIMIT:.3g} quanta ({self.quantum:g} m) of the origin")  # fmt: skip
+            fields = {**head, "seg": seg, "col0": c0, "cols": c1 - c0, "zres": self._zstd.compress(res.tobytes()),
+                      "ext": ext[:n_ext].tobytes()}  # fmt: skip
+            out.append(_pack(fields, STREAM_VERSION))
+        return out
+
+
+def _batch_header(d: dict, nbytes: int) -> BatchHeader:
+    worker = _name(d, "worker")
+    t_sim, t_send = _number(d, "t_sim", 0, 1e12), _number(d, "t_send", 0, 1e11)
+    if "wind_time" not in d:
+        raise Rejected("field:wind_time", "missing (nil says the scene's own wind)")
+    wind_time = _number(d, "wind_time", 0, 1e11, optional=True)
+    enc = _field(d, "enc", str)
+    if enc != STREAM_ENCODING:
+        raise Rejected("field:enc", f"{enc[:20]!r} is not {STREAM_ENCODING}")
+    rows, cols, kite_cols = (_field(d, name, int) for name in ("rows", "cols", "kite_cols"))
+    seg, nseg, col0 = (_field(d, name, int) for name in ("seg", "nseg", "col0"))
+    if rows < 2 or kite_cols < 3 or rows * kite_cols > MAX_POINTS:
+        raise Rejected("shape", f"{rows} x {kite_cols} points")
+    if not (1 <= nseg <= MAX_SEGMENTS and 0 <= seg < nseg and 0 <= col0 and cols >= 1 and col0 + cols <= kite_cols):
+        raise Rejected("range:seg", f"segment {seg} of {nseg}, columns {col0}+{cols} of {kite_cols}")
+    if cols < 2 and nseg == 1:
+        raise Rejected("shape", f"{cols} columns")
+    quantum = _number(d, "q", 1e-6, 1.0)
+    key_every = _field(d, "key_every", int)
+    if not 1 <= key_every <= MAX_KEY_EVERY:
+        raise Rejected("range:key_every", repr(key_every))
+    kites = _names(d, "kites", MAX_BATCH_KITES)
+    seqs = _field(d, "seq", list)
+    if len(seqs) != len(kites) or any(type(s) is not int or not 0 <= s < 2**63 for s in seqs):
+        raise Rejected("field:seq", f"{len(seqs)} entries for {len(kites)} kites, each an int >= 0")
+    if len(set(kites)) != len(kites):
+        raise Rejected("field:kites", "a kite named twice")
+    flags = _field(d, "key", bytes)
+    if len(flags) != len(kites) or (flags and max(flags) > 1):
+        raise Rejected("field:key", f"{len(flags)} bytes for {len(kites)} kites, each 0 or 1")
+    key = np.frombuffer(flags, np.uint8).astype(bool)
+    return BatchHeader(worker, t_sim, t_send, wind_time, rows, cols, kite_cols, col0, seg, nseg, quantum, key_every,
+                       kites, tuple(seqs), key, nbytes)  # fmt: skip
+
+
+def decode_batch_header(payload) -> BatchHeader:
+    """A batch's header, every field checked as ``StreamDecoder.decode`` checks it, without its residuals."""
+    raw = bytes(payload)
+    return _batch_header(_unpack(raw, (STREAM_VERSION,)), len(raw))
+
+
+@dataclass(frozen=True)
+class Batch:
+    """What a batch gave a receiver: the kites it could decode, with their whole positions now."""
+
+    header: BatchHeader
+    kites: tuple[str, ...]  # decoded: key frames, and frames coded against the one the receiver holds
+    seqs: tuple[int, ...]
+    positions: np.ndarray  # (len(kites), rows * kite_cols, 3) float32, m (a kite's other segments as they were)
+    waiting: tuple[str, ...]  # not decoded: coded against a frame this receiver lost or never had
+
+
+class StreamDecoder:
+    """A receiver of one worker's stream: each kite's last grid points and frame, to decode the next against."""
+
+    def __init__(self):
+        self._slots: dict[tuple[int, int], _Slots] = {}  # (rows, kite_cols) -> kites of that shape
+        self._last: dict[str, tuple[tuple[int, int], dict[int, int]]] = {}  # kite -> (shape, seg -> last seq)
+        self._unzip = zstandard.ZstdDecompressor()
+
+    def forget(self, name: str) -> None:
+        shaped = self._last.pop(name, None)
+        if shaped is not None:
+            self._slots[shaped[0]].forget(name)
+
+    def decode(self, payload) -> Batch:
+        """Decode a batch; raises Rejected (and then holds what it held before) if any part of it is bad."""
+        raw = bytes(payload)
+        d = _unpack(raw, (STREAM_VERSION,))
+        head = _batch_header(d, len(raw))
+        zres, ext = _field(d, "zres", bytes), _field(d, "ext", bytes)
+        n = len(head.kites) * head.rows * head.cols * 3
+        if n > MAX_RESIDUALS:
+            raise Rejected("shape", f"{n} residuals in one batch, at most {MAX_RESIDUALS}")
+        try:
+            size = zstandard.frame_content_size(zres)
+        except zstandard.ZstdError:
+            size = None
+        if size != n:
+            raise Rejected("shape", f"zres does not say it holds {n} bytes")
+        try:
+            res = np.frombuffer(self._unzip.decompress(zres), np.int8)
+        except zstandard.ZstdError as e:
+            raise Rejected("zres", str(e)[:80]) from None
+        if len(ext) % 4:
+            raise Rejected("shape", f"ext has {len(ext)} bytes, not a whole number of int32")
+        shape = (head.rows, head.kite_cols)
+        slots = self._slots.get(shape)
+        if slots is None:
+            slots = self._slots[shape] = _Slots(*shape)
+        take, rows_of = np.zeros(len(head.kites), bool), np.empty(len(head.kites), np.int64)
+        fresh = []
+        for m, (kite, seq) in enumerate(zip(head.kites, head.seqs, strict=True)):
+            last = self._last.get(kite)
+            if last is not None and last[0] != shape:  # a new shape: what was held is of no use
+                self.forget(kite)
+                last = None
+            if last is None:
+                fresh.append(kite)
+            held = last[1].get(head.seg) if last is not None else None
+            take[m] = bool(head.key[m]) or held == seq - 1
+            rows_of[m] = slots.get(kite)
+        status = _decode_batch(res, np.frombuffer(ext, "<i4"), rows_of, head.key, take, head.col0, head.cols,
+                               head.quantum, slots.state)  # fmt: skip
+        if status:
+            for kite in fresh:
+                slots.forget(kite)
+            if status == -1:
+                raise Rejected("shape", f"ext has {len(ext)} bytes for {np.count_nonzero(res == ESCAPE)} escapes")
+            raise Rejected("range:pos", f"kite {head.kites[-2 - status]!r}: a point beyond {POSITION_LIMIT:g} m")
+        kites, seqs, shown, waiting = [], [], [], []
+        for m, (kite, seq) in enumerate(zip(head.kites, head.seqs, strict=True)):
+            last = self._last.get(kite)
+            if last is None:
+                last = self._last[kite] = (shape, {})
+            if take[m]:
+                last[1][head.seg] = seq
+                if len(last[1]) == head.nseg:  # every segment has arrived once
+                    kites.append(kite)
+                    seqs.append(seq)
+                    shown.append(rows_of[m])
+            else:
+                if kite in fresh:
+                    slots.forget(kite)
+                    del self._last[kite]
+                waiting.append(kite)
+        grid = slots.state[np.array(shown, np.int64)].reshape(len(kites), head.rows * head.kite_cols, 3)
+        positions = (grid * head.quantum).astype(np.float32)  # scaled in float64, as the reference decoder does
+        return Batch(head, tuple(kites), tuple(seqs), positions, tuple(waiting))
 
 
 # -- commands to a worker ------------------------------------------------------------------------

@@ -9,6 +9,7 @@ wildcards (``*`` one chunk, ``**`` any number) and storages that answer ``get``.
 | ``kites/wind``                        | stored                 | Wind                  |
 | ``kites/scene/<kite>``                | stored                 | SceneEntry            |
 | ``kites/sim/<worker>/<kite>/frame``   | stream, best effort    | Frame                 |
+| ``kites/sim/<worker>/stream``         | stream, best effort    | Batch (of frames)     |
 | ``kites/sim/<worker>/status``         | stream, 2 Hz           | Status                |
 | ``kites/sim/<worker>/<kite>/anchor``  | command (put)          | Anchor                |
 | ``kites/sim/<worker>/<kite>/imagery`` | command (put)          | Imagery               |
@@ -35,6 +36,7 @@ SCENE_ALL = f"{ROOT}/scene/**"
 # What the storage keeps (the router's own storage and zenohd's storage-manager alike).
 STORED = (WIND, SCENE_ALL)
 FRAMES_ALL = f"{ROOT}/sim/*/*/frame"
+STREAMS_ALL = f"{ROOT}/sim/*/stream"
 STATUS_ALL = f"{ROOT}/sim/*/status"
 CAMERAS_ALL = f"{ROOT}/display/*/camera"
 DISPLAY_STATUS_ALL = f"{ROOT}/display/*/status"
@@ -43,7 +45,7 @@ ALIVE_DISPLAYS = f"{ROOT}/alive/display/*"
 
 
 # The fixed chunks of the keys above and below; every other chunk of a Kites key is a name.
-WORDS = frozenset({ROOT, "wind", "scene", "sim", "frame", "status", "anchor", "imagery", "control", "display",
+WORDS = frozenset({ROOT, "wind", "scene", "sim", "frame", "stream", "status", "anchor", "imagery", "control", "display",
                    "camera", "alive"})  # fmt: skip
 
 
@@ -89,6 +91,10 @@ def frame(worker: str, kite: str) -> str:
 
 def frames_of(worker: str) -> str:
     return _of_worker(worker, "*", "frame")
+
+
+def stream(worker: str) -> str:
+    return _of_worker(worker, "stream")
 
 
 def status(worker: str) -> str:
@@ -146,6 +152,11 @@ def parse_frame(key: str) -> tuple[str, str]:
     """(worker, kite) of a frame key."""
     worker, kite = _chunks(key, (ROOT, "sim", "", "", "frame"))
     return worker, kite
+
+
+def parse_stream(key: str) -> str:
+    """The worker of a stream key."""
+    return _chunks(key, (ROOT, "sim", "", "stream"))[0]
 
 
 def parse_kite_command(key: str) -> tuple[str, str, str]:

@@ -1,9 +1,18 @@
 """Every kite's frames: which are due this display frame, encoded (``kite.codec``) and put on the
-kite's own publisher (``kites/sim/<worker>/<kite>/frame``). Runs on the loop thread, after the steps.
+worker's stream (``kites/sim/<worker>/stream``) and, for a kite someone subscribes to, on the kite's
+own key (``kites/sim/<worker>/<kite>/frame``). Runs on the loop thread, after the steps.
 
     frames = Frames("w1", fps=60, encoding="dpcm8", segments=1, unseen_fps=4, rest_fps=10, views=Views())
+    frames.open(session)
     frames.declare(session, "kite-1")
     frames.publish(fleet)   # each kite whose own period has passed
+
+- **Two ways out.** Displays read the **stream**: each frame's due kites of one shape as batches
+  (``codec.StreamEncoder``: at most ``batch_kites`` kites a batch, each kite coded against its
+  frame before, a key frame every ``key_every`` of its frames), one put per batch whatever
+  the number of kites. The **per-kite keys** stay the piece's path-keyed database: a kite's
+  frame goes there too (a standalone ``dpcm8`` or ``f32`` frame) while a subscriber matches
+  its key (zenoh's matching status, read every ``MATCH_PERIOD``), and costs nothing when none does.
 
 - **Frames** are published best effort with congestion control DROP (a stale frame is worth
   nothing), at priority INTERACTIVE_HIGH: above bulk data (status, stored values at DATA),
@@ -44,15 +53,18 @@ FRAME_PRIORITY = zenoh.Priority.INTERACTIVE_HIGH
 UNSEEN_FPS = 4.0  # frames/s of a kite no display sees
 REST_FPS = 10.0  # frames/s of a kite at rest
 REST_SPEED = 0.01  # m/s: a kite whose points are all slower is at rest (< 1 mm between frames at REST_FPS)
+MATCH_PERIOD = 0.25  # s between two reads of which per-kite keys have a subscriber
 
 
 class Frames:
     """The frames of a worker's kites; see the module docstring. Rates in frames/s, at most ``fps``."""
 
     def __init__(
-        self, worker: str, fps: float, encoding: str, segments: int, unseen_fps: float, rest_fps: float, views: Views
-    ):
+        self, worker: str, fps: float, encoding: str, segments: int, unseen_fps: float, rest_fps: float, views: Views,
+        key_every: int = codec.KEY_EVERY, batch_kites: int = codec.BATCH_KITES,
+    ):  # fmt: skip
         self.worker = worker
+        self.key_every, self.batch_kites = key_every, batch_kites
         self.fps = fps
         self.period = 1.0 / fps  # s: one display frame
         self.unseen_fps, self.rest_fps = min(unseen_fps, fps), min(rest_fps, fps)
@@ -60,6 +72,12 @@ class Frames:
         self.segments = segments  # frames go out as this many segments (fewer for a kite under 3 columns each)
         self.views = views
         self.publishers: dict[str, zenoh.Publisher] = {}  # per kite, while the worker is on a session
+        self.stream: zenoh.Publisher | None = None  # kites/sim/<worker>/stream, likewise
+        self.encoders: dict[tuple[int, int], codec.StreamEncoder] = {}  # (rows, cols) -> the stream's coder
+        self.matched: set[str] = set()  # kites whose own key has a subscriber, as last read
+        self._matched_at = -np.inf  # time.monotonic() of that read
+        self.batches_sent = 0  # stream puts
+        self.stream_bytes = 0  # bytes put on the stream
         self.sent = 0  # kite frames sent (a segmented frame counts once)
         self.skipped = 0  # kite frames left out: unseen or at rest
         self.unseen = 0  # kites, at the last frame
@@ -73,18 +91,35 @@ class Frames:
 
     # -- publishers ---------------------------------------------------------------------------
 
-    def declare(self, session: zenoh.Session, kite: str) -> None:
-        self.publishers[kite] = session.declare_publisher(
-            keys.frame(self.worker, kite),
+    @staticmethod
+    def _publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+        return session.declare_publisher(
+            key,
             congestion_control=zenoh.CongestionControl.DROP,
             priority=FRAME_PRIORITY,
             express=False,  # see "Frames" in the module docstring
             reliability=zenoh.Reliability.BEST_EFFORT,
         )
 
+    def open(self, session: zenoh.Session) -> None:
+        """The stream's publisher; before any kite's."""
+        self.stream = self._publisher(session, keys.stream(self.worker))
+
+    def declare(self, session: zenoh.Session, kite: str) -> None:
+        self.publishers[kite] = self._publisher(session, keys.frame(self.worker, kite))
+        self.recheck()
+
+    def recheck(self) -> None:
+        """Read at the next frame which kites' own keys have a subscriber."""
+        self._matched_at = -np.inf
+
     def forget(self, kite: str) -> None:
-        """``kite`` stopped flying: its publisher goes; its sequence number is kept for a re-add."""
+        """``kite`` stopped flying: its publisher goes, its next frame is a key frame; its sequence
+        number is kept for a re-add."""
         self._sent_at.pop(kite, None)
+        self.matched.discard(kite)
+        for encoder in self.encoders.values():
+            encoder.forget(kite)
         publisher = self.publishers.pop(kite, None)
         if publisher is not None:
             publisher.undeclare()
@@ -94,6 +129,24 @@ class Frames:
         for publisher in self.publishers.values():
             publisher.undeclare()
         self.publishers.clear()
+        if self.stream is not None:
+            self.stream.undeclare()
+            self.stream = None
+        self.matched.clear()
+
+    def _read_matching(self) -> None:
+        now = time.monotonic()
+        if now - self._matched_at >= MATCH_PERIOD:
+            self._matched_at = now
+            self.matched = {k for k, p in self.publishers.items() if p.matching_status.matching}
+
+    def _encoder(self, rows: int, cols: int) -> codec.StreamEncoder:
+        encoder = self.encoders.get((rows, cols))
+        if encoder is None:
+            encoder = self.encoders[rows, cols] = codec.StreamEncoder(
+                self.worker, rows, cols, min(self.segments, cols // 3), key_every=self.key_every,
+                batch_kites=self.batch_kites)  # fmt: skip
+        return encoder
 
     # -- each frame ---------------------------------------------------------------------------
 
@@ -123,6 +176,8 @@ class Frames:
         now = time.time()
         sim_time, wind_time = fleet.sim_time, fleet.wind_time
         seqs, sent_at, publishers = self._seq, self._sent_at, self.publishers
+        self._read_matching()
+        matched = self.matched
         unseen_total = at_rest_total = sent = skipped = 0
         for batch in fleet.batches:
             flock, spec = batch.flock, batch.flock.spec
@@ -131,23 +186,40 @@ class Frames:
             unseen_total += int(unseen.sum())
             at_rest_total += int(at_rest.sum())
             due = sim_time - periods + self.period / 2  # sent at or before this: due now
+            indices, names, numbers = [], [], []
             for k, name in enumerate(batch.names):
                 if sent_at.get(name, -np.inf) > due[k]:
                     skipped += 1
                     continue
                 sent_at[name] = sim_time
-                seq = seqs.get(name, 0)
-                if self.segments > 1:
-                    for payload in codec.encode_frame_segments(self.worker, name, seq, flock.time, now, spec.rows,
-                                                               spec.cols, x[k], min(self.segments, spec.cols // 3),
-                                                               self.encoding, wind_time=wind_time):  # fmt: skip
-                        publishers[name].put(payload)
-                else:
-                    payload = codec.encode_frame(self.worker, name, seq, flock.time, now, spec.rows, spec.cols, x[k],
-                                                 self.encoding, wind_time=wind_time)  # fmt: skip
-                    publishers[name].put(payload)
+                indices.append(k)
+                names.append(name)
+                numbers.append(seqs.get(name, 0))
+            if not indices:
+                continue
+            if self.stream is not None:
+                for payload in self._encoder(spec.rows, spec.cols).encode(x, np.array(indices), names, numbers,
+                                                                          flock.time, now, wind_time):  # fmt: skip
+                    self.stream.put(payload)
+                    self.batches_sent += 1
+                    self.stream_bytes += len(payload)
+            for k, name, seq in zip(indices, names, numbers, strict=True):
+                if name in matched:
+                    self._put_own(publishers[name], name, seq, flock.time, now, spec, x[k], wind_time)
                 seqs[name] = seq + 1
-                sent += 1
+            sent += len(indices)
         self.sent += sent
         self.skipped += skipped
         self.unseen, self.at_rest = unseen_total, at_rest_total
+
+    def _put_own(self, publisher: zenoh.Publisher, name: str, seq: int, t_sim: float, now: float, spec, x,
+                 wind_time: float | None) -> None:  # fmt: skip
+        """One kite's frame on its own key: whole, or in segments."""
+        if self.segments > 1:
+            for payload in codec.encode_frame_segments(self.worker, name, seq, t_sim, now, spec.rows, spec.cols, x,
+                                                       min(self.segments, spec.cols // 3), self.encoding,
+                                                       wind_time=wind_time):  # fmt: skip
+                publisher.put(payload)
+        else:
+            publisher.put(codec.encode_frame(self.worker, name, seq, t_sim, now, spec.rows, spec.cols, x,
+                                             self.encoding, wind_time=wind_time))  # fmt: skip

@@ -56,6 +56,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="N",
         help="send each kite's frame as N segments of its columns, published separately (default 1: whole frames)",
     )
+    parser.add_argument(
+        "--key-every",
+        type=int,
+        default=codec.KEY_EVERY,
+        metavar="N",
+        help=f"on the display stream, a key frame every N frames of a kite; a lost frame costs at most N "
+        f"(default {codec.KEY_EVERY}; 1: every frame stands alone)",
+    )
+    parser.add_argument(
+        "--batch-kites",
+        type=int,
+        default=codec.BATCH_KITES,
+        metavar="N",
+        help=f"kites a stream batch holds at most (default {codec.BATCH_KITES})",
+    )
     parser.add_argument("--threads", type=int, default=1, help="numba threads for stepping (default 1)")
     parser.add_argument(
         "--unseen-fps",
@@ -129,6 +144,10 @@ def run(args: argparse.Namespace) -> int:
             return _usage(f"{flag}: must be a number of frames/s in (0, 1000], got {rate:g}")
     if not 1 <= args.segments <= codec.MAX_SEGMENTS:
         return _usage(f"--segments: must be 1 to {codec.MAX_SEGMENTS}, got {args.segments}")
+    if not 1 <= args.key_every <= codec.MAX_KEY_EVERY:
+        return _usage(f"--key-every: must be 1 to {codec.MAX_KEY_EVERY}, got {args.key_every}")
+    if not 1 <= args.batch_kites <= codec.MAX_BATCH_KITES:
+        return _usage(f"--batch-kites: must be 1 to {codec.MAX_BATCH_KITES}, got {args.batch_kites}")
     if not 1 <= args.threads <= numba.config.NUMBA_NUM_THREADS:
         return _usage(
             f"--threads: must be 1 to {numba.config.NUMBA_NUM_THREADS} (the cores numba sees), got {args.threads}"
@@ -154,6 +173,8 @@ def run(args: argparse.Namespace) -> int:
         segments=args.segments,
         unseen_fps=args.unseen_fps,
         rest_fps=args.rest_fps,
+        key_every=args.key_every,
+        batch_kites=args.batch_kites,
     )
     stop = threading.Event()
     previous = {}

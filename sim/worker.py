@@ -103,11 +103,14 @@ class Worker:
         out=None,
         unseen_fps: float = UNSEEN_FPS,
         rest_fps: float = REST_FPS,
+        key_every: int = codec.KEY_EVERY,
+        batch_kites: int = codec.BATCH_KITES,
     ):
         """``connect``: the router's endpoint (None: ``zenoh_settings``' connect/endpoints, else
         ``fabric.DEFAULT_ENDPOINT``); ``zenoh_settings``: see ``fabric.config``.
         ``kite_defaults``: the scene file's raw ``[kite]`` table, for kites added at run time.
-        ``unseen_fps``, ``rest_fps``: see "Skipping" in sim.frames (at most ``fps``)."""
+        ``unseen_fps``, ``rest_fps``: see "Skipping" in sim.frames (at most ``fps``); ``key_every``,
+        ``batch_kites``: the display stream's (``codec.StreamEncoder``)."""
         self.name = keys.check_name(name, "worker")
         if encoding not in codec.ENCODINGS:
             raise ValueError(f"encoding: must be one of {', '.join(codec.ENCODINGS)}, got {encoding!r}")
@@ -122,12 +125,17 @@ class Worker:
                 raise ValueError(f"{what}: must be a number of frames/s in (0, 1000], got {rate!r}")
         if not 1 <= segments <= codec.MAX_SEGMENTS:
             raise ValueError(f"segments: must be 1 to {codec.MAX_SEGMENTS}, got {segments!r}")
+        if not 1 <= key_every <= codec.MAX_KEY_EVERY:
+            raise ValueError(f"key_every: must be 1 to {codec.MAX_KEY_EVERY}, got {key_every!r}")
+        if not 1 <= batch_kites <= codec.MAX_BATCH_KITES:
+            raise ValueError(f"batch_kites: must be 1 to {codec.MAX_BATCH_KITES}, got {batch_kites!r}")
         self.kite_defaults = dict(kite_defaults or {})
         self.out = out or sys.stdout
         self.rejections = Rejections(log)
         self.views = Views()
         self.fleet = Fleet(scene, site)
-        self.frames = Frames(self.name, self.fps, encoding, segments, float(unseen_fps), float(rest_fps), self.views)
+        self.frames = Frames(self.name, self.fps, encoding, segments, float(unseen_fps), float(rest_fps), self.views,
+                             key_every, batch_kites)  # fmt: skip
         self.winds = WindFeed(self.fleet, self._guarded)
         self.entries = SceneEntries(self.name, self.fleet)
         self._conf = client_config(connect, zenoh_settings)
@@ -184,6 +192,7 @@ class Worker:
         with self.winds.subscribed(session):  # subscribed before the storage is asked: no change falls between
             link = Link(session, self.name)
             try:
+                self.frames.open(session)
                 for name in self.fleet.kites:
                     self.frames.declare(session, name)
                 self.router.start(session)

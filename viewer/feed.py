@@ -3,19 +3,21 @@
 Zenoh runs the callbacks on its own threads, so they only store what arrived, under one lock;
 the render loop (``viewer.main``) takes it from there at its own pace and touches viser.
 
-- **Frames** (``kites/sim/*/*/frame``): the callback reads the frame's header
-  (``codec.decode_frame_header``, about 2 us, every field checked), records the arrival in the
-  kite's ``LinkStats`` and keeps the payload as the kite's latest. The render loop decodes only
-  the latest payload of each kite (``codec.decode_frame``, about 50 to 80 us here), so a
-  frame that another frame overtook before it was drawn costs nothing more, the statistics
-  still count every arrival, and a viewer that cannot keep up draws less often instead of
-  falling behind. What is drawn is what arrived, when it arrived: no interpolation.
-- **Segments** (a worker's ``--segments N``: each frame as N payloads, each a run of columns,
-  ``codec.encode_frame_segments``): the callback keeps the latest payload of each (kite,
-  segment); ``take_frames`` decodes them and writes each into the kite's ``Tail``, so a
-  segment that was lost leaves its columns as they were (a kink, as in 2002) while the rest
-  moves on. A kite is shown once every segment has arrived once. The link statistics count
-  segment 0, one per frame, so its loss stands for the segments' loss.
+- **Frames** come on each worker's stream (``kites/sim/*/stream``: batches of its kites' frames,
+  each coded against the kite's frame before, ``codec.StreamDecoder``). The callback decodes
+  every batch as it arrives (a frame is needed to decode the next: about 2 us a kite), records
+  each kite's arrival in its ``LinkStats`` and keeps its newest positions; the render loop
+  takes the kites that moved since it last looked, at its own pace, so a viewer that cannot
+  keep up draws less often instead of falling behind. What is drawn is what arrived, when it
+  arrived: no interpolation. A kite whose frame was coded against one that was lost waits,
+  as it was, for its next key frame (at most ``key_every`` frames of it, by the batch).
+  The per-kite keys (``kites/sim/*/*/frame``) are not read: subscribing to them would make
+  every worker send each frame twice.
+- **Segments** (a worker's ``--segments N``): each batch holds one run of columns of its
+  kites; the decoder keeps each kite's whole grid, so a lost segment leaves its columns as
+  they were (a kink, as in 2002) while the rest moves on. A kite is shown once every segment
+  has arrived once. The link statistics count segment 0, one per frame, so its loss stands
+  for the segments' loss.
 - **Workers** (liveliness ``kites/alive/sim/*``, with history): a kite is shown while its
   worker's token lives and it has sent a frame; when the token goes, its kites go.
 - **Scene entries** (``kites/scene/*``: subscribed, plus one ``get`` at start whose replies
@@ -34,7 +36,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import zenoh
@@ -50,42 +52,15 @@ QUERY_TIMEOUT = 3.0  # s to wait for the storage's answers at start
 
 @dataclass
 class Latest:
-    """A kite's newest frame, not yet decoded."""
+    """A kite's newest frame, decoded."""
 
     worker: str
-    key: str
-    payload: bytes
+    positions: np.ndarray  # (rows * cols, 3) float32, m
+    rows: int
+    cols: int
     arrival: float  # unix s
     seq: int
     fresh: bool = True  # not yet taken by the render loop
-
-
-@dataclass
-class Tail:
-    """A segmented kite's positions, each run of columns as its latest segment left it."""
-
-    worker: str
-    rows: int
-    cols: int
-    nseg: int
-    positions: np.ndarray  # (rows, cols, 3) float32, m
-    seen: set[int] = field(default_factory=set)  # segments that arrived at least once
-
-    @property
-    def complete(self) -> bool:
-        return len(self.seen) == self.nseg
-
-
-def assemble(tails: dict[str, Tail], frame: codec.Frame) -> Tail:
-    """Write a segment's columns into its kite's tail in ``tails`` (a new one if the kite's shape changed)."""
-    cols = frame.kite_cols or frame.cols
-    tail = tails.get(frame.kite)
-    if tail is None or (tail.worker, tail.rows, tail.cols, tail.nseg) != (frame.worker, frame.rows, cols, frame.nseg):
-        tail = tails[frame.kite] = Tail(frame.worker, frame.rows, cols, frame.nseg,
-                                        np.zeros((frame.rows, cols, 3), np.float32))  # fmt: skip
-    tail.positions[:, frame.col0 : frame.col0 + frame.cols] = frame.positions.reshape(frame.rows, frame.cols, 3)
-    tail.seen.add(frame.seg)
-    return tail
 
 
 Entry = codec.SceneEntry  # what the viewer draws a kite's entry from (viewer.main names it so)
@@ -117,8 +92,7 @@ class Feed:
         self.wind: codec.Wind | None = None
         self.wind_fresh = False
         self.frames_received = 0  # every frame whose header was good, ever (segment 0 of a segmented one)
-        self.segments: dict[str, dict[int, Latest]] = {}  # kite -> segment -> its newest, not yet taken
-        self.tails: dict[str, Tail] = {}  # kite -> assembled from segments (render loop only)
+        self.decoders: dict[str, codec.StreamDecoder] = {}  # worker -> its stream's (zenoh's threads, under lock)
         self._live_entries: set[str] = set()  # set by a live sample: stored replies must not override
         self._declared: list = []
 
@@ -131,7 +105,7 @@ class Feed:
             alive.declare_subscriber(
                 keys.ALIVE_DISPLAYS, self._guard(keys.ALIVE_DISPLAYS, self._on_display), history=True
             ),
-            s.declare_subscriber(keys.FRAMES_ALL, self._guard(keys.FRAMES_ALL, self._on_frame)),
+            s.declare_subscriber(keys.STREAMS_ALL, self._guard(keys.STREAMS_ALL, self._on_batch)),
             s.declare_subscriber(keys.SCENE_ALL, self._guard(keys.SCENE_ALL, self._on_entry)),
             s.declare_subscriber(keys.CAMERAS_ALL, self._guard(keys.CAMERAS_ALL, self._on_camera)),
             s.declare_subscriber(keys.WIND, self._guard(keys.WIND, self._on_wind)),
@@ -165,27 +139,31 @@ class Feed:
 
     # -- callbacks (zenoh threads) -----------------------------------------------------------
 
-    def _on_frame(self, sample: zenoh.Sample) -> None:
+    def _on_batch(self, sample: zenoh.Sample) -> None:
         arrival = time.time()
-        key = str(sample.key_expr)
         try:
-            worker, kite = keys.parse_frame(key)
+            worker = keys.parse_stream(str(sample.key_expr))
         except keys.BadKey as e:
             raise Rejected("key", str(e)) from None
         payload = sample.payload.to_bytes()
-        head = codec.decode_frame_header(payload)
-        seq, seg = head.seq, head.seg if head.segmented else None
-        with self.lock:
-            if not seg:
-                link = self.links.get(kite)
-                if link is None:
-                    link = self.links[kite] = LinkStats()
-                link.record(seq, head.t_send, arrival)
-                self.frames_received += 1
-            if seg is None:
-                self.latest[kite] = Latest(worker, key, payload, arrival, seq)
-            else:
-                self.segments.setdefault(kite, {})[seg] = Latest(worker, key, payload, arrival, seq)
+        with self.lock:  # one decoder state per worker: batches of a worker decode one at a time, in order
+            decoder = self.decoders.get(worker)
+            if decoder is None:
+                decoder = self.decoders[worker] = codec.StreamDecoder()
+            batch = decoder.decode(payload)
+            head = batch.header
+            if head.worker != worker:
+                raise Rejected("field:worker", f"{head.worker!r} on {worker!r}'s stream")
+            if head.seg == 0:
+                for kite, seq in zip(head.kites, head.seqs, strict=True):
+                    link = self.links.get(kite)
+                    if link is None:
+                        link = self.links[kite] = LinkStats()
+                    link.record(seq, head.t_send, arrival)
+                self.frames_received += len(head.kites)
+            rows, cols = head.rows, head.kite_cols
+            for kite, seq, positions in zip(batch.kites, batch.seqs, batch.positions, strict=True):
+                self.latest[kite] = Latest(worker, positions, rows, cols, arrival, seq)
 
     def _on_worker(self, sample: zenoh.Sample) -> None:
         try:
@@ -198,11 +176,9 @@ class Feed:
             else:
                 self.workers.discard(worker)
                 self.status.pop(worker, None)
+                self.decoders.pop(worker, None)
                 for kite in [k for k, f in self.latest.items() if f.worker == worker]:
                     del self.latest[kite]
-                    self.links.pop(kite, None)
-                for kite in [k for k, segs in self.segments.items() if any(s.worker == worker for s in segs.values())]:
-                    del self.segments[kite]
                     self.links.pop(kite, None)
 
     def _on_entry(self, sample: zenoh.Sample) -> None:
@@ -279,35 +255,14 @@ class Feed:
     # -- for the render loop ------------------------------------------------------------------
 
     def take_frames(self) -> dict[str, Latest]:
-        """The kites whose latest frame is new since the last call (alive workers only), marked taken.
-
-        A segmented kite's entry is its assembled tail as one f32 frame (see "Segments" above).
-        """
+        """The kites whose latest frame is new since the last call (alive workers only), marked taken."""
         with self.lock:
             out = {}
             for kite, latest in self.latest.items():
                 if latest.fresh and latest.worker in self.workers:
                     latest.fresh = False
                     out[kite] = latest
-            pending = {k: segs for k, segs in self.segments.items() if next(iter(segs.values())).worker in self.workers}
-            for kite in pending:
-                del self.segments[kite]
-        for kite, segs in pending.items():
-            tail, last = None, None
-            for latest in segs.values():
-                try:
-                    frame = codec.decode_frame(latest.payload)
-                except Rejected as e:
-                    self.rejections.add(latest.key, e)
-                    continue
-                tail, last = assemble(self.tails, frame), (latest, frame)
-            if tail is not None and tail.complete:
-                latest, frame = last
-                whole = codec.encode_frame(frame.worker, kite, frame.seq, frame.t_sim, frame.t_send, tail.rows,
-                                           tail.cols, tail.positions.reshape(-1, 3), "f32",
-                                           wind_time=frame.wind_time)  # fmt: skip
-                out[kite] = Latest(latest.worker, latest.key, whole, latest.arrival, frame.seq, fresh=False)
-        return out
+            return out
 
     def take_wind(self) -> codec.Wind | None:
         """The wind, if it changed since the last call."""

@@ -37,7 +37,7 @@ import zenoh
 
 import fabric
 from kite import codec, keys
-from kite.codec import Rejected, Rejections
+from kite.codec import Rejections
 from viewer import imagery, viser_seam
 from viewer.avatars import Avatars
 from viewer.feed import Entry, Feed
@@ -238,13 +238,8 @@ class Viewer:
         c0 = time.thread_time()
         fresh = self.feed.take_frames()
         for kite, latest in fresh.items():
-            try:
-                frame = codec.decode_frame(latest.payload)
-            except Rejected as e:
-                self.rejections.add(latest.key, e)
-                continue
-            self._positions[kite] = frame.positions
-            self._shape[kite] = (latest.worker, frame.rows, frame.cols)
+            self._positions[kite] = latest.positions
+            self._shape[kite] = (latest.worker, latest.rows, latest.cols)
         self.perf["decoded"] += len(fresh)
         c1 = time.thread_time()
         with self.feed.lock:

@@ -1,4 +1,4 @@
-"""Frames as segments (a worker's --segments N): each decodes alone, and the viewer merges the latest of each."""
+"""Frames as segments (a worker's --segments N): each decodes alone, and the viewer keeps the latest of each."""
 
 from __future__ import annotations
 
@@ -51,20 +51,24 @@ def test_too_many_segments_for_the_columns_is_refused_and_a_bad_segment_rejected
         codec.decode_frame(msgpack.packb(fields, use_bin_type=True))
 
 
+def _stream(encoder: codec.StreamEncoder, seq: int, p: np.ndarray) -> list[bytes]:
+    return encoder.encode(p[None].astype(np.float32), np.arange(1), ["k1"], [seq], seq / 60, 1e9, None)
+
+
 def test_the_feed_merges_the_latest_segments_so_a_lost_one_leaves_its_columns_behind():
     feed = Feed(session=None)
     feed.workers.add("w1")
-    key = keys.frame("w1", "k1")
+    key = keys.stream("w1")
+    encoder = codec.StreamEncoder("w1", ROWS, COLS, segments=5, key_every=600)
     first, second = _kite(0.0), _kite(1.0)
-    for payload in codec.encode_frame_segments("w1", "k1", 0, 0.0, 1e9, ROWS, COLS, first, 5):
-        feed._on_frame(Sample(key, payload))
-    shown = codec.decode_frame(feed.take_frames()["k1"].payload).positions.reshape(ROWS, COLS, 3)
+    for payload in _stream(encoder, 0, first):
+        feed._on_batch(Sample(key, payload))
+    shown = feed.take_frames()["k1"].positions.reshape(ROWS, COLS, 3)
     assert np.abs(shown - first.reshape(ROWS, COLS, 3)).max() < 0.001
-    segments = codec.encode_frame_segments("w1", "k1", 1, 1 / 60, 1e9, ROWS, COLS, second, 5)
-    for i, payload in enumerate(segments):
+    for i, payload in enumerate(_stream(encoder, 1, second)):
         if i != 2:  # segment 2 (columns 20..29) is lost
-            feed._on_frame(Sample(key, payload))
-    shown = codec.decode_frame(feed.take_frames()["k1"].payload).positions.reshape(ROWS, COLS, 3)
+            feed._on_batch(Sample(key, payload))
+    shown = feed.take_frames()["k1"].positions.reshape(ROWS, COLS, 3)
     old, new = first.reshape(ROWS, COLS, 3), second.reshape(ROWS, COLS, 3)
     assert np.abs(shown[:, 20:30] - old[:, 20:30]).max() < 0.001  # the kink: last frame's columns
     assert np.abs(shown[:, :20] - new[:, :20]).max() < 0.001 and np.abs(shown[:, 30:] - new[:, 30:]).max() < 0.001
@@ -75,6 +79,6 @@ def test_the_feed_merges_the_latest_segments_so_a_lost_one_leaves_its_columns_be
 def test_the_feed_waits_for_every_segment_once_before_it_shows_a_kite():
     feed = Feed(session=None)
     feed.workers.add("w1")
-    payloads = codec.encode_frame_segments("w1", "k1", 0, 0.0, 1e9, ROWS, COLS, _kite(0), 3)
-    feed._on_frame(Sample(keys.frame("w1", "k1"), payloads[0]))
+    payloads = _stream(codec.StreamEncoder("w1", ROWS, COLS, segments=3), 0, _kite(0))
+    feed._on_batch(Sample(keys.stream("w1"), payloads[0]))
     assert feed.take_frames() == {}

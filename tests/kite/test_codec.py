@@ -790,6 +790,7 @@ def test_the_documented_key_space_is_the_code_s():
         keys.WIND,
         "kites/scene/<kite>",
         "kites/sim/<worker>/<kite>/frame",
+        "kites/sim/<worker>/stream",
         "kites/sim/<worker>/status",
         "kites/sim/<worker>/<kite>/anchor",
         "kites/sim/<worker>/<kite>/imagery",
@@ -804,6 +805,7 @@ def test_the_documented_key_space_is_the_code_s():
     assert keys.__doc__.count("``kites/") == len(documented), "a key in kite/keys.py is missing here and in wire.md"
     for expr in (
         keys.FRAMES_ALL,
+        keys.STREAMS_ALL,
         keys.STATUS_ALL,
         keys.CAMERAS_ALL,
         keys.DISPLAY_STATUS_ALL,

@@ -57,27 +57,48 @@ def test_the_viewer_and_the_storage_refuse_the_same_entries_for_the_same_reason(
     assert reasons[0] == reasons[1], (change, reasons)
 
 
-def _frame(**changes) -> bytes:
-    grid = [[0.01 * c, 0.05 * r, 2.5] for r in range(2) for c in range(3)]
-    fields = msgpack.unpackb(codec.encode_frame("w1", "k1", 3, 1.5, 1.7e9, 2, 3, grid), raw=False)
+GRID = np.array([[[0.01 * c, 0.05 * r, 2.5] for r in range(2) for c in range(3)]], np.float32)  # (1, 6, 3)
+
+
+def _batch(number: int = 3, encoder: codec.StreamEncoder | None = None, **changes) -> bytes:
+    encoder = encoder or codec.StreamEncoder("w1", 2, 3)
+    (payload,) = encoder.encode(GRID + 0.01 * number, np.arange(1), ["k1"], [number], 1.5, 1.7e9, None)
+    fields = msgpack.unpackb(payload, raw=False)
     return msgpack.packb({**fields, **changes}, use_bin_type=True)
 
 
 @pytest.mark.parametrize(
     ("changes", "reason"),
     [({"rows": 1}, "shape"), ({"t_sim": math.nan}, "non-finite:t_sim"), ({"enc": "png"}, "field:enc"),
-     ({"worker": "a b"}, "field:worker"), ({"seq": -1}, "range:seq")],
+     ({"worker": "a b"}, "field:worker"), ({"worker": "w2"}, "field:worker"), ({"seq": [-1]}, "field:seq")],
 )  # fmt: skip
-def test_a_frame_whose_header_the_codec_refuses_is_counted_and_never_kept(changes, reason):
+def test_a_batch_the_codec_refuses_is_counted_and_never_kept(changes, reason):
     feed = Feed(session=None)
     feed.workers.add("w1")
-    key = keys.frame("w1", "k1")
-    feed._guard(keys.FRAMES_ALL, feed._on_frame)(Sample(key, _frame(**changes)))
-    assert feed.rejections.as_dict() == {keys.FRAMES_ALL: {reason: 1}}
+    on_batch = feed._guard(keys.STREAMS_ALL, feed._on_batch)
+    on_batch(Sample(keys.stream("w1"), _batch(**changes)))
+    assert feed.rejections.as_dict() == {keys.STREAMS_ALL: {reason: 1}}
     assert feed.frames_received == 0 and feed.latest == {} and feed.links == {}
-    feed._guard(keys.FRAMES_ALL, feed._on_frame)(Sample(key, _frame()))
+    on_batch(Sample(keys.stream("w1"), _batch()))
     assert feed.frames_received == 1 and feed.latest["k1"].seq == 3
-    assert np.isfinite(codec.decode_frame(feed.latest["k1"].payload).positions).all()
+    assert np.abs(feed.latest["k1"].positions - (GRID[0] + 0.03)).max() <= 0.0005 + 1e-6
+
+
+def test_a_kite_coded_against_a_lost_frame_is_counted_but_waits_for_its_key_frame():
+    feed = Feed(session=None)
+    feed.workers.add("w1")
+    on_batch = feed._guard(keys.STREAMS_ALL, feed._on_batch)
+    encoder = codec.StreamEncoder("w1", 2, 3, key_every=4)
+    payloads = [_batch(seq, encoder) for seq in range(12)]
+    keyed = [seq for seq in range(12) if codec.decode_batch_header(payloads[seq]).key[0]]
+    for seq in range(12):
+        if seq != 5:  # lost on the way
+            on_batch(Sample(keys.stream("w1"), payloads[seq]))
+        if 5 <= seq < next(k for k in keyed if k > 5):
+            assert feed.take_frames() == {}  # lost, then waits: drawn as it was
+        else:
+            assert feed.take_frames()["k1"].seq == seq
+    assert feed.frames_received == 11  # every arrival counted, the waiting ones too
 
 
 def test_the_viewer_counts_a_delete_of_the_wind_and_keeps_the_last_wind():
