@@ -648,23 +648,26 @@ def _encode_batch(x, due, slots, key, c0, c1, inv_q, state, res, ext):
 
 
 @njit(cache=True, nogil=True)
-def _decode_batch(res, ext, slots, key, take, c0, width, quantum, state):
+def _decode_batch(res, ext, slots, key, take, c0, width, quantum, state, scratch):
     """The inverse of ``_encode_batch`` for the kites with take[m]: their Q into state (S, R, C, 3) int32.
 
+    scratch: int64, at least as long as res (reused: a fresh array this size would be fresh pages).
     A kite with take[m] false (a frame coded against one this receiver does not have) is
     passed over. Returns 0; -1 if the escapes and ext disagree; -2 - m if kite m would land
-    beyond POSITION_LIMIT or the grid. On an error nothing was written to state.
+    beyond POSITION_LIMIT or the grid. On an error nothing was written to state. The sums run
+    in place, the axis innermost (memory order).
     """
     m_count = slots.shape[0]
     rows = state.shape[1]
     per_kite = rows * width * 3
-    if res.shape[0] != m_count * per_kite:
+    if res.shape[0] != m_count * per_kite or scratch.shape[0] < res.shape[0]:
         return -1
-    d = np.empty((rows, width, 3), np.int64)
-    q = np.empty((m_count, rows, width, 3), np.int64)
+    q = scratch[: res.shape[0]].reshape((m_count, rows, width, 3))
+    limit = min(float(GRID_LIMIT), POSITION_LIMIT / quantum)
     n_ext = 0
     k = 0
     for m in range(m_count):
+        e = q[m]
         for r in range(rows):
             for c in range(width):
                 for a in range(3):
@@ -674,34 +677,34 @@ def _decode_batch(res, ext, slots, key, take, c0, width, quantum, state):
                             return -1
                         v = np.int64(ext[n_ext])
                         n_ext += 1
-                    d[r, c, a] = v
+                    e[r, c, a] = v
                     k += 1
         if not take[m]:
             continue
-        s = slots[m]
-        for a in range(3):  # the running sums of _decode_dpcm8, then the reference added back
-            e = q[m, :, :, a]
-            e[0, 0] = d[0, 0, a]
-            f = d[0, 1, a]
-            e[0, 1] = e[0, 0] + f
+        for _ in range(2):  # row 0 and column 0: two running sums each, from their second point on
             for c in range(2, width):
-                f += d[0, c, a]
-                e[0, c] = e[0, c - 1] + f
-            f = d[1, 0, a]
-            e[1, 0] = e[0, 0] + f
+                for a in range(3):
+                    e[0, c, a] += e[0, c - 1, a]
             for r in range(2, rows):
-                f += d[r, 0, a]
-                e[r, 0] = e[r - 1, 0] + f
-            for r in range(1, rows):
-                for c in range(1, width):
-                    e[r, c] = d[r, c, a] + e[r, c - 1] + e[r - 1, c] - e[r - 1, c - 1]
-            if not key[m]:
-                for r in range(rows):
-                    for c in range(width):
-                        e[r, c] += state[s, r, c0 + c, a]
-            for r in range(rows):
-                for c in range(width):
-                    if not (abs(e[r, c]) < GRID_LIMIT and abs(quantum * e[r, c]) <= POSITION_LIMIT):
+                for a in range(3):
+                    e[r, 0, a] += e[r - 1, 0, a]
+        for c in range(1, width):
+            for a in range(3):
+                e[0, c, a] += e[0, 0, a]
+        for r in range(1, rows):
+            for a in range(3):
+                e[r, 0, a] += e[0, 0, a]
+        for r in range(1, rows):
+            for c in range(1, width):
+                for a in range(3):
+                    e[r, c, a] += e[r, c - 1, a] + e[r - 1, c, a] - e[r - 1, c - 1, a]
+        s = slots[m]
+        for r in range(rows):
+            for c in range(width):
+                for a in range(3):
+                    if not key[m]:
+                        e[r, c, a] += state[s, r, c0 + c, a]
+                    if not (abs(e[r, c, a]) <= limit):
                         return -2 - m
     if n_ext != ext.shape[0]:
         return -1
@@ -871,18 +874,61 @@ class Batch:
     waiting: tuple[str, ...]  # not decoded: coded against a frame this receiver lost or never had
 
 
+class _Held(_Slots):
+    """A receiver's kites of one shape: their grid points, and per kite the seq it holds of each
+    segment (-2: none), the segments it has had once (bits) and the number of segments it comes in."""
+
+    def __init__(self, rows: int, cols: int):
+        super().__init__(rows, cols)
+        self.last = np.full((len(self.state), MAX_SEGMENTS), -2, np.int64)
+        self.seen = np.zeros(len(self.state), np.int64)
+        self.nseg = np.ones(len(self.state), np.int64)
+
+    def get(self, name: str) -> int:
+        size = len(self.state)
+        slot = super().get(name)
+        if len(self.state) > size:  # grown: the per-kite arrays too
+            grow = len(self.state) - size
+            self.last = np.concatenate([self.last, np.full((grow, MAX_SEGMENTS), -2, np.int64)])
+            self.seen = np.concatenate([self.seen, np.zeros(grow, np.int64)])
+            self.nseg = np.concatenate([self.nseg, np.ones(grow, np.int64)])
+        return slot
+
+    def clear(self, slots: np.ndarray) -> None:
+        self.last[slots], self.seen[slots] = -2, 0
+
+
 class StreamDecoder:
     """A receiver of one worker's stream: each kite's last grid points and frame, to decode the next against."""
 
     def __init__(self):
-        self._slots: dict[tuple[int, int], _Slots] = {}  # (rows, kite_cols) -> kites of that shape
-        self._last: dict[str, tuple[tuple[int, int], dict[int, int]]] = {}  # kite -> (shape, seg -> last seq)
+        self._held: dict[tuple[int, int], _Held] = {}  # (rows, kite_cols) -> kites of that shape
+        self._where: dict[str, tuple[tuple[int, int], int]] = {}  # kite -> (its shape, its slot there)
         self._unzip = zstandard.ZstdDecompressor()
+        self._scratch = np.empty(0, np.int64)
 
     def forget(self, name: str) -> None:
-        shaped = self._last.pop(name, None)
-        if shaped is not None:
-            self._slots[shaped[0]].forget(name)
+        where = self._where.pop(name, None)
+        if where is not None:
+            self._held[where[0]].forget(name)
+
+    def _slots(self, head: BatchHeader, held: _Held, shape) -> tuple[np.ndarray, list[str]]:
+        """The slots of the batch's kites (new ones for kites new to this shape) and the new kites."""
+        where, slots, fresh = self._where, [], []
+        for kite in head.kites:
+            w = where.get(kite)
+            if w is None or w[0] != shape:  # new, or of a new shape: what was held is of no use
+                if w is not None:
+                    self.forget(kite)
+                slot = held.get(kite)
+                held.clear(np.array([slot]))
+                held.nseg[slot] = head.nseg
+                where[kite] = (shape, slot)
+                fresh.append(kite)
+            else:
+                slot = w[1]
+            slots.append(slot)
+        return np.array(slots, np.int64), fresh
 
     def decode(self, payload) -> Batch:
         """Decode a batch; raises Rejected (and then holds what it held before) if any part of it is bad."""
@@ -906,48 +952,37 @@ class StreamDecoder:
         if len(ext) % 4:
             raise Rejected("shape", f"ext has {len(ext)} bytes, not a whole number of int32")
         shape = (head.rows, head.kite_cols)
-        slots = self._slots.get(shape)
-        if slots is None:
-            slots = self._slots[shape] = _Slots(*shape)
-        take, rows_of = np.zeros(len(head.kites), bool), np.empty(len(head.kites), np.int64)
-        fresh = []
-        for m, (kite, seq) in enumerate(zip(head.kites, head.seqs, strict=True)):
-            last = self._last.get(kite)
-            if last is not None and last[0] != shape:  # a new shape: what was held is of no use
-                self.forget(kite)
-                last = None
-            if last is None:
-                fresh.append(kite)
-            held = last[1].get(head.seg) if last is not None else None
-            take[m] = bool(head.key[m]) or held == seq - 1
-            rows_of[m] = slots.get(kite)
-        status = _decode_batch(res, np.frombuffer(ext, "<i4"), rows_of, head.key, take, head.col0, head.cols,
-                               head.quantum, slots.state)  # fmt: skip
+        held = self._held.get(shape)
+        if held is None:
+            held = self._held[shape] = _Held(*shape)
+        slots, fresh = self._slots(head, held, shape)
+        renumbered = slots[held.nseg[slots] != head.nseg]  # the worker's --segments changed
+        held.clear(renumbered)
+        held.nseg[renumbered] = head.nseg
+        seqs = np.array(head.seqs, np.int64)
+        take = head.key | (held.last[slots, head.seg] == seqs - 1)
+        if len(self._scratch) < n:
+            self._scratch = np.empty(n, np.int64)
+        status = _decode_batch(res, np.frombuffer(ext, "<i4"), slots, head.key, take, head.col0, head.cols,
+                               head.quantum, held.state, self._scratch)  # fmt: skip
         if status:
             for kite in fresh:
-                slots.forget(kite)
+                self.forget(kite)
             if status == -1:
                 raise Rejected("shape", f"ext has {len(ext)} bytes for {np.count_nonzero(res == ESCAPE)} escapes")
             raise Rejected("range:pos", f"kite {head.kites[-2 - status]!r}: a point beyond {POSITION_LIMIT:g} m")
-        kites, seqs, shown, waiting = [], [], [], []
-        for m, (kite, seq) in enumerate(zip(head.kites, head.seqs, strict=True)):
-            last = self._last.get(kite)
-            if last is None:
-                last = self._last[kite] = (shape, {})
-            if take[m]:
-                last[1][head.seg] = seq
-                if len(last[1]) == head.nseg:  # every segment has arrived once
-                    kites.append(kite)
-                    seqs.append(seq)
-                    shown.append(rows_of[m])
-            else:
-                if kite in fresh:
-                    slots.forget(kite)
-                    del self._last[kite]
-                waiting.append(kite)
-        grid = slots.state[np.array(shown, np.int64)].reshape(len(kites), head.rows * head.kite_cols, 3)
+        taken = slots[take]
+        held.last[taken, head.seg] = seqs[take]
+        held.seen[taken] |= 1 << head.seg
+        shown = take & (held.seen[slots] == (1 << head.nseg) - 1)  # every segment has arrived once
+        for kite in [head.kites[m] for m in np.flatnonzero(~take)]:
+            if kite in fresh:  # never decoded: nothing is held for it
+                self.forget(kite)
+        index = np.flatnonzero(shown)
+        grid = held.state[slots[index]].reshape(len(index), head.rows * head.kite_cols, 3)
         positions = (grid * head.quantum).astype(np.float32)  # scaled in float64, as the reference decoder does
-        return Batch(head, tuple(kites), tuple(seqs), positions, tuple(waiting))
+        return Batch(head, tuple(head.kites[m] for m in index), tuple(head.seqs[m] for m in index), positions,
+                     tuple(head.kites[m] for m in np.flatnonzero(~take)))  # fmt: skip
 
 
 # -- commands to a worker ------------------------------------------------------------------------

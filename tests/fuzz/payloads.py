@@ -21,6 +21,7 @@ from __future__ import annotations
 import math
 
 import msgpack
+import numpy as np
 from hypothesis import strategies as st
 
 from kite import codec
@@ -57,8 +58,20 @@ DISPLAY_STATUS = codec.DisplayStatus(
     frames_decoded=700, reception=codec.Reception(180, 60.0, 0.4, 0.0, 1.2, 0, 180),
     rejected={"kites/wind": {"range:velocity": 1}}, rejected_total=1, wind=(1.0, 2.0, 0.0),
 )  # fmt: skip
+
+
+def _good_batch() -> bytes:
+    """A batch of one kite coded against its frame before (no escapes): a receiver that joins decodes
+    none of it but checks all of it."""
+    encoder = codec.StreamEncoder("w", 2, 3)
+    grid = np.asarray(_GRID, np.float32)[None]
+    encoder.encode(grid, np.arange(1), ["kite-1"], [6], 1.5 - 1 / 60, 1.7e9 - 1 / 60, 1.7e9 - 1)
+    return encoder.encode(grid + 0.002, np.arange(1), ["kite-1"], [7], 1.5, 1.7e9, 1.7e9 - 1)[0]
+
+
 GOOD = {
     "wind": codec.encode_wind((1.0, 2.0, 0.0), "fuzz", 1.7e9),
+    "batch": _good_batch(),
     "frame": codec.encode_frame("w", "kite-1", 7, 1.5, 1.7e9, 2, 3, _GRID, wind_time=1.7e9 - 1),
     "frame-f32": codec.encode_frame("w", "kite-1", 7, 1.5, 1.7e9, 2, 3, _GRID, "f32", wind_time=1.7e9 - 1),
     "anchor": codec.encode_anchor((0.0, 1.0, 2.5), 0.3, "fuzz", 1.7e9),
@@ -88,6 +101,21 @@ FIELDS: dict[str, dict[str, str]] = {
     "wind": {"velocity": "vector3:100", "origin": "text?", "time": "number?:0:1e11"},
     "frame": {**_FRAME_HEAD, "q": "number:1e-6:1", "origin": "vector3:1e4", "res": "blob", "ext": "ext"},
     "frame-f32": {**_FRAME_HEAD, "pos": "blob"},
+    "batch": {
+        "worker": NAME,
+        "t_sim": "number:0:1e12",
+        "t_send": "number:0:1e11",
+        "wind_time": "number?:0:1e11",
+        "rows": "rows",
+        "cols": "cols",
+        "enc": "enc",
+        "q": "number:1e-6:1",
+        "kites": "names",
+        "seq": "seqs",
+        "key_every": "int",
+        "zres": "blob",
+        "ext": "ext",
+    },  # fmt: skip
     "anchor": {"head": "vector3:1000", "heading": "number?:-1e3:1e3", "origin": "text?", "time": "number?:0:1e11"},
     "imagery": {"imagery": NAME},
     "status": {
@@ -224,6 +252,10 @@ def bad_value(kind: str, field: str):
         return st.one_of(_not_number.filter(lambda v: not isinstance(v, list)), st.none(), st.just([]),
                          st.lists(st.one_of(st.integers(-(2**40), 0), st.floats(), st.text(max_size=3)), min_size=1,
                                   max_size=3), st.just([1] * (codec.MAX_VERSIONS + 1)))  # fmt: skip
+    if base == "seqs":  # one int >= 0 per kite
+        return st.one_of(_not_number.filter(lambda v: not isinstance(v, list)), st.none(), st.just([7, 7]),
+                         st.lists(st.one_of(st.integers(-(2**40), -1), st.floats(), st.text(max_size=3)), min_size=1,
+                                  max_size=1))  # fmt: skip
     if base == "names":
         return st.one_of(_not_number.filter(lambda v: not isinstance(v, list)), st.none(),
                          st.lists(_bad_name, min_size=1, max_size=3))  # fmt: skip

@@ -30,6 +30,7 @@ DECODERS = {
     "wind": codec.decode_wind,
     "frame": codec.decode_frame,
     "frame-f32": codec.decode_frame,
+    "batch": lambda payload: codec.StreamDecoder().decode(payload),
     "anchor": codec.decode_anchor,
     "imagery": codec.decode_imagery,
     "status": codec.decode_status,

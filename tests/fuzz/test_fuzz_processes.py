@@ -15,7 +15,7 @@ router drops none, on:
 |   |   | to invented kites (out-of-range ids) and to keys that are not names |
 | ``kites/sim/w/control`` (get with a payload) | worker | malformed requests; removing invented kites |
 | ``kites/display/<c>/camera`` | worker, viewer | malformed cameras |
-| ``kites/sim/ghost/<kite>/frame`` | viewer | malformed frames from a worker that looks alive |
+| ``kites/sim/ghost/stream``       | viewer | malformed batches from a worker that looks alive |
 | ``kites/sim/ghost/status`` | viewer | malformed status |
 | ``kites/scene/ghost`` | router storage, viewer | malformed scene entries |
 | ``kites/alive/sim/*``, ``kites/alive/display/*`` | viewer; worker (displays) | TOKENS liveliness tokens |
@@ -25,9 +25,9 @@ The worker's command queues hold 256 samples a frame (60 frames/s), so puts are 
 RATE per key and control queries kept at most CONTROL_WINDOW in flight: every message then
 reaches its decoder. Afterwards every process is alive, a good wind still reaches the storage
 and the kites, frames still flow, and each process's counters (the worker's status, the
-viewer's ``--report``, the router's last log line) rose by exactly what it was sent, except
-the viewer's frames: it decodes only the newest frame of each kite, so a frame whose header
-is good is counted only if no newer one overtook it before the render loop got to it.
+viewer's ``--report``, the router's last log line) rose by exactly what it was sent; the
+viewer's batches, which it decodes on arrival, by at least those that are not even a map
+and at most what was sent (a best-effort put may be dropped on the way).
 """
 
 from __future__ import annotations
@@ -143,8 +143,8 @@ def build_corpus() -> Corpus:
         corpus.puts[kind] = bad + invented + not_names
     corpus.puts["camera"] = [(keys.camera("fuzz-cam"), p) for p in malformed("camera", codec.decode_camera)]
     corpus.puts["status"] = [(keys.status(GHOST), p) for p in malformed("status", codec.decode_status)]
-    frames = malformed("frame", codec.decode_frame) + malformed("frame-f32", codec.decode_frame)
-    corpus.puts["frame"] = [(keys.frame(GHOST, GHOSTS[i % len(GHOSTS)]), p) for i, p in enumerate(frames)]
+    batches = malformed("batch", lambda p: codec.StreamDecoder().decode(p))
+    corpus.puts["frame"] = [(keys.stream(GHOST), p) for p in batches]
     scene = [p for p in malformed("scene", lambda p: parse_entry(keys.scene("ghost"), p))]
     corpus.puts["scene"] = [(keys.scene("ghost"), p) for p in scene]
 
@@ -306,7 +306,7 @@ def test_every_process_counts_ten_thousand_malformed_messages_a_key_and_flies_on
         assert _sum(seen, lambda k: k == keys.SCENE_ALL) == sent["scene"]
         assert _sum(seen, lambda k: k == keys.ALIVE_SIMS) == sent["tokens"]
         assert _sum(seen, lambda k: k == keys.ALIVE_DISPLAYS) == sent["tokens"]
-        frames_counted = _sum(seen, lambda k: k == keys.FRAMES_ALL or k.endswith("/frame") or k == codec.OTHER_KEYS)
+        frames_counted = _sum(seen, lambda k: k == keys.STREAMS_ALL or k.endswith("/stream") or k == codec.OTHER_KEYS)
         assert corpus.frames_not_a_map <= frames_counted <= sent["frame"]
         print(f"fuzz: the viewer counted {frames_counted} of {sent['frame']} frames (the rest were overtaken)")
 
