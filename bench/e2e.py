@@ -62,12 +62,12 @@ from sim.view import look_at_wxyz
 FPS = 60.0
 WORKERS = 2
 MIN_REALTIME = 0.97  # the workers' sim seconds per wall second, at least
-# Vertex updates the client receives per second, at least. Not 60: viser paces its message
-# windows by waiting one window (1/60 s) after each send that finds nothing newer, so the
-# windows drift against the viewer's 60 Hz ticks and now and then carry two ticks at once.
-# Measured here: a bare viser server updating a mesh at 60 Hz reached a client at 54 to 56
-# windows/s, and at 60.0 when it called ``server.flush()`` after each update.
-MIN_FPS = 0.9 * FPS
+# Vertex updates the client receives per second, at least (issue 17's floor). Not 60: viser
+# paces its message windows by waiting one window (1/60 s) after each send that finds nothing
+# newer, so the windows drift against the viewer's 60 Hz ticks and now and then carry two ticks
+# at once. Measured here: a bare viser server updating a mesh at 60 Hz reached a client at 54 to
+# 56 windows/s, and at 60.0 when it called ``server.flush()`` after each update.
+MIN_FPS = 50.0
 CANVAS = (1280, 720)  # px, the client's
 CAMERA_FOV = 1.0  # rad, vertical
 READY_TIMEOUT = 180.0  # s: kites up starts its children one after another; a first start compiles kernels
@@ -88,19 +88,30 @@ SMOKE = Plan(lo=4, hi=4, step=1, warmup_s=1.0, seconds=2.0)
 
 
 def largest_passing(lo: int, hi: int, step: int, passes) -> tuple[int, list[int]]:
-    """The largest n in [lo, hi] for which ``passes(n)`` (assumed monotone: true up to some n), to
-    within ``step``, and the n tried in order; 0 if ``lo`` fails. ``passes`` is called once per n."""
+    """The largest n in [1, hi] for which ``passes(n)`` (assumed monotone: true up to some n), to
+    within ``step``, and the n tried in order. The search starts at ``lo`` and goes up from there,
+    or down (halving towards 1) if ``lo`` fails; 0 only if 1 kite fails. ``passes`` is called once per n."""
     tried = []
 
     def check(n: int) -> bool:
         tried.append(n)
         return passes(n)
 
-    if not check(lo):
-        return 0, tried
-    if hi <= lo or check(hi):
-        return max(lo, hi), tried
-    good, bad = lo, hi
+    if check(lo):
+        if hi <= lo or check(hi):
+            return max(lo, hi), tried
+        good, bad = lo, hi
+    else:
+        good, bad = 0, lo
+        while good == 0 and bad > 1:  # down by halves until one passes
+            n = max(1, bad // 2)
+            if check(n):
+                good = n
+            else:
+                bad = n
+        if good == 0:
+            return 0, tried
+        step = max(1, min(step, good // 4))  # below lo, to within a quarter of the count found
     while bad - good > step:
         mid = (good + bad) // 2
         if check(mid):

@@ -17,7 +17,8 @@ left out).
   ``t_send``), so that hundreds of kites cost the publisher almost nothing but the puts. It
   obeys imagery changes only.
 
-``--loss F`` drops a fraction F of the batches of every other worker (a lossy link, for the HUD).
+``--loss F`` drops a fraction F of the batches of every other worker (a lossy link, for the HUD);
+``--report`` prints ``standin: at <unix s> sent <n> kite frames`` every ``REPORT_S`` (bench.display).
 """
 
 from __future__ import annotations
@@ -41,6 +42,7 @@ from kite.spec import KiteSpec
 from viewer import imagery
 
 REPLAY_S = 1.0  # s of frames looped in replay mode
+REPORT_S = 0.5  # s between two "sent" lines (--report)
 REPLAY_KINDS = 6  # distinct kites flown for a replay
 SITES = ("Chicago", "Vancouver", "Tokyo", "Virginia", "Amsterdam", "Sydney")
 
@@ -82,7 +84,8 @@ class StandIn:
         self.workers = sorted({k.worker for k in kites})
         self._lossy = set(self.workers[1::2]) if loss > 0 else set()
         self._rng = np.random.default_rng(7)
-        self.frames_sent = 0
+        self.frames_sent = 0  # kite frames put
+        self.report = False  # print a line of frames sent every REPORT_S
         self.flocks: list[tuple[Flock, list[str]]] = []  # simulated mode
         # replay mode: worker -> (its kites' names, their looped positions (K, F, N, 3) float32, m)
         self.replay: dict[str, tuple[list[str], np.ndarray]] = {}
@@ -165,12 +168,16 @@ class StandIn:
             period = 1.0 / self.fps
             start = next_tick = time.monotonic()
             frame_index = 0
+            next_report = start + REPORT_S
             while not stop.is_set() and (seconds is None or time.monotonic() - start < seconds):
                 self._apply_commands()
                 for flock, _ in self.flocks:
                     flock.step(max(1, round(period / flock.dt)))
                 self._publish(frame_index)
                 frame_index += 1
+                if self.report and time.monotonic() >= next_report:  # what it sent, for bench.display
+                    print(f"standin: at {time.time():.6f} sent {self.frames_sent} kite frames", flush=True)
+                    next_report += REPORT_S
                 next_tick += period
                 delay = next_tick - time.monotonic()
                 if delay < -period:
@@ -251,6 +258,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seconds", type=float, help="stop after this long (default: at SIGINT or SIGTERM)")
     parser.add_argument("--name", default="standin", help="workers are NAME-0, NAME-1, ...; replayed kites NAME-kite-N")
     parser.add_argument("--loss", type=float, default=0.0, help="fraction of frames every other worker drops")
+    parser.add_argument("--report", action="store_true", help=f"a line of kite frames sent every {REPORT_S:g} s")
     fabric.add_zenoh_arguments(parser)
     args = parser.parse_args(argv)
     zenoh.init_log_from_env_or("error")
@@ -262,6 +270,7 @@ def main(argv: list[str] | None = None) -> int:
             standin = scene_standin(session, args.scene, args.workers, args.fps, args.loss, args.name)
         else:
             standin = replay_standin(session, args.kites, args.workers, args.fps or 60.0, args.loss, args.name)
+        standin.report = args.report
         kites, workers = len(standin.kites), len(standin.workers)
         print(f"standin: {kites} kites of {workers} workers at {standin.fps:g} fps", flush=True)
         standin.run(stop, args.seconds)

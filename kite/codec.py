@@ -648,8 +648,9 @@ def _encode_batch(x, due, slots, key, c0, c1, inv_q, state, res, ext):
 
 
 @njit(cache=True, nogil=True)
-def _decode_batch(res, ext, slots, key, take, c0, width, quantum, state, scratch):
-    """The inverse of ``_encode_batch`` for the kites with take[m]: their Q into state (S, R, C, 3) int32.
+def _decode_batch(res, ext, slots, key, take, c0, width, quantum, state, scratch, out):
+    """The inverse of ``_encode_batch`` for the kites with take[m]: their Q into state (S, R, C, 3) int32,
+    and each such kite's whole positions, q * Q in float64 rounded to float32, into out[m] (R*C, 3).
 
     scratch: int64, at least as long as res (reused: a fresh array this size would be fresh pages).
     A kite with take[m] false (a frame coded against one this receiver does not have) is
@@ -663,7 +664,7 @@ def _decode_batch(res, ext, slots, key, take, c0, width, quantum, state, scratch
     if res.shape[0] != m_count * per_kite or scratch.shape[0] < res.shape[0]:
         return -1
     q = scratch[: res.shape[0]].reshape((m_count, rows, width, 3))
-    limit = min(float(GRID_LIMIT), POSITION_LIMIT / quantum)
+    limit = np.int64(min(float(GRID_LIMIT), math.floor(POSITION_LIMIT / quantum)))
     n_ext = 0
     k = 0
     for m in range(m_count):
@@ -694,20 +695,36 @@ def _decode_batch(res, ext, slots, key, take, c0, width, quantum, state, scratch
         for r in range(1, rows):
             for a in range(3):
                 e[r, 0, a] += e[0, 0, a]
+        # The rest: Q[r, c] = Q[r, 0] + Q[0, c] - Q[0, 0] + the sum of D[1..r, 1..c], the sum taken
+        # down the columns, then along the rows, each pass over independent lanes (it vectorizes).
+        for r in range(2, rows):
+            for c in range(1, width):
+                for a in range(3):
+                    e[r, c, a] += e[r - 1, c, a]
+        for c in range(2, width):
+            for r in range(1, rows):
+                for a in range(3):
+                    e[r, c, a] += e[r, c - 1, a]
         for r in range(1, rows):
             for c in range(1, width):
                 for a in range(3):
-                    e[r, c, a] += e[r, c - 1, a] + e[r - 1, c, a] - e[r - 1, c - 1, a]
+                    e[r, c, a] += e[r, 0, a] + e[0, c, a] - e[0, 0, a]
         s = slots[m]
+        if not key[m]:
+            for r in range(rows):
+                for c in range(width):
+                    for a in range(3):
+                        e[r, c, a] += state[s, r, c0 + c, a]
+        worst = np.int64(0)
         for r in range(rows):
             for c in range(width):
                 for a in range(3):
-                    if not key[m]:
-                        e[r, c, a] += state[s, r, c0 + c, a]
-                    if not (abs(e[r, c, a]) <= limit):
-                        return -2 - m
+                    worst = max(worst, abs(e[r, c, a]))
+        if worst > limit:
+            return -2 - m
     if n_ext != ext.shape[0]:
         return -1
+    cols = state.shape[2]
     for m in range(m_count):
         if take[m]:
             s = slots[m]
@@ -715,6 +732,10 @@ def _decode_batch(res, ext, slots, key, take, c0, width, quantum, state, scratch
                 for c in range(width):
                     for a in range(3):
                         state[s, r, c0 + c, a] = q[m, r, c, a]
+            for r in range(rows):
+                for c in range(cols):
+                    for a in range(3):
+                        out[m, r * cols + c, a] = np.float32(quantum * state[s, r, c, a])
     return 0
 
 
@@ -963,8 +984,9 @@ class StreamDecoder:
         take = head.key | (held.last[slots, head.seg] == seqs - 1)
         if len(self._scratch) < n:
             self._scratch = np.empty(n, np.int64)
+        out = np.empty((len(head.kites), head.rows * head.kite_cols, 3), np.float32)  # the Batch's, so new
         status = _decode_batch(res, np.frombuffer(ext, "<i4"), slots, head.key, take, head.col0, head.cols,
-                               head.quantum, held.state, self._scratch)  # fmt: skip
+                               head.quantum, held.state, self._scratch, out)  # fmt: skip
         if status:
             for kite in fresh:
                 self.forget(kite)
@@ -979,8 +1001,7 @@ class StreamDecoder:
             if kite in fresh:  # never decoded: nothing is held for it
                 self.forget(kite)
         index = np.flatnonzero(shown)
-        grid = held.state[slots[index]].reshape(len(index), head.rows * head.kite_cols, 3)
-        positions = (grid * head.quantum).astype(np.float32)  # scaled in float64, as the reference decoder does
+        positions = out if len(index) == len(out) else out[index]
         return Batch(head, tuple(head.kites[m] for m in index), tuple(head.seqs[m] for m in index), positions,
                      tuple(head.kites[m] for m in np.flatnonzero(~take)))  # fmt: skip
 

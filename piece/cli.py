@@ -40,6 +40,8 @@ COMMANDS = [
      "kites bench viewer --quick --json out/viewer.json"),
     ("bench skip", "bench.skip", "bytes per second a worker sends when a display sees all its kites, and half",
      "kites bench skip --quick --json out/skip.json"),
+    ("bench display", "bench.display", "the most kites the display chain (router, viewer, a client) carries at 60 fps",
+     "kites bench display --quick --json out/display.json"),
     ("bench e2e", "bench.e2e", "the most kites `kites up` keeps at real time and 60 fps, with one client",
      "kites bench e2e --quick --json out/e2e.json"),
     ("netlab", "deploy.netlab", "the 2002 network on one machine: a namespace per site, links with delay, loss, rate",

@@ -50,7 +50,7 @@ log = logging.getLogger("kites.viewer")
 QUERY_TIMEOUT = 3.0  # s to wait for the storage's answers at start
 
 
-@dataclass
+@dataclass(slots=True)
 class Latest:
     """A kite's newest frame, decoded."""
 
@@ -60,7 +60,6 @@ class Latest:
     cols: int
     arrival: float  # unix s
     seq: int
-    fresh: bool = True  # not yet taken by the render loop
 
 
 Entry = codec.SceneEntry  # what the viewer draws a kite's entry from (viewer.main names it so)
@@ -83,8 +82,10 @@ class Feed:
         self.rejections = rejections or Rejections(log)
         self.lock = threading.Lock()
         self.latest: dict[str, Latest] = {}  # kite -> its newest frame
+        self._fresh: dict[str, Latest] = {}  # the ones of those not yet taken by the render loop
         self.links: dict[str, LinkStats] = {}  # kite -> arrivals
         self.entries: dict[str, Entry] = {}  # kite -> scene entry
+        self.entries_version = 0  # +1 at every change of ``entries``
         self.workers: set[str] = set()  # alive
         self.status: dict[str, codec.Status] = {}  # worker -> its last status
         self.cameras: dict[str, codec.Camera] = {}  # client -> its last pose
@@ -162,8 +163,9 @@ class Feed:
                     link.record(seq, head.t_send, arrival)
                 self.frames_received += len(head.kites)
             rows, cols = head.rows, head.kite_cols
+            latest, fresh = self.latest, self._fresh
             for kite, seq, positions in zip(batch.kites, batch.seqs, batch.positions, strict=True):
-                self.latest[kite] = Latest(worker, positions, rows, cols, arrival, seq)
+                latest[kite] = fresh[kite] = Latest(worker, positions, rows, cols, arrival, seq)
 
     def _on_worker(self, sample: zenoh.Sample) -> None:
         try:
@@ -179,6 +181,7 @@ class Feed:
                 self.decoders.pop(worker, None)
                 for kite in [k for k, f in self.latest.items() if f.worker == worker]:
                     del self.latest[kite]
+                    self._fresh.pop(kite, None)
                     self.links.pop(kite, None)
 
     def _on_entry(self, sample: zenoh.Sample) -> None:
@@ -190,11 +193,13 @@ class Feed:
                 except keys.BadKey:
                     return  # a delete of a whole subtree: forget nothing by guesswork
                 self.entries.pop(kite, None)
+                self.entries_version += 1
                 self._live_entries.add(kite)
                 return
         entry = parse_entry(key, sample.payload.to_bytes())
         with self.lock:
             self.entries[entry.kite] = entry
+            self.entries_version += 1
             self._live_entries.add(entry.kite)
 
     def _on_stored_entry(self, reply: zenoh.Reply) -> None:
@@ -205,6 +210,7 @@ class Feed:
         with self.lock:
             if entry.kite not in self._live_entries:
                 self.entries[entry.kite] = entry
+                self.entries_version += 1
 
     def _on_display(self, sample: zenoh.Sample) -> None:
         try:
@@ -257,12 +263,9 @@ class Feed:
     def take_frames(self) -> dict[str, Latest]:
         """The kites whose latest frame is new since the last call (alive workers only), marked taken."""
         with self.lock:
-            out = {}
-            for kite, latest in self.latest.items():
-                if latest.fresh and latest.worker in self.workers:
-                    latest.fresh = False
-                    out[kite] = latest
-            return out
+            fresh, self._fresh = self._fresh, {}
+            workers = self.workers
+            return {kite: latest for kite, latest in fresh.items() if latest.worker in workers}
 
     def take_wind(self) -> codec.Wind | None:
         """The wind, if it changed since the last call."""

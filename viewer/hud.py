@@ -145,7 +145,8 @@ class Hud:
             if history is None:
                 history = self._kite_history[line.kite] = _History()
             history.add(now, line.link)
-        for kite in [k for k in self._kite_history if k not in {x.kite for x in lines}]:
+        listed = {x.kite for x in lines}
+        for kite in [k for k in self._kite_history if k not in listed]:
             del self._kite_history[kite]
         picked_line = next((x for x in lines if x.kite == picked), None)
         if picked_line is None:

@@ -17,9 +17,11 @@ again (its numbering restarts at 0): the statistics start afresh too.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from kite import sequence
 
@@ -88,38 +90,73 @@ class LinkStats:
         self._n = n + 1
         self.total += 1
 
-    def _recent(self, now: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(arrival, sent, seq) of the window's arrivals, in arrival order."""
-        n, cap = self._n, len(self._seq)
-        if n <= cap:
-            order = np.arange(n)
-        else:
-            order = (np.arange(cap) + n) % cap  # oldest first
-        arrival = self._arrival[order]
-        keep = arrival >= now - self.window
-        return arrival[keep], self._sent[order][keep], self._seq[order][keep]
-
     def summary(self, now: float) -> LinkSummary:
-        arrival, sent, seq = self._recent(now)
-        frames = len(arrival)
+        """The window's figures (one compiled pass: the HUD asks for every kite's twice a second)."""
+        frames, fps, latency, lost, expected, jitter = _summary(self._arrival, self._sent, self._seq, self._n,
+                                                                self._first, now, self.window)  # fmt: skip
         if frames == 0:
             return EMPTY
-        span = now - self._first
-        if span >= self.window:
-            fps = frames / self.window
-        elif frames >= 2 and arrival[-1] > arrival[0]:
-            fps = (frames - 1) / (arrival[-1] - arrival[0])
-        else:
-            fps = 0.0
-        expected, received = sequence.count(seq)
-        lost = expected - received
-        intervals = np.diff(arrival)
         return LinkSummary(
-            frames=frames,
+            frames=int(frames),
             fps=float(fps),
-            latency_ms=float(np.mean(arrival - sent) * 1e3),
+            latency_ms=float(latency * 1e3),
             loss=lost / expected,
-            jitter_ms=float(np.std(intervals) * 1e3) if len(intervals) >= 2 else None,
-            lost=lost,
-            expected=expected,
+            jitter_ms=None if math.isnan(jitter) else float(jitter * 1e3),
+            lost=int(lost),
+            expected=int(expected),
         )
+
+
+@njit(cache=True, nogil=True)
+def _summary(arrival_ring, sent_ring, seq_ring, n, first, now, window):
+    """(frames, fps, mean latency s, lost, expected, jitter s or NaN) of a ring's arrivals in the window.
+
+    The ring holds the last ``len(ring)`` of ``n`` arrivals; loss is ``kite.sequence.count``'s:
+    runs cut where a number falls more than RESTART_SEQ below the run's highest so far."""
+    cap = arrival_ring.shape[0]
+    count = min(n, cap)
+    start = 0 if n <= cap else n % cap  # the oldest
+    arrival, sent, seq = np.empty(count), np.empty(count), np.empty(count, np.int64)
+    frames = 0
+    for j in range(count):
+        i = (start + j) % cap
+        if arrival_ring[i] >= now - window:
+            arrival[frames], sent[frames], seq[frames] = arrival_ring[i], sent_ring[i], seq_ring[i]
+            frames += 1
+    if frames == 0:
+        return 0, 0.0, 0.0, 0, 0, np.nan
+    if now - first >= window:
+        fps = frames / window
+    elif frames >= 2 and arrival[frames - 1] > arrival[0]:
+        fps = (frames - 1) / (arrival[frames - 1] - arrival[0])
+    else:
+        fps = 0.0
+    latency = 0.0
+    for j in range(frames):
+        latency += arrival[j] - sent[j]
+    latency /= frames
+    expected = received = 0
+    run0, highest = 0, seq[0]
+    for j in range(1, frames + 1):
+        if j == frames or seq[j] < highest - RESTART_SEQ:  # the run [run0, j) ends
+            run = np.sort(seq[run0:j])
+            expected += run[-1] - run[0] + 1
+            received += 1
+            for r in range(1, len(run)):
+                received += run[r] != run[r - 1]
+            if j < frames:
+                run0, highest = j, seq[j]
+        else:
+            highest = max(highest, seq[j])
+    jitter = np.nan
+    if frames >= 3:  # at least two intervals
+        mean = (arrival[frames - 1] - arrival[0]) / (frames - 1)
+        total = 0.0
+        for j in range(1, frames):
+            d = arrival[j] - arrival[j - 1] - mean
+            total += d * d
+        jitter = math.sqrt(total / (frames - 1))
+    return frames, fps, latency, expected - received, expected, jitter
+
+
+RESTART_SEQ = sequence.RESTART_SEQ

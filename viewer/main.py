@@ -94,6 +94,13 @@ class Viewer:
         self._positions: dict[str, np.ndarray] = {}  # kite -> (N, 3) float32, its latest decoded frame
         self._shape: dict[str, tuple[str, int, int]] = {}  # kite -> (worker, rows, cols)
         self._override: dict[str, tuple[str, Entry | None]] = {}  # kite -> (imagery, the entry it overrides)
+        # What ``shown`` is made of, by version: it is rebuilt only when one of them changed.
+        self._looks_version = 0  # +1 at every imagery override
+        self._shape_version = 0  # +1 when a kite comes, goes or changes shape
+        self._entries: dict[str, Entry] = {}  # the feed's entries, as of ``_entries_version``
+        self._entries_version = -1
+        self._alive: set[str] = set()
+        self._shown_key: tuple = ()
         self._sent_winds: set[tuple[str, float]] = set()  # (origin, time) of winds put here: their echoes
         self._shown: tuple = ()
         self.kites_seen: set[str] = set()  # every kite ever shown
@@ -181,6 +188,7 @@ class Viewer:
         with self.feed.lock:
             entry = self.feed.entries.get(target.kite)
         self._override[target.kite] = (name, entry)
+        self._looks_version += 1
         self.session.put(keys.imagery(target.worker, target.kite), codec.encode_imagery(name))
 
     # -- picking ----------------------------------------------------------------------------------
@@ -237,21 +245,35 @@ class Viewer:
     def tick(self, now: float, last: dict[str, float]) -> None:
         c0 = time.thread_time()
         fresh = self.feed.take_frames()
+        shapes = self._shape
         for kite, latest in fresh.items():
             self._positions[kite] = latest.positions
-            self._shape[kite] = (latest.worker, latest.rows, latest.cols)
+            shape = (latest.worker, latest.rows, latest.cols)
+            if shapes.get(kite) != shape:
+                shapes[kite] = shape
+                self._shape_version += 1
         self.perf["decoded"] += len(fresh)
         c1 = time.thread_time()
         with self.feed.lock:
             alive = set(self.feed.workers)
-            entries = dict(self.feed.entries)
+            if self.feed.entries_version != self._entries_version:
+                self._entries, self._entries_version = dict(self.feed.entries), self.feed.entries_version
+        entries = self._entries
         wind = self.feed.take_wind()
-        for kite in [k for k, (worker, _, _) in self._shape.items() if worker not in alive]:
-            del self._shape[kite], self._positions[kite]
-        shown = tuple(
-            (kite, rows, cols, self._imagery_of(kite, entries.get(kite)))
-            for kite, (_, rows, cols) in sorted(self._shape.items())
-        )
+        if alive != self._alive:
+            self._alive = alive
+            for kite in [k for k, (worker, _, _) in shapes.items() if worker not in alive]:
+                del shapes[kite], self._positions[kite]
+                self._shape_version += 1
+        key = (self._shape_version, self._entries_version, self._looks_version)
+        if key == self._shown_key:
+            shown = self._shown
+        else:
+            shown = tuple(
+                (kite, rows, cols, self._imagery_of(kite, entries.get(kite)))
+                for kite, (_, rows, cols) in sorted(shapes.items())
+            )
+            self._shown_key = key
         if shown != self._shown:
             self._rebuild(shown)
             self.perf["draws"] += 1

@@ -12,7 +12,7 @@ from piece.cli import main
 from sim.view import Views, look_at_wxyz
 
 
-@pytest.mark.parametrize("limit", [0, 49, 50, 137, 600, 999, 1000, 5000])
+@pytest.mark.parametrize("limit", [0, 1, 7, 30, 49, 50, 137, 600, 999, 1000, 5000])
 def test_the_bisection_finds_the_largest_passing_count_to_within_the_step(limit):
     calls = []
 
@@ -22,8 +22,11 @@ def test_the_bisection_finds_the_largest_passing_count_to_within_the_step(limit)
 
     best, tried = largest_passing(50, 1000, 25, passes)
     assert tried == calls and len(set(tried)) == len(tried)  # each count tried once
-    if limit < 50:
-        assert best == 0 and tried == [50]
+    if limit == 0:
+        assert best == 0 and tried == [50, 25, 12, 6, 3, 1]
+    elif limit < 50:  # down by halves, then up to within a quarter of what passed
+        assert best <= limit < best + max(1, best // 4) and tried[0] == 50
+        assert len(tried) <= 12
     elif limit >= 1000:
         assert best == 1000 and tried == [50, 1000]
     else:

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from kite import sequence
 from viewer.link import LinkStats, LinkSummary
 
 
@@ -68,3 +69,33 @@ def test_a_worker_summary_pools_its_kites():
     m = LinkSummary.merge([a, b])
     assert m.fps == 90 and m.latency_ms == 20 and m.jitter_ms == 2
     assert m.loss == pytest.approx(25 / 225)
+
+
+def test_the_compiled_summary_is_the_plain_one_over_wraps_restarts_and_late_frames():
+    """Against the numpy definition (the module docstring), on arrivals that overflow the ring."""
+    rng = np.random.default_rng(4)
+    for case in range(20):
+        stats = LinkStats(window=3.0, capacity=64)
+        t, seq, arrivals = 1000.0, 0, []
+        for _ in range(int(rng.integers(1, 200))):
+            t += rng.exponential(1 / 60)
+            seq += int(rng.choice([1, 1, 1, 2, 5]))
+            if rng.random() < 0.02:
+                seq = int(rng.integers(0, 3))  # the worker restarted
+            late = seq - 1 if rng.random() < 0.05 else seq
+            stats.record(late, t - rng.uniform(0, 0.01), t)
+            if arrivals and sequence.restarted(late, max(s for s, _ in arrivals)):
+                arrivals = []  # the statistics start afresh with the new run
+            arrivals.append((late, t))
+        now = t + rng.uniform(0, 4)
+        got = stats.summary(now)
+        kept = [(s, a) for s, a in arrivals[-64:] if a >= now - 3.0]
+        if not kept:
+            assert got.frames == 0, case
+            continue
+        seqs = [s for s, _ in kept]
+        times = np.array([a for _, a in kept])
+        expected, received = sequence.count(seqs)
+        assert (got.frames, got.expected, got.lost) == (len(kept), expected, expected - received), case
+        if len(times) >= 3:
+            assert got.jitter_ms == pytest.approx(np.std(np.diff(times)) * 1e3, rel=1e-9, abs=1e-9), case
