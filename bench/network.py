@@ -11,13 +11,17 @@ Every clock is this machine's ``time.time()``, so sender timestamps compare dire
   frame, so they land at every phase of it), each stamped ``time=time.time()``; at the end
   the worker's status ``wind_latency_ms`` says how long each took from the put to
   ``Flock.set_wind`` on the worker's loop.
-- **Frame latency, bytes per frame**: the same worker's frames meanwhile: arrival minus the
-  frame's ``t_send`` (the worker's clock just before it encodes a frame's kites), and the
-  mean payload size (dpcm8; zenoh's own framing, a few tens of bytes, not counted).
-  Mbit/s per kite = bytes * 8 * 60 / 1e6.
+- **Frame latency**: the same worker's frames meanwhile, on its stream (``kites/sim/<worker>/stream``,
+  what a display reads): arrival minus the batch's ``t_send`` (the worker's clock just before
+  it encodes a frame's kites).
+- **Bytes per frame**: a kite frame's share of its batch (the batch's payload over its kites;
+  zenoh's own framing, a few tens of bytes a batch, not counted), over the loss window's 100
+  kites (``bytes_per_frame``; the 3-kite wind worker's in ``bytes_per_frame_3_kites``).
+  Mbit/s per kite = bytes * 8 * 60 / 1e6, as if every kite went at the full 60 frames/s.
 - **Encoding error**: in this process, bench.release's kite released in gusty wind (a new
-  gust every frame, ``Gusts``), every frame encoded and decoded: the largest 3D distance
-  between a decoded and an exact point. dpcm8 promises at most sqrt(3)/2 of its 1 mm quantum.
+  gust every frame, ``Gusts``), every frame through a ``codec.StreamEncoder`` and decoder:
+  the largest 3D distance between a decoded and an exact point. The stream promises at most
+  sqrt(3)/2 of its 1 mm quantum, frame after frame (its residuals are exact).
 - **Loss**: ``kites`` kites at 60 fps, at most ``KITES_PER_WORKER`` a worker, each worker one
   site of scenes/igrid2002.toml (``--kites-of SITE --kites N``: distinct kite names). After
   a warm-up, every frame that arrives within the window is counted against its kite's seq
@@ -65,7 +69,7 @@ GUST_SIGMA = 2.0  # m/s, per component, about the mean
 GUST_TAU = 0.5  # s, how long a gust lasts
 START_TIMEOUT = 120.0  # s: a first start compiles the numba kernels
 STATUS_TIMEOUT = 5.0  # s: a status comes every 0.5 s
-FLOOR_MBIT_PER_KITE = 0.5
+FLOOR_MBIT_PER_KITE = 0.25
 FLOOR_ENCODING_ERROR_M = 1e-3
 FLOOR_WIND_P99_MS = 5.0
 FLOOR_LOSS = 1e-3
@@ -100,21 +104,23 @@ class Gusts:
 
 
 class FrameTap:
-    """Every frame that arrives, as (arrival, worker, kite, seq, t_send, payload bytes); times in unix s.
+    """Every kite frame that arrives on a stream, as (arrival, worker, kite, seq, t_send, bytes); times in unix s.
 
-    Called on Zenoh's callback thread; it only decodes the header and appends.
-    """
+    Called on Zenoh's callback thread; it only decodes the batch's header and appends a row per
+    kite, ``bytes`` its share of the batch."""
 
     def __init__(self):
-        self.frames: list[tuple[float, str, str, int, float, int]] = []
+        self.frames: list[tuple[float, str, str, int, float, float]] = []
 
     def __call__(self, sample: zenoh.Sample) -> None:
         arrival = time.time()
-        payload = sample.payload.to_bytes()
-        head = codec.decode_frame_header(payload)
-        self.frames.append((arrival, head.worker, head.kite, head.seq, head.t_send, head.nbytes))
+        head = codec.decode_batch_header(sample.payload.to_bytes())
+        share = head.nbytes / len(head.kites)
+        if head.seg == 0:
+            self.frames += [(arrival, head.worker, k, s, head.t_send, share) for k, s in zip(head.kites, head.seqs,
+                                                                                              strict=True)]  # fmt: skip
 
-    def of(self, workers, t0: float, t1: float) -> list[tuple[float, str, str, int, float, int]]:
+    def of(self, workers, t0: float, t1: float) -> list[tuple[float, str, str, int, float, float]]:
         """The frames of ``workers`` that arrived between ``t0`` and ``t1``."""
         workers = set(workers)
         return [f for f in list(self.frames) if t0 <= f[0] <= t1 and f[1] in workers]
@@ -213,15 +219,16 @@ def encoding_error(frames: int, progress) -> dict:
     gusts = Gusts(seed=0)
     flock = release.release(spec, "verlet", "auto", dtype=np.float32, wind=GUST_MEAN)
     steps = max(1, round(release.FRAME_S / flock.dt))
+    encoder, decoder = codec.StreamEncoder("bench", spec.rows, spec.cols), codec.StreamDecoder()
     worst, sizes = 0.0, []
     task = progress.add_task("encoding error, a kite in gusts", total=frames)
     for seq in range(frames):
         flock.set_wind(gusts.next(release.FRAME_S))
         flock.step(steps)
-        exact = flock.x[0].astype(np.float64)  # (N, 3) m, what a worker encodes
-        payload = codec.encode_frame("bench", "gusty", seq, flock.time, time.time(), spec.rows, spec.cols, exact)
-        decoded = codec.decode_frame(payload).positions.astype(np.float64)
-        worst = max(worst, float(np.linalg.norm(decoded - exact, axis=1).max()))
+        exact = flock.x.astype(np.float64)  # (1, N, 3) m, what a worker encodes
+        (payload,) = encoder.encode(flock.x, np.arange(1), ["gusty"], [seq], flock.time, time.time(), None)
+        decoded = decoder.decode(payload).positions[0].astype(np.float64)
+        worst = max(worst, float(np.linalg.norm(decoded - exact[0], axis=1).max()))
         sizes.append(len(payload))
         progress.advance(task)
     return {"max_encoding_error_m": worst, "bytes_per_frame_gusty": float(np.mean(sizes)), "encoding_frames": frames}
@@ -263,8 +270,7 @@ def wind_and_frames(plan: Plan, procs: Processes, endpoint: str, session, tap: F
         "frame_latency_ms_p99": frame_p99,
         "frame_latency_frames": len(frames),
         "frame_latency_kites": len(first.kites),
-        "bytes_per_frame": size,
-        "mbit_per_s_per_kite": size * 8 * FPS / 1e6,
+        "bytes_per_frame_3_kites": size,
     }
 
 
@@ -309,8 +315,12 @@ def loss(plan: Plan, procs: Processes, endpoint: str, tap: FrameTap, statuses: S
     rows = [_worker_row(name, site, n, statuses.seen.get(name, []), tap.of([name], 0, math.inf), t0, t1, cpu[name])
             for name, (site, n) in workers.items()]  # fmt: skip
     expected, missing = sum(r["frames_expected"] for r in rows), sum(r["frames_missing"] for r in rows)
-    p50, p99 = _percentiles_ms([f[0] - f[4] for f in tap.of(workers, t0, t1)])
+    window = tap.of(workers, t0, t1)
+    p50, p99 = _percentiles_ms([f[0] - f[4] for f in window])
+    size = float(np.mean([f[5] for f in window])) if window else math.nan
     return {
+        "bytes_per_frame": size,
+        "mbit_per_s_per_kite": size * 8 * FPS / 1e6,
         "loss_fraction_100_kites": missing / expected if expected else math.nan,
         "kites": plan.kites,
         "kites_seen": sum(r["kites_seen"] for r in rows),
@@ -365,13 +375,14 @@ def _worker_row(name: str, site: str, kites: int, seen: list[codec.Status], fram
 
 
 def measure(plan: Plan, progress) -> dict:
-    result = {"fps": FPS, "encoding": "dpcm8", "plan": dataclasses.asdict(plan)}
+    result = {"fps": FPS, "encoding": codec.STREAM_ENCODING, "key_every": codec.KEY_EVERY,
+              "plan": dataclasses.asdict(plan)}  # fmt: skip
     result.update(encoding_error(plan.encoding_frames, progress))
     with tempfile.TemporaryDirectory(prefix="kites-bench-network-") as tmp, Processes(Path(tmp)) as procs:
         endpoint = procs.router()
         with fabric.open_session("client", connect=[endpoint]) as session:
             tap = FrameTap()
-            frames = session.declare_subscriber(keys.FRAMES_ALL, tap)
+            frames = session.declare_subscriber(keys.STREAMS_ALL, tap)
             try:
                 statuses = Statuses(session)
                 result.update(wind_and_frames(plan, procs, endpoint, session, tap, statuses, progress))
@@ -380,7 +391,7 @@ def measure(plan: Plan, progress) -> dict:
                 frames.undeclare()  # before the session closes: a callback left declared hangs the exit
     wind_p99, loss_fraction = result["wind_latency_ms_p99"], result["loss_fraction_100_kites"]
     result["floors"] = {
-        "mbit_per_s_per_kite_le_0_5": result["mbit_per_s_per_kite"] <= FLOOR_MBIT_PER_KITE,
+        "mbit_per_s_per_kite_le_0_25": result["mbit_per_s_per_kite"] <= FLOOR_MBIT_PER_KITE,
         "max_encoding_error_le_1mm": result["max_encoding_error_m"] <= FLOOR_ENCODING_ERROR_M,
         "wind_latency_p99_le_5ms": wind_p99 is not None and wind_p99 <= FLOOR_WIND_P99_MS,
         "loss_lt_0_1_percent": loss_fraction < FLOOR_LOSS,  # False for nan
@@ -410,10 +421,11 @@ def print_tables(result: dict) -> None:
         pair(result["frame_latency_ms_p50"], result["frame_latency_ms_p99"]))  # fmt: skip
     row(f"  the same with {result['kites']} kites",
         pair(result["frame_latency_ms_p50_loaded"], result["frame_latency_ms_p99_loaded"]))  # fmt: skip
-    row("bytes per frame (dpcm8, 5 x 50 points) on the wire", fmt(result["bytes_per_frame"], 4))
-    row("  in gusts, in process", fmt(result["bytes_per_frame_gusty"], 4))
+    row(f"bytes per kite frame (stream, 5 x 50 points), {result['kites']} kites", fmt(result["bytes_per_frame"], 4))
+    row("  3 kites on one worker", fmt(result["bytes_per_frame_3_kites"], 4))
+    row("  one kite in gusts, in process", fmt(result["bytes_per_frame_gusty"], 4))
     row(f"Mbit/s per kite at {FPS:g} fps", fmt(result["mbit_per_s_per_kite"]), f"<= {FLOOR_MBIT_PER_KITE:g}",
-        f["mbit_per_s_per_kite_le_0_5"])  # fmt: skip
+        f["mbit_per_s_per_kite_le_0_25"])  # fmt: skip
     row(f"largest encoding error (mm), {result['encoding_frames']} frames in gusts",
         fmt(1e3 * result["max_encoding_error_m"]), f"<= {FLOOR_ENCODING_ERROR_M * 1e3:g}",
         f["max_encoding_error_le_1mm"])  # fmt: skip

@@ -50,7 +50,7 @@ def test_network_reports_latency_size_encoding_error_and_loss(tmp_path):
     assert isinstance(result["behind"], bool)
     assert len(result["load_average_before_after"]) == 2
     assert set(result["floors"]) == {
-        "mbit_per_s_per_kite_le_0_5",
+        "mbit_per_s_per_kite_le_0_25",
         "max_encoding_error_le_1mm",
         "wind_latency_p99_le_5ms",
         "loss_lt_0_1_percent",
