@@ -7,7 +7,7 @@
 - ``Piece`` is `kites up` as a child process (so what is measured is what a technician
   runs): its output lines with their arrival times, what its supervisor said (exits,
   restarts), its children found through /proc, and their resident memory.
-- ``Observer`` is a real Zenoh client of the piece's router: frames (``kites/sim/*/*/frame``,
+- ``Observer`` is a real Zenoh client of the piece's router: frames (each worker's stream ``kites/sim/*/stream``,
   decoded and validated with ``kite.codec``; sequence gaps are lost frames), worker status
   (guard events summed over a worker's restarts), the viewer's own status
   (``kites/display/*/status``: the kites it draws, so "the kites vanish from the viewer" is
@@ -301,6 +301,7 @@ class Observer:
         self.rejected: dict[str, int] = {}  # reason -> count, frames and statuses that failed to decode
         self.non_finite = 0  # non-finite positions in frames (a status with one is rejected: see ``rejected``)
         self.frames = 0
+        self._decoders: dict[str, codec.StreamDecoder] = {}  # worker -> its stream's, with ``decode``
         self._session: zenoh.Session | None = None
         self._entities: list = []
 
@@ -312,7 +313,7 @@ class Observer:
         self._entities = [
             alive.declare_subscriber(keys.ALIVE_SIMS, self._on_alive_sim, history=True),
             alive.declare_subscriber(keys.ALIVE_DISPLAYS, self._on_alive_display, history=True),
-            s.declare_subscriber(keys.FRAMES_ALL, self._on_frame),
+            s.declare_subscriber(keys.STREAMS_ALL, self._on_batch),
             s.declare_subscriber(keys.STATUS_ALL, self._on_status),
             s.declare_subscriber(keys.DISPLAY_STATUS_ALL, self._on_display_status),
         ]
@@ -332,29 +333,37 @@ class Observer:
         with self.lock:
             self.rejected[reason] = self.rejected.get(reason, 0) + 1
 
-    def _on_frame(self, sample: zenoh.Sample) -> None:
+    def _on_batch(self, sample: zenoh.Sample) -> None:
+        """A worker's stream: every kite frame in it counted (and with ``decode``, decoded and checked)."""
         now = time.monotonic()
         try:
-            worker, kite = keys.parse_frame(str(sample.key_expr))
+            worker = keys.parse_stream(str(sample.key_expr))
             payload = sample.payload.to_bytes()
             if self.decode:
-                frame = codec.decode_frame(payload)
-                seq, bad = frame.seq, 0 if frame.positions.size == 0 else int((~np.isfinite(frame.positions)).sum())
+                with self.lock:  # one decoder per worker: its batches decode in order
+                    decoder = self._decoders.get(worker)
+                    if decoder is None:
+                        decoder = self._decoders[worker] = codec.StreamDecoder()
+                    batch = decoder.decode(payload)
+                head, bad = batch.header, int((~np.isfinite(batch.positions)).sum())
             else:
-                seq, bad = codec.decode_frame_header(payload).seq, 0
+                head, bad = codec.decode_batch_header(payload), 0
         except (Rejected, keys.BadKey) as e:
             self._reject(f"frame: {getattr(e, 'reason', None) or e}")
             return
+        if head.seg:
+            return  # a frame counts once, by its segment 0
         with self.lock:
-            self.frames += 1
             self.non_finite += bad
-            k = self.kites.get(kite)
-            if k is None:
-                k = self.kites[kite] = KiteFrames(worker)
-            if not k.seqs.add(seq, new_run=worker != k.worker):
-                return  # a late one
-            k.worker = worker
-            k.arrivals.append(now)
+            for kite, seq in zip(head.kites, head.seqs, strict=True):
+                self.frames += 1
+                k = self.kites.get(kite)
+                if k is None:
+                    k = self.kites[kite] = KiteFrames(worker)
+                if not k.seqs.add(seq, new_run=worker != k.worker):
+                    continue  # a late one
+                k.worker = worker
+                k.arrivals.append(now)
             w = self.workers.setdefault(worker, WorkerSeen())
             w.last_frame = now
 
