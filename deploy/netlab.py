@@ -11,9 +11,15 @@ and one from the machine's own namespace to the display, 10.77.0.0/30 (.1 here, 
 display), which is how the viewer (run here, on 127.0.0.1) reaches the router. Those
 addresses exist only on links this lab creates and removes.
 
-The router runs in ``kites-display`` listening on TCP and UDP 7447; each site's worker runs
-in its namespace and connects over ``--transport`` (default udp, like the original's
-segments: a lost datagram is a lost frame, where TCP would resend it late).
+The router runs in ``kites-display`` listening on TCP and UDP 7447 (two links a session) and
+QUIC-over-UDP 7449; each site's worker runs in its namespace and connects over ``--transport``
+(``TRANSPORTS``; default udp: frames over UDP, like the original's segments, a lost datagram a
+lost frame where TCP would resend it late, and declarations, queries and status over TCP, which
+resends them: ``fabric.split_link``).
+
+``--trials N --json PATH`` starts N labs in a row and times, from each lab's start (every
+process ready), how soon the viewer draws every site's kites and a fresh subscriber has each
+site's frames (docs/bench/netlab-loss.json).
 
 Each link's impairments, applied in both directions, on the receiving side (impairing a
 sender's OUTPUT throttles TCP and breaks zenoh's UDP link):
@@ -41,6 +47,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -62,8 +69,11 @@ DISPLAY = "kites-display"
 ROOT_LINK = "kites-v0"  # the veth end in the machine's own namespace
 NET = "10.77"
 PORT = 7447
+QUIC_PORT = 7449  # the router's QUIC-over-UDP listener (--transport quic-udp); UDP 7447 is zenoh's own UDP
 STATE_DIR = Path("/run/kites-netlab")
 WATCH = 0.5  # s between looks at the links file
+TRIAL_FLOOR = 5.0  # s: every site's kites on the display within this of the lab's start (issue 17)
+TRIAL_WAIT = 30.0  # s a trial waits for a site before calling it silent
 READY_TIMEOUT = 120.0  # s: a worker's first start may compile the numba kernels
 STOP_TIMEOUT = 5.0  # s each process gets to stop before it is killed
 RATE_LATENCY_MS = 50  # tbf: how long a packet may wait for tokens before it is dropped
@@ -77,6 +87,23 @@ PRESETS = {
         "Virginia": {"delay_ms": 45.0, "loss": 0.001, "rate_mbit": 100.0},
     }
 }
+
+
+def _worker_link(transport: str, host: str) -> list[str]:
+    """The flags of a worker reaching the router at ``host`` over ``transport`` (see TRANSPORTS)."""
+    if transport == "udp":
+        return [w for key, value in fabric.split_link(f"{host}:{PORT}") for w in ("--cfg", f"{key}:{value}")]
+    if transport == "quic-udp":
+        return ["--connect", f"udp/{host}:{QUIC_PORT}?rel=1;mixed_rel=1"]
+    return ["--connect", f"{'udp' if transport == 'udp-only' else 'tcp'}/{host}:{PORT}"]
+
+
+# --transport: how a worker reaches the router (deploy/README.md, "Lossy links", measures them at 20% loss).
+# udp: one session of two links, TCP for declarations, queries and status, UDP for the frames (fabric.split_link);
+# tcp: one TCP link; udp-only: one UDP link, where zenoh resends nothing, so a lost declaration can leave a
+# site silent for good; quic-udp: one QUIC link over UDP without TLS (`?rel=1;mixed_rel=1`), reliable
+# streams and best-effort datagrams, but the datagrams are under QUIC's congestion control.
+TRANSPORTS = ("udp", "tcp", "udp-only", "quic-udp")
 
 
 @dataclass(frozen=True)
@@ -135,13 +162,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--scene", type=Path, default=fabric.DEFAULT_SCENE, metavar="FILE", help="scene (default igrid2002)"
     )
-    parser.add_argument("--transport", choices=("udp", "tcp"), default="udp", help="workers' link to the router")
+    parser.add_argument("--transport", choices=sorted(TRANSPORTS), default="udp",
+                        help="workers' link to the router: udp (frames over UDP, the rest over TCP), tcp, udp-only "
+                             "(one UDP link: a lost declaration stays lost), quic-udp (QUIC over UDP, datagrams "
+                             "for frames)")  # fmt: skip
     parser.add_argument("--segments", type=int, metavar="N", help="workers send each frame as N segments")
     parser.add_argument("--no-viewer", action="store_true", help="do not start the viewer")
     parser.add_argument("--port", type=int, default=8080, help="the viewer's web port on 127.0.0.1 (default 8080)")
     parser.add_argument("--state-dir", type=Path, default=STATE_DIR, help=f"control files (default {STATE_DIR})")
     parser.add_argument("--exit-after", type=float, metavar="SECONDS", help="stop cleanly after this long")
     parser.add_argument("--json", type=Path, metavar="PATH", help="with --exit-after: configured against measured")
+    parser.add_argument("--trials", type=int, metavar="N",
+                        help=f"with --json: start N labs in a row, timing how soon every site's kites reach "
+                             f"the display (the viewer's status) and a fresh subscriber; ok if all within "
+                             f"{TRIAL_FLOOR:g} s")  # fmt: skip
     fabric.add_zenoh_arguments(parser)
 
 
@@ -220,6 +254,7 @@ class Lab:
                       for i, link in enumerate(links)]  # fmt: skip
         self.netem = False
         self.procs: list[tuple[str, subprocess.Popen]] = []
+        self.startup: dict[str, float] = {}  # process name -> s from its start to its ready line
         self.state = args.state_dir
         self.logs = self.state / "logs"
 
@@ -328,23 +363,25 @@ class Lab:
                                 env=dict(os.environ, PYTHONUNBUFFERED="1"), preexec_fn=fabric.die_with_parent,
                                 start_new_session=True)  # fmt: skip
         self.procs.append((name, proc))
-        deadline = time.monotonic() + READY_TIMEOUT
+        started = time.monotonic()
         log = self.logs / f"{name}.log"
         while ready not in log.read_text(errors="replace"):
-            if proc.poll() is not None or time.monotonic() > deadline:
+            if proc.poll() is not None or time.monotonic() > started + READY_TIMEOUT:
                 raise RuntimeError(f"{name} did not start (exit {proc.poll()}): {log.read_text()[-1500:]}")
             time.sleep(0.05)
+        self.startup[name] = time.monotonic() - started
         return proc
 
     def start(self) -> None:
         kites = [sys.executable, "-m", "piece.cli"]
         zenoh_flags = self.args.zenoh_settings.argv()
-        listen = [f"tcp/0.0.0.0:{PORT}", f"udp/0.0.0.0:{PORT}"]
+        listen = [f"tcp/0.0.0.0:{PORT}", f"udp/0.0.0.0:{PORT}", f"udp/0.0.0.0:{QUIC_PORT}?rel=1;mixed_rel=1"]
+        split = [w for key, value in fabric.SPLIT_LINK_ROUTER for w in ("--cfg", f"{key}:{value}")]
         self._spawn("router", DISPLAY, kites + ["router", "--listen", *listen, "--state",
-                                                 str(self.state / "router.msgpack"), *zenoh_flags],
+                                                 str(self.state / "router.msgpack"), *split, *zenoh_flags],
                     "listening")  # fmt: skip
         for site in self.sites:
-            argv = kites + ["sim", "--connect", f"{self.args.transport}/{site.router_addr}:{PORT}", "--scene",
+            argv = kites + ["sim", *_worker_link(self.args.transport, site.router_addr), "--scene",
                             str(self.args.scene), "--name", site.worker, "--site", site.link.site,
                             "--kites-of", site.link.site, *zenoh_flags]  # fmt: skip
             if self.args.segments:
@@ -482,10 +519,25 @@ def run(args: argparse.Namespace) -> int:
     if args.exit_after is not None and not (math.isfinite(args.exit_after) and args.exit_after > 0):
         print(f"kites netlab: --exit-after: must be seconds > 0, got {args.exit_after}", file=sys.stderr)
         return 2
+    if args.trials is not None and not (args.trials > 0 and args.json):
+        print("kites netlab: --trials: needs N > 0 and --json PATH", file=sys.stderr)
+        return 2
     if leftovers := clean():
         print(f"kites netlab: removed leftovers of an earlier lab: {', '.join(leftovers)}", file=sys.stderr)
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        if args.trials is None:
+            return _lab(links, args, stop, _fly)
+        expected = {site: sum(k.site == site for k in scene.kites) for site in (link.site for link in links)}
+        return _trials(links, args, stop, expected)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def _lab(links: list[Link], args: argparse.Namespace, stop: threading.Event, then) -> int:
+    """Build the lab, start its processes, ``then(lab, args, stop)`` (its exit status), and remove it."""
     lab = Lab(links, args)
     status = 1
     try:
@@ -497,16 +549,111 @@ def run(args: argparse.Namespace) -> int:
         lab.start()
         print(f"kites netlab: running; router {lab.viewer_endpoint} from here"
               + ("" if args.no_viewer else f"; viewer http://127.0.0.1:{args.port}"), flush=True)  # fmt: skip
-        status = _fly(lab, args, stop)
+        status = then(lab, args, stop)
     except RuntimeError as e:
         print(f"kites netlab: {e}", file=sys.stderr)
     finally:
         lab.stop()
         clean()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
         print("kites netlab: removed the lab", flush=True)
     return status
+
+
+# -- trials: how soon every site's kites reach the display ----------------------------------------------
+
+
+def _trials(links: list[Link], args: argparse.Namespace, stop: threading.Event, expected: dict[str, int]) -> int:
+    """``--trials N``: N labs in a row; in each, the seconds from the lab's start (every process ready) until the
+    viewer's status says it draws all of a site's kites, and until a subscriber declared at that start (the
+    probe, here) has a frame of each; None if not within ``TRIAL_WAIT`` s."""
+    trials = []
+    for n in range(args.trials):
+        if stop.is_set():
+            break
+        record: dict = {}
+        status = _lab(links, args, stop, functools.partial(_arrivals, expected=expected, record=record))
+        if status != 0 or not record:
+            print(f"kites netlab: trial {n + 1} failed (exit {status})", file=sys.stderr)
+            record.setdefault("failed", True)
+        trials.append(record)
+        arrivals = [v for r in record.get("sites", {}).values() for k, v in r.items() if k != "worker_start_s"]
+        print(f"kites netlab: trial {n + 1}/{args.trials}: every site's kites there after "
+              f"{None if None in arrivals else max(arrivals, default=None)} s", flush=True)  # fmt: skip
+    key = "drawn_s" if not args.no_viewer else "probe_s"
+    times = [r["sites"][site][key] for r in trials for site in r.get("sites", {})]
+    met = [r for r in trials if all((v[key] or TRIAL_WAIT + 1) <= TRIAL_FLOOR for v in r.get("sites", {}).values())
+           and not r.get("failed")]  # fmt: skip
+    summary = {
+        "trials": len(trials),
+        "within_floor": len(met),
+        "floor_s": TRIAL_FLOOR,
+        "measure": key,
+        "worst_s": max((t for t in times if t is not None), default=None),
+        "silent": sum(t is None for t in times),
+    }
+    report = {"transport": args.transport, "links": [dataclasses.asdict(link) for link in links],
+              "delay_mechanism": "netem" if has_netem() else "nfqueue", "summary": summary,
+              "trials": trials}  # fmt: skip
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(report, indent=2))
+    print(f"kites netlab: {len(met)} of {len(trials)} trials had every site on the display within {TRIAL_FLOOR:g} s"
+          f" (slowest {summary['worst_s']} s, {summary['silent']} silent)", flush=True)  # fmt: skip
+    return 0 if len(met) == len(trials) == args.trials else 1
+
+
+def _arrivals(lab: Lab, args: argparse.Namespace, stop: threading.Event, expected: dict[str, int],
+              record: dict) -> int:  # fmt: skip
+    from kite import codec
+
+    started = time.monotonic()
+    drawn: dict[str, float] = {}
+    probed: dict[str, float] = {}
+    lock = threading.Lock()
+    want = {site.worker: expected[site.link.site] for site in lab.sites}
+
+    def on_status(sample) -> None:
+        try:
+            status = codec.decode_display_status(sample.payload.to_bytes())
+        except codec.Rejected:
+            return
+        with lock:
+            for worker, seen in status.workers.items():
+                if worker in want and seen.kites >= want[worker]:
+                    drawn.setdefault(worker, time.monotonic() - started)
+
+    def on_frame(sample) -> None:
+        try:
+            worker, _ = keys.parse_frame(str(sample.key_expr))
+        except ValueError:
+            return
+        with lock:
+            probed.setdefault(worker, time.monotonic() - started)
+
+    def done() -> bool:
+        with lock:
+            return set(probed) == set(want) and (args.no_viewer or set(drawn) == set(want))
+
+    with fabric.open_session("client", lab.viewer_endpoint, settings=args.zenoh_settings) as session:
+        subscribers = [session.declare_subscriber(keys.DISPLAY_STATUS_ALL, on_status),
+                       session.declare_subscriber(keys.FRAMES_ALL, on_frame)]  # fmt: skip
+        try:
+            while not done() and time.monotonic() - started < TRIAL_WAIT and not stop.is_set():
+                stop.wait(0.05)
+        finally:
+            for subscriber in subscribers:
+                subscriber.undeclare()
+    with lock:
+        record["sites"] = {
+            site.link.site: {"worker_start_s": round(lab.startup[site.worker], 2),
+                             "drawn_s": None if args.no_viewer else _rounded(drawn.get(site.worker)),
+                             "probe_s": _rounded(probed.get(site.worker))}
+            for site in lab.sites
+        }  # fmt: skip
+    return 0
+
+
+def _rounded(seconds: float | None) -> float | None:
+    return None if seconds is None else round(seconds, 3)
 
 
 def _fly(lab: Lab, args: argparse.Namespace, stop: threading.Event) -> int:

@@ -195,11 +195,52 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def endpoints(conf: zenoh.Config, kind: str) -> list[str]:
-    """The endpoints ``conf`` will ``kind`` ("connect" or "listen") on, for saying where: a process's own words."""
+    """The endpoints ``conf`` will ``kind`` ("connect" or "listen") on, for saying where: a process's own words.
+
+    A group of locators (``{"strategy": "allOf", "locators": [...]}``, one session over several links) is
+    written as its locators joined by " + "."""
     value = json.loads(conf.get_json(f"{kind}/endpoints"))
-    if isinstance(value, dict):  # zenoh's per-mode form: {"router": [...], "peer": [...], "client": [...]}
+    if isinstance(value, dict) and "locators" not in value:  # per mode: {"router": [...], "client": [...]}
         value = value.get(json.loads(conf.get_json("mode")) or "peer", [])
-    return list(value or [])
+    if isinstance(value, dict):
+        value = [value]
+    return [" + ".join(e.get("locators", [])) if isinstance(e, dict) else e for e in value or []]
+
+
+# -- one session over two links: reliable traffic over TCP, best effort over UDP -----------------------
+
+# Zenoh has no retransmission over UDP: a declaration (a subscriber, an interest, a liveliness token) lost on
+# a UDP link stays lost, and a worker can stay silent for good. One session may hold several links, each
+# marked by its endpoint's metadata (`?rel=1` reliable, `?rel=0` best effort); zenoh sends each message on a
+# link of its reliability, so declarations, queries and status go over TCP (resent when lost) and frames,
+# published best effort, over UDP (a lost one is a lost frame, never a late one). Both ends must admit two
+# links a session (`transport/unicast/max_links`, default 1: then the open fails); a client names its links as
+# one group (`strategy: "allOf"`: a plain list of both opened only the TCP link). A lost handshake message on
+# the UDP link waits
+# `transport/unicast/open_timeout` (default 10 s) before zenoh tries again: 1 s gets a lossy link up sooner.
+# Opening the session waits for both links (a TCP connect and two handshakes, three round trips or more), so
+# the open gets `connect/timeout_ms` of 10 s, where a worker's own 1 s never sufficed at 240 ms round trips, and
+# tries again within it every 0.5 to 1 s instead of zenoh's 1, 2, 4 s: at 20% loss each way, 5 of 8 opens failed
+# in 10 s with zenoh's retry periods, 1 of 8 with these.
+SPLIT_LINK_ROUTER = (("transport/unicast/max_links", "2"),)
+SPLIT_LINK_OPEN_TIMEOUT_MS = 1000  # one handshake message's wait
+SPLIT_LINK_CONNECT_TIMEOUT_MS = 10_000  # the whole open's
+SPLIT_LINK_RETRY = "{period_init_ms: 500, period_max_ms: 1000, period_increase_factor: 1.5}"
+
+
+def split_link(address: str) -> tuple[tuple[str, str], ...]:
+    """The ``--cfg`` pairs of a client reaching a router at ``address`` (``host:port``, TCP and UDP on the
+    same port) over one session of two links: TCP for reliable messages, UDP for best effort ones.
+
+    The router needs ``SPLIT_LINK_ROUTER`` and must listen on both (``tcp/0.0.0.0:P``, ``udp/0.0.0.0:P``)."""
+    group = {"strategy": "allOf", "locators": [f"tcp/{address}?rel=1", f"udp/{address}?rel=0"]}
+    return (
+        ("connect/endpoints", json.dumps([group])),
+        *SPLIT_LINK_ROUTER,
+        ("transport/unicast/open_timeout", str(SPLIT_LINK_OPEN_TIMEOUT_MS)),
+        ("connect/timeout_ms", str(SPLIT_LINK_CONNECT_TIMEOUT_MS)),
+        ("connect/retry", SPLIT_LINK_RETRY),
+    )
 
 
 def config(
