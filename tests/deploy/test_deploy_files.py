@@ -19,7 +19,7 @@ UNITS = sorted((DEPLOY / "systemd").glob("*.service"))
 
 def test_the_deployment_has_its_configurations_and_units():
     assert {p.name for p in CONFIGS} >= {"site-router.json5", "display-router.json5", "tls-display-router.json5",
-                                          "tls-site-router.json5"}  # fmt: skip
+                                          "tls-site-router.json5", "quic-display-router.json5"}  # fmt: skip
     assert {p.name for p in UNITS} == {"kites-router.service", "kites-sim@.service", "kites-viewer.service"}
 
 
@@ -38,6 +38,12 @@ def test_each_unit_runs_a_kites_command_and_restarts_on_failure(path):
         done = subprocess.run(["systemd-analyze", "verify", str(path)], capture_output=True, text=True, timeout=60)
         # No kites user or /opt/kites on a test machine: only syntax errors count.
         assert "Unknown section" not in done.stderr and "Unknown key" not in done.stderr, done.stderr
+
+
+def test_the_quic_client_configuration_parses_as_a_client():
+    config = zenoh.Config.from_json5((DEPLOY / "quic-client.json5").read_text())
+    assert json.loads(config.get_json("mode")) == "client"
+    assert json.loads(config.get_json("connect/endpoints"))[0].startswith("quic/")
 
 
 def test_the_test_ca_signs_the_routers_and_the_clients_certificates(tmp_path):
