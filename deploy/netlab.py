@@ -357,20 +357,32 @@ class Lab:
     # processes
 
     def _spawn(self, name: str, ns: str | None, argv: list[str], ready: str) -> subprocess.Popen:
+        """Start ``name`` and wait for its ``ready`` line."""
+        proc = self._start(name, ns, argv)
+        self._wait_ready([(name, proc, time.monotonic(), ready)])
+        return proc
+
+    def _start(self, name: str, ns: str | None, argv: list[str]) -> subprocess.Popen:
         full = (["ip", "netns", "exec", ns] if ns else []) + argv
         out = open(self.logs / f"{name}.log", "w")  # noqa: SIM115 (closed with the lab)
         proc = subprocess.Popen(full, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, cwd=fabric.ROOT,
                                 env=dict(os.environ, PYTHONUNBUFFERED="1"), preexec_fn=fabric.die_with_parent,
                                 start_new_session=True)  # fmt: skip
         self.procs.append((name, proc))
-        started = time.monotonic()
-        log = self.logs / f"{name}.log"
-        while ready not in log.read_text(errors="replace"):
-            if proc.poll() is not None or time.monotonic() > started + READY_TIMEOUT:
-                raise RuntimeError(f"{name} did not start (exit {proc.poll()}): {log.read_text()[-1500:]}")
-            time.sleep(0.05)
-        self.startup[name] = time.monotonic() - started
         return proc
+
+    def _wait_ready(self, waiting: list[tuple[str, subprocess.Popen, float, str]]) -> None:
+        """Wait for each (name, process, its start time, its ready line); its seconds to ready in ``startup``."""
+        while waiting:
+            for item in list(waiting):
+                name, proc, started, ready = item
+                log = self.logs / f"{name}.log"
+                if ready in log.read_text(errors="replace"):
+                    self.startup[name] = time.monotonic() - started
+                    waiting.remove(item)
+                elif proc.poll() is not None or time.monotonic() > started + READY_TIMEOUT:
+                    raise RuntimeError(f"{name} did not start (exit {proc.poll()}): {log.read_text()[-1500:]}")
+            time.sleep(0.05)
 
     def start(self) -> None:
         kites = [sys.executable, "-m", "piece.cli"]
@@ -380,13 +392,16 @@ class Lab:
         self._spawn("router", DISPLAY, kites + ["router", "--listen", *listen, "--state",
                                                  str(self.state / "router.msgpack"), *split, *zenoh_flags],
                     "listening")  # fmt: skip
+        workers = []
         for site in self.sites:
             argv = kites + ["sim", *_worker_link(self.args.transport, site.router_addr), "--scene",
                             str(self.args.scene), "--name", site.worker, "--site", site.link.site,
                             "--kites-of", site.link.site, *zenoh_flags]  # fmt: skip
             if self.args.segments:
                 argv += ["--segments", str(self.args.segments)]
-            self._spawn(site.worker, site.ns, argv, "ready")
+            # All at once: a lossy link's open takes seconds, and each site's waits beside the others'.
+            workers.append((site.worker, self._start(site.worker, site.ns, argv), time.monotonic(), "ready"))
+        self._wait_ready(workers)
         if not self.args.no_viewer:
             self._spawn("viewer", None, kites + ["viewer", "--connect", self.viewer_endpoint, "--host", "127.0.0.1",
                                                  "--port", str(self.args.port), *zenoh_flags], "http://")  # fmt: skip
