@@ -951,11 +951,14 @@ class StreamDecoder:
             slots.append(slot)
         return np.array(slots, np.int64), fresh
 
-    def decode(self, payload) -> Batch:
-        """Decode a batch; raises Rejected (and then holds what it held before) if any part of it is bad."""
+    def decode(self, payload, worker: str | None = None) -> Batch:
+        """Decode a batch (of ``worker``'s stream, if given: another worker's batch is refused as
+        ``field:worker``); raises Rejected (and then holds what it held before) if any part of it is bad."""
         raw = bytes(payload)
         d = _unpack(raw, (STREAM_VERSION,))
         head = _batch_header(d, len(raw))
+        if worker is not None and head.worker != worker:
+            raise Rejected("field:worker", f"{head.worker!r} on {worker!r}'s stream")
         zres, ext = _field(d, "zres", bytes), _field(d, "ext", bytes)
         n = len(head.kites) * head.rows * head.cols * 3
         if n > MAX_RESIDUALS:

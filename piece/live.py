@@ -344,7 +344,7 @@ class Observer:
                     decoder = self._decoders.get(worker)
                     if decoder is None:
                         decoder = self._decoders[worker] = codec.StreamDecoder()
-                    batch = decoder.decode(payload)
+                    batch = decoder.decode(payload, worker)
                 head, bad = batch.header, int((~np.isfinite(batch.positions)).sum())
             else:
                 head, bad = codec.decode_batch_header(payload), 0

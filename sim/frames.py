@@ -76,8 +76,6 @@ class Frames:
         self.encoders: dict[tuple[int, int], codec.StreamEncoder] = {}  # (rows, cols) -> the stream's coder
         self.matched: set[str] = set()  # kites whose own key has a subscriber, as last read
         self._matched_at = -np.inf  # time.monotonic() of that read
-        self.batches_sent = 0  # stream puts
-        self.stream_bytes = 0  # bytes put on the stream
         self.sent = 0  # kite frames sent (a segmented frame counts once)
         self.skipped = 0  # kite frames left out: unseen or at rest
         self.unseen = 0  # kites, at the last frame
@@ -201,8 +199,6 @@ class Frames:
                 for payload in self._encoder(spec.rows, spec.cols).encode(x, np.array(indices), names, numbers,
                                                                           flock.time, now, wind_time):  # fmt: skip
                     self.stream.put(payload)
-                    self.batches_sent += 1
-                    self.stream_bytes += len(payload)
             for k, name, seq in zip(indices, names, numbers, strict=True):
                 if name in matched:
                     self._put_own(publishers[name], name, seq, flock.time, now, spec, x[k], wind_time)

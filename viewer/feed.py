@@ -5,7 +5,7 @@ the render loop (``viewer.main``) takes it from there at its own pace and touche
 
 - **Frames** come on each worker's stream (``kites/sim/*/stream``: batches of its kites' frames,
   each coded against the kite's frame before, ``codec.StreamDecoder``). The callback decodes
-  every batch as it arrives (a frame is needed to decode the next: about 2 us a kite), records
+  every batch as it arrives (a frame is needed to decode the next: about 5 us a kite), records
   each kite's arrival in its ``LinkStats`` and keeps its newest positions; the render loop
   takes the kites that moved since it last looked, at its own pace, so a viewer that cannot
   keep up draws less often instead of falling behind. What is drawn is what arrived, when it
@@ -151,10 +151,8 @@ class Feed:
             decoder = self.decoders.get(worker)
             if decoder is None:
                 decoder = self.decoders[worker] = codec.StreamDecoder()
-            batch = decoder.decode(payload)
+            batch = decoder.decode(payload, worker)
             head = batch.header
-            if head.worker != worker:
-                raise Rejected("field:worker", f"{head.worker!r} on {worker!r}'s stream")
             if head.seg == 0:
                 for kite, seq in zip(head.kites, head.seqs, strict=True):
                     link = self.links.get(kite)

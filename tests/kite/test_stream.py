@@ -281,3 +281,15 @@ def test_the_reference_stream_decoder_decodes_like_the_codec(flight):
                 for name, positions in zip(ours.kites, ours.positions, strict=True):
                     mine = positions.reshape(ROWS, COLS, 3)[:, c0:c1]
                     assert np.array_equal(theirs[name].astype(np.float32), mine)
+
+
+def test_a_batch_of_another_worker_on_this_worker_s_stream_is_refused_before_it_changes_anything(flight):
+    ours, theirs = codec.StreamEncoder("w1", ROWS, COLS), codec.StreamEncoder("w2", ROWS, COLS)
+    decoder = codec.StreamDecoder()
+    decoder.decode(encode(ours, flight[0], 0)[0], "w1")
+    with pytest.raises(Rejected) as caught:
+        decoder.decode(encode(theirs, flight[5], 1)[0], "w1")  # same kite names, seq 1: would be taken
+    assert caught.value.reason == "field:worker"
+    batch = decoder.decode(encode(ours, flight[1], 1)[0], "w1")
+    assert batch.waiting == () and len(batch.kites) == 4
+    assert_close(batch.positions, flight[1])
