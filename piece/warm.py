@@ -30,6 +30,7 @@ def warm(dtypes=("float32",), say=print) -> float:
     from kite import codec, native
     from kite.flock import compile_kernels
     from sim.view import sweep
+    from viewer.link import LinkStats
 
     start = time.monotonic()
     native_status = native.status()
@@ -43,7 +44,14 @@ def warm(dtypes=("float32",), say=print) -> float:
     sweep(x, x.copy(), np.empty(2), np.empty((2, 3)), np.empty(2), True)  # the worker's types (sim.frames)
     frame = codec.encode_frame("warm", "warm", 0, 0.0, 0.0, 2, 3, np.zeros((6, 3)))
     codec.decode_frame(frame)
-    say(f"the frame codec and the worker's view pass in {time.monotonic() - t0:.0f} s")
+    encoder, decoder = codec.StreamEncoder("warm", 2, 3), codec.StreamDecoder()  # the stream, both ends
+    for seq in range(2):  # a key frame, then one coded against it
+        (batch,) = encoder.encode(np.zeros((1, 6, 3), np.float32), np.arange(1), ["warm"], [seq], 0.0, 0.0, None)
+        decoder.decode(batch)
+    link = LinkStats()  # the viewer's HUD statistics
+    link.record(0, 0.0, 0.0)
+    link.summary(0.0)
+    say(f"the frame codec, the stream, the worker's view and the HUD's statistics in {time.monotonic() - t0:.0f} s")
     return time.monotonic() - start
 
 

@@ -54,8 +54,10 @@ def test_one_try_of_the_whole_piece_reports_the_workers_and_the_client(tmp_path)
     result = json.loads(out.read_text())
 
     assert {"kites", "sim_realtime_factor", "viewer_fps"} <= set(result)
-    assert result["kites"] in (0, 4) and result["tried"] == [4]
+    assert result["tried"][0] == 4 and (result["tried"] == [4]) == (result["kites"] == 4)  # down only if 4 failed
+    assert 0 <= result["kites"] <= 4
     row = result["rows"][0]
+    assert row["kites"] == 4
     assert row["kites_seen_by_viewer"] == 4 and row["errors"] == []
     assert row["kites_unseen"] == 0  # the client's camera counts and sees them all: nothing skipped
     assert row["sim_realtime_factor"] > 0.5 and row["worker_frames_per_kite_s"] > 30
