@@ -980,11 +980,9 @@ class StreamDecoder:
         if held is None:
             held = self._held[shape] = _Held(*shape)
         slots, fresh = self._slots(head, held, shape)
-        renumbered = slots[held.nseg[slots] != head.nseg]  # the worker's --segments changed
-        held.clear(renumbered)
-        held.nseg[renumbered] = head.nseg
+        renumbered = held.nseg[slots] != head.nseg  # the worker's --segments changed: nothing held counts
         seqs = np.array(head.seqs, np.int64)
-        take = head.key | (held.last[slots, head.seg] == seqs - 1)
+        take = head.key | ((held.last[slots, head.seg] == seqs - 1) & ~renumbered)
         if len(self._scratch) < n:
             self._scratch = np.empty(n, np.int64)
         out = np.empty((len(head.kites), head.rows * head.kite_cols, 3), np.float32)  # the Batch's, so new
@@ -996,6 +994,8 @@ class StreamDecoder:
             if status == -1:
                 raise Rejected("shape", f"ext has {len(ext)} bytes for {np.count_nonzero(res == ESCAPE)} escapes")
             raise Rejected("range:pos", f"kite {head.kites[-2 - status]!r}: a point beyond {POSITION_LIMIT:g} m")
+        held.clear(slots[renumbered])
+        held.nseg[slots[renumbered]] = head.nseg
         taken = slots[take]
         held.last[taken, head.seg] = seqs[take]
         held.seen[taken] |= 1 << head.seg
