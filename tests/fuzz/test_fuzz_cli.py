@@ -95,6 +95,8 @@ BAD_LINES = [
     (["sim", *REQUIRED["sim"], "--fps", "fast"], "argument --fps: invalid float value: 'fast'"),
     (["sim", *REQUIRED["sim"], "--fps", "nan"], "--fps: must be a number of frames/s in (0, 1000], got nan"),
     (["sim", *REQUIRED["sim"], "--kites", "-3"], "--kites: must be 1 to 10000, got -3"),
+    (["sim", *REQUIRED["sim"], "--key-every", "0"], "--key-every: must be 1 to 600, got 0"),
+    (["sim", *REQUIRED["sim"], "--batch-kites", "5000"], "--batch-kites: must be 1 to 4096, got 5000"),
     (["sim", "--scene", SCENE, "--name", "a/b"], "--name: must match [A-Za-z0-9_-]{1,64}, got 'a/b'"),
     (["viewer", "--port", "eighty"], "argument --port: invalid int value: 'eighty'"),
     (["viewer", "--port", "70000"], "kites viewer: --port: must be 0 to 65535, got 70000"),
