@@ -16,7 +16,7 @@ from kite import codec
 from kite.codec import Rejected
 from kite.flock import Flock
 from kite.spec import KiteSpec
-from tests.kite.test_codec import WIRE_MD, float32_slack
+from tests.kite.test_codec import WIRE_MD, float32_slack, repack
 
 ROWS, COLS = 5, 50
 Q = codec.DEFAULT_QUANTUM
@@ -185,16 +185,6 @@ def test_the_encoder_refuses_positions_it_cannot_send_and_changes_nothing(flight
         codec.StreamEncoder("w1", ROWS, COLS, key_every=0)
 
 
-def _repack(payload: bytes, **changes) -> bytes:
-    d = msgpack.unpackb(payload, raw=False)
-    for name, value in changes.items():
-        if value is ...:
-            del d[name]
-        else:
-            d[name] = value
-    return msgpack.packb(d, use_bin_type=True)
-
-
 @pytest.mark.parametrize(
     ("changes", "expected"),
     [
@@ -225,7 +215,7 @@ def test_bad_batches_are_rejected_and_what_was_held_stays(flight, changes, expec
     decoder.decode(encode(encoder, flight[0], 0)[0])
     good = encode(encoder, flight[1], 1)[0]
     with pytest.raises(Rejected) as caught:
-        decoder.decode(_repack(good, **changes))
+        decoder.decode(repack(good, **changes))
     assert caught.value.reason == expected
     batch = decoder.decode(good)
     assert batch.waiting == () and len(batch.kites) == 4
