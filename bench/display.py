@@ -23,7 +23,7 @@ Over the window (after a warm-up) one try measures:
 N passes when the viewer draws at least ``MIN_VIEWER_FPS`` times a second, the client receives
 at least ``MIN_FRACTION`` of the updates the viewer drew (``client_fps / viewer_fps``),
 ``frames_drawn_fraction`` is at least ``MIN_FRACTION``, the viewer shows all N kites and the
-source kept its rate. A search (``bench.e2e.largest_passing``,
+source kept its rate. A search (``bench.search.largest_passing``,
 up from ``--range LO`` or down from it) finds the largest N that passes, to within ``--step``.
 
     kites bench display [--quick] [--json PATH] [--range LO HI] [--step N] [--seconds S]
@@ -38,14 +38,13 @@ import re
 import sys
 import tempfile
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import zenoh
 
 import fabric
-from bench import release
-from bench.e2e import Client, largest_passing
+from bench import release, search
+from bench.e2e import Client
 from bench.release import fmt
 from bench.viewer import _spawn, _stop, _wait_line, cpu_seconds
 from kite import codec, keys
@@ -62,18 +61,9 @@ CAMERA, LOOK_AT = (0.0, -25.0, 15.0), (0.0, 0.0, 1.0)
 SENT = re.compile(r"standin: at ([0-9.]+) sent (\d+) kite frames")
 
 
-@dataclass(frozen=True)
-class Plan:
-    lo: int
-    hi: int
-    step: int
-    warmup_s: float
-    seconds: float
-
-
-FULL = Plan(lo=200, hi=2000, step=50, warmup_s=5.0, seconds=10.0)
-QUICK = Plan(lo=200, hi=1000, step=100, warmup_s=3.0, seconds=5.0)
-SMOKE = Plan(lo=8, hi=8, step=1, warmup_s=2.0, seconds=2.0)
+FULL = search.Plan(lo=200, hi=2000, step=50, warmup_s=5.0, seconds=10.0)
+QUICK = search.Plan(lo=200, hi=1000, step=100, warmup_s=3.0, seconds=5.0)
+SMOKE = search.Plan(lo=8, hi=8, step=1, warmup_s=2.0, seconds=2.0)
 
 
 def pinned(core: int, argv: list[str]) -> list[str]:
@@ -109,7 +99,7 @@ def _rate(points: list[tuple[float, float]]) -> float | None:
     return (points[-1][1] - points[0][1]) / (points[-1][0] - points[0][0])
 
 
-def try_kites(kites: int, plan: Plan, folder: Path, progress) -> dict:
+def try_kites(kites: int, plan: search.Plan, folder: Path, progress) -> dict:
     """One try: the source with ``kites`` kites on core 0, router, viewer and client on core 1."""
     task = progress.add_task(f"{kites} kites: starting the chain", total=None)
     python = sys.executable
@@ -182,7 +172,7 @@ def try_kites(kites: int, plan: Plan, folder: Path, progress) -> dict:
     return row
 
 
-def measure(plan: Plan, progress) -> dict:
+def measure(plan: search.Plan, progress) -> dict:
     if len(os.sched_getaffinity(0)) < 2:
         raise RuntimeError("kites bench display needs two cores: the source on one, the display chain on the other")
     os.sched_setaffinity(0, {SOURCE_CORE})  # this process beside the source, off the display's core
@@ -193,7 +183,7 @@ def measure(plan: Plan, progress) -> dict:
             rows.append(try_kites(n, plan, Path(tmp), progress))
             return rows[-1]["passed"]
 
-        best, tried = largest_passing(plan.lo, plan.hi, plan.step, passes)
+        best, tried = search.largest_passing(plan.lo, plan.hi, plan.step, passes)
     return {
         "rows": sorted(rows, key=lambda r: r["kites"]),
         "max_kites": best,
@@ -226,31 +216,13 @@ def print_tables(result: dict) -> None:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    release.add_common_arguments(parser, f"kites from {QUICK.lo} up to {QUICK.hi} to within {QUICK.step}, "
-                                         f"{QUICK.seconds:g} s each (a few minutes)")  # fmt: skip
-    parser.add_argument("--range", nargs=2, type=int, metavar=("LO", "HI"), help="the kites to search between")
-    parser.add_argument("--step", type=int, metavar="N", help="stop when the answer is known to within N kites")
-    parser.add_argument("--seconds", type=float, metavar="S", help="seconds measured per try")
+    search.add_arguments(parser, QUICK)
 
 
 def run(args: argparse.Namespace) -> int:
-    plan = SMOKE if args.smoke else QUICK if args.quick else FULL
-    if args.range is not None:
-        lo, hi = args.range
-        if not 1 <= lo <= hi <= 10_000:
-            print(f"kites bench display: --range: must be 1 <= LO <= HI <= 10000, got {lo} {hi}", file=sys.stderr)
-            return 2
-        plan = Plan(lo, hi, plan.step, plan.warmup_s, plan.seconds)
-    if args.step is not None:
-        if args.step < 1:
-            print(f"kites bench display: --step: must be >= 1, got {args.step}", file=sys.stderr)
-            return 2
-        plan = Plan(plan.lo, plan.hi, args.step, plan.warmup_s, plan.seconds)
-    if args.seconds is not None:
-        if not (math.isfinite(args.seconds) and 1 <= args.seconds <= 600):
-            print(f"kites bench display: --seconds: must be 1 to 600, got {args.seconds}", file=sys.stderr)
-            return 2
-        plan = Plan(plan.lo, plan.hi, plan.step, plan.warmup_s, args.seconds)
+    plan = search.plan_of(args, "kites bench display", FULL, QUICK, SMOKE)
+    if plan is None:
+        return 2
     if len(os.sched_getaffinity(0)) < 2:
         print("kites bench display: needs two cores (the source on one, the display chain on the other)",
               file=sys.stderr)  # fmt: skip

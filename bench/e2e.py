@@ -39,17 +39,15 @@ import json
 import math
 import signal
 import subprocess
-import sys
 import tempfile
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import zenoh
 
 import fabric
-from bench import release
+from bench import release, search
 from bench.network import Statuses, _kites
 from bench.release import fmt
 from bench.viewer import Browser, Probe
@@ -73,52 +71,9 @@ CAMERA_FOV = 1.0  # rad, vertical
 READY_TIMEOUT = 180.0  # s: kites up starts its children one after another; a first start compiles kernels
 
 
-@dataclass(frozen=True)
-class Plan:
-    lo: int
-    hi: int
-    step: int  # the bisection stops when the bracket is this narrow
-    warmup_s: float  # after the client's camera counts
-    seconds: float  # measured
-
-
-FULL = Plan(lo=50, hi=1000, step=25, warmup_s=5.0, seconds=10.0)
-QUICK = Plan(lo=40, hi=200, step=40, warmup_s=3.0, seconds=4.0)
-SMOKE = Plan(lo=4, hi=4, step=1, warmup_s=1.0, seconds=2.0)
-
-
-def largest_passing(lo: int, hi: int, step: int, passes) -> tuple[int, list[int]]:
-    """The largest n in [1, hi] for which ``passes(n)`` (assumed monotone: true up to some n), to
-    within ``step``, and the n tried in order. The search starts at ``lo`` and goes up from there,
-    or down (halving towards 1) if ``lo`` fails; 0 only if 1 kite fails. ``passes`` is called once per n."""
-    tried = []
-
-    def check(n: int) -> bool:
-        tried.append(n)
-        return passes(n)
-
-    if check(lo):
-        if hi <= lo or check(hi):
-            return max(lo, hi), tried
-        good, bad = lo, hi
-    else:
-        good, bad = 0, lo
-        while good == 0 and bad > 1:  # down by halves until one passes
-            n = max(1, bad // 2)
-            if check(n):
-                good = n
-            else:
-                bad = n
-        if good == 0:
-            return 0, tried
-        step = max(1, min(step, good // 4))  # below lo, to within a quarter of the count found
-    while bad - good > step:
-        mid = (good + bad) // 2
-        if check(mid):
-            good = mid
-        else:
-            bad = mid
-    return good, tried
+FULL = search.Plan(lo=50, hi=1000, step=25, warmup_s=5.0, seconds=10.0)
+QUICK = search.Plan(lo=40, hi=200, step=40, warmup_s=3.0, seconds=4.0)
+SMOKE = search.Plan(lo=4, hi=4, step=1, warmup_s=1.0, seconds=2.0)
 
 
 # -- the client ----------------------------------------------------------------------------------
@@ -219,7 +174,7 @@ def _wait_for(path: Path, text: str, proc: subprocess.Popen, timeout: float) -> 
         time.sleep(0.1)
 
 
-def try_kites(kites: int, plan: Plan, folder: Path, progress, browser: bool = False) -> dict:
+def try_kites(kites: int, plan: search.Plan, folder: Path, progress, browser: bool = False) -> dict:
     """Run the piece with ``kites`` kites and one client (``browser``: chromium); what the workers and it did."""
     task = progress.add_task(f"{kites} kites: starting kites up", total=None)
     port, endpoint = fabric.free_port(), f"tcp/127.0.0.1:{fabric.free_port()}"
@@ -301,7 +256,7 @@ def _row(kites: int, window: dict[str, list[codec.Status]], counts0, counts1, wa
     return row
 
 
-def measure(plan: Plan, progress, browser: bool = False) -> dict:
+def measure(plan: search.Plan, progress, browser: bool = False) -> dict:
     rows = []
     with tempfile.TemporaryDirectory(prefix="kites-bench-e2e-") as tmp:
 
@@ -309,7 +264,7 @@ def measure(plan: Plan, progress, browser: bool = False) -> dict:
             rows.append(try_kites(n, plan, Path(tmp), progress, browser))
             return rows[-1]["passed"]
 
-        best, tried = largest_passing(plan.lo, plan.hi, plan.step, passes)
+        best, tried = search.largest_passing(plan.lo, plan.hi, plan.step, passes)
     by = {r["kites"]: r for r in rows}
     top = by.get(best)
     return {
@@ -343,34 +298,16 @@ def print_tables(result: dict) -> None:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    release.add_common_arguments(parser, f"kites from {QUICK.lo} to {QUICK.hi} to within {QUICK.step}, "
-                                         f"{QUICK.seconds:g} s each (a few minutes)")  # fmt: skip
-    parser.add_argument("--range", nargs=2, type=int, metavar=("LO", "HI"), help="the kites to search between")
-    parser.add_argument("--step", type=int, metavar="N", help="stop when the answer is known to within N kites")
-    parser.add_argument("--seconds", type=float, metavar="S", help="seconds measured per try")
+    search.add_arguments(parser, QUICK)
     parser.add_argument("--browser", action="store_true",
                         help="the client is headless chromium (/usr/bin/chromium) in the viewer's first view; "
                              "on a machine without a GPU it measures SwiftShader")  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> int:
-    plan = SMOKE if args.smoke else QUICK if args.quick else FULL
-    if args.range is not None:
-        lo, hi = args.range
-        if not 1 <= lo <= hi <= 10_000:
-            print(f"kites bench e2e: --range: must be 1 <= LO <= HI <= 10000, got {lo} {hi}", file=sys.stderr)
-            return 2
-        plan = Plan(lo, hi, plan.step, plan.warmup_s, plan.seconds)
-    if args.step is not None:
-        if args.step < 1:
-            print(f"kites bench e2e: --step: must be >= 1, got {args.step}", file=sys.stderr)
-            return 2
-        plan = Plan(plan.lo, plan.hi, args.step, plan.warmup_s, plan.seconds)
-    if args.seconds is not None:
-        if not (math.isfinite(args.seconds) and 1 <= args.seconds <= 600):
-            print(f"kites bench e2e: --seconds: must be 1 to 600, got {args.seconds}", file=sys.stderr)
-            return 2
-        plan = Plan(plan.lo, plan.hi, plan.step, plan.warmup_s, args.seconds)
+    plan = search.plan_of(args, "kites bench e2e", FULL, QUICK, SMOKE)
+    if plan is None:
+        return 2
     zenoh.init_log_from_env_or("error")
     note = f"; kites up --workers {WORKERS}, {plan.lo} to {plan.hi} kites, {plan.seconds:g} s a try"
 

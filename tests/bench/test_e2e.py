@@ -6,7 +6,8 @@ import json
 
 import pytest
 
-from bench.e2e import camera_seeing_all, kite_heads, largest_passing
+from bench.e2e import camera_seeing_all, kite_heads
+from bench.search import largest_passing
 from kite import codec
 from piece.cli import main
 from sim.view import Views, look_at_wxyz
