@@ -80,13 +80,14 @@ class DisplayStatuses:
 
     def __init__(self, session: zenoh.Session):
         self.seen: list[codec.DisplayStatus] = []
+        self.rejections = codec.Rejections()
         self._subscriber = session.declare_subscriber(keys.display_status(VIEWER), self._on_status)
 
     def _on_status(self, sample: zenoh.Sample) -> None:
         try:
             self.seen.append(codec.decode_display_status(sample.payload.to_bytes()))
-        except codec.Rejected:
-            pass
+        except codec.Rejected as e:  # counted and logged once (a viewer's own status should never be)
+            self.rejections.add(str(sample.key_expr), e)
 
     def since(self, t: float) -> list[codec.DisplayStatus]:
         return [s for s in self.seen if s.t_send >= t]
