@@ -140,6 +140,44 @@ def stop(proc: subprocess.Popen, timeout: float = 5.0, sig: int = signal.SIGTERM
         return None
 
 
+# Where router/install-zenohd.sh puts zenohd and the storage plugin it loads.
+ZENOHD_CACHE = Path(os.environ.get("KITES_ZENOHD_CACHE", "/var/cache/kites/zenohd"))
+ZENOHD_PLUGIN = "libzenoh_plugin_storage_manager.so"
+
+
+def zenohd() -> Path:
+    """The installed zenohd, with its storage plugin; says what is missing (``missing``) otherwise."""
+    binary = ZENOHD_CACHE / "bin" / "zenohd"
+    if not binary.exists() or not (ZENOHD_CACHE / "lib" / ZENOHD_PLUGIN).exists():
+        missing(f"zenohd is not installed in {ZENOHD_CACHE}: run router/install-zenohd.sh (about 20 minutes)")
+    return binary
+
+
+class Zenohd:
+    """A running zenohd (``zenohd_running``); ``stopped`` is its exit status once the block ends (None: killed)."""
+
+    def __init__(self, proc: subprocess.Popen):
+        self.proc = proc
+        self.stopped: int | None = None
+
+
+@contextlib.contextmanager
+def zenohd_running(config: Path, log_path: Path, endpoint: str, *args: str):
+    """zenohd -c ``config`` ``args`` (its log in ``log_path``) until the block ends, stopped by SIGTERM;
+    AssertionError with the log's end if ``endpoint`` does not answer within 20 s."""
+    command = [str(zenohd()), "-c", str(config), *args, "--plugin-search-dir", str(ZENOHD_CACHE / "lib")]
+    with open(log_path, "wb") as log:
+        running = Zenohd(subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT))
+    try:
+        try:
+            wait_for_router(endpoint, timeout=20)
+        except TimeoutError:
+            raise AssertionError(f"zenohd did not start:\n{log_path.read_text()[-3000:]}") from None
+        yield running
+    finally:
+        running.stopped = stop(running.proc)
+
+
 def wait_until(predicate, timeout: float = 5.0, interval: float = 0.02):
     """Poll ``predicate`` until it returns something truthy (returned), or raise TimeoutError."""
     deadline = time.monotonic() + timeout

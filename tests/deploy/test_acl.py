@@ -23,7 +23,6 @@ import zenoh
 from kite import codec, keys
 from tests import rig
 from tests.fuzz.payloads import DISPLAY_STATUS, STATUS
-from tests.router.test_zenohd import CACHE, PLUGIN
 from tests.sim import workers
 
 DEPLOY = rig.ROOT / "deploy" / "zenohd"
@@ -55,9 +54,7 @@ class Router:
 
 @pytest.fixture(scope="module")
 def router(tmp_path_factory):
-    zenohd = CACHE / "bin" / "zenohd"
-    if not zenohd.exists() or not (CACHE / "lib" / PLUGIN).exists():
-        rig.missing(f"zenohd is not installed in {CACHE}: run router/install-zenohd.sh (about 20 minutes)")
+    rig.zenohd()
     if shutil.which("openssl") is None:
         rig.missing("openssl is needed for the test certificates (apt-get install openssl)")
     tmp = tmp_path_factory.mktemp("acl")
@@ -72,18 +69,8 @@ def router(tmp_path_factory):
         text = text.replace(old, new)
     config = tmp / "router.json5"
     config.write_text(text)
-    log_path = tmp / "zenohd.log"
-    with open(log_path, "wb") as log:
-        proc = subprocess.Popen([str(zenohd), "-c", str(config), "--plugin-search-dir", str(CACHE / "lib")],
-                                stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT)  # fmt: skip
-    try:
-        try:
-            rig.wait_for_router(rig.endpoint_at(tcp_port), timeout=20)
-        except TimeoutError:
-            raise AssertionError(f"zenohd did not start:\n{log_path.read_text()[-3000:]}") from None
+    with rig.zenohd_running(config, tmp / "zenohd.log", rig.endpoint_at(tcp_port)):
         yield Router(tls_dir, f"tls/localhost:{tls_port}", rig.endpoint_at(tcp_port))
-    finally:
-        rig.stop(proc)
 
 
 class Inbox:

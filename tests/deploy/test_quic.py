@@ -22,7 +22,6 @@ import zenoh
 import fabric
 from kite import codec, keys
 from tests import rig
-from tests.router.test_zenohd import CACHE, PLUGIN
 
 DEPLOY = rig.ROOT / "deploy" / "zenohd"
 
@@ -53,9 +52,7 @@ class Router:
 
 @pytest.fixture(scope="module")
 def router(tmp_path_factory):
-    zenohd = CACHE / "bin" / "zenohd"
-    if not zenohd.exists() or not (CACHE / "lib" / PLUGIN).exists():
-        rig.missing(f"zenohd is not installed in {CACHE}: run router/install-zenohd.sh (about 20 minutes)")
+    rig.zenohd()
     if shutil.which("openssl") is None:
         rig.missing("openssl is needed for the test certificates (apt-get install openssl)")
     tmp = tmp_path_factory.mktemp("quic")
@@ -67,18 +64,8 @@ def router(tmp_path_factory):
                                                     "quic/0.0.0.0:7448": f"quic/localhost:{quic_port}",
                                                     "tcp/127.0.0.1:7447": rig.endpoint_at(tcp_port)},
                       tmp / "router.json5")  # fmt: skip
-    log_path = tmp / "zenohd.log"
-    with open(log_path, "wb") as log:
-        proc = subprocess.Popen([str(zenohd), "-c", str(config), "--plugin-search-dir", str(CACHE / "lib")],
-                                stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT)  # fmt: skip
-    try:
-        try:
-            rig.wait_for_router(rig.endpoint_at(tcp_port), timeout=20)
-        except TimeoutError:
-            raise AssertionError(f"zenohd did not start:\n{log_path.read_text()[-3000:]}") from None
+    with rig.zenohd_running(config, tmp / "zenohd.log", rig.endpoint_at(tcp_port)):
         yield Router(tmp, tmp / "tls", f"quic/localhost:{quic_port}", rig.endpoint_at(tcp_port))
-    finally:
-        rig.stop(proc)
 
 
 def test_a_client_with_the_kites_ca_certificate_gets_a_frame_through_over_quic(router):

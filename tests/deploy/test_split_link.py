@@ -69,22 +69,14 @@ def test_a_split_link_client_does_not_open_against_a_router_that_admits_one_link
 
 
 def test_zenohd_with_the_shipped_display_router_configuration_takes_a_split_link(tmp_path):
-    from tests.router.test_zenohd import CACHE, PLUGIN
-
-    zenohd = CACHE / "bin" / "zenohd"
-    if not zenohd.exists() or not (CACHE / "lib" / PLUGIN).exists():
-        rig.missing(f"zenohd is not installed in {CACHE}: run router/install-zenohd.sh (about 20 minutes)")
+    rig.zenohd()
     port = rig.free_port()
     text = (rig.ROOT / "deploy" / "zenohd" / "display-router.json5").read_text()
     old = '"tcp/0.0.0.0:7447", "udp/0.0.0.0:7447"'
     assert old in text
     config = tmp_path / "router.json5"
     config.write_text(text.replace(old, f'"tcp/127.0.0.1:{port}", "udp/127.0.0.1:{port}"'))
-    with open(tmp_path / "zenohd.log", "wb") as log:
-        proc = subprocess.Popen([str(zenohd), "-c", str(config), "--plugin-search-dir", str(CACHE / "lib")],
-                                stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT)  # fmt: skip
-    try:
-        rig.wait_for_router(rig.endpoint_at(port), timeout=20)
+    with rig.zenohd_running(config, tmp_path / "zenohd.log", rig.endpoint_at(port)):
         conf = fabric.config("client", settings=fabric.Settings(pairs=fabric.split_link(f"127.0.0.1:{port}")))
         got = threading.Event()
         with zenoh.open(conf) as worker, fabric.open_session("client", rig.endpoint_at(port)) as display:
@@ -100,5 +92,3 @@ def test_zenohd_with_the_shipped_display_router_configuration_takes_a_split_link
             finally:
                 subscriber.undeclare()
         assert got.is_set(), "no best-effort frame crossed zenohd from the split link in 5 s"
-    finally:
-        rig.stop(proc)

@@ -19,8 +19,7 @@ ROUTER = Path(__file__).resolve().parents[2] / "router"
 CONFIG = ROUTER / "zenohd.json5"
 INSTALL = ROUTER / "install-zenohd.sh"
 DEFAULT_CACHE = "/var/cache/kites/zenohd"
-CACHE = Path(os.environ.get("KITES_ZENOHD_CACHE", DEFAULT_CACHE))
-PLUGIN = "libzenoh_plugin_storage_manager.so"
+PLUGIN = rig.ZENOHD_PLUGIN
 
 
 def test_the_zenohd_config_holds_the_stored_keys_in_memory_on_the_default_endpoint():
@@ -57,29 +56,12 @@ def test_the_install_script_does_nothing_when_both_are_cached(tmp_path):
 
 
 def test_zenohd_with_the_config_stores_the_wind_for_a_late_client(tmp_path):
-    if not (CACHE / "bin" / "zenohd").exists() or not (CACHE / "lib" / PLUGIN).exists():
-        rig.missing(f"zenohd is not installed in {CACHE}: run router/install-zenohd.sh (about 20 minutes)")
-    port = rig.free_port()
-    endpoint = rig.endpoint_at(port)
-    command = [
-        str(CACHE / "bin" / "zenohd"),
-        "-c",
-        str(CONFIG),
-        "-l",
-        endpoint,
-        "--plugin-search-dir",
-        str(CACHE / "lib"),
-    ]
-    with open(tmp_path / "zenohd.log", "wb") as log:
-        proc = subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT)
-    try:
-        rig.wait_for_router(endpoint, timeout=20)
+    endpoint = rig.endpoint_at(rig.free_port())
+    with rig.zenohd_running(CONFIG, tmp_path / "zenohd.log", endpoint, "-l", endpoint) as zenohd:
         wind = codec.encode_wind((1.0, 2.0, 0.0), "zenohd")
         with rig.client(endpoint) as session:
             session.put(keys.WIND, wind)
             rig.wait_until(lambda: rig.get_all(session, keys.WIND) == {keys.WIND: wind})
         with rig.client(endpoint) as session:  # a fresh client
             assert rig.get_all(session, keys.WIND) == {keys.WIND: wind}
-    finally:
-        status = rig.stop(proc)
-    assert status is not None, "zenohd did not stop on SIGTERM"
+    assert zenohd.stopped is not None, "zenohd did not stop on SIGTERM"

@@ -23,7 +23,6 @@ from tests import rig
 from tests.sim.workers import WORKER_COMMAND, Watch, WorkerProcess, receive, start_worker, wait_ready
 
 STORED_WIND = (-2.5, 4.0, 0.5)  # m/s; the default scene's own wind is (0, 1.5, 0)
-ZENOHD_CACHE = Path(os.environ.get("KITES_ZENOHD_CACHE", "/var/cache/kites/zenohd"))
 
 
 def one_kite_scene(tmp_path: Path, kite: str, **scene) -> Path:
@@ -452,25 +451,10 @@ def test_the_guard_catches_an_unstable_kite_and_the_status_says_which(sky):
 # -- zenohd -----------------------------------------------------------------------------------
 
 
-def zenohd_path() -> str | None:
-    """zenohd with the storage plugin it needs (router/zenohd.json5 requires it), from the cache."""
-    cached = ZENOHD_CACHE / "bin" / "zenohd"
-    plugin = ZENOHD_CACHE / "lib" / "libzenoh_plugin_storage_manager.so"
-    return str(cached) if cached.exists() and plugin.exists() else None
-
-
 def test_the_worker_flies_against_zenohd(tmp_path):
-    zenohd = zenohd_path()
-    if zenohd is None:
-        rig.missing(f"zenohd is not installed (not in {ZENOHD_CACHE}/bin, nor on PATH): router/install-zenohd.sh")
-    port = rig.free_port()
-    endpoint = rig.endpoint_at(port)
+    endpoint = rig.endpoint_at(rig.free_port())
     config = rig.ROOT / "router" / "zenohd.json5"  # with the storage-manager plugin, as tests/router does
-    command = [zenohd, "-c", str(config), "-l", endpoint, "--plugin-search-dir", str(ZENOHD_CACHE / "lib")]
-    with open(tmp_path / "zenohd.log", "wb") as log:
-        proc = subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT)
-    try:
-        rig.wait_for_router(endpoint, timeout=20.0)
+    with rig.zenohd_running(config, tmp_path / "zenohd.log", endpoint, "-l", endpoint):
         with rig.client(endpoint) as session:
             put_wind(session, STORED_WIND)
             rig.wait_until(lambda: keys.WIND in rig.get_all(session, keys.WIND))
@@ -485,5 +469,3 @@ def test_the_worker_flies_against_zenohd(tmp_path):
                 watch.wait_status(lambda s: s.wind == (1.0, 0.0, 0.0))
         finally:
             assert rig.stop(worker.proc) == 0, worker.output()
-    finally:
-        rig.stop(proc)
