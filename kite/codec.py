@@ -309,6 +309,98 @@ class Frame(FrameHeader):
 
 
 @njit(cache=True, nogil=True)
+def _spatial_residuals(e, d):
+    """dpcm8's residuals (see the module docstring) of e (R, W, 3) int64 into d (R, W, 3) int64."""
+    rows, width = e.shape[0], e.shape[1]
+    for a in range(3):
+        d[0, 0, a] = e[0, 0, a]
+        d[0, 1, a] = e[0, 1, a] - e[0, 0, a]
+        d[1, 0, a] = e[1, 0, a] - e[0, 0, a]
+    for c in range(2, width):
+        for a in range(3):
+            d[0, c, a] = e[0, c, a] - 2 * e[0, c - 1, a] + e[0, c - 2, a]
+    for r in range(2, rows):
+        for a in range(3):
+            d[r, 0, a] = e[r, 0, a] - 2 * e[r - 1, 0, a] + e[r - 2, 0, a]
+    for r in range(1, rows):
+        for c in range(1, width):
+            for a in range(3):
+                d[r, c, a] = e[r, c, a] - e[r, c - 1, a] - e[r - 1, c, a] + e[r - 1, c - 1, a]
+
+
+@njit(cache=True, nogil=True)
+def _pack_residuals(d, res, ext, k, n_ext):
+    """d (R, W, 3) int64 residuals into res (int8) from index k, each outside -127..127 as the escape
+    byte and its value into ext from index n_ext; returns the new (k, n_ext)."""
+    rows, width = d.shape[0], d.shape[1]
+    for r in range(rows):
+        for c in range(width):
+            for a in range(3):
+                v = d[r, c, a]
+                if -127 <= v <= 127:
+                    res[k] = v
+                else:
+                    res[k] = ESCAPE
+                    ext[n_ext] = v
+                    n_ext += 1
+                k += 1
+    return k, n_ext
+
+
+@njit(cache=True, nogil=True)
+def _read_residuals(res, ext, k, n_ext, d):
+    """The inverse of ``_pack_residuals`` into d (R, W, 3) int64; the new (k, n_ext), n_ext -1 if ext ran out."""
+    rows, width = d.shape[0], d.shape[1]
+    for r in range(rows):
+        for c in range(width):
+            for a in range(3):
+                v = np.int64(res[k])
+                if v == ESCAPE:
+                    if n_ext >= ext.shape[0]:
+                        return k, -1
+                    v = np.int64(ext[n_ext])
+                    n_ext += 1
+                d[r, c, a] = v
+                k += 1
+    return k, n_ext
+
+
+@njit(cache=True, nogil=True)
+def _running_sums(e):
+    """The inverse of ``_spatial_residuals``, in place on e (R, W, 3) int64: residuals to grid points.
+
+    Row 0 and column 0 take two running sums each (from their second point on) plus point (0, 0);
+    the rest is Q[r, c] = Q[r, 0] + Q[0, c] - Q[0, 0] + the sum of D[1..r, 1..c], the sum taken
+    down the columns, then along the rows, each pass over independent lanes (it vectorizes)."""
+    rows, width = e.shape[0], e.shape[1]
+    for _ in range(2):
+        for c in range(2, width):
+            for a in range(3):
+                e[0, c, a] += e[0, c - 1, a]
+        for r in range(2, rows):
+            for a in range(3):
+                e[r, 0, a] += e[r - 1, 0, a]
+    for c in range(1, width):
+        for a in range(3):
+            e[0, c, a] += e[0, 0, a]
+    for r in range(1, rows):
+        for a in range(3):
+            e[r, 0, a] += e[0, 0, a]
+    for r in range(2, rows):
+        for c in range(1, width):
+            for a in range(3):
+                e[r, c, a] += e[r - 1, c, a]
+    for c in range(2, width):
+        for r in range(1, rows):
+            for a in range(3):
+                e[r, c, a] += e[r, c - 1, a]
+    for r in range(1, rows):
+        for c in range(1, width):
+            for a in range(3):
+                e[r, c, a] += e[r, 0, a] + e[0, c, a] - e[0, 0, a]
+
+
+@njit(cache=True, nogil=True)
 def _encode_dpcm8(p, origin, quantum, res, ext):
     """Residuals of the quantized positions p (R, C, 3) into res (R*C*3 int8) and ext (int32);
     returns the number of escapes, or -1 if a position is not finite or too far from origin.
@@ -325,31 +417,9 @@ def _encode_dpcm8(p, origin, quantum, res, ext):
                 if not (abs(step) < limit):  # also catches NaN
                     return -1
                 q[r, c, a] = np.int64(np.rint(step))
-    n_ext = 0
-    k = 0
-    for r in range(rows):
-        for c in range(cols):
-            for a in range(3):
-                if r == 0 and c == 0:
-                    d = q[0, 0, a]
-                elif r == 0 and c == 1:
-                    d = q[0, 1, a] - q[0, 0, a]
-                elif r == 0:
-                    d = q[0, c, a] - 2 * q[0, c - 1, a] + q[0, c - 2, a]
-                elif c == 0 and r == 1:
-                    d = q[1, 0, a] - q[0, 0, a]
-                elif c == 0:
-                    d = q[r, 0, a] - 2 * q[r - 1, 0, a] + q[r - 2, 0, a]
-                else:
-                    d = q[r, c, a] - q[r, c - 1, a] - q[r - 1, c, a] + q[r - 1, c - 1, a]
-                if -127 <= d <= 127:
-                    res[k] = d
-                else:
-                    res[k] = ESCAPE
-                    ext[n_ext] = d
-                    n_ext += 1
-                k += 1
-    return n_ext
+    d = np.empty((rows, cols, 3), np.int64)
+    _spatial_residuals(q, d)
+    return _pack_residuals(d, res, ext, 0, 0)[1]
 
 
 @njit(cache=True, nogil=True)
@@ -359,37 +429,10 @@ def _decode_dpcm8(res, ext, rows, cols, origin, quantum, out):
     Returns 0, or -1 if the escapes and ext disagree, or -2 if a point lies beyond POSITION_LIMIT.
     """
     q = np.empty((rows, cols, 3), np.int64)
-    d = np.empty((rows, cols, 3), np.int64)
-    n_ext = 0
-    k = 0
-    for r in range(rows):
-        for c in range(cols):
-            for a in range(3):
-                v = np.int64(res[k])
-                if v == ESCAPE:
-                    if n_ext >= ext.shape[0]:
-                        return -1
-                    v = np.int64(ext[n_ext])
-                    n_ext += 1
-                d[r, c, a] = v
-                k += 1
-    if n_ext != ext.shape[0]:
+    _, n_ext = _read_residuals(res, ext, 0, 0, q)
+    if n_ext != ext.shape[0]:  # ran out (-1), or some left over
         return -1
-    for a in range(3):
-        q[0, 0, a] = d[0, 0, a]
-        f = d[0, 1, a]
-        q[0, 1, a] = q[0, 0, a] + f
-        for c in range(2, cols):
-            f += d[0, c, a]
-            q[0, c, a] = q[0, c - 1, a] + f
-        f = d[1, 0, a]
-        q[1, 0, a] = q[0, 0, a] + f
-        for r in range(2, rows):
-            f += d[r, 0, a]
-            q[r, 0, a] = q[r - 1, 0, a] + f
-        for r in range(1, rows):
-            for c in range(1, cols):
-                q[r, c, a] = d[r, c, a] + q[r, c - 1, a] + q[r - 1, c, a] - q[r - 1, c - 1, a]
+    _running_sums(q)
     for r in range(rows):
         for c in range(cols):
             for a in range(3):
@@ -582,26 +625,6 @@ class BatchHeader:
 
 
 @njit(cache=True, nogil=True)
-def _spatial_residuals(e, d):
-    """dpcm8's residuals (see the module docstring) of e (R, W, 3) int64 into d (R, W, 3) int64."""
-    rows, width = e.shape[0], e.shape[1]
-    for a in range(3):
-        d[0, 0, a] = e[0, 0, a]
-        d[0, 1, a] = e[0, 1, a] - e[0, 0, a]
-        d[1, 0, a] = e[1, 0, a] - e[0, 0, a]
-    for c in range(2, width):
-        for a in range(3):
-            d[0, c, a] = e[0, c, a] - 2 * e[0, c - 1, a] + e[0, c - 2, a]
-    for r in range(2, rows):
-        for a in range(3):
-            d[r, 0, a] = e[r, 0, a] - 2 * e[r - 1, 0, a] + e[r - 2, 0, a]
-    for r in range(1, rows):
-        for c in range(1, width):
-            for a in range(3):
-                d[r, c, a] = e[r, c, a] - e[r, c - 1, a] - e[r - 1, c, a] + e[r - 1, c - 1, a]
-
-
-@njit(cache=True, nogil=True)
 def _encode_batch(x, due, slots, key, c0, c1, inv_q, state, res, ext):
     """Code columns [c0, c1) of the kites ``due`` of x (K, R*C, 3) positions, m, into res (int8) and ext (int32).
 
@@ -633,17 +656,7 @@ def _encode_batch(x, due, slots, key, c0, c1, inv_q, state, res, ext):
                     e[r, c, a] = q if key[m] else q - state[s, r, c0 + c, a]
                     state[s, r, c0 + c, a] = q
         _spatial_residuals(e, d)
-        for r in range(rows):
-            for c in range(width):
-                for a in range(3):
-                    v = d[r, c, a]
-                    if -127 <= v <= 127:
-                        res[k] = v
-                    else:
-                        res[k] = ESCAPE
-                        ext[n_ext] = v
-                        n_ext += 1
-                    k += 1
+        k, n_ext = _pack_residuals(d, res, ext, k, n_ext)
     return n_ext
 
 
@@ -655,8 +668,7 @@ def _decode_batch(res, ext, slots, key, take, c0, width, quantum, state, scratch
     scratch: int64, at least as long as res (reused: a fresh array this size would be fresh pages).
     A kite with take[m] false (a frame coded against one this receiver does not have) is
     passed over. Returns 0; -1 if the escapes and ext disagree; -2 - m if kite m would land
-    beyond POSITION_LIMIT or the grid. On an error nothing was written to state. The sums run
-    in place, the axis innermost (memory order).
+    beyond POSITION_LIMIT or the grid. On an error nothing was written to state.
     """
     m_count = slots.shape[0]
     rows = state.shape[1]
@@ -669,46 +681,12 @@ def _decode_batch(res, ext, slots, key, take, c0, width, quantum, state, scratch
     k = 0
     for m in range(m_count):
         e = q[m]
-        for r in range(rows):
-            for c in range(width):
-                for a in range(3):
-                    v = np.int64(res[k])
-                    if v == ESCAPE:
-                        if n_ext >= ext.shape[0]:
-                            return -1
-                        v = np.int64(ext[n_ext])
-                        n_ext += 1
-                    e[r, c, a] = v
-                    k += 1
+        k, n_ext = _read_residuals(res, ext, k, n_ext, e)
+        if n_ext < 0:
+            return -1
         if not take[m]:
             continue
-        for _ in range(2):  # row 0 and column 0: two running sums each, from their second point on
-            for c in range(2, width):
-                for a in range(3):
-                    e[0, c, a] += e[0, c - 1, a]
-            for r in range(2, rows):
-                for a in range(3):
-                    e[r, 0, a] += e[r - 1, 0, a]
-        for c in range(1, width):
-            for a in range(3):
-                e[0, c, a] += e[0, 0, a]
-        for r in range(1, rows):
-            for a in range(3):
-                e[r, 0, a] += e[0, 0, a]
-        # The rest: Q[r, c] = Q[r, 0] + Q[0, c] - Q[0, 0] + the sum of D[1..r, 1..c], the sum taken
-        # down the columns, then along the rows, each pass over independent lanes (it vectorizes).
-        for r in range(2, rows):
-            for c in range(1, width):
-                for a in range(3):
-                    e[r, c, a] += e[r - 1, c, a]
-        for c in range(2, width):
-            for r in range(1, rows):
-                for a in range(3):
-                    e[r, c, a] += e[r, c - 1, a]
-        for r in range(1, rows):
-            for c in range(1, width):
-                for a in range(3):
-                    e[r, c, a] += e[r, 0, a] + e[0, c, a] - e[0, 0, a]
+        _running_sums(e)
         s = slots[m]
         if not key[m]:
             for r in range(rows):
