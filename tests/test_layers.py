@@ -11,12 +11,13 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 # room -> the top-level packages it must not import
 FORBIDDEN = {
-    "kite": {"fabric", "sim", "router", "viewer", "deploy", "piece", "bench"},
-    "fabric": {"sim", "router", "viewer", "deploy", "piece", "bench"},
-    "sim": {"router", "viewer", "deploy", "piece", "bench"},
-    "router": {"sim", "viewer", "deploy", "piece", "bench"},
-    "viewer": {"sim", "router", "deploy", "piece", "bench"},
-    "deploy": {"piece", "bench"},
+    "kite": {"fabric", "sim", "router", "viewer", "deploy", "piece", "bench", "tape"},
+    "fabric": {"sim", "router", "viewer", "deploy", "piece", "bench", "tape"},
+    "sim": {"router", "viewer", "deploy", "piece", "bench", "tape"},
+    "router": {"sim", "viewer", "deploy", "piece", "bench", "tape"},
+    "viewer": {"sim", "router", "deploy", "piece", "bench", "tape"},
+    "deploy": {"piece", "bench", "tape"},
+    "tape": {"sim", "router", "deploy", "piece", "bench"},  # it may use the viewer's scene (kites export)
 }
 
 
