@@ -1455,3 +1455,25 @@ def decode_scene_entry(payload, kite: str) -> SceneEntry:
             raise Rejected("field:spec", f"{side} must be an integer in [1, {SPEC_ROWS_COLS_LIMIT}], got {value!r}")
     imagery = _text(d, "imagery") or _text(spec, "imagery")
     return SceneEntry(kite, worker, site, imagery, head, heading, spec)
+
+
+# -- replayed samples ----------------------------------------------------------------------------
+# `kites replay` sends each recorded payload byte for byte, and says what it is in the sample's
+# attachment: {"v": 1, "replay": shift}, shift the seconds between the recording and now (the replay's
+# send time minus the sample's recorded arrival), so that a receiver adds it to a payload's own clock
+# (a frame's t_send) and reads latencies as they were live, not hours old.
+
+
+def encode_replay(shift: float) -> bytes:
+    return _pack({"replay": float(shift)})
+
+
+def replay_shift(attachment) -> float:
+    """The shift a replayed sample's attachment gives, s; 0.0 for a live sample (no attachment) or one unreadable."""
+    if attachment is None:
+        return 0.0
+    try:
+        shift = _unpack(attachment.to_bytes() if hasattr(attachment, "to_bytes") else attachment).get("replay")
+    except Rejected:
+        return 0.0
+    return float(shift) if type(shift) in (int, float) and math.isfinite(shift) and abs(shift) < 1e11 else 0.0

@@ -42,6 +42,8 @@ COMMANDS = [
      "kites bench skip --quick --json out/skip.json"),
     ("bench display", "bench.display", "the most kites the display chain (router, viewer, a client) carries at 60 fps",
      "kites bench display --quick --json out/display.json"),
+    ("bench replay", "bench.replay", "kites record and replay against the live piece: lossless, on time, keeping up",
+     "kites bench replay --quick --json out/replay.json --plot out/replay.png"),
     ("bench e2e", "bench.e2e", "the most kites `kites up` keeps at real time and 60 fps, with one client",
      "kites bench e2e --quick --json out/e2e.json"),
     ("record", "tape.record", "record every sample of a live piece into an MCAP file, with progress and a summary",

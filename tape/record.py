@@ -46,6 +46,10 @@ log = logging.getLogger("kites.record")
 DEFAULT_KEYS = (keys.WIND, keys.SCENE_ALL, keys.STREAMS_ALL, keys.STATUS_ALL, keys.ANCHORS_ALL, keys.IMAGERY_ALL,
                 keys.DISPLAY_ALL, keys.ALIVE_ALL)  # fmt: skip
 QUERY_TIMEOUT_S = 2.0
+# s: how long a busy thread may hold the GIL before a waiting one gets it. Python's 5 ms let the writer
+# (building and compressing a chunk) hold a sample's callback, and so its arrival time, up to 5 ms late;
+# measured at 0.2 ms, the recorded times of a replay sat within 0.5 ms of the send times at p99.
+SWITCH_INTERVAL_S = 0.0002
 SAMPLE, LIVELINESS, SNAPSHOT = 0, 1, 2
 
 
@@ -60,14 +64,24 @@ def key_expression(text: str) -> str:
     return expr
 
 
-def positive_seconds(text: str) -> float:
+def _positive(text: str, what: str) -> float:
     try:
         value = float(text)
     except ValueError:
         value = float("nan")
     if not value > 0 or value == float("inf"):
-        raise argparse.ArgumentTypeError(f"must be a number of seconds above 0, got {text!r}")
+        raise argparse.ArgumentTypeError(f"must be a {what} above 0, got {text!r}")
     return value
+
+
+def positive_seconds(text: str) -> float:
+    """An argparse type: seconds, finite and above 0."""
+    return _positive(text, "number of seconds")
+
+
+def positive_number(text: str) -> float:
+    """An argparse type: a finite number above 0."""
+    return _positive(text, "number")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -76,7 +90,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="a key expression to record (repeatable); default: every Kites key but the per-kite "
                              "frames (the worker streams carry them)")  # fmt: skip
     parser.add_argument("--seconds", type=positive_seconds, metavar="S", help="stop after S s (default: at Ctrl-C)")
-    parser.add_argument("--connect", metavar="ENDPOINT", help="the router's Zenoh endpoint (default: the Zenoh default)")
+    parser.add_argument("--connect", metavar="ENDPOINT", help="the router's Zenoh endpoint (default: Zenoh's)")
     parser.add_argument("--json", type=Path, metavar="PATH", help="write the summary as JSON")
     parser.add_argument("--force", action="store_true", help="overwrite FILE.mcap if it exists")
     parser.add_argument("--quiet", action="store_true", help="no progress line, only the summary")
@@ -128,7 +142,10 @@ class Counts:
 
 
 def _qos(sample: zenoh.Sample) -> tuple[str, str, bool]:
-    return str(sample.priority).rpartition(".")[2], str(sample.congestion_control).rpartition(".")[2], bool(sample.express)
+    def name(value) -> str:  # Priority.DATA -> DATA
+        return str(value).rpartition(".")[2]
+
+    return name(sample.priority), name(sample.congestion_control), bool(sample.express)
 
 
 class Recorder:
@@ -274,6 +291,17 @@ class Recorder:
             s.add(seq)
 
 
+def open_client(command: str, args: argparse.Namespace) -> zenoh.Session | None:
+    """A client session on ``args.connect`` (or the default) within 10 s, or None after saying why on stderr."""
+    try:
+        conf = fabric.config("client", connect=args.connect, connect_timeout_ms=10_000, settings=args.zenoh_settings)
+        return zenoh.open(conf)
+    except zenoh.ZError as e:
+        print(f"kites {command}: no router at {args.connect or 'the default endpoint'}: {fabric.zenoh_reason(e)}",
+              file=sys.stderr)  # fmt: skip
+        return None
+
+
 def _progress_line(c: Counts, elapsed: float) -> str:
     lost, expected = c.lost()
     loss = f"{100 * lost / expected:.3f}%" if expected else "-"
@@ -282,6 +310,7 @@ def _progress_line(c: Counts, elapsed: float) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
     out: Path = args.out
     if out.exists() and not args.force:
@@ -291,12 +320,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"kites record: {out.parent} is not a folder", file=sys.stderr)
         return 2
     exprs = tuple(dict.fromkeys(args.keys or DEFAULT_KEYS))
-    try:
-        conf = fabric.config("client", connect=args.connect, connect_timeout_ms=10_000, settings=args.zenoh_settings)
-        session = zenoh.open(conf)
-    except zenoh.ZError as e:
-        print(f"kites record: no router at {args.connect or 'the default endpoint'}: {fabric.zenoh_reason(e)}",
-              file=sys.stderr)  # fmt: skip
+    session = open_client("record", args)
+    if session is None:
         return 1
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):

@@ -154,11 +154,12 @@ class Feed:
             batch = decoder.decode(payload, worker)
             head = batch.header
             if head.seg == 0:
+                t_send = head.t_send + codec.replay_shift(sample.attachment)  # a replayed frame's send time now
                 for kite, seq in zip(head.kites, head.seqs, strict=True):
                     link = self.links.get(kite)
                     if link is None:
                         link = self.links[kite] = LinkStats()
-                    link.record(seq, head.t_send, arrival)
+                    link.record(seq, t_send, arrival)
                 self.frames_received += len(head.kites)
             rows, cols = head.rows, head.kite_cols
             latest, fresh = self.latest, self._fresh
