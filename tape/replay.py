@@ -243,6 +243,18 @@ def read_ahead(path: Path, tail: Tail, stop: threading.Event, batch: int = 256, 
         yield from items
 
 
+def live_workers(session: zenoh.Session, channels: tuple[Channel, ...]) -> list[str]:
+    """The recorded workers whose liveliness tokens are up on this router now (live workers of the same name)."""
+    recorded = {c.key for c in channels if c.source == "liveliness" and c.key.startswith(f"{keys.ROOT}/alive/sim/")}
+    if not recorded:
+        return []
+    try:
+        up = {str(r.ok.key_expr) for r in session.liveliness().get(keys.ALIVE_SIMS, timeout=1.0) if r.ok is not None}
+    except zenoh.ZError:
+        return []
+    return sorted(keys.parse_alive_sim(k) for k in recorded & up)
+
+
 class Replay:
     """Plays ``path`` through ``sender``: ``run()`` until the end (or for ever with ``loop``), ``stop`` to end early."""
 
@@ -353,6 +365,9 @@ def run(args: argparse.Namespace) -> int:
     if session is None:
         return 1
     with session:
+        if clash := live_workers(session, seen.channels):
+            print(f"kites replay: warning: {', '.join(clash)} already fly on this router: their frames and the "
+                  "replay's mix under the same keys (replay into a router of its own)", file=sys.stderr)  # fmt: skip
         sender = Sender(session)
         replay = Replay(path, sender, args.speed, args.start, args.loop, tuple(args.keys or ()), args.wind,
                         seen.channels)  # fmt: skip

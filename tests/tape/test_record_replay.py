@@ -28,8 +28,8 @@ from tests.sim import workers
 KITES = 3  # scenes/default.toml
 WORKER = "tape"
 WIND = (0.5, 1.0, 0.0)
-RECORD_S = 5.0
-WORKER_STOPS_AT_S = 3.5  # into the recording
+RECORD_S = 6.0
+WORKER_STOPS_AT_S = 4.5  # after the recorder starts (its first second is its own start-up)
 
 
 def kites(*words: str) -> list[str]:
@@ -266,6 +266,17 @@ def test_a_recorder_killed_leaves_a_file_that_replays_up_to_its_last_chunk(tmp_p
 def test_bad_input_gets_one_line_naming_it(words, says):
     done = run(*words)
     assert done.returncode == 2 and says in done.stderr and "Traceback" not in done.stderr, done.stderr
+
+
+def test_a_replay_into_a_router_where_its_worker_flies_warns(recording, tmp_path):
+    path, _ = recording
+    with rig.router_running(tmp_path) as router:
+        worker = workers.start_worker(tmp_path, router.endpoint, WORKER)
+        try:
+            done = run("replay", str(path), "--connect", router.endpoint, "--quiet", "--from", "2")
+        finally:
+            rig.stop(worker.proc)
+    assert done.returncode == 0 and f"warning: {WORKER} already fly on this router" in done.stderr, done.stderr
 
 
 def test_from_past_the_end_is_refused(recording):
