@@ -177,11 +177,15 @@ class KiteMeshes:
     a 1 mm grid (``kite.codec``'s dpcm8), so nothing is lost, and a frame of 100 kites is
     248 kB instead of 497 kB. A mesh with a point more than 32.767 m from the origin goes as
     float32 millimetres for that frame.
+
+    The frames go out on ``stream``: a ``VertexStream`` to the server's pages by default, or one
+    with its ``replacing``, ``created`` and ``send`` (``viser_seam.SerializedVertices``: into a
+    scene serializer, for ``kites export``).
     """
 
     ROOT = "/kites"
 
-    def __init__(self, server):
+    def __init__(self, server, stream=None):
         self._server = server
         self._scene = server.scene
         self._handles: list = []
@@ -191,7 +195,7 @@ class KiteMeshes:
         self._q = np.zeros(0, np.int16)  # (3P,) the stacked kites in mm as last drawn
         self._q_next = np.zeros(0, np.int16)  # (3P,) the next frame's, swapped with _q
         self._pool: list[np.ndarray] = []  # see _frame_buffer
-        self._stream = VertexStream(server)
+        self._stream = stream if stream is not None else VertexStream(server)
 
     def show(self, layout: Layout, positions: np.ndarray) -> None:
         self._stream.replacing()

@@ -14,6 +14,8 @@ The server side:
   handle's ``_impl`` and props, the scene API's owner id, the ``WebsockServer``'s broadcast
   buffer cursors, live connections and event loop); ``first_released`` says when viser
   holds no view of an array any more, so the array may be written again.
+- ``SerializedVertices``: the same frames recorded into viser's scene serializer instead
+  (``StateSerializer._insert_message``), for ``kites export``'s page.
 - ``server_with_page``: a ``ViserServer`` serving another copy of its client
   (``WebsockServer._http_server_root``, which viser sets to its own build folder).
 - ``client_transports`` and ``abort``: each client's TCP connection, for the frozen-client
@@ -248,6 +250,35 @@ class VertexStream:
             pass
         finally:
             self._busy.discard(client_id)
+
+
+class SerializedVertices:
+    """``VertexStream``'s stand-in for a scene serializer (``server.get_scene_serializer()``): each
+    frame's mesh updates recorded as the messages a page is sent, at the serializer's clock.
+
+    viser's serializer (how viser saves a scene as a ``.viser`` file or a page) records what goes
+    through its server's message queue. The vertex stream writes past that queue, and viser's own
+    setter (``handle.vertices = ...``) casts to float32: twice the bytes of the int16 millimetres
+    the meshes move in. So ``send`` inserts each update's ``SceneNodeUpdateMessage``, stamped with
+    its owner as viser's scene API stamps it, straight into the serializer (``_insert_message``).
+    The serializer keeps the arrays (``KiteMeshes`` writes the next frame into a new one).
+    """
+
+    def __init__(self, serializer: infra.StateSerializer):
+        self._serializer = serializer
+
+    def replacing(self) -> None:
+        """Nothing to hold back: the serializer records the meshes' removal and creation in order."""
+
+    def created(self, handles: list) -> None:
+        """As ``replacing``."""
+
+    def send(self, updates: list[tuple[object, np.ndarray]]) -> None:
+        """One frame: each (mesh handle, (V, 3) int16 or float32 vertices), as ``VertexStream.send``."""
+        for handle, vertices in updates:
+            impl = handle._impl
+            update = _messages.SceneNodeUpdateMessage(impl.name, {"vertices": vertices}, owner=impl.api._owner_id)
+            self._serializer._insert_message(update)
 
 
 # -- the page ------------------------------------------------------------------------------------

@@ -9,6 +9,7 @@ pose, with the canvas size, is all ``project`` needs to aim the mouse at a point
 
 from __future__ import annotations
 
+import contextlib
 import io
 import os
 import time
@@ -151,16 +152,21 @@ def hue_counts(image: np.ndarray, colours: list[str]) -> dict[str, int]:
     for a colour when its hue is within 0.025 (of a turn) of the colour's and it is neither
     grey nor dark. Colours that are themselves nearly grey (paper white, black) are left out.
     """
+    return {colour: int(mask.sum()) for colour, mask in hue_masks(image, colours).items()}
+
+
+def hue_masks(image: np.ndarray, colours: list[str]) -> dict[str, np.ndarray]:
+    """(H, W) bool for each saturated colour of ``colours``: the pixels that show it, as ``hue_counts`` counts them."""
     hsv = matplotlib.colors.rgb_to_hsv(np.clip(image, 0, 255) / 255.0)
-    counts = {}
+    masks = {}
     for colour in colours:
         hue, saturation, _ = matplotlib.colors.rgb_to_hsv(np.array(matplotlib.colors.to_rgb(colour)))
         if saturation < 0.3:
             continue
         distance = np.abs(hsv[..., 0] - hue)
         distance = np.minimum(distance, 1 - distance)
-        counts[colour] = int(((distance < 0.025) & (hsv[..., 1] > 0.25) & (hsv[..., 2] > 0.2)).sum())
-    return counts
+        masks[colour] = (distance < 0.025) & (hsv[..., 1] > 0.25) & (hsv[..., 2] > 0.2)
+    return masks
 
 
 def near_colour(image: np.ndarray, rgb, tolerance: float = 60.0) -> int:
@@ -181,6 +187,21 @@ def launch(playwright):
         return playwright.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS)
     except Exception as error:
         pytest.fail(f"headless chromium ({CHROMIUM}) did not start: {error}")
+
+
+@contextlib.contextmanager
+def chromium():
+    """``launch``'s browser under a playwright of its own, closed on leaving; fails the test without playwright."""
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError as error:
+        pytest.fail(f"the browser tests need playwright (pip install playwright): {error}")
+    with sync_playwright() as playwright:
+        browser = launch(playwright)
+        try:
+            yield browser
+        finally:
+            browser.close()
 
 
 def parents() -> dict[int, int]:

@@ -275,16 +275,8 @@ def viewer(folder, hub):
 
 @pytest.fixture(scope="module")
 def browser():
-    try:
-        from playwright.sync_api import sync_playwright
-    except ImportError as error:
-        pytest.fail(f"the browser tests need playwright (pip install playwright): {error}")
-    with sync_playwright() as playwright:
-        chromium = screen.launch(playwright)
-        try:
-            yield chromium
-        finally:
-            chromium.close()
+    with screen.chromium() as chromium:
+        yield chromium
 
 
 @pytest.fixture(scope="module")

@@ -68,7 +68,7 @@ class Listener:
 # What names a private part of viser: its underscored modules, the attributes the seam uses, and
 # viser.__version__ (the seam checks it, and the handshake sends it).
 PRIVATE = re.compile(r"viser\._|from viser(\.\w+)* import _|\._impl\b|_queue_scene_message|_websock_server|"
-                     r"_live_connections|_background_event_loop|_http_server_root")  # fmt: skip
+                     r"_live_connections|_background_event_loop|_http_server_root|_insert_message")  # fmt: skip
 SEAM = {"viewer/viser_seam.py", "tests/viewer/test_viser_seam.py"}
 
 
@@ -211,6 +211,20 @@ def test_an_array_is_released_once_viser_holds_no_view_of_it(server):
     del held
     assert first_released(pool, 8) is pool[1]
     assert first_released(pool, 5) is None  # no array of that length
+
+
+def test_serialized_vertices_are_viser_s_own_update_recorded_at_the_serializer_s_clock(server):
+    handle = mesh(server, "/kites/colour-3")
+    serializer = server.get_scene_serializer()
+    serializer.insert_sleep(0.5)
+    vertices = np.arange(12, dtype=np.int16).reshape(4, 3)
+    theirs = _messages.SceneNodeUpdateMessage(handle.name, {"vertices": vertices})
+    theirs.owner = handle._impl.api._owner_id  # as the scene API stamps it
+    buffers = list(serializer._binary_buffers)
+    viser_seam.SerializedVertices(serializer).send([(handle, vertices)])
+    assert serializer._messages[-1] == (0.5, theirs.as_serializable_dict(buffers))
+    assert bytes(serializer._binary_buffers[-1]) == vertices.tobytes()  # int16 as given, not cast
+    assert "window.__VISER_EMBED_DATA__=" in serializer.as_html()
 
 
 # -- the page ------------------------------------------------------------------------------------
