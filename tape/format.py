@@ -73,6 +73,7 @@ class Channel:
     @classmethod
     def of(cls, topic: str, meta: dict[str, str]) -> Channel:
         """The channel an MCAP channel record describes, every field checked (BadRecording)."""
+
         def one_of(name, allowed, default):
             value = meta.get(name, default)
             if value not in allowed:

@@ -365,5 +365,3 @@ def _print_summary(s: dict) -> None:
     print(f"kites record: wrote {s['file']}: {s['seconds']:.1f} s, {s['kites']} kites of {s['workers']} workers, "
           f"{s['frames']} frames, {s['messages']} messages, {s['file_bytes']:,} bytes ({per} a kite-minute; "
           f"payloads {s['payload_bytes']:,} bytes), frames lost before the recorder: {loss}")  # fmt: skip
-
-

@@ -34,10 +34,12 @@ class Router(NamedTuple):
 
 
 class Sample:
-    """What a Zenoh callback reads of a sample (key, kind, payload bytes): for driving a callback directly."""
+    """What a Zenoh callback reads of a sample (key, kind, payload bytes, attachment): for driving a callback
+    directly."""
 
-    def __init__(self, key: str, payload: bytes, kind: zenoh.SampleKind = zenoh.SampleKind.PUT):
-        self.key_expr, self._payload, self.kind = key, payload, kind
+    def __init__(self, key: str, payload: bytes, kind: zenoh.SampleKind = zenoh.SampleKind.PUT,
+                 attachment: bytes | None = None):  # fmt: skip
+        self.key_expr, self._payload, self.kind, self.attachment = key, payload, kind, attachment
 
     @property
     def payload(self):

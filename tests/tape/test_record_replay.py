@@ -171,7 +171,7 @@ def test_from_begins_with_the_state_of_that_moment(recording, replayed):
     t0 = next(iter(tape.read(path))).log_time
     expected = next(e for e in recorded if e.log_time >= t0 + 2e9)
     assert first_batch.data == expected.data
-    assert json.loads(done.stdout[done.stdout.index("{"):])["from"] == 2.0
+    assert json.loads(done.stdout[done.stdout.index("{") :])["from"] == 2.0
 
 
 def test_a_viewer_draws_a_replay_with_the_latencies_of_the_recording(recording, tmp_path):

@@ -109,3 +109,20 @@ def test_the_viewer_counts_a_delete_of_the_wind_and_keeps_the_last_wind():
     on_wind(Sample(keys.WIND, codec.encode_map({"velocity": [0.0, 0.0, 0.0], "gust": 2.0})))
     assert feed.rejections.as_dict() == {keys.WIND: {"delete": 1, "unknown-field": 1}}
     assert feed.take_wind() == codec.Wind((1.0, 2.0, 0.0), "test", 1.7e9)
+
+
+def test_a_replayed_frame_counts_its_latency_from_its_send_time_shifted_by_the_replay():
+    """`kites replay` sends a recorded batch byte for byte (its t_send hours old) with the shift in the
+    sample's attachment: the HUD's latency is the recording's, not the age of the recording."""
+    import time
+
+    feed = Feed(session=None)
+    feed.workers.add("w1")
+    shift = time.time() - 1.7e9 - 0.004  # the batch's t_send is 1.7e9: sent 4 ms before now, shifted
+    feed._on_batch(Sample(keys.stream("w1"), _batch(), attachment=codec.encode_replay(shift)))
+    replayed = feed.links["k1"].summary(time.time()).latency_ms
+    assert 0 <= replayed < 1000
+    live = Feed(session=None)
+    live.workers.add("w1")
+    live._on_batch(Sample(keys.stream("w1"), _batch()))  # no attachment: a live sample, its t_send as it is
+    assert live.links["k1"].summary(time.time()).latency_ms > 1e9
