@@ -7,7 +7,9 @@ Three measurements, each on real processes over loopback:
   into a fresh `kites router`, `kites replay` plays the file while a second `kites record` is the
   measuring subscriber. Lossless: every key's recorded payloads arrive byte for byte, in order
   (``identical``; the replay's own clean-up at the end, deleting the scene entries and tokens it
-  put, comes after them and is not counted). Timing: for each sample, its arrival at the
+  put, comes after them and is not counted). The recording's first instant (the piece's state:
+  tokens and stored values, put before the replay's clock starts) is checked for bytes, not for
+  time. Timing: for each sample, its arrival at the
   subscriber minus its arrival in the recording, less the median of that (the replay's start and
   the loopback latency, one constant): ``timing_error_ms`` p50, p99 and max of its magnitude.
   Floors: p99 <= 2 ms at 12 kites, <= 5 ms at 100.
@@ -96,6 +98,7 @@ def by_key(path: Path) -> dict[tuple[str, str, str], list[tape.Entry]]:
 def compare(original: Path, replayed: Path) -> dict:
     """Per key: the replayed payloads against the recorded ones, and the arrival times' errors."""
     a, b = by_key(original), by_key(replayed)
+    t0 = min(e.log_time for v in a.values() for e in v)  # the recording's first instant: its state, not timed
     identical = differing = missing = 0
     errors = []
     for k, recorded in a.items():
@@ -105,7 +108,8 @@ def compare(original: Path, replayed: Path) -> dict:
         same = all(x.data == y.data for x, y in zip(recorded[:n], got[:n], strict=True))
         identical, differing = identical + (same and n == len(recorded)), differing + (not same)
         if k[1] == "sample":
-            errors.extend(y.log_time - x.log_time for x, y in zip(recorded[:n], got[:n], strict=True))
+            errors.extend(y.log_time - x.log_time for x, y in zip(recorded[:n], got[:n], strict=True)
+                          if x.log_time > t0)  # fmt: skip
     extra = {k: len(v) - len(a.get(k, [])) for k, v in b.items() if len(v) > len(a.get(k, []))}
     cleanup_only = all(k[2] == "delete" and n == 1 for k, n in extra.items())
     e = np.asarray(errors, float) / 1e6

@@ -5,10 +5,10 @@
 A Zenoh client of the router subscribes to each key expression (``--keys``, repeatable; the
 default is every Kites key but the per-kite frame keys, which carry the same frames as the
 worker streams, and which a worker sends only while someone subscribes to them) and to the
-liveliness tokens under them (with history: the tokens already there are recorded first). Right
-after subscribing it asks the storage for the stored values (the wind, the scene entries) and
-records each unless a live sample of that key came first, so a recording begins with the
-piece's state.
+liveliness tokens under them. Right after subscribing it asks for the tokens up and the stored
+values (the wind, the scene entries) and writes each, all at the recording's first instant, before
+any live sample (and not at all where a live sample of the key came meanwhile: that one is newer).
+So a recording begins with the piece's state, which `kites replay` puts before its clock starts.
 
 Zenoh's threads only append to a queue; one writer thread writes the file and closes a chunk at
 least every second, so a recorder killed with SIGKILL leaves a file that replays up to its last
@@ -158,7 +158,6 @@ class Recorder:
         self._queue: deque = deque()
         self._wake = threading.Event()
         self._done = threading.Event()
-        self._live_keys: set[str] = set()  # keys that had a live sample (a stored value after it is older)
         self.counts = Counts()
         self._declared = []
         self._thread = threading.Thread(target=self._write, name="kites-record", daemon=True)
@@ -192,29 +191,39 @@ class Recorder:
 
     # -- the writer thread --------------------------------------------------------------------------
 
-    def start(self) -> None:
-        self._thread.start()
+    def start(self, started_ns: int) -> None:
+        """Subscribe; write the piece's state at ``started_ns`` (the tokens up and the stored values, every
+        one at that time) ahead of every live sample; then start writing those."""
         for n, expr in enumerate(self.exprs):
             self._declared.append(self.session.declare_subscriber(expr, lambda s, n=n: self._on_sample(n, s)))
-        alive = zenoh.KeyExpr(keys.ALIVE_ALL)
-        if any(m.intersects(alive) for m in self._matchers):
-            self._declared.append(self.session.liveliness().declare_subscriber(keys.ALIVE_ALL, self._on_token,
-                                                                               history=True))  # fmt: skip
-        self._snapshot()
+        tokens = any(m.intersects(zenoh.KeyExpr(keys.ALIVE_ALL)) for m in self._matchers)
+        if tokens:
+            self._declared.append(self.session.liveliness().declare_subscriber(keys.ALIVE_ALL, self._on_token))
+        state = self._state(tokens)
+        newer = {str(sample.key_expr) for _, sample, _ in list(self._queue)}  # live since: those are newer
+        for what, sample in state:
+            if str(sample.key_expr) not in newer:
+                self._one(what, sample, started_ns)
+        self._thread.start()
 
-    def _snapshot(self) -> None:
-        """The stored values (wind, scene entries) under the recorded expressions, as they are now."""
-        for stored in keys.STORED:
-            if not any(m.intersects(zenoh.KeyExpr(stored)) for m in self._matchers):
-                continue
+    def _state(self, tokens: bool) -> list[tuple[int, zenoh.Sample]]:
+        """The liveliness tokens up now and the stored values (wind, scene entries) under the recorded
+        expressions."""
+        asks = [(LIVELINESS, keys.ALIVE_ALL)] if tokens else []
+        asks += [(SNAPSHOT, e) for e in keys.STORED if any(m.intersects(zenoh.KeyExpr(e)) for m in self._matchers)]
+        out = []
+        for what, expr in asks:
             try:
-                replies = self.session.get(stored, timeout=QUERY_TIMEOUT_S)
+                if what == LIVELINESS:
+                    replies = self.session.liveliness().get(expr, timeout=QUERY_TIMEOUT_S)
+                else:
+                    replies = self.session.get(expr, timeout=QUERY_TIMEOUT_S)
                 for reply in replies:
                     if reply.ok is not None and self._owner(str(reply.ok.key_expr)) is not None:
-                        self._queue.append((SNAPSHOT, reply.ok, time.time_ns()))
+                        out.append((what, reply.ok))
             except zenoh.ZError as e:
-                log.warning("could not ask the storage for %s: %s", stored, fabric.zenoh_reason(e))
-        self._wake.set()
+                log.warning("could not ask for %s: %s", expr, fabric.zenoh_reason(e))
+        return out
 
     def stop(self) -> None:
         for d in self._declared:
@@ -247,11 +256,7 @@ class Recorder:
         key = str(sample.key_expr)
         delete = sample.kind == zenoh.SampleKind.DELETE
         if what == SNAPSHOT:
-            if key in self._live_keys:  # a live sample came first: it is newer
-                return
             self.counts.snapshot += 1
-        elif what == SAMPLE:
-            self._live_keys.add(key)
         if what == LIVELINESS:
             channel = Channel(key, "liveliness", "delete" if delete else "put")
         else:
@@ -326,12 +331,13 @@ def run(args: argparse.Namespace) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    info = FileInfo(started=time.time(), host=socket.gethostname(), endpoint=args.connect or "", keys=exprs)
+    started_ns = time.time_ns()
+    info = FileInfo(started=started_ns / 1e9, host=socket.gethostname(), endpoint=args.connect or "", keys=exprs)
     with session:
         writer = TapeWriter(out, info)
         recorder = Recorder(session, writer, exprs)
         started = time.monotonic()
-        recorder.start()
+        recorder.start(started_ns)
         deadline = None if args.seconds is None else started + args.seconds
         shown = 0.0
         tty = sys.stderr.isatty()

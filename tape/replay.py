@@ -11,6 +11,8 @@ showed the live piece. Each sample carries an attachment (``codec.encode_replay`
 seconds between its recording and now, which the viewer adds to a frame's ``t_send``: its HUD
 shows the latencies of the recording, not hours.
 
+- A recording's first instant holds the piece's state as it began (the tokens up, the stored values:
+  `kites record` writes them first): they are declared and put before the clock starts, not timed.
 - ``--from S`` starts S s in: what was stored then (the scene entries) and the tokens that were
   up then are put and declared first, then the samples from S on are played.
 - ``--loop`` plays again from ``--from`` when the end is reached, first bringing the tokens and the
@@ -51,6 +53,10 @@ from .format import BadRecording, Channel, Entry, Tail, read
 from .record import SWITCH_INTERVAL_S, key_expression, open_client, positive_number
 
 STORED = tuple(zenoh.KeyExpr(e) for e in keys.STORED)
+# s between putting the state (a burst: 100 kites' scene entries) and the clock's start, so the burst has
+# gone through the router and the receivers before the first timed sample (measured: without it, the
+# first 0.3 s of a 100-kite replay arrived up to 12 ms late)
+STATE_LEAD_S = 0.1
 SPIN_NS = 1_000_000  # ns: the last millisecond before a sample's time is waited out by spinning, not sleeping
 
 
@@ -73,6 +79,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def is_stored(key: str) -> bool:
     ke = zenoh.KeyExpr(key)
     return any(s.intersects(ke) for s in STORED)
+
+
+def is_state(entry: Entry) -> bool:
+    """A token or a stored value: what a recording's first instant holds (the piece's state as it began)."""
+    return entry.channel.source == "liveliness" or is_stored(entry.channel.key)
 
 
 @dataclass
@@ -147,6 +158,7 @@ class Sender:
             self.put_stored.discard(key)
         for key in sorted(state.tokens - set(self.tokens)):
             self.tokens[key] = self.session.liveliness().declare_token(key)
+            self.sent += 1
         for entry in state.stored.values():
             self.send(entry)
 
@@ -303,14 +315,14 @@ class Replay:
                     t0 = entry.log_time
                     t_from = t0 + int(self.start_s * 1e9)
                 if not timed:
-                    if entry.log_time < t_from:
+                    if entry.log_time < t_from or (entry.log_time == t0 and is_state(entry)):
                         if at_start is None and self._keep(entry):
                             state.apply(entry)
                         continue
                     timed = True  # the first sample at or after --from: the state then goes out first
                     self.sender.reconcile(state if at_start is None else at_start)
                     at_start = at_start or state.copy()
-                    begin = time.perf_counter_ns()
+                    begin = time.perf_counter_ns() + int(STATE_LEAD_S * 1e9)
                 if not self._keep(entry):
                     continue
                 due = begin + int((entry.log_time - t_from) / self.speed)
