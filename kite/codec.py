@@ -1380,6 +1380,33 @@ def decode_camera(payload) -> Camera:
                   _number(d, "aspect", 1 / MAX_ASPECT, MAX_ASPECT, optional=True))  # fmt: skip
 
 
+@dataclass(frozen=True)
+class HeadPose:
+    """A tracked head (``kites/display/<cave>/head``): where the eyes are and which way they face."""
+
+    position: tuple[float, float, float]  # m, scene coordinates (the point between the eyes)
+    wxyz: tuple[float, float, float, float]  # unit quaternion; identity: upright, right ear to +x, looking along +y
+    origin: str  # the source: a tracker bridge, a phone, `kites osc`
+    time: float  # unix seconds at the source
+
+
+HEAD_LIMIT = 1e3  # m: a head farther from the origin is not in any room
+
+
+def encode_head(position, wxyz, origin: str = "", time: float = 0.0) -> bytes:
+    return _pack({"position": [float(c) for c in position], "wxyz": [float(c) for c in wxyz], "origin": origin,
+                  "time": float(time)})  # fmt: skip
+
+
+def decode_head(payload) -> HeadPose:
+    d = _unpack(payload)
+    wxyz = _vector(d, "wxyz", 4, 1.01)
+    if abs(math.sqrt(sum(c * c for c in wxyz)) - 1) > 1e-3:
+        raise Rejected("range:wxyz", "not a unit quaternion")
+    return HeadPose(_vector(d, "position", 3, HEAD_LIMIT), wxyz, _text(d, "origin"),
+                    _number(d, "time", 0, 1e11, True) or 0.0)  # fmt: skip
+
+
 def encode_map(fields: dict) -> bytes:
     """A versioned map for the payloads that are plain records (scene entries, control, replies)."""
     return _pack(fields)

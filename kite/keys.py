@@ -16,6 +16,7 @@ wildcards (``*`` one chunk, ``**`` any number) and storages that answer ``get``.
 | ``kites/sim/<worker>/control``        | queryable (get)        | Control -> Reply      |
 | ``kites/display/<client>/camera``     | stream, <= 10 Hz       | Camera                |
 | ``kites/display/<viewer>/status``     | stream, 2 Hz           | DisplayStatus         |
+| ``kites/display/<cave>/head``         | stream, tracker rate   | HeadPose              |
 | ``kites/alive/sim/<worker>``          | liveliness token       | (none)                |
 | ``kites/alive/display/<client>``      | liveliness token       | (none)                |
 
@@ -40,6 +41,7 @@ STREAMS_ALL = f"{ROOT}/sim/*/stream"
 STATUS_ALL = f"{ROOT}/sim/*/status"
 CAMERAS_ALL = f"{ROOT}/display/*/camera"
 DISPLAY_STATUS_ALL = f"{ROOT}/display/*/status"
+HEADS_ALL = f"{ROOT}/display/*/head"
 ANCHORS_ALL = f"{ROOT}/sim/*/*/anchor"
 IMAGERY_ALL = f"{ROOT}/sim/*/*/imagery"
 DISPLAY_ALL = f"{ROOT}/display/**"
@@ -50,7 +52,7 @@ ALIVE_DISPLAYS = f"{ROOT}/alive/display/*"
 
 # The fixed chunks of the keys above and below; every other chunk of a Kites key is a name.
 WORDS = frozenset({ROOT, "wind", "scene", "sim", "frame", "stream", "status", "anchor", "imagery", "control", "display",
-                   "camera", "alive"})  # fmt: skip
+                   "camera", "alive", "head"})  # fmt: skip
 
 
 def shape(key: str) -> str:
@@ -133,6 +135,11 @@ def display_status(viewer: str) -> str:
     return f"{ROOT}/display/{check_name(viewer, 'viewer')}/status"
 
 
+def head(cave: str) -> str:
+    """The tracked head of CAVE ``cave``: its pose drives every wall of that CAVE."""
+    return f"{ROOT}/display/{check_name(cave, 'cave')}/head"
+
+
 def alive_sim(worker: str) -> str:
     return f"{ROOT}/alive/sim/{check_name(worker, 'worker')}"
 
@@ -187,6 +194,10 @@ def parse_camera(key: str) -> str:
 
 def parse_display_status(key: str) -> str:
     return _chunks(key, (ROOT, "display", "", "status"))[0]
+
+
+def parse_head(key: str) -> str:
+    return _chunks(key, (ROOT, "display", "", "head"))[0]
 
 
 def parse_alive_sim(key: str) -> str:

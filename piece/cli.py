@@ -52,6 +52,8 @@ COMMANDS = [
      "kites replay show.mcap --speed 1 --loop"),
     ("export", "tape.export", "a recording as a page that plays in a browser with no router and no worker",
      "kites export show.mcap --out show/ --from 10 --to 40"),
+    ("osc", "cave.osc", "Open Sound Control into the key space: wind, head, grab, release, imagery from show control",
+     "kites osc --listen 9000 --connect tcp/127.0.0.1:7447"),
     ("netlab", "deploy.netlab", "the 2002 network on one machine: a namespace per site, links with delay, loss, rate",
      "kites netlab --preset igrid2002 --link Tokyo:delay=200ms,loss=2%"),
     ("spawn", "deploy.spawn", "start workers on other hosts over SSH, pointed at the display's router, or --stop them",

@@ -11,13 +11,14 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 # room -> the top-level packages it must not import
 FORBIDDEN = {
-    "kite": {"fabric", "sim", "router", "viewer", "deploy", "piece", "bench", "tape"},
-    "fabric": {"sim", "router", "viewer", "deploy", "piece", "bench", "tape"},
-    "sim": {"router", "viewer", "deploy", "piece", "bench", "tape"},
-    "router": {"sim", "viewer", "deploy", "piece", "bench", "tape"},
-    "viewer": {"sim", "router", "deploy", "piece", "bench", "tape"},
-    "deploy": {"piece", "bench", "tape"},
-    "tape": {"sim", "router", "deploy", "piece", "bench"},  # it may use the viewer's scene (kites export)
+    "kite": {"fabric", "sim", "router", "viewer", "deploy", "piece", "bench", "tape", "cave"},
+    "fabric": {"sim", "router", "viewer", "deploy", "piece", "bench", "tape", "cave"},
+    "sim": {"router", "viewer", "deploy", "piece", "bench", "tape", "cave"},
+    "router": {"sim", "viewer", "deploy", "piece", "bench", "tape", "cave"},
+    "viewer": {"sim", "router", "deploy", "piece", "bench", "tape", "cave"},
+    "deploy": {"piece", "bench", "tape", "cave"},
+    "tape": {"sim", "router", "deploy", "piece", "bench", "cave"},  # it may use the viewer's scene (kites export)
+    "cave": {"sim", "router", "deploy", "piece", "bench", "tape"},
 }
 
 

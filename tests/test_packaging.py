@@ -9,7 +9,7 @@ import venv
 
 from tests.rig import ROOT
 
-PACKAGES = ("kite", "sim", "router", "viewer", "deploy", "piece", "bench", "tape")
+PACKAGES = ("kite", "sim", "router", "viewer", "deploy", "piece", "bench", "tape", "cave")
 WHERE = "import json, sys, importlib.util as u; print(json.dumps([u.find_spec(n).origin for n in sys.argv[1:]]))"
 
 

@@ -79,6 +79,7 @@ GOOD = {
     "status": codec.encode_status(STATUS),
     "display-status": codec.encode_display_status(DISPLAY_STATUS),
     "camera": codec.encode_camera((1.0, 2.0, 1.7), (1.0, 0.0, 0.0, 0.0), 1.0, (0.0, 0.0, 1.5), 1.7e9),
+    "head": codec.encode_head((0.2, -0.1, 1.7), (1.0, 0.0, 0.0, 0.0), "fuzz", 1.7e9),
     "control": codec.encode_map({"op": "add", "kite": {"name": "fuzz-1", "head": [0.0, 0.0, 2.5]}}),
     "scene": codec.encode_map(
         {
@@ -165,6 +166,12 @@ FIELDS: dict[str, dict[str, str]] = {
         "wxyz": "quaternion",
         "fov": "number:1e-3:3.1416",
         "look_at": "vector3:1e4",
+        "time": "number?:0:1e11",
+    },
+    "head": {
+        "position": "vector3:1e3",
+        "wxyz": "quaternion",
+        "origin": "text?",
         "time": "number?:0:1e11",
     },
     "control": {"op": "op", "kite": "kite-table"},

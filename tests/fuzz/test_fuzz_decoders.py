@@ -36,6 +36,7 @@ DECODERS = {
     "status": codec.decode_status,
     "display-status": codec.decode_display_status,
     "camera": codec.decode_camera,
+    "head": codec.decode_head,
     "control": lambda payload: decode_control(payload, SCENE, {}),
     "scene": lambda payload: parse_entry(keys.scene("kite-1"), payload),
 }

@@ -288,6 +288,18 @@ def test_every_display_status_field_has_its_reader():
     assert set(codec._DISPLAY_STATUS_READ) == set(codec._DISPLAY_STATUS_FIELDS)
 
 
+def test_a_head_pose_round_trips_and_a_bad_one_is_refused_by_name():
+    h = math.sqrt(0.5)
+    pose = codec.decode_head(codec.encode_head((0.3, -0.2, 1.7), (h, 0, 0, h), "tracker", 5.0))
+    assert pose == codec.HeadPose((0.3, -0.2, 1.7), pytest.approx((h, 0, 0, h)), "tracker", 5.0)
+    bad = [((0, 0, 1e4), (1, 0, 0, 0), "range:position"), ((0, 0, 1), (1, 1, 0, 0), "range:wxyz"),
+           ((0, math.nan, 1), (1, 0, 0, 0), "non-finite:position")]  # fmt: skip
+    for position, wxyz, reason in bad:
+        with pytest.raises(codec.Rejected) as e:
+            codec.decode_head(codec.encode_head(position, wxyz))
+        assert e.value.reason == reason
+
+
 def test_camera_round_trips():
     h = math.sqrt(0.5)
     camera = codec.decode_camera(codec.encode_camera((1, 2, 3), (h, 0, 0, h), 0.9, (0, 0, 2), 5.0))
@@ -797,6 +809,7 @@ def test_the_documented_key_space_is_the_code_s():
         "kites/sim/<worker>/control",
         "kites/display/<client>/camera",
         "kites/display/<viewer>/status",
+        "kites/display/<cave>/head",
         "kites/alive/sim/<worker>",
         "kites/alive/display/<client>",
     ]
@@ -809,6 +822,7 @@ def test_the_documented_key_space_is_the_code_s():
         keys.STATUS_ALL,
         keys.CAMERAS_ALL,
         keys.DISPLAY_STATUS_ALL,
+        keys.HEADS_ALL,
         keys.ALIVE_SIMS,
         keys.ALIVE_DISPLAYS,
         *keys.STORED,
