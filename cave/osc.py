@@ -16,6 +16,10 @@ numbers may be OSC floats or ints.
 | ``/kites/release`` | ``kite`` | the kite's head back where it was when this bridge first grabbed it |
 | ``/kites/imagery`` | ``kite name`` | ``kites/sim/<worker>/<kite>/imagery`` |
 
+With ``--send HOST:PORT`` it also sends the kites' state back out for show control, ``--send-hz``
+(10) times a second: per kite ``/kites/state kite hx hy hz tx ty tz``, its head (the middle of its
+first column) and its tail's tip (the middle of its last), m, decoded from the workers' streams.
+
 A kite's worker comes from its scene entry (``kites/scene/<kite>``, asked of the storage at start
 and followed). A message that is not OSC, has another address, the wrong number or types of
 arguments, a number that is not finite or out of range, or names a kite no worker flies changes
@@ -39,6 +43,7 @@ from dataclasses import dataclass
 import zenoh
 from pythonosc.osc_message import OscMessage
 from pythonosc.osc_packet import OscPacket, ParseError
+from pythonosc.udp_client import SimpleUDPClient
 
 import fabric
 from kite import codec, keys
@@ -73,7 +78,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--connect", metavar="ENDPOINT", help="the router's Zenoh endpoint (default: Zenoh's)")
     parser.add_argument("--cave", default="cave", type=cave_name, metavar="NAME",
                         help="the CAVE whose head /kites/head moves (its key kites/display/NAME/head)")  # fmt: skip
+    parser.add_argument("--send", type=host_port, metavar="HOST:PORT",
+                        help="also send each kite's head and tip there as /kites/state (show control)")  # fmt: skip
+    parser.add_argument("--send-hz", type=send_rate, default=10.0, metavar="HZ",
+                        help="how often --send sends every kite's state (default 10, at most 60)")  # fmt: skip
     fabric.add_zenoh_arguments(parser)
+
+
+def host_port(text: str) -> tuple[str, int]:
+    host, colon, port = text.rpartition(":")
+    if not colon or not host:
+        raise argparse.ArgumentTypeError(f"expected HOST:PORT, e.g. 127.0.0.1:9001, got {text!r}")
+    return host, udp_port(port)
+
+
+def send_rate(text: str) -> float:
+    try:
+        hz = float(text)
+    except ValueError:
+        hz = math.nan
+    if not 0 < hz <= 60:
+        raise argparse.ArgumentTypeError(f"a rate above 0 and at most 60 per second, got {text!r}")
+    return hz
 
 
 def cave_name(text: str) -> str:
@@ -278,6 +304,47 @@ class Bridge:
                     grab.pending = None
 
 
+class StateOut:
+    """The kites' heads and tips from every worker's stream, sent out as OSC ``/kites/state`` by ``send``."""
+
+    def __init__(self, session: zenoh.Session, to: tuple[str, int], rejections: Rejections):
+        self.client = SimpleUDPClient(*to)
+        self.rejections = rejections
+        self._lock = threading.Lock()
+        self._decoders: dict[str, codec.StreamDecoder] = {}
+        self.state: dict[str, tuple[float, ...]] = {}  # kite -> (hx, hy, hz, tx, ty, tz)
+        self.sent = 0
+        self._subscriber = session.declare_subscriber(keys.STREAMS_ALL, self._on_batch)
+
+    def close(self) -> None:
+        self._subscriber.undeclare()
+
+    def _on_batch(self, sample: zenoh.Sample) -> None:
+        try:
+            worker = keys.parse_stream(str(sample.key_expr))
+            with self._lock:
+                decoder = self._decoders.setdefault(worker, codec.StreamDecoder())
+                batch = decoder.decode(sample.payload.to_bytes(), worker)
+        except keys.BadKey:
+            return
+        except Rejected as e:
+            self.rejections.add(keys.STREAMS_ALL, e)
+            return
+        rows, cols = batch.header.rows, batch.header.kite_cols
+        for kite, p in zip(batch.kites, batch.positions, strict=True):
+            grid = p.reshape(rows, cols, 3)
+            head, tip = grid[:, 0].mean(axis=0), grid[:, -1].mean(axis=0)
+            with self._lock:
+                self.state[kite] = (*(float(c) for c in head), *(float(c) for c in tip))
+
+    def send(self) -> None:
+        with self._lock:
+            state = list(self.state.items())
+        for kite, values in state:
+            self.client.send_message("/kites/state", [kite, *values])
+            self.sent += 1
+
+
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -286,7 +353,7 @@ def run(args: argparse.Namespace) -> int:
     except OSError as e:
         print(f"kites osc: cannot listen on udp {args.host}:{args.listen}: {e.strerror or e}", file=sys.stderr)
         return 2
-    sock.settimeout(0.05)
+    sock.settimeout(0.05 if args.send is None else min(0.05, 0.5 / args.send_hz))
     try:
         conf = fabric.config("client", connect=args.connect, connect_timeout_ms=10_000, settings=args.zenoh_settings)
         session = zenoh.open(conf)
@@ -302,6 +369,8 @@ def run(args: argparse.Namespace) -> int:
         port = sock.getsockname()[1]
         print(f"kites osc: listening on udp {args.host}:{port}, the head of CAVE {args.cave!r}; "
               f"{len(bridge.entries)} kites known", flush=True)  # fmt: skip
+        out = None if args.send is None else StateOut(session, args.send, bridge.rejections)
+        next_send = time.monotonic()
         try:
             while not stop.is_set():
                 try:
@@ -311,7 +380,16 @@ def run(args: argparse.Namespace) -> int:
                 if datagram is not None:
                     bridge.handle(datagram)
                 bridge.flush()
+                if out is not None and time.monotonic() >= next_send:
+                    next_send += 1.0 / args.send_hz
+                    next_send = max(next_send, time.monotonic() - 1.0)  # after a stall, no burst to catch up
+                    try:
+                        out.send()
+                    except OSError as e:  # nobody listening there is no reason to stop; said once
+                        out.rejections.add("(state out)", Rejected("send", e.strerror or type(e).__name__))
         finally:
+            if out is not None:
+                out.close()
             bridge.close()
             sock.close()
     print(f"kites osc: stopped; {bridge.applied} messages applied, {bridge.rejections.total} refused", flush=True)

@@ -3,10 +3,12 @@ through a real router, to a real worker and the router's storage."""
 
 from __future__ import annotations
 
+import math
 import os
 import random
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -216,3 +218,30 @@ def test_a_port_in_use_is_one_line(tmp_path: Path):
     finally:
         taken.close()
     assert done.returncode == 2 and "cannot listen on udp" in done.stderr and "Traceback" not in done.stderr
+
+
+def test_send_puts_each_kites_head_and_tip_out_as_osc(piece, tmp_path):
+    """Show control's return path: a second bridge with --send, and a python-osc server receiving."""
+    from pythonosc.dispatcher import Dispatcher
+    from pythonosc.osc_server import ThreadingOSCUDPServer
+
+    router, _, _, _, _, _ = piece
+    got: dict[str, list] = {}
+    dispatcher = Dispatcher()
+    dispatcher.map("/kites/state", lambda _address, kite, *values: got.setdefault(kite, []).append(values))
+    server = ThreadingOSCUDPServer(("127.0.0.1", 0), dispatcher)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    out = tmp_path / "send.out"
+    with open(out, "wb") as stdout, open(tmp_path / "send.err", "wb") as stderr:
+        proc = subprocess.Popen([sys.executable, "-m", "piece.cli", "osc", "--listen", "0", "--connect",
+                                 router.endpoint, "--send", f"127.0.0.1:{server.server_address[1]}", "--send-hz", "20"],
+                                cwd=rig.ROOT, stdin=subprocess.DEVNULL, stdout=stdout, stderr=stderr)  # fmt: skip
+    try:
+        rig.wait_until(lambda: len(got) == 3 and all(len(v) >= 10 for v in got.values()), 30)
+    finally:
+        assert rig.stop(proc, timeout=15) == 0, (tmp_path / "send.err").read_text()[-2000:]
+        server.shutdown()
+    assert sorted(got) == ["kite-1", "kite-2", "kite-3"]
+    head_x, head_y, head_z, tip_x, tip_y, tip_z = got["kite-2"][-1]
+    assert abs(head_x) < 0.5 and abs(head_y) < 0.5 and 1.5 < head_z < 3.5  # scenes/default.toml: head (0, 0, 2.5)
+    assert math.dist((head_x, head_y, head_z), (tip_x, tip_y, tip_z)) > 3.0  # a 9 m tail hangs away from its head
