@@ -1,0 +1,136 @@
+"""The off-axis projection of a CAVE's screens (cave/projection.py) and the installation file that gives
+them (cave/installation.py): Kooima's matrix against the ray through the screen, the cropped symmetric
+camera against Kooima's, and the seams between walls."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cave import installation
+from cave.installation import DEFAULT, BadInstallation, parse
+from cave.projection import crop, crop_pixel, extents, screen_pixel
+
+PIXELS = (1280, 800)
+HEADS = {"centred": (0.0, 0.0, 1.7), "to one side": (1.1, -0.4, 1.7), "crouching": (-0.3, 0.5, 0.9)}
+
+
+def ray_pixel(screen, eye, point, pixels):
+    """Where the line from ``eye`` through ``point`` meets ``screen``, in px from its top left: the definition."""
+    vr, vu, vn = screen.axes()
+    pe, p = np.asarray(eye, float), np.asarray(point, float)
+    d = -(vn @ (np.asarray(screen.lower_left) - pe))
+    hit = pe + (p - pe) * d / (-(vn @ (p - pe)))
+    width, height = screen.size
+    x, y = vr @ (hit - np.asarray(screen.lower_left)), vu @ (hit - np.asarray(screen.lower_left))
+    return x / width * pixels[0], (1 - y / height) * pixels[1]
+
+
+def points_behind(screen, eye, n=50, seed=0):
+    """Scene points seen through ``screen`` from ``eye``: on rays through the screen, beyond it."""
+    rng = np.random.default_rng(seed)
+    pa, pb, pc = (np.asarray(p, float) for p in (screen.lower_left, screen.lower_right, screen.upper_left))
+    on = pa + rng.uniform(0, 1, (n, 1)) * (pb - pa) + rng.uniform(0, 1, (n, 1)) * (pc - pa)
+    return np.asarray(eye) + (on - np.asarray(eye)) * rng.uniform(1.0, 6.0, (n, 1))
+
+
+@pytest.mark.parametrize("head", HEADS, ids=list(HEADS))
+@pytest.mark.parametrize("screen", DEFAULT.screens, ids=[s.name for s in DEFAULT.screens])
+def test_kooimas_matrix_draws_each_point_where_its_ray_meets_the_screen(screen, head):
+    eye = HEADS[head]
+    for p in points_behind(screen, eye):
+        assert screen_pixel(screen, eye, p, PIXELS) == pytest.approx(ray_pixel(screen, eye, p, PIXELS), abs=1e-6)
+
+
+@pytest.mark.parametrize("head", HEADS, ids=list(HEADS))
+@pytest.mark.parametrize("screen", DEFAULT.screens, ids=[s.name for s in DEFAULT.screens])
+def test_a_symmetric_camera_cropped_is_the_off_axis_projection(screen, head):
+    eye = HEADS[head]
+    c = crop(screen, eye, PIXELS)
+    for p in points_behind(screen, eye, seed=1):
+        assert crop_pixel(c, p, PIXELS) == pytest.approx(screen_pixel(screen, eye, p, PIXELS), abs=1e-6)
+    # the screen's corners are the window's
+    assert crop_pixel(c, screen.lower_left, PIXELS) == pytest.approx((0, PIXELS[1]), abs=1e-6)
+    assert crop_pixel(c, screen.upper_left, PIXELS) == pytest.approx((0, 0), abs=1e-6)
+    assert crop_pixel(c, screen.lower_right, PIXELS) == pytest.approx((PIXELS[0], PIXELS[1]), abs=1e-6)
+    # the picture holds the window: nothing of the screen is outside the canvas
+    assert 0 <= c.offset[0] and c.offset[0] + PIXELS[0] <= c.canvas[0] * c.stretch + 1e-6
+    assert 0 <= c.offset[1] and c.offset[1] + PIXELS[1] <= c.canvas[1] + 1e-6
+
+
+@pytest.mark.parametrize("head", HEADS, ids=list(HEADS))
+def test_a_line_from_the_front_wall_to_the_left_wall_meets_itself_at_the_seam(head):
+    """The corner the two walls share is drawn on both at the same height: a line crossing it does not break."""
+    eye = np.asarray(HEADS[head])
+    front, left = DEFAULT.screen("front"), DEFAULT.screen("left")
+    a, b = np.array([1.0, 4.0, 2.0]), np.array([-4.0, -0.5, 1.0])  # out through the front wall, then the left
+
+    def cross(u, v):  # of the horizontal parts: zero when u and v are in one vertical plane
+        return u[0] * v[1] - u[1] * v[0]
+
+    seam = np.asarray(front.lower_left)  # x = -1.524, y = 1.524: the vertical edge both walls share
+    t = -cross(a - eye, seam - eye) / cross(b - a, seam - eye)  # where the line crosses the eye's plane of the seam
+    assert 0 < t < 1
+    p = a + t * (b - a)
+    u_front, v_front = screen_pixel(front, eye, p, PIXELS)
+    u_left, v_left = screen_pixel(left, eye, p, PIXELS)
+    assert u_front == pytest.approx(0, abs=1e-6) and u_left == pytest.approx(PIXELS[0], abs=1e-6)
+    assert 0 < v_front < PIXELS[1] and v_front == pytest.approx(v_left, abs=1e-6)
+    # and just either side of it, each wall draws the line running on towards the other
+    before, after = a + (t - 0.01) * (b - a), a + (t + 0.01) * (b - a)
+    assert 0 < screen_pixel(front, eye, before, PIXELS)[0] < 60
+    assert PIXELS[0] - 60 < screen_pixel(left, eye, after, PIXELS)[0] < PIXELS[0]
+
+
+def test_an_eye_behind_a_screen_is_refused_by_name():
+    with pytest.raises(ValueError, match="behind screen 'front'"):
+        crop(DEFAULT.screen("front"), (0.0, 3.0, 1.7), PIXELS)
+    assert extents(DEFAULT.screen("floor"), (0, 0, 1.7)).distance == pytest.approx(1.7)
+
+
+def test_the_default_is_the_10_ft_cave_and_its_normals_face_the_visitor():
+    assert [s.name for s in DEFAULT.screens] == ["front", "left", "right", "floor"]
+    for s in DEFAULT.screens:
+        assert s.size == pytest.approx((3.048, 3.048))
+        assert extents(s, (0.0, 0.0, 1.5)).distance > 0  # the centre of the room is in front of every screen
+
+
+GOOD = """
+[installation]
+name = "gallery"
+
+[[screens]]
+name = "wall"
+lower_left = [-2.0, 3.0, 0.0]
+lower_right = [2.0, 3.0, 0.0]
+upper_left = [-2.0, 3.0, 2.25]
+"""
+
+
+def test_an_installation_file_is_read():
+    got = parse(GOOD, "room.toml")
+    assert got.name == "gallery" and got.screen("wall").size == pytest.approx((4.0, 2.25))
+
+
+@pytest.mark.parametrize(("change", "says"), [
+    (("[installation]", "[instalation]"), "unknown section 'instalation'"),
+    (('name = "wall"', 'name = "a wall"'), "screens[0].name: must match"),
+    (("upper_left = [-2.0, 3.0, 2.25]", "upper_left = [-1.0, 3.0, 2.25]"), "meet at 66.04 degrees, not 90"),
+    (("lower_right = [2.0, 3.0, 0.0]", "lower_right = [2.0, nan, 0.0]"), "each coordinate finite"),
+    (("lower_right = [2.0, 3.0, 0.0]", "lower_right = [2.0, 3.0]"), "screens[0].lower_right: must be [x, y, z]"),
+    (("upper_left = [-2.0, 3.0, 2.25]", ""), "screens[0]: missing upper_left"),
+    (('name = "gallery"', "name = 7"), "installation.name: must match"),
+    (("[[screens]]", "[[screens]]\ncolour = 1"), "unknown key 'colour'"),
+    (("lower_left", "lower_left = ["), "not TOML"),
+])  # fmt: skip
+def test_a_bad_installation_file_is_one_line_naming_the_key(change, says):
+    with pytest.raises(BadInstallation, match="^room.toml: ") as e:
+        parse(GOOD.replace(*change, 1), "room.toml")
+    assert says in str(e.value)
+
+
+def test_a_screen_named_twice_and_a_missing_file_are_refused(tmp_path):
+    with pytest.raises(BadInstallation, match="the name of an earlier screen"):
+        parse(GOOD + GOOD.split("[installation]")[1].split('name = "gallery"')[1], "room.toml")
+    with pytest.raises(BadInstallation, match="No such file"):
+        installation.load(tmp_path / "none.toml")
