@@ -8,7 +8,9 @@ the key space (the stored wind, the frames, the liveliness tokens, the published
 
 The mouse is aimed by projecting the gizmos' parts to pixels with the camera pose the viewer
 publishes for the tab (``kites/display/<client>/camera``); their sizes are drei's
-PivotControls geometry for the scales the viewer gives them (``WAND_SCALE``, ``GRAB_SCALE``).
+PivotControls geometry for the scales the viewer gives them (viewer/wand.py's ``SCALE``,
+``GRAB_SCALE``). The wand is measured as a visitor meets it, from the first camera: its arrow's
+thickness and its rings' extent in a screenshot, its rings' grab band by hovering beside them.
 A gizmo is drawn on top of the kites (``depth_test=False``); the kites take no pointer events
 (the viewer picks them from scene clicks), but the aim still avoids kite points between the
 camera and the gizmo, so that what is pressed is plainly the gizmo. A kite is picked with a
@@ -46,10 +48,9 @@ from tests.browser import screen
 from tests.browser.screen import Cameras, Tab
 from tests.sim import workers
 from tests.sim.workers import Watch
-from viewer import imagery
+from viewer import imagery, wand
 from viewer.avatars import avatar_colour
 from viewer.wand import POSITION as WAND_POSITION
-from viewer.wand import direction_wxyz
 
 SCENE = rig.ROOT / "scenes" / "igrid2002.toml"
 DOCS_SHOT = rig.ROOT / "docs" / "viewer.png"
@@ -59,17 +60,21 @@ WORKER = "igrid"
 
 # The gizmos, as viewer/wand.py and viewer/grab.py add them, and drei's PivotControls
 # geometry: a rotation ring is a quarter circle of radius 0.65 * scale in its plane, from
-# the plane's first axis to its second; an axis arrow runs from the centre to ``scale``, its
-# grip line to 0.8 * scale, and the plane sliders sit between 0.31 and 0.45 * scale.
-WAND_SCALE = 0.9
+# the plane's first axis to its second, drawn line_width px wide and grabbed within 4 times
+# that; an axis arrow runs from the centre to ``scale``, its grip line to 0.8 * scale, and
+# the plane sliders sit between 0.31 and 0.45 * scale. Its colours: the ring about z
+# '#2080ff', about y '#20df80', hovered '#ffff40'.
 GRAB_SCALE = 0.4
-RING_RADIUS = 0.65 * WAND_SCALE  # m
-# The wand's rings: (first axis, second axis) in the gizmo's frame.
 X, Y, Z = np.eye(3)
-RINGS = {"xy": (X, Y), "zx": (Z, X), "yz": (Y, Z)}
-# The rings that turn the wand's +x, the wind ("yz" turns about +x). The level ring first: the
-# tails follow a level wind's turn by metres, but hardly feel an updraft along them.
-TURNING = ("xy", "zx")
+# The wand's two rings, the level one first: the tails follow a level wind's turn by metres,
+# but hardly feel an updraft along them.
+RINGS = ("heading", "tilt")
+# As drawn (measured; drei's '#2080ff' and '#20df80' through the page's colour handling).
+RING_COLOURS = {"heading": (54, 142, 226), "tilt": (120, 216, 155)}
+# What a visitor needs, from the first camera at SIZE (issue 18): a grab target at least 40 px
+# across, an arrow at least 6 px thick.
+GRAB_PX = 40.0
+ARROW_PX = 6.0
 GRIP = 0.7 * GRAB_SCALE  # m up the grab gizmo's z arrow: on its grip line, above the plane sliders
 TURN = np.radians(-75.0)  # how far along its ring the wand is dragged: the tails answer by metres
 SPEED = 3.0  # m/s of the wind the tests set: enough to stream the tails away from the camera
@@ -157,17 +162,100 @@ def away_from(camera: codec.Camera, turn_deg: float = 0.0) -> np.ndarray:
     return SPEED * tf.SO3.from_z_radians(np.radians(turn_deg)).as_matrix() @ (look / np.linalg.norm(look))
 
 
-def wand_rotation(wind) -> np.ndarray:
-    """(3, 3) the wand gizmo's orientation while it shows ``wind``: its +x along the wind."""
-    return tf.SO3(np.asarray(direction_wxyz(wind))).as_matrix()
+def ring_axes(ring: str, wind) -> tuple[np.ndarray, np.ndarray]:
+    """(first axis, second axis) in the world of one of the wand's rings while it shows ``wind``.
+
+    The heading ring runs in its gizmo's xy plane from the arrow's heading to 90 degrees left of
+    it; the tilt ring in the tilt gizmo's zx plane, from its z to its x, the arrow.
+    """
+    heading, tilt = (tf.SO3(np.asarray(q)).as_matrix() for q in wand.aim(wind))
+    if ring == "heading":
+        return heading @ X, heading @ Y
+    return heading @ tilt @ Z, heading @ tilt @ X
+
+
+def ring_axis(ring: str, wind) -> np.ndarray:
+    """(3,) the axis the ring turns the wind about."""
+    return np.cross(*ring_axes(ring, wind))
 
 
 def ring_points(ring: str, angles, wind) -> np.ndarray:
     """(N, 3) the points at ``angles`` (radians from its first axis) on one of the wand's rings, m."""
-    e1, e2 = RINGS[ring]
+    e1, e2 = ring_axes(ring, wind)
     a = np.asarray(angles, float)[:, None]
-    local = np.cos(a) * e1 + np.sin(a) * e2
-    return np.asarray(WAND_POSITION) + RING_RADIUS * local @ wand_rotation(wind).T
+    return np.asarray(WAND_POSITION) + wand.RING_RADIUS * (np.cos(a) * e1 + np.sin(a) * e2)
+
+
+def arrow_points(wind, fractions) -> np.ndarray:
+    """(N, 3) points on the wand's arrow at ``fractions`` of its length, m."""
+    speed = float(np.linalg.norm(wind))
+    length = wand.ARROW_LENGTH[0] + wand.ARROW_LENGTH[1] * speed
+    direction = np.asarray(wind, float) / speed
+    return np.asarray(WAND_POSITION) + length * np.asarray(fractions, float)[:, None] * direction
+
+
+def across(mask: np.ndarray, pixel, normal, reach: float = 40.0) -> int:
+    """How many pixels of ``mask`` (H, W) lie on the line through ``pixel`` along ``normal``, within ``reach``."""
+    offsets = np.arange(-reach, reach + 1.0)
+    xs, ys = (np.rint(pixel[i] + offsets * normal[i]).astype(int) for i in range(2))
+    keep = (xs >= 0) & (xs < mask.shape[1]) & (ys >= 0) & (ys < mask.shape[0])
+    return int(mask[ys[keep], xs[keep]].sum())
+
+
+def colour_mask(image: np.ndarray, rgb, tolerance: float = 60.0) -> np.ndarray:
+    return np.linalg.norm(image - np.asarray(rgb, float), axis=-1) < tolerance
+
+
+def measure_wand(tab: Tab, camera: codec.Camera, wind) -> dict[str, float]:
+    """The wand as the tab shows it while it shows ``wind``, px: the arrow's thickness (the median
+    across its shaft), each ring's drawn extent (width x height of its pixels near its arc) and
+    thickness, and how wide its grab band is (the ring turns the hover colour with the pointer
+    this far either side of its middle; probed at GRAB_PX / 2)."""
+    image = tab.shot()
+    sizes: dict[str, float] = {}
+    head_part = wand.ARROW_HEAD[1] / (wand.ARROW_LENGTH[0] + wand.ARROW_LENGTH[1] * float(np.linalg.norm(wind)))
+    (start, end), _ = screen.project(arrow_points(wind, [0.0, 1.0]), camera)
+    along = (end - start) / np.linalg.norm(end - start)
+    normal = np.array([-along[1], along[0]])
+    shaft, _ = screen.project(arrow_points(wind, np.linspace(0.15, 0.95 - head_part, 12)), camera)
+    magenta = colour_mask(image, wand.ARROW_COLOUR)
+    # The rings (drawn on top) and kites in front cross parts of it: its thickness where it shows whole.
+    thickness = [across(magenta, px, normal) for px in shaft]
+    sizes["arrow thickness"] = float(max(thickness))
+    sizes["arrow shown"] = float(np.mean(np.asarray(thickness) > 0))
+    sizes["arrow length"] = float(np.linalg.norm(end - start))
+    for ring in RINGS:
+        arc, _ = screen.project(ring_points(ring, np.linspace(0, np.pi / 2, 33), wind), camera)
+        mask = colour_mask(image, RING_COLOURS[ring])
+        ys, xs = np.nonzero(mask)
+        near = np.min(np.linalg.norm(np.stack([xs, ys], 1)[:, None] - arc[None], axis=2), axis=1) < 2 * wand.LINE_PX
+        sizes[f"{ring} ring width"] = float(np.ptp(xs[near]) + 1) if near.any() else 0.0
+        sizes[f"{ring} ring height"] = float(np.ptp(ys[near]) + 1) if near.any() else 0.0
+        tangent = (arc[20] - arc[12]) / np.linalg.norm(arc[20] - arc[12])
+        sizes[f"{ring} ring thickness"] = float(across(mask, arc[16], [-tangent[1], tangent[0]], reach=30))
+    return sizes
+
+
+def grab_band(tab: Tab, camera: codec.Camera, wind, ring: str, half: float) -> list[bool]:
+    """Whether the ring turns the hover colour with the pointer ``half`` px either side of its middle (45 deg)."""
+    arc, _ = screen.project(ring_points(ring, np.radians([40.0, 45.0, 50.0]), wind), camera)
+    tangent = (arc[2] - arc[0]) / np.linalg.norm(arc[2] - arc[0])
+    normal = np.array([-tangent[1], tangent[0]])
+    hovered = []
+    for side in (-1.0, 1.0):
+        tab.page.mouse.move(*(arc[1] + side * half * normal))
+        tab.page.wait_for_timeout(600)  # a frame or two at SwiftShader's rate
+        window = screen.window(tab.shot(), arc[1], half=(60, 60))
+        hovered.append(int(hover_mask(window).sum()) >= 20)
+    tab.page.mouse.move(20, screen.SIZE[1] - 20)  # away: over the floor, nothing to hover
+    tab.page.wait_for_timeout(300)
+    return hovered
+
+
+def hover_mask(image: np.ndarray) -> np.ndarray:
+    """(H, W) bool: drei's hover yellow ('#ffff40', paler as drawn), not the traces' (250, 204, 21) nor white."""
+    r, g, b = (image[..., i] for i in range(3))
+    return (r > 225) & (g > 225) & (b < 200)
 
 
 def put_wind(session, velocity) -> None:
@@ -346,20 +434,31 @@ def test_the_canvas_shows_the_kites_in_their_imagery_colours(tab, session, empty
     Image.fromarray(shot.astype(np.uint8)).save(DOCS_SHOT)
 
 
-def test_dragging_the_wand_ring_turns_the_stored_wind_and_the_kites(tab, session, cameras, watch):
+def test_the_wand_is_plain_from_the_first_camera_and_dragging_its_ring_turns_the_stored_wind_and_the_kites(
+    tab, session, cameras, watch
+):
     camera = cameras.settled(tab.name)
-    # Not straight away from the camera: the wand's +x would point along the view, and its
-    # zx ring be seen edge-on.
+    first = screen.project(WAND_POSITION, camera)[1][0]
+    assert first > 12.0, f"the main tab's camera moved: the wand is {first:.1f} m away"
+    # Not straight away from the camera: the arrow would point along the view, and the tilt
+    # ring be seen edge-on.
     start = away_from(camera, -40.0)
     put_wind(session, start)
     tab.page.wait_for_function(f"() => document.body.innerText.includes('wind {SPEED:.1f} m/s')", timeout=10000)
     watch.wait_status(lambda s: np.allclose(s.wind, start, atol=1e-3), timeout=5.0)
     time.sleep(2.0)  # the tails swing into the new wind
     tips_a = tail_tips(watch)
-    time.sleep(1.5)
-    tips_b = tail_tips(watch)
 
-    rotation = wand_rotation(start)
+    # What a visitor sees: an arrow, two rings, each grabbed within GRAB_PX across.
+    sizes = measure_wand(tab, camera, start)
+    bands = {ring: grab_band(tab, camera, start, ring, GRAB_PX / 2) for ring in RINGS}
+    print("wand, px from the first camera:", {k: round(v, 1) for k, v in sizes.items()}, "grab band", bands)
+    assert sizes["arrow thickness"] >= ARROW_PX, f"the wind's arrow is thin: {sizes}"
+    for ring in RINGS:
+        extent = max(sizes[f"{ring} ring width"], sizes[f"{ring} ring height"])
+        assert extent >= GRAB_PX, f"the {ring} ring is small: {sizes}"
+        assert all(bands[ring]), f"the {ring} ring is not grabbed {GRAB_PX / 2:.0f} px either side of it: {bands}"
+    tips_b = tail_tips(watch)
 
     def ring_point(ring: str, angle: float) -> np.ndarray:
         return ring_points(ring, [angle], start)[0]
@@ -371,8 +470,8 @@ def test_dragging_the_wand_ring_turns_the_stored_wind_and_the_kites(tab, session
         seen nearly edge-on turns by wild amounts for a pixel of mouse.
         """
         points, found = kite_points(watch), []
-        for ring in TURNING:
-            axis = rotation @ np.cross(*RINGS[ring])
+        for ring in RINGS:
+            axis = ring_axis(ring, start)
             for a0 in np.radians([45.0, 25.0, 65.0]):
                 at = ring_point(ring, a0)
                 pixel, depth = screen.project(at, camera)
@@ -380,7 +479,7 @@ def test_dragging_the_wand_ring_turns_the_stored_wind_and_the_kites(tab, session
                 facing, clear = abs(float(sight @ axis)), clearance(pixel[0], depth[0], points, camera)
                 if screen.in_scene(pixel[0]) and facing > 0.2 and clear >= CLEAR_PX:
                     found.append((facing, clear, ring, a0, pixel[0]))
-        return sorted(found, key=lambda f: (TURNING.index(f[2]), -f[1]))
+        return sorted(found, key=lambda f: (RINGS.index(f[2]), -f[1]))
 
     tried, wind = [], None
     for _attempt in range(3):
@@ -406,7 +505,7 @@ def test_dragging_the_wand_ring_turns_the_stored_wind_and_the_kites(tab, session
 
     # The wind turned about the ring's axis, the way the mouse went, and kept its speed.
     velocity = np.asarray(wind.velocity)
-    axis = rotation @ np.cross(*RINGS[ring])
+    axis = ring_axis(ring, start)
     turned = np.degrees(np.arctan2(np.cross(start, velocity) @ axis, start @ velocity))
     assert np.linalg.norm(velocity) == pytest.approx(SPEED, abs=0.05)
     assert abs(velocity @ axis) < 0.05 * SPEED, f"the wind left the {ring} ring's plane: {velocity}"
@@ -511,7 +610,7 @@ def test_grabbing_a_kite_moves_its_head_in_the_frames(tab, session, cameras, wat
     # (whose gizmo, drawn on top, would take the press): the best of both clearances. Of the
     # kite's points with room, the one that moves least: the tail's end flutters by more than
     # the pick radius between the frame we project and the one the viewer holds at the click.
-    wand = np.concatenate([ring_points(ring, np.linspace(0, np.pi / 2, 12), wind) for ring in RINGS])
+    gizmo = np.concatenate([ring_points(ring, np.linspace(0, np.pi / 2, 12), wind) for ring in RINGS])
     earlier = {k: watch.last(k).positions for k in scene_kites()}
     time.sleep(0.3)
     options = []
@@ -521,7 +620,7 @@ def test_grabbing_a_kite_moves_its_head_in_the_frames(tab, session, cameras, wat
         pixel, depth = screen.project(grip, camera)
         if not screen.in_scene(pixel[0], margin=80):
             continue
-        others = np.concatenate([kite_points(watch, but=kite), wand])
+        others = np.concatenate([kite_points(watch, but=kite), gizmo])
         pixels, depths = screen.project(watch.last(kite).positions, camera)
         moved = np.linalg.norm(pixels - screen.project(earlier[kite], camera)[0], axis=1)
         others_px, _ = screen.project(others, camera)
