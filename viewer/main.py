@@ -398,7 +398,31 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--port", type=int, default=8080, help="web server port; the next free one if taken (8080)")
     parser.add_argument("--viewer-id", metavar="NAME", help="this viewer's name in the key space (default host-pid)")
     parser.add_argument("--report", type=Path, metavar="PATH", help="at exit, write what this viewer saw as JSON")
+    parser.add_argument("--phone-port", type=fabric.web_port, metavar="P",
+                        help="also serve the phone's wand at /wand on port P (viewer/phone.py)")  # fmt: skip
+    parser.add_argument("--tls", nargs="+", metavar="CERT KEY",
+                        help="the phone's wand over HTTPS: CERT KEY files, or 'self-signed' (made once)")  # fmt: skip
     fabric.add_zenoh_arguments(parser)
+
+
+def _tls(args: argparse.Namespace) -> tuple[Path, Path] | None | str:
+    """The certificate and key for --tls (None without it), or a one-line reason it cannot be had."""
+    from viewer import phone
+
+    if not args.tls:
+        return None
+    if args.tls == ["self-signed"]:
+        try:
+            return phone.self_signed()
+        except RuntimeError as e:
+            return str(e)
+    if len(args.tls) != 2:
+        return f"--tls: CERT KEY (two files) or self-signed, got {' '.join(args.tls)!r}"
+    cert, key = (Path(p).expanduser() for p in args.tls)
+    for what, path in (("CERT", cert), ("KEY", key)):
+        if not path.is_file():
+            return f"--tls: {what} {path}: no such file"
+    return cert, key
 
 
 def _open(args: argparse.Namespace, stop: threading.Event) -> zenoh.Session | None:
@@ -416,6 +440,25 @@ def _open(args: argparse.Namespace, stop: threading.Event) -> zenoh.Session | No
         return None
 
 
+def _phone_wand(args: argparse.Namespace, viewer: Viewer, tls):
+    """The phone's wand server if asked for (--phone-port), its winds through the wand's rate limit."""
+    if args.phone_port is None:
+        return None
+    from viewer.phone import PhoneWand
+
+    def send(velocity, origin: str) -> None:
+        viewer.wand.throttle.offer((velocity, origin), time.monotonic())
+
+    try:
+        wand = PhoneWand(args.host, args.phone_port, send, tls)
+    except OSError as e:
+        print(f"kites viewer: --phone-port {args.phone_port}: cannot serve the phone's wand: {e.strerror or e}",
+              file=sys.stderr, flush=True)  # fmt: skip
+        return None
+    print(f"viewer: the phone's wand at {wand.scheme}://{args.host}:{wand.port}/wand", flush=True)
+    return wand
+
+
 def run(args: argparse.Namespace) -> int:
     from viewer.page import close_page, viser_server
 
@@ -429,6 +472,13 @@ def run(args: argparse.Namespace) -> int:
     if not 0 <= args.port <= 65535:  # viser's server thread dies on any other, and the viewer then hangs
         print(f"kites viewer: --port: must be 0 to 65535, got {args.port}", file=sys.stderr)
         return 2
+    tls = _tls(args)
+    if isinstance(tls, str):
+        print(f"kites viewer: {tls}", file=sys.stderr)
+        return 2
+    if tls is not None and args.phone_port is None:
+        print("kites viewer: --tls is for the phone's wand: give --phone-port too", file=sys.stderr)
+        return 2
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
@@ -440,8 +490,13 @@ def run(args: argparse.Namespace) -> int:
             try:
                 with Viewer(session, server, viewer_id) as viewer:
                     print(f"viewer: http://{args.host}:{server.get_port()}", flush=True)
-                    while not stop.wait(0.25):
-                        pass
+                    wand = _phone_wand(args, viewer, tls)
+                    try:
+                        while not stop.wait(0.25):
+                            pass
+                    finally:
+                        if wand is not None:
+                            wand.close()
                     elapsed = max(time.monotonic() - viewer.perf["started"], 1e-9)
                     print(
                         f"kites viewer: stopping after {elapsed:.0f} s; {viewer.perf['ticks'] / elapsed:.1f} ticks/s, "
