@@ -444,13 +444,22 @@ def _phone_wand(args: argparse.Namespace, viewer: Viewer, tls):
     """The phone's wand server if asked for (--phone-port), its winds through the wand's rate limit."""
     if args.phone_port is None:
         return None
-    from viewer.phone import PhoneWand
+    from viewer.phone import ORIGIN, PhoneWand, RodGrab
+    from viewer.wand import POSITION
 
     def send(velocity, origin: str) -> None:
         viewer.wand.throttle.offer((velocity, origin), time.monotonic())
 
+    def kites() -> list[tuple[str, tuple[float, float, float]]]:
+        return [(kite, target.head) for kite in list(viewer._shape) if (target := viewer._locate(kite)) is not None]
+
+    def move(kite: str, head) -> None:  # the page sends at most 20 a second, the last always
+        target = viewer._locate(kite)
+        if target is not None:
+            viewer._put_anchor(target, head, ORIGIN)
+
     try:
-        wand = PhoneWand(args.host, args.phone_port, send, tls)
+        wand = PhoneWand(args.host, args.phone_port, send, tls, RodGrab(POSITION, kites, move))
     except OSError as e:
         print(f"kites viewer: --phone-port {args.phone_port}: cannot serve the phone's wand: {e.strerror or e}",
               file=sys.stderr, flush=True)  # fmt: skip

@@ -17,7 +17,10 @@ TLS: ``--tls CERT KEY`` (files), or ``--tls self-signed``, a pair generated with
 self-signed certificate: on the phone, open the page, choose to proceed (Safari: "Show Details",
 "visit this website"), then tap the button.
 
-Not built yet: the held button that grabs the nearest kite and moves its head with the phone.
+**Grab.** While the page's "hold to grab" button is held, the phone is a rod from the wand (in the
+room, ``viewer.wand.POSITION``): the kite whose head is nearest the phone's aim (the smallest angle
+seen from the wand) is taken, and its head follows the rod's tip, at the distance it was from the
+wand, as the phone turns; letting go leaves it there (as the viewer's grab does).
 """
 
 from __future__ import annotations
@@ -55,6 +58,7 @@ PAGE = """<!doctype html>
 <button id="start">Start the wand</button>
 <p><label for="speed">wind speed: <span id="speedValue">4</span> m/s</label>
 <input id="speed" type="range" min="0" max="30" step="0.5" value="4"></p>
+<p><button id="grab">hold to grab a kite</button></p>
 <div id="state">waiting for a tap</div>
 <script>
 const state = document.getElementById("state");
@@ -75,11 +79,31 @@ function send() {
                                                                 : "refused: " + j.error; })
     .catch(e => { state.textContent = "no viewer: " + e; });
 }
+let holding = false, grabbedAt = 0, grabPending = false;
+function grab(hold) {
+  if (last === null) return;
+  const now = performance.now();
+  if (hold && now - grabbedAt < 50) {  // 20 a second at most, the last one always sent
+    if (!grabPending) { grabPending = true; setTimeout(() => { grabPending = false; if (holding) grab(true); }, 50); }
+    return;
+  }
+  grabbedAt = now;
+  const body = JSON.stringify({alpha: last.alpha, beta: last.beta, gamma: last.gamma, hold: hold});
+  fetch("wand/grab", {method: "POST", body: body, headers: {"Content-Type": "application/json"}})
+    .then(r => r.json()).then(j => { state.textContent = j.ok ? (j.kite ? "holding " + j.kite : "let go")
+                                                                : "refused: " + j.error; })
+    .catch(e => { state.textContent = "no viewer: " + e; });
+}
+const grabButton = document.getElementById("grab");
+grabButton.addEventListener("pointerdown", () => { holding = true; grab(true); });
+for (const end of ["pointerup", "pointercancel", "pointerleave"]) {
+  grabButton.addEventListener(end, () => { if (holding) { holding = false; grab(false); } });
+}
 function listen() {
   window.addEventListener("deviceorientation", (e) => {
     if (e.alpha === null) return;
     last = {alpha: e.alpha, beta: e.beta, gamma: e.gamma};
-    send();
+    if (holding) grab(true); else send();
   });
   state.textContent = "move the phone";
 }
@@ -106,10 +130,29 @@ class BadOrientation(ValueError):
     pass
 
 
+def aim_of(body: dict) -> np.ndarray:
+    """(3,) unit: where a page's message says the phone points (BadOrientation naming a bad field)."""
+    values = _read(body, ANGLES)
+    return top_edge(values["alpha"], values["beta"], values["gamma"])
+
+
+ANGLES = (("alpha", -360, 360), ("beta", -180, 180), ("gamma", -90, 90))
+
+
+def _read(body: dict, fields) -> dict[str, float]:
+    values = {}
+    for name, lo, hi in fields:
+        v = body.get(name)
+        if type(v) not in (int, float) or not math.isfinite(v) or not lo <= v <= hi:
+            raise BadOrientation(f"{name}: a number from {lo} to {hi}, got {str(v)[:20]!r}")
+        values[name] = float(v)
+    return values
+
+
 def wind_of(body: dict) -> tuple[float, float, float]:
     """The wind a page's message asks for: ``speed`` m/s along the top edge (BadOrientation naming the field)."""
     values = {}
-    for name, lo, hi in (("alpha", -360, 360), ("beta", -180, 180), ("gamma", -90, 90), ("speed", 0, SPEED_MAX)):
+    for name, lo, hi in (*ANGLES, ("speed", 0, SPEED_MAX)):
         v = body.get(name)
         if type(v) not in (int, float) or not math.isfinite(v) or not lo <= v <= hi:
             raise BadOrientation(f"{name}: a number from {lo} to {hi}, got {str(v)[:20]!r}")
@@ -123,8 +166,12 @@ class PhoneWand:
     asked for goes to ``send(velocity, origin)``."""
 
     def __init__(self, host: str, port: int, send: Callable[[tuple[float, float, float], str], None],
-                 tls: tuple[Path, Path] | None = None):  # fmt: skip
+                 tls: tuple[Path, Path] | None = None,
+                 grab: Callable[[np.ndarray | None], str | None] | None = None):  # fmt: skip
+        """``grab(aim)``: hold (or go on holding) the kite nearest ``aim``, its head at the rod's tip, and
+        return its name (None: no kite); ``grab(None)``: let go."""
         self.send = send
+        self.grab = grab
         self.received = 0
         self.refused = 0
         wand = self
@@ -148,7 +195,8 @@ class PhoneWand:
                     self._reply(404, b"not here: the wand is at /wand\n", "text/plain")
 
             def do_POST(self) -> None:  # noqa: N802
-                if self.path.split("?")[0] != "/wand/orientation":
+                path = self.path.split("?")[0]
+                if path not in ("/wand/orientation", "/wand/grab") or (path == "/wand/grab" and wand.grab is None):
                     self._reply(404, b"{}", "application/json")
                     return
                 try:
@@ -158,14 +206,23 @@ class PhoneWand:
                     body = json.loads(self.rfile.read(length))
                     if not isinstance(body, dict):
                         raise BadOrientation("a JSON object")
-                    velocity = wind_of(body)
+                    if path == "/wand/grab":
+                        if type(body.get("hold")) is not bool:
+                            raise BadOrientation("hold: true or false")
+                        aim = aim_of(body) if body["hold"] else None
+                    else:
+                        velocity = wind_of(body)
                 except (BadOrientation, ValueError) as e:
                     wand.refused += 1
                     self._reply(400, json.dumps({"ok": False, "error": str(e)[:200]}).encode(), "application/json")
                     return
                 wand.received += 1
-                wand.send(velocity, ORIGIN)
-                self._reply(200, json.dumps({"ok": True, "wind": velocity}).encode(), "application/json")
+                if path == "/wand/grab":
+                    reply = {"ok": True, "kite": wand.grab(aim)}
+                else:
+                    wand.send(velocity, ORIGIN)
+                    reply = {"ok": True, "wind": velocity}
+                self._reply(200, json.dumps(reply).encode(), "application/json")
 
         self._server = ThreadingHTTPServer((host, port), Handler)
         self._server.daemon_threads = True
@@ -197,3 +254,39 @@ def self_signed(folder: Path = TLS_FOLDER) -> tuple[Path, Path]:
         raise RuntimeError(f"could not make a self-signed certificate with openssl: {e}") from None
     key.chmod(0o600)
     return cert, key
+
+
+class RodGrab:
+    """The phone as a rod from ``origin`` (the wand): ``__call__(aim)`` as ``PhoneWand``'s ``grab``.
+
+    ``kites()`` gives the kites that can be taken, each (name, its head); ``move(kite, head)`` puts the
+    kite's anchor (rate-limited by the caller)."""
+
+    def __init__(self, origin, kites: Callable[[], list[tuple[str, tuple[float, float, float]]]],
+                 move: Callable[[str, tuple[float, float, float]], None]):  # fmt: skip
+        self.origin = np.asarray(origin, float)
+        self.kites, self.move = kites, move
+        self.held: tuple[str, float] | None = None  # (kite, its distance from the origin)
+        self._lock = threading.Lock()
+
+    def __call__(self, aim: np.ndarray | None) -> str | None:
+        with self._lock:
+            if aim is None:
+                self.held = None
+                return None
+            if self.held is None:
+                best = None
+                for kite, head in self.kites():
+                    offset = np.asarray(head, float) - self.origin
+                    r = float(np.linalg.norm(offset))
+                    if r < 1e-6:
+                        continue
+                    angle = math.acos(max(-1.0, min(1.0, float(offset @ aim) / r)))
+                    if best is None or angle < best[0]:
+                        best = (angle, kite, r)
+                if best is None:
+                    return None
+                self.held = (best[1], best[2])
+            kite, r = self.held
+            self.move(kite, tuple(float(c) for c in self.origin + r * aim))
+            return kite

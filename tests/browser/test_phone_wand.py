@@ -117,3 +117,41 @@ def test_tls_without_a_phone_port_and_a_missing_certificate_are_one_line():
         done = subprocess.run([sys.executable, "-m", "piece.cli", "viewer", "--connect", "tcp/127.0.0.1:1", *extra],
                               cwd=rig.ROOT, capture_output=True, text=True, timeout=60)  # fmt: skip
         assert done.returncode == 2 and says in done.stderr and "Traceback" not in done.stderr, done.stderr
+
+
+def test_holding_the_button_takes_the_kite_the_phone_points_at_and_its_head_follows_the_phone(phone, tmp_path):
+    from tests.sim import workers
+    from viewer.wand import POSITION
+
+    router, url = phone
+    worker = workers.start_worker(tmp_path, router.endpoint, "phone-grab")  # scenes/default.toml's three kites
+    try:
+        with workers.Watch(router.endpoint, "phone-grab") as watch, screen.chromium() as browser:
+            head = watch.wait_frame("kite-1", timeout=15).positions.reshape(5, 50, 3)[:, 0].mean(axis=0)
+            context = browser.new_context(ignore_https_errors=True, viewport={"width": 390, "height": 800})
+            page = context.new_page()
+            page.goto(url)
+            devtools = context.new_cdp_session(page)
+            page.click("#start")
+            # pointed up from the wand: kite-1's head, (0, -1, 2.5), is the nearest to that aim
+            devtools.send("DeviceOrientation.setDeviceOrientationOverride", {"alpha": 0, "beta": 90, "gamma": 0})
+
+            def holding():
+                page.dispatch_event("#grab", "pointerdown")
+                time.sleep(0.2)
+                return "holding kite-1" in page.text_content("#state")
+
+            rig.wait_until(holding, 20, 0.3)  # once the viewer draws the worker's kites
+            r = float(np.linalg.norm(np.asarray(head) - np.asarray(POSITION)))
+            devtools.send("DeviceOrientation.setDeviceOrientationOverride", {"alpha": 0, "beta": 60, "gamma": 0})
+            target = np.asarray(POSITION) + r * np.array([0.0, 0.5, np.sqrt(3) / 2])
+
+            def head_at(f):
+                return np.linalg.norm(f.positions.reshape(5, 50, 3)[:, 0].mean(axis=0) - target) < 0.05
+
+            watch.wait_frame("kite-1", head_at, 10)
+            page.dispatch_event("#grab", "pointerup")
+            rig.wait_until(lambda: "let go" in page.text_content("#state"), 5)
+            context.close()
+    finally:
+        rig.stop(worker.proc, timeout=15)
