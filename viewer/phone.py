@@ -161,6 +161,15 @@ def wind_of(body: dict) -> tuple[float, float, float]:
     return tuple(float(c) for c in values["speed"] * d)
 
 
+class _Server(ThreadingHTTPServer):
+    def handle_error(self, request, client_address) -> None:
+        """A connection that fails (a TLS handshake refused, a phone gone mid-request): one line, no traceback."""
+        import sys
+
+        error = sys.exc_info()[1]
+        log.info("the phone's wand: a connection from %s failed: %s", client_address[0], type(error).__name__)
+
+
 class PhoneWand:
     """The ``/wand`` page and its orientation messages, on ``host:port`` (HTTPS with ``tls``); each wind
     asked for goes to ``send(velocity, origin)``."""
@@ -177,6 +186,16 @@ class PhoneWand:
         wand = self
 
         class Handler(BaseHTTPRequestHandler):
+            timeout = 10.0  # s: a connection that says nothing is closed, not held
+
+            def setup(self) -> None:
+                # TLS's handshake here, in this connection's own thread, not in the listening one's
+                # accept (where one client that never finished it would hold every other back)
+                self.request.settimeout(self.timeout)
+                if isinstance(self.request, ssl.SSLSocket):
+                    self.request.do_handshake()
+                super().setup()
+
             def log_message(self, *_args) -> None:  # not every request on the console
                 pass
 
@@ -224,12 +243,13 @@ class PhoneWand:
                     reply = {"ok": True, "wind": velocity}
                 self._reply(200, json.dumps(reply).encode(), "application/json")
 
-        self._server = ThreadingHTTPServer((host, port), Handler)
+        self._server = _Server((host, port), Handler)
         self._server.daemon_threads = True
         if tls is not None:
             context = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
             context.load_cert_chain(str(tls[0]), str(tls[1]))
-            self._server.socket = context.wrap_socket(self._server.socket, server_side=True)
+            self._server.socket = context.wrap_socket(self._server.socket, server_side=True,
+                                                      do_handshake_on_connect=False)  # fmt: skip
         self.scheme = "https" if tls is not None else "http"
         self.port = self._server.server_address[1]
         self._thread = threading.Thread(target=self._server.serve_forever, name="kites-phone", daemon=True)

@@ -155,3 +155,23 @@ def test_holding_the_button_takes_the_kite_the_phone_points_at_and_its_head_foll
             context.close()
     finally:
         rig.stop(worker.proc, timeout=15)
+
+
+def test_a_connection_that_never_finishes_its_handshake_holds_no_other_back(tmp_path):
+    import socket
+    import ssl
+
+    from viewer.phone import PhoneWand, self_signed
+
+    wand = PhoneWand("127.0.0.1", 0, lambda velocity, origin: None, self_signed(tmp_path))
+    silent = socket.create_connection(("127.0.0.1", wand.port))  # connects, never says a word
+    try:
+        insecure = ssl.create_default_context()
+        insecure.check_hostname, insecure.verify_mode = False, ssl.CERT_NONE
+        started = time.monotonic()
+        with urllib.request.urlopen(f"https://127.0.0.1:{wand.port}/wand", context=insecure, timeout=5) as page:
+            assert page.status == 200 and b"the wind wand" in page.read()
+        assert time.monotonic() - started < 2.0
+    finally:
+        silent.close()
+        wand.close()
