@@ -193,6 +193,14 @@ def _vector(data: dict, name: str, n: int, limit: float, optional: bool = False)
     return tuple(out)
 
 
+def _unit_quaternion(data: dict, name: str) -> tuple[float, float, float, float]:
+    """A field of 4 numbers whose norm is within 1e-3 of 1 (an orientation, wxyz)."""
+    q = _vector(data, name, 4, 1.01)
+    if abs(math.sqrt(sum(c * c for c in q)) - 1) > 1e-3:
+        raise Rejected(f"range:{name}", "not a unit quaternion")
+    return q
+
+
 def _name(data: dict, name: str, optional: bool = False) -> str | None:
     value = _field(data, name, str, optional)
     if value is not None and not NAME_PATTERN.fullmatch(value):
@@ -1372,9 +1380,7 @@ def encode_camera(position, wxyz, fov: float, look_at, time: float = 0.0, aspect
 
 def decode_camera(payload) -> Camera:
     d = _unpack(payload)
-    wxyz = _vector(d, "wxyz", 4, 1.01)
-    if abs(math.sqrt(sum(c * c for c in wxyz)) - 1) > 1e-3:
-        raise Rejected("range:wxyz", "not a unit quaternion")
+    wxyz = _unit_quaternion(d, "wxyz")
     return Camera(_vector(d, "position", 3, 1e4), wxyz, _number(d, "fov", 1e-3, math.pi),
                   _vector(d, "look_at", 3, 1e4), _number(d, "time", 0, 1e11, True) or 0.0,
                   _number(d, "aspect", 1 / MAX_ASPECT, MAX_ASPECT, optional=True))  # fmt: skip
@@ -1400,9 +1406,7 @@ def encode_head(position, wxyz, origin: str = "", time: float = 0.0) -> bytes:
 
 def decode_head(payload) -> HeadPose:
     d = _unpack(payload)
-    wxyz = _vector(d, "wxyz", 4, 1.01)
-    if abs(math.sqrt(sum(c * c for c in wxyz)) - 1) > 1e-3:
-        raise Rejected("range:wxyz", "not a unit quaternion")
+    wxyz = _unit_quaternion(d, "wxyz")
     return HeadPose(_vector(d, "position", 3, HEAD_LIMIT), wxyz, _text(d, "origin"),
                     _number(d, "time", 0, 1e11, True) or 0.0)  # fmt: skip
 
