@@ -354,12 +354,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"kites osc: cannot listen on udp {args.host}:{args.listen}: {e.strerror or e}", file=sys.stderr)
         return 2
     sock.settimeout(0.05 if args.send is None else min(0.05, 0.5 / args.send_hz))
-    try:
-        conf = fabric.config("client", connect=args.connect, connect_timeout_ms=10_000, settings=args.zenoh_settings)
-        session = zenoh.open(conf)
-    except zenoh.ZError as e:
-        print(f"kites osc: no router at {args.connect or 'the default endpoint'}: {fabric.zenoh_reason(e)}",
-              file=sys.stderr)  # fmt: skip
+    session = fabric.open_client_or_say("kites osc", args.connect, args.zenoh_settings)
+    if session is None:
+        sock.close()
         return 1
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):

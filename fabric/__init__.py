@@ -30,6 +30,7 @@ import json
 import re
 import signal
 import socket
+import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -287,6 +288,18 @@ def open_session(
 ) -> zenoh.Session:
     """``zenoh.open`` on ``config(...)``; use it as a context manager (``with open_session(...) as s:``)."""
     return zenoh.open(config(mode, connect, listen, connect_timeout_ms, settings))
+
+
+def open_client_or_say(command: str, connect: str | None, settings: Settings = NO_SETTINGS,
+                       timeout_ms: int = 10_000) -> zenoh.Session | None:  # fmt: skip
+    """A client session on ``connect`` (None: the settings' or the default endpoint), waiting up to
+    ``timeout_ms`` for it; or None after one line on stderr, ``<command>: no router at ...: <why>``.
+    For the commands that need a router once, at start (`kites record`, `replay`, `osc`)."""
+    try:
+        return zenoh.open(config("client", connect=connect, connect_timeout_ms=timeout_ms, settings=settings))
+    except zenoh.ZError as e:
+        print(f"{command}: no router at {connect or 'the default endpoint'}: {zenoh_reason(e)}", file=sys.stderr)
+        return None
 
 
 def open_with_retries(

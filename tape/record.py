@@ -296,17 +296,6 @@ class Recorder:
             s.add(seq)
 
 
-def open_client(command: str, args: argparse.Namespace) -> zenoh.Session | None:
-    """A client session on ``args.connect`` (or the default) within 10 s, or None after saying why on stderr."""
-    try:
-        conf = fabric.config("client", connect=args.connect, connect_timeout_ms=10_000, settings=args.zenoh_settings)
-        return zenoh.open(conf)
-    except zenoh.ZError as e:
-        print(f"kites {command}: no router at {args.connect or 'the default endpoint'}: {fabric.zenoh_reason(e)}",
-              file=sys.stderr)  # fmt: skip
-        return None
-
-
 def _progress_line(c: Counts, elapsed: float) -> str:
     lost, expected = c.lost()
     loss = f"{100 * lost / expected:.3f}%" if expected else "-"
@@ -325,7 +314,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"kites record: {out.parent} is not a folder", file=sys.stderr)
         return 2
     exprs = tuple(dict.fromkeys(args.keys or DEFAULT_KEYS))
-    session = open_client("record", args)
+    session = fabric.open_client_or_say("kites record", args.connect, args.zenoh_settings)
     if session is None:
         return 1
     stop = threading.Event()

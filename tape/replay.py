@@ -50,7 +50,7 @@ import fabric
 from kite import codec, keys
 
 from .format import BadRecording, Channel, Entry, Tail, read
-from .record import SWITCH_INTERVAL_S, key_expression, open_client, positive_number
+from .record import SWITCH_INTERVAL_S, key_expression, positive_number
 
 STORED = tuple(zenoh.KeyExpr(e) for e in keys.STORED)
 # s between putting the state (a burst: 100 kites' scene entries) and the clock's start, so the burst has
@@ -373,7 +373,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     print(f"kites replay: {path}: {seen.seconds:.1f} s, {seen.messages} messages"
           + ("" if seen.complete else f"; {seen.tail.describe()}"), flush=True)  # fmt: skip
-    session = open_client("replay", args)
+    session = fabric.open_client_or_say("kites replay", args.connect, args.zenoh_settings)
     if session is None:
         return 1
     with session:
