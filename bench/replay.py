@@ -88,16 +88,9 @@ def wait_done(proc: subprocess.Popen, what: str, timeout: float) -> None:
         raise RuntimeError(f"{what} exited with {status}")
 
 
-def by_key(path: Path) -> dict[tuple[str, str, str], list[tape.Entry]]:
-    out = defaultdict(list)
-    for e in tape.read(path):
-        out[(e.channel.key, e.channel.source, e.channel.kind)].append(e)
-    return out
-
-
 def compare(original: Path, replayed: Path) -> dict:
     """Per key: the replayed payloads against the recorded ones, and the arrival times' errors."""
-    a, b = by_key(original), by_key(replayed)
+    a, b = tape.by_key(original), tape.by_key(replayed)
     t0 = min(e.log_time for v in a.values() for e in v)  # the recording's first instant: its state, not timed
     identical = differing = missing = 0
     errors = []
@@ -170,33 +163,32 @@ class Counter:
             self.arrivals.append((time.time_ns(), len(payload) + len(key)))
         if key.endswith("/stream"):
             try:
-                head = codec.decode_batch_header(payload)
+                numbers = frame_numbers(payload)
             except codec.Rejected:
                 return
-            if head.seg == 0:
-                with self.lock:
-                    for kite, seq in zip(head.kites, head.seqs, strict=True):
-                        self.seqs[(head.worker, kite)].append(seq)
+            with self.lock:
+                for kite, seq in numbers:
+                    self.seqs[kite].append(seq)
 
 
-def recorded_seqs(path: Path) -> dict[tuple[str, str], list[int]]:
-    out = defaultdict(list)
-    for e in tape.read(path):
-        if e.channel.key.endswith("/stream") and e.channel.kind == "put":
-            head = codec.decode_batch_header(e.data)
-            if head.seg == 0:
-                for kite, seq in zip(head.kites, head.seqs, strict=True):
-                    out[(head.worker, kite)].append(seq)
-    return out
+def frame_numbers(batch: bytes) -> list[tuple[tuple[str, str], int]]:
+    """((worker, kite), seq) of each kite frame a stream batch carries (a segmented frame once: segment 0)."""
+    head = codec.decode_batch_header(batch)
+    return (
+        [((head.worker, kite), seq) for kite, seq in zip(head.kites, head.seqs, strict=True)] if head.seg == 0 else []
+    )
 
 
-def tape_span(path: Path) -> tuple[int, int]:
-    """The first and last arrival times (unix ns) in a recording."""
-    first = last = None
+def recorded(path: Path) -> tuple[dict[tuple[str, str], list[int]], int, int]:
+    """Each kite's frame numbers in a recording, and its first and last arrival times (unix ns): one pass."""
+    seqs, first, last = defaultdict(list), None, None
     for e in tape.read(path):
         first = e.log_time if first is None else first
         last = e.log_time
-    return first, last
+        if e.channel.key.endswith("/stream") and e.channel.kind == "put":
+            for kite, seq in frame_numbers(e.data):
+                seqs[kite].append(seq)
+    return seqs, first, last
 
 
 def keeps_up(plan: Plan, folder: Path, progress) -> dict:
@@ -221,7 +213,7 @@ def keeps_up(plan: Plan, folder: Path, progress) -> dict:
                 for s in subs:
                     s.undeclare()
     summary = json.loads(Path(str(path) + ".json").read_text())
-    got = recorded_seqs(path)
+    got, first, last = recorded(path)
     lost = expected = 0
     for k, plain in counter.seqs.items():
         mine = got.get(k, [])
@@ -232,7 +224,6 @@ def keeps_up(plan: Plan, folder: Path, progress) -> dict:
         expected += len(theirs)
         lost += len(theirs - set(mine))
     kites_missing = len(set(counter.seqs) - set(got))
-    first, last = tape_span(path)
     wire = sum(n for t, n in counter.arrivals if first <= t <= last)
     return {
         "kites": plan.long_kites, "minutes": plan.minutes, "frames_plain_in_window": expected,

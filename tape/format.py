@@ -29,7 +29,7 @@ import os
 import struct
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import zstandard
@@ -270,23 +270,9 @@ def _entry(record, channels: dict[int, Channel], tail: Tail, path: Path) -> Iter
         yield Entry(channel, record.log_time, record.publish_time, bytes(record.data))
 
 
-@dataclass
-class Totals:
-    """What a recording holds, counted while reading it."""
-
-    messages: int = 0
-    payload_bytes: int = 0
-    by_key: dict[str, int] = field(default_factory=dict)
-    first: int | None = None  # ns
-    last: int | None = None
-
-    def add(self, entry: Entry) -> None:
-        self.messages += 1
-        self.payload_bytes += len(entry.data)
-        self.by_key[entry.channel.key] = self.by_key.get(entry.channel.key, 0) + 1
-        self.first = entry.log_time if self.first is None else self.first
-        self.last = entry.log_time
-
-    @property
-    def seconds(self) -> float:
-        return 0.0 if self.first is None else (self.last - self.first) / 1e9
+def by_key(path: Path) -> dict[tuple[str, str, str], list[Entry]]:
+    """A recording's entries grouped by (key, source, kind), each group in arrival order."""
+    out: dict[tuple[str, str, str], list[Entry]] = {}
+    for e in read(path):
+        out.setdefault((e.channel.key, e.channel.source, e.channel.kind), []).append(e)
+    return out

@@ -107,10 +107,6 @@ class State:
         return State(set(self.tokens), dict(self.stored))
 
 
-def _enum(kind, name: str):
-    return getattr(kind, name)
-
-
 class Sender:
     """The replay's side of the session: a publisher per recorded channel, the tokens it holds, and
     the stored values it has put (to delete at the end)."""
@@ -127,8 +123,8 @@ class Sender:
         pub = self._publishers.get(at)
         if pub is None:
             pub = self._publishers[at] = self.session.declare_publisher(
-                ch.key, encoding=zenoh.Encoding(ch.encoding), priority=_enum(zenoh.Priority, ch.priority),
-                congestion_control=_enum(zenoh.CongestionControl, ch.congestion), express=ch.express,
+                ch.key, encoding=zenoh.Encoding(ch.encoding), priority=getattr(zenoh.Priority, ch.priority),
+                congestion_control=getattr(zenoh.CongestionControl, ch.congestion), express=ch.express,
             )  # fmt: skip
         return pub
 

@@ -14,7 +14,6 @@ import signal
 import subprocess
 import sys
 import time
-from collections import defaultdict
 from pathlib import Path
 
 import pytest
@@ -43,13 +42,6 @@ def run(*words: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
 def spawn(out: Path, *words: str) -> subprocess.Popen:
     with open(out, "wb") as stdout, open(out.with_suffix(".err"), "wb") as stderr:
         return subprocess.Popen(kites(*words), cwd=rig.ROOT, stdin=subprocess.DEVNULL, stdout=stdout, stderr=stderr)
-
-
-def by_key(path: Path) -> dict[tuple[str, str, str], list[tape.Entry]]:
-    out = defaultdict(list)
-    for e in tape.read(path):
-        out[(e.channel.key, e.channel.source, e.channel.kind)].append(e)
-    return out
 
 
 @pytest.fixture(scope="module")
@@ -130,7 +122,7 @@ def test_a_replay_sends_every_payload_byte_for_byte_in_order_then_cleans_up(reco
     path, _ = recording
     done, got, _ = replayed(path, "--wind", "--json", "/dev/stdout")
     assert done.returncode == 0, done.stderr
-    a, b = by_key(path), by_key(got)
+    a, b = tape.by_key(path), tape.by_key(got)
     for key, recorded in a.items():
         arrived = b.get(key, [])
         assert [e.data for e in arrived[: len(recorded)]] == [e.data for e in recorded], key
@@ -150,7 +142,7 @@ def test_without_wind_the_recorded_wind_stays_out_of_the_storage(recording, repl
     done, got, router = replayed(path)
     assert done.returncode == 0, done.stderr
     assert "1 winds not replayed (--wind replays them)" in done.stdout
-    assert keys.WIND not in {k for k, _, _ in by_key(got)}
+    assert keys.WIND not in {k for k, _, _ in tape.by_key(got)}
     with rig.client(router.endpoint) as session:
         assert keys.WIND not in rig.get_all(session, keys.WIND)
     done, _, router = replayed(path, "--wind")
