@@ -323,7 +323,9 @@ class StateOut:
         try:
             worker = keys.parse_stream(str(sample.key_expr))
             with self._lock:
-                decoder = self._decoders.setdefault(worker, codec.StreamDecoder())
+                decoder = self._decoders.get(worker)
+                if decoder is None:  # (setdefault would build one, and its zstd context, every batch)
+                    decoder = self._decoders[worker] = codec.StreamDecoder()
                 batch = decoder.decode(sample.payload.to_bytes(), worker)
         except keys.BadKey:
             return

@@ -30,6 +30,7 @@ import logging
 import math
 import ssl
 import subprocess
+import sys
 import threading
 from collections.abc import Callable
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -127,7 +128,7 @@ def top_edge(alpha: float, beta: float, gamma: float) -> np.ndarray:
 
 
 class BadOrientation(ValueError):
-    pass
+    """A page's message that does not say an orientation (and speed), with the field that is wrong."""
 
 
 def aim_of(body: dict) -> np.ndarray:
@@ -151,12 +152,7 @@ def _read(body: dict, fields) -> dict[str, float]:
 
 def wind_of(body: dict) -> tuple[float, float, float]:
     """The wind a page's message asks for: ``speed`` m/s along the top edge (BadOrientation naming the field)."""
-    values = {}
-    for name, lo, hi in (*ANGLES, ("speed", 0, SPEED_MAX)):
-        v = body.get(name)
-        if type(v) not in (int, float) or not math.isfinite(v) or not lo <= v <= hi:
-            raise BadOrientation(f"{name}: a number from {lo} to {hi}, got {str(v)[:20]!r}")
-        values[name] = float(v)
+    values = _read(body, (*ANGLES, ("speed", 0, SPEED_MAX)))
     d = top_edge(values["alpha"], values["beta"], values["gamma"])
     return tuple(float(c) for c in values["speed"] * d)
 
@@ -164,8 +160,6 @@ def wind_of(body: dict) -> tuple[float, float, float]:
 class _Server(ThreadingHTTPServer):
     def handle_error(self, request, client_address) -> None:
         """A connection that fails (a TLS handshake refused, a phone gone mid-request): one line, no traceback."""
-        import sys
-
         error = sys.exc_info()[1]
         log.info("the phone's wand: a connection from %s failed: %s", client_address[0], type(error).__name__)
 
