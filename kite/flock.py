@@ -24,6 +24,7 @@ from kite import kernels, model, native
 from kite.forces import accelerations
 from kite.integrators import integrator as integrator_named
 from kite.model import LANES
+from kite.planes import MAX_PLANES, Plane
 from kite.spec import KiteSpec
 from kite.stability import auto_dt
 from kite.topology import build_topology
@@ -86,6 +87,7 @@ class Flock:
         wind=(0.0, 0.0, 0.0),
         guard: bool = True,
         use_native: bool = True,
+        planes: tuple[Plane, ...] = (),
     ):
         self.method = integrator_named(integrator)  # raises ValueError naming the allowed ones
         self.spec = spec
@@ -98,6 +100,9 @@ class Flock:
         if not (math.isfinite(self.dt) and self.dt > 0):
             raise ValueError(f"dt: must be 'auto' or a number of seconds > 0, got {dt!r}")
         self.guard = guard
+        if len(planes) > MAX_PLANES:
+            raise ValueError(f"planes: at most {MAX_PLANES}, got {len(planes)}")
+        self.planes = tuple(planes)  # kite/planes.py: the points rest on them after every step
         self.time = 0.0
         self._wind = np.zeros(3)
         self._params: dict[float, np.ndarray] = {}
@@ -198,7 +203,7 @@ class Flock:
         """The kernels' params for a call at step ``dt`` (model.pack_params), kept per dt."""
         p = self._params.get(dt)
         if p is None:
-            call = model.Call(dt=dt, wind=tuple(self._wind), cg_tol=CG_TOL[self.dtype])
+            call = model.Call(dt=dt, wind=tuple(self._wind), cg_tol=CG_TOL[self.dtype], planes=self.planes)
             p = self._params[dt] = model.pack_params(self.spec, call, self.dtype)
         return p
 

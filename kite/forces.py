@@ -23,7 +23,9 @@ in three forms, which ``integrators.implicit_operator`` applies:
 
     j_point: (N,)     a multiple of the identity per point (the mass, and drag's h mu_d)
     j_spring: (2, S)  per spring, c_iso I + c_dir u u^T, on u: (3, S) its unit direction
-    j_tri: (3, T)     per triangle, w w^T on the sum of its corners (h and 1/9 folded in)
+    j_tri: (6, T)     per triangle, c_iso I + c_dir n_hat n_hat^T on the sum of its corners'
+                      velocities, into each corner: rows 0-2 n_hat, 3 c_iso, 4 c_dir (h and
+                      1/9 folded in), 5 |n| (twice the area), written by ``triangle_normals``
 
 A new force's Jacobian adds into one of them; one of another shape needs its own term there.
 """
@@ -33,7 +35,20 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from kite.model import P_DAMPED, P_G, P_MU_D, P_MU_W, P_ONE, P_THIRD, P_WIND, P_WIND_K
+from kite.model import (
+    P_DAMPED,
+    P_DRAG_WIND,
+    P_G,
+    P_MU_D,
+    P_MU_T,
+    P_MU_W,
+    P_ONE,
+    P_RELATIVE,
+    P_SKIN_K,
+    P_THIRD,
+    P_WIND,
+    P_WIND_K,
+)
 
 # The kernels' compile options: fast math without reassociation. The elementwise loops
 # vectorize without it, and it would fold away the compensated position sums
@@ -91,6 +106,18 @@ def drag_jacobian(h, g, p, j_point):
     hm = h * p[P_MU_D]
     for i in range(j_point.shape[0]):
         j_point[i] += hm
+
+
+# -- drag by the air: + mu_d w on every point, so that the drag is -mu_d (v - w) ---------------
+
+
+@njit(**FAST)
+def drag_wind(a, g, p):
+    """The relative air's part of the drag: constant, so it has no Jacobian (drag's is the same)."""
+    for d in range(3):
+        ad, push = a[d], p[P_DRAG_WIND + d]
+        for i in range(ad.shape[0]):
+            ad[i] += push
 
 
 # -- spring: k (|d| - rest) d / |d| on its first end, d = x_j - x_i -------------------------------
@@ -180,13 +207,24 @@ def spring_damping_jacobian(h, g, p, j_spring):
         j_spring[1, s] += h * c[s]
 
 
-# -- wind: mu_w area (n_hat . (w - v)) n_hat on each triangle, a third to each corner ----------
+# -- the air on each triangle, a third to each corner: wind (the pressure) and skin friction ------
+#
+#   wind:           mu_w area (n_hat . r) n_hat
+#   skin friction:  mu_t area (I - n_hat n_hat^T) r      (the relative air's; mu_t = 0 in the paper's)
+#
+# with r = w - v, the air speed at the triangle (v the corners' mean velocity). One loop runs
+# both, as the fast tier's ``triangle_forces`` does: they read the same normal and air speed, and
+# a second pass over the triangles cost a quarter of a kite's step.
 
 
 @njit(**FAST)
 def wind(x, v, f, g, p):
+    """Writes each triangle's share per corner into f, on the raw normal n (twice the area):
+    (wk - sk) (n . r) / |n| n + sk |n| r, wk = mu_w / 6, sk = mu_t / 6; a degenerate triangle
+    feels no air."""
     tr = g.tri_runs
-    wk, third = p[P_WIND_K], p[P_THIRD]
+    wk, sk, third = p[P_WIND_K], p[P_SKIN_K], p[P_THIRD]
+    normal_k = wk - sk
     wx, wy, wz = p[P_WIND], p[P_WIND + 1], p[P_WIND + 2]
     for r in range(tr.shape[0]):
         k0, ia, ib, ic, ln = tr[r, 0], tr[r, 1], tr[r, 2], tr[r, 3], tr[r, 4]
@@ -207,20 +245,18 @@ def wind(x, v, f, g, p):
             rx = wx - (va0[q] + vb0[q] + vc0[q]) * third
             ry = wy - (va1[q] + vb1[q] + vc1[q]) * third
             rz = wz - (va2[q] + vb2[q] + vc2[q]) * third
-            # area = nn / 2 and n_hat = n / nn; a degenerate triangle feels no wind
-            s_w = wk * (nx * rx + ny * ry + nz * rz) / nn if nn > 0 else nn
-            o0[q] = s_w * nx
-            o1[q] = s_w * ny
-            o2[q] = s_w * nz
+            s_w = normal_k * (nx * rx + ny * ry + nz * rz) / nn if nn > 0 else nn
+            s_t = sk * nn  # 0 in the paper's air: a branch here kept LLVM from vectorizing (5.8 us a step against 4.7)
+            o0[q] = s_w * nx + s_t * rx
+            o1[q] = s_w * ny + s_t * ry
+            o2[q] = s_w * nz + s_t * rz
 
 
 @njit(**FAST)
-def wind_jacobian(x, h, g, p, j_tri):
-    """-h dF/dv on a triangle's corners: h mu_w A / 9 n_hat n_hat^T from each corner's velocity
-    to each corner's force, as w w^T with w = sqrt(h mu_w A / 9) n_hat (A = |n| / 2). The
-    wind's derivative by position (the normal turning) is left out, as in Baraff and Witkin."""
+def triangle_normals(x, g, p, j_tri):
+    """j_tri's rows 0-2 (n_hat) and 5 (|n|, twice the area) at x, its coefficients (3, 4) zeroed:
+    what the triangles' Jacobians share. A degenerate triangle gets a zero normal."""
     tris = g.tris
-    mu_w = p[P_MU_W]
     for t in range(tris.shape[0]):
         ia, ib, ic = tris[t, 0], tris[t, 1], tris[t, 2]
         nx, ny, nz = cross(
@@ -228,11 +264,30 @@ def wind_jacobian(x, h, g, p, j_tri):
             x[0, ic] - x[0, ia], x[1, ic] - x[1, ia], x[2, ic] - x[2, ia],
         )  # fmt: skip
         nn = np.sqrt(nx * nx + ny * ny + nz * nz)
-        if nn == 0:
-            j_tri[0, t], j_tri[1, t], j_tri[2, t] = 0, 0, 0
-            continue
-        scale = np.sqrt(h * mu_w * nn / 18) / nn
-        j_tri[0, t], j_tri[1, t], j_tri[2, t] = nx * scale, ny * scale, nz * scale
+        inv = 1 / nn if nn > 0 else nn
+        j_tri[0, t], j_tri[1, t], j_tri[2, t] = nx * inv, ny * inv, nz * inv
+        j_tri[3, t], j_tri[4, t], j_tri[5, t] = 0, 0, nn
+
+
+@njit(**FAST)
+def wind_jacobian(h, g, p, j_tri):
+    """-h dF/dv on a triangle's corners: h mu_w A / 9 n_hat n_hat^T from each corner's velocity
+    to each corner's force (A = |n| / 2), into c_dir. The wind's derivative by position (the
+    normal turning) is left out, as in Baraff and Witkin."""
+    c = h * p[P_MU_W] / 18
+    for t in range(j_tri.shape[1]):
+        j_tri[4, t] += c * j_tri[5, t]
+
+
+@njit(**FAST)
+def skin_friction_jacobian(h, g, p, j_tri):
+    """-h dF/dv = h mu_t A / 9 (I - n_hat n_hat^T) between every two corners: into c_iso, and
+    out of c_dir (so c_iso + c_dir, the normal's, stays the pressure's alone, >= 0)."""
+    c = h * p[P_MU_T] / 18
+    for t in range(j_tri.shape[1]):
+        e = c * j_tri[5, t]
+        j_tri[3, t] += e
+        j_tri[4, t] -= e
 
 
 # -- the sums ------------------------------------------------------------------------------------
@@ -274,11 +329,13 @@ def accelerations(x, v, a, f, g, p):
     """a = F(x, v) / m for one kite: every force the scene uses."""
     gravity(a, g, p)
     drag(v, a, g, p)
+    if p[P_RELATIVE] != 0:
+        drag_wind(a, g, p)
     spring(x, f, g, p)
     if p[P_DAMPED] != 0:
         spring_damping(x, v, f, g, p)
     scatter_springs(a, f, g, p)
-    if p[P_WIND_K] != 0:
+    if p[P_WIND_K] != 0 or p[P_SKIN_K] != 0:
         wind(x, v, f, g, p)
         scatter_triangles(a, f, g, p)
     inv_mass = g.inv_mass
@@ -299,7 +356,11 @@ def jacobians(x, v, h, g, p, j_point, j_spring, u, j_tri, b):
     spring_jacobian(x, v, h, g, p, j_spring, u, b)
     if p[P_DAMPED] != 0:
         spring_damping_jacobian(h, g, p, j_spring)
-    if p[P_WIND_K] != 0:
-        wind_jacobian(x, h, g, p, j_tri)
+    if p[P_WIND_K] != 0 or p[P_SKIN_K] != 0:
+        triangle_normals(x, g, p, j_tri)
+        if p[P_WIND_K] != 0:
+            wind_jacobian(h, g, p, j_tri)
+        if p[P_SKIN_K] != 0:
+            skin_friction_jacobian(h, g, p, j_tri)
     else:
         j_tri[:] = 0

@@ -16,10 +16,23 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
 from numba import njit
 
 from kite.forces import FAST, accelerations, jacobians, spring_vector
-from kite.model import P_CG_TOL, P_H, P_HALF_H, P_HALF_H2, P_ONE, P_SIXTH_H, P_TWO
+from kite.model import (
+    P_CG_TOL,
+    P_FRICTION,
+    P_H,
+    P_HALF_H,
+    P_HALF_H2,
+    P_N_PLANES,
+    P_ONE,
+    P_PLANES,
+    P_SIXTH_H,
+    P_TINY,
+    P_TWO,
+)
 
 WORKSPACE = 10  # (3, N) scratch planes per kite
 
@@ -53,6 +66,60 @@ def _axpy(out, x, h, y):
         od, xd, yd = out[d], x[d], y[d]
         for i in range(xd.shape[0]):
             od[i] = xd[i] + h * yd[i]
+
+
+# -- the planes: a projection after each step (kite/planes.py) ---------------------------------
+
+
+@njit(**FAST)
+def project(x0, x1, x2, u0, u1, u2, p):
+    """One point at x onto every plane it is below, and its velocity u with it: the part of u
+    into the plane removed (the impulse j), the tangential part cut by friction j mu, to zero
+    when that is more, and the move the step made with the part cut, h cut u_t, taken back (so
+    that a point friction holds does not creep). Returns the new x and u, and whether a plane
+    was touched. The fast tier's twin is ``project`` in kite/native/forces.h, the same
+    operations on W lanes."""
+    touched = False
+    one, tiny, h = p[P_ONE], p[P_TINY], p[P_H]
+    for q in range(int(p[P_N_PLANES])):
+        o = P_PLANES + 4 * q
+        nx, ny, nz = p[o], p[o + 1], p[o + 2]
+        depth = p[o + 3] - (nx * x0 + ny * x1 + nz * x2)
+        if depth > 0:
+            touched = True
+            x0 += depth * nx
+            x1 += depth * ny
+            x2 += depth * nz
+            un = nx * u0 + ny * u1 + nz * u2
+            j = -un if un < 0 else 0 * un
+            u0 += j * nx
+            u1 += j * ny
+            u2 += j * nz
+            un += j
+            t0, t1, t2 = u0 - un * nx, u1 - un * ny, u2 - un * nz
+            tl = np.sqrt(t0 * t0 + t1 * t1 + t2 * t2)
+            cut = min(one, p[P_FRICTION + q] * j / max(tl, tiny))
+            u0 -= cut * t0
+            u1 -= cut * t1
+            u2 -= cut * t2
+            # the step moved the point by h u: take back what friction took from u
+            hc = h * cut
+            x0 -= hc * t0
+            x1 -= hc * t1
+            x2 -= hc * t2
+    return x0, x1, x2, u0, u1, u2, touched
+
+
+@njit(**FAST)
+def project_planes(x, v, g, p):
+    """Every free point of a kite (x, v: (3, N)) onto the planes, after a step that carries v."""
+    inv_mass = g.inv_mass
+    for i in range(x.shape[1]):
+        if inv_mass[i] == 0:
+            continue  # a pinned point moves as its anchor does
+        x0, x1, x2, u0, u1, u2, touched = project(x[0, i], x[1, i], x[2, i], v[0, i], v[1, i], v[2, i], p)
+        if touched:
+            x[0, i], x[1, i], x[2, i], v[0, i], v[1, i], v[2, i] = x0, x1, x2, u0, u1, u2
 
 
 @njit(**FAST)
@@ -103,12 +170,34 @@ def step_verlet(x, xl, v, ws, f, g, p):
         for i in range(vd.shape[0]):
             vpd[i] = vd[i] + h * ad[i]
             _move(x, xl, d, i, h * vd[i] + hh2 * ad[i])
+    if p[P_N_PLANES] != 0:
+        _project_verlet(x, v, a, vp, g, p)
     accelerations(x, vp, a_new, f, g, p)
     for d in range(3):
         vd, ad, and_ = v[d], a[d], a_new[d]
         for i in range(vd.shape[0]):
             vd[i] += hh * (ad[i] + and_[i])
             ad[i] = and_[i]
+
+
+@njit(**FAST)
+def _project_verlet(x, v, a, vp, g, p):
+    """The planes in velocity Verlet, on the half-kicked velocity u = v + h/2 a that moved the
+    points (x' = x + h u), which is the velocity the fast tier carries: a touched point's v and
+    predicted velocity vp are written back from the projected u (v = u - h/2 a, vp = u + h/2 a),
+    so the closing half kick gives it u + h/2 a'."""
+    inv_mass = g.inv_mass
+    hh = p[P_HALF_H]
+    for i in range(x.shape[1]):
+        if inv_mass[i] == 0:
+            continue
+        x0, x1, x2, u0, u1, u2, touched = project(
+            x[0, i], x[1, i], x[2, i], v[0, i] + hh * a[0, i], v[1, i] + hh * a[1, i], v[2, i] + hh * a[2, i], p
+        )
+        if touched:
+            x[0, i], x[1, i], x[2, i] = x0, x1, x2
+            v[0, i], v[1, i], v[2, i] = u0 - hh * a[0, i], u1 - hh * a[1, i], u2 - hh * a[2, i]
+            vp[0, i], vp[1, i], vp[2, i] = u0 + hh * a[0, i], u1 + hh * a[1, i], u2 + hh * a[2, i]
 
 
 @njit(**FAST)
@@ -169,16 +258,21 @@ def implicit_operator(q, out, g, j_point, j_spring, u, j_tri):
         out[2, j] += ez
     for t in range(tris.shape[0]):
         ia, ib, ic = tris[t, 0], tris[t, 1], tris[t, 2]
-        sw = (
-            j_tri[0, t] * (q[0, ia] + q[0, ib] + q[0, ic])
-            + j_tri[1, t] * (q[1, ia] + q[1, ib] + q[1, ic])
-            + j_tri[2, t] * (q[2, ia] + q[2, ib] + q[2, ic])
-        )
-        for d in range(3):
-            e = sw * j_tri[d, t]
-            out[d, ia] += e
-            out[d, ib] += e
-            out[d, ic] += e
+        s0 = q[0, ia] + q[0, ib] + q[0, ic]
+        s1 = q[1, ia] + q[1, ib] + q[1, ic]
+        s2 = q[2, ia] + q[2, ib] + q[2, ic]
+        c_iso = j_tri[3, t]
+        sw = j_tri[4, t] * (j_tri[0, t] * s0 + j_tri[1, t] * s1 + j_tri[2, t] * s2)
+        e0, e1, e2 = c_iso * s0 + sw * j_tri[0, t], c_iso * s1 + sw * j_tri[1, t], c_iso * s2 + sw * j_tri[2, t]
+        out[0, ia] += e0
+        out[0, ib] += e0
+        out[0, ic] += e0
+        out[1, ia] += e1
+        out[1, ib] += e1
+        out[1, ic] += e1
+        out[2, ia] += e2
+        out[2, ib] += e2
+        out[2, ic] += e2
     for k in range(pinned.shape[0]):
         for d in range(3):
             out[d, pinned[k]] = 0
@@ -198,7 +292,7 @@ def _jacobi_diagonal(g, j_point, j_spring, u, j_tri, diag):
             diag[d, sj[s]] += w
     for t in range(tris.shape[0]):
         for d in range(3):
-            w = j_tri[d, t] * j_tri[d, t]
+            w = j_tri[3, t] + j_tri[4, t] * j_tri[d, t] * j_tri[d, t]
             diag[d, tris[t, 0]] += w
             diag[d, tris[t, 1]] += w
             diag[d, tris[t, 2]] += w
@@ -218,7 +312,7 @@ def step_implicit_euler(x, xl, v, ws, f, g, p, jac, max_iter):
     """Backward Euler, one Newton step, solved by Jacobi-preconditioned CG (Baraff and Witkin 1998).
 
     (M - h dF/dv - h^2 dF/dx) dv = h (F0 + h dF/dx v0);  v' = v0 + dv;  x' = x0 + h v'.
-    ``jac`` (3, 3, max(N, S, T)) holds the Jacobian's three forms and the springs'
+    ``jac`` (3, 6, max(N, S, T)) holds the Jacobian's three forms and the springs'
     directions; ws[5] carries dv from the previous step as CG's first guess. Returns the CG
     iterations.
     """
@@ -227,7 +321,7 @@ def step_implicit_euler(x, xl, v, ws, f, g, p, jac, max_iter):
     h, one = p[P_H], p[P_ONE]
     n = x.shape[1]
     ns, nt = g.si.shape[0], g.tris.shape[0]
-    j_point, j_spring, u, j_tri = jac[0, 0, :n], jac[0, 1:, :ns], jac[1, :, :ns], jac[2, :, :nt]
+    j_point, j_spring, u, j_tri = jac[0, 0, :n], jac[0, 1:3, :ns], jac[1, :3, :ns], jac[2, :, :nt]
     accelerations(x, v, f0, f, g, p)
     for dd in range(3):
         for i in range(n):

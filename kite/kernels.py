@@ -32,6 +32,7 @@ from kite.integrators import (
     SYMPLECTIC_EULER,
     VERLET,
     WORKSPACE,
+    project_planes,
     step_euler,
     step_implicit_euler,
     step_midpoint,
@@ -39,7 +40,7 @@ from kite.integrators import (
     step_symplectic_euler,
     step_verlet,
 )
-from kite.model import LANES, P_H, P_SPEED, P_STRETCH
+from kite.model import LANES, P_H, P_N_PLANES, P_SPEED, P_STRETCH
 
 
 @njit(cache=True, nogil=True)
@@ -72,15 +73,22 @@ def _steps(method, x, xl, v, n_steps, g, p, max_iter, cg):
     nst = max(g.si.shape[0], g.tris.shape[0])
     ws = np.zeros((WORKSPACE, 3, n), x.dtype)
     f = np.zeros((3, nst), x.dtype)
+    planes = p[P_N_PLANES] != 0  # velocity Verlet projects inside its step, the others after it
     if method == EULER:
         for _ in range(n_steps):
             step_euler(x, xl, v, ws, f, g, p)
+            if planes:
+                project_planes(x, v, g, p)
     elif method == SYMPLECTIC_EULER:
         for _ in range(n_steps):
             step_symplectic_euler(x, xl, v, ws, f, g, p)
+            if planes:
+                project_planes(x, v, g, p)
     elif method == MIDPOINT:
         for _ in range(n_steps):
             step_midpoint(x, xl, v, ws, f, g, p)
+            if planes:
+                project_planes(x, v, g, p)
     elif method == VERLET:
         accelerations(x, v, ws[0], f, g, p)  # the acceleration velocity Verlet carries
         for _ in range(n_steps):
@@ -88,13 +96,17 @@ def _steps(method, x, xl, v, n_steps, g, p, max_iter, cg):
     elif method == RK4:
         for _ in range(n_steps):
             step_rk4(x, xl, v, ws, f, g, p)
+            if planes:
+                project_planes(x, v, g, p)
     else:
-        jac = np.zeros((3, 3, max(n, nst)), x.dtype)
+        jac = np.zeros((3, 6, max(n, nst)), x.dtype)
         for _ in range(n_steps):
             iters = step_implicit_euler(x, xl, v, ws, f, g, p, jac, max_iter)
             cg[0] += iters
             if iters >= max_iter:
                 cg[1] += 1
+            if planes:
+                project_planes(x, v, g, p)
 
 
 @njit(**FAST)

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from kite.planes import MAX_PLANES, Plane
 from kite.spec import KiteSpec
 from kite.topology import Topology
 
@@ -34,11 +35,24 @@ LANES = 64  # kites per block in the fast tier: 64 float32 lanes keep a block (1
 
 @dataclass(frozen=True)
 class Call:
-    """What a call of the kernels is given beyond the spec: its step and the wind."""
+    """What a call of the kernels is given beyond the spec: its step, the wind and the planes."""
 
     dt: float  # s
     wind: tuple[float, float, float]  # m/s
     cg_tol: float  # implicit_euler: the relative residual at which CG stops
+    planes: tuple[Plane, ...] = ()  # at most MAX_PLANES
+
+
+def _planes(spec: KiteSpec, call: Call) -> list[float]:
+    """(4 MAX_PLANES,) each plane's normal and offset, zeros past the last."""
+    out = [0.0] * (4 * MAX_PLANES)
+    for q, plane in enumerate(call.planes):
+        out[4 * q : 4 * q + 4] = [*plane.normal, plane.offset]
+    return out
+
+
+def _friction(spec: KiteSpec, call: Call) -> list[float]:
+    return [plane.friction for plane in call.planes] + [0.0] * (MAX_PLANES - len(call.planes))
 
 
 @dataclass(frozen=True)
@@ -58,6 +72,16 @@ PARAMS: tuple[Param, ...] = (
     Param("mu_w", "N s/m^3", lambda s, c: s.wind_coefficient, "the wind's pressure coefficient"),
     Param("wind_k", "N s/m^3", lambda s, c: s.wind_coefficient / 6, "mu_w / 6: per corner, on a raw (2 x area) normal"),
     Param("mu_d", "N s/m", lambda s, c: s.mu_drag, "viscous drag per point"),
+    Param("relative", "", lambda s, c: float(s.relative_air), "1 if the drag acts on the velocity relative to the air"),
+    Param(
+        "drag_wind",
+        "N",
+        lambda s, c: tuple(s.mu_drag * w for w in c.wind) if s.relative_air else (0.0,) * 3,
+        "mu_d w: the relative drag's push by the air, 0 in the paper's air",
+        3,
+    ),
+    Param("mu_t", "N s/m^3", lambda s, c: s.mu_skin, "skin friction, 0 in the paper's air"),
+    Param("skin_k", "N s/m^3", lambda s, c: s.mu_skin / 6, "mu_t / 6: per corner, on a raw (2 x area) normal"),
     Param("g", "m/s^2", lambda s, c: (0.0, 0.0, -s.gravity), "gravity", 3),
     Param("wind", "m/s", lambda s, c: c.wind, "the wind's velocity", 3),
     Param("damped", "", lambda s, c: float(s.spring_damping > 0), "1 if the springs have damping"),
@@ -65,6 +89,16 @@ PARAMS: tuple[Param, ...] = (
     Param("third", "", lambda s, c: 1.0 / 3.0, "1/3 in the batch's dtype"),
     Param("two", "", lambda s, c: 2.0, "2 in the batch's dtype"),
     Param("cg_tol", "", lambda s, c: c.cg_tol, "implicit_euler: CG's relative residual"),
+    Param("n_planes", "", lambda s, c: float(len(c.planes)), "how many planes the points rest on"),
+    Param(
+        "planes",
+        "m",
+        _planes,
+        "each plane's unit normal and offset (n . x = offset), MAX_PLANES of them",
+        4 * MAX_PLANES,
+    ),
+    Param("friction", "", _friction, "each plane's Coulomb coefficient", MAX_PLANES),
+    Param("tiny", "m/s", lambda s, c: 1e-30, "a speed below any that matters: keeps a division by zero out"),
     Param("stretch", "", lambda s, c: s.blowup_stretch, "a spring longer than this many rest lengths is a blow-up"),
     Param("speed", "m/s", lambda s, c: s.blowup_speed, "a point faster than this is a blow-up"),
 )
@@ -90,6 +124,10 @@ P_HALF_H2 = PARAM_OFFSET["half_h2"]
 P_MU_W = PARAM_OFFSET["mu_w"]
 P_WIND_K = PARAM_OFFSET["wind_k"]
 P_MU_D = PARAM_OFFSET["mu_d"]
+P_RELATIVE = PARAM_OFFSET["relative"]
+P_DRAG_WIND = PARAM_OFFSET["drag_wind"]
+P_MU_T = PARAM_OFFSET["mu_t"]
+P_SKIN_K = PARAM_OFFSET["skin_k"]
 P_G = PARAM_OFFSET["g"]
 P_WIND = PARAM_OFFSET["wind"]
 P_DAMPED = PARAM_OFFSET["damped"]
@@ -97,6 +135,10 @@ P_ONE = PARAM_OFFSET["one"]
 P_THIRD = PARAM_OFFSET["third"]
 P_TWO = PARAM_OFFSET["two"]
 P_CG_TOL = PARAM_OFFSET["cg_tol"]
+P_N_PLANES = PARAM_OFFSET["n_planes"]
+P_PLANES = PARAM_OFFSET["planes"]
+P_FRICTION = PARAM_OFFSET["friction"]
+P_TINY = PARAM_OFFSET["tiny"]
 P_STRETCH = PARAM_OFFSET["stretch"]
 P_SPEED = PARAM_OFFSET["speed"]
 
@@ -237,30 +279,51 @@ def block_geometry(spec: KiteSpec, topo: Topology, dtype) -> BlockGeometry:
 @dataclass(frozen=True)
 class Force:
     """One force: the loop it runs in (``per``), the params and geometry fields it reads,
-    whether a spec uses it (a force a scene does not use is not evaluated), and what one
-    evaluation costs per item in each tier: (flops, words loaded or stored), per lane in
-    the fast tier, counted from the loops as they execute (an FMA two flops, a square root
-    or a division one). Keep the costs in step with kite/forces.py and kite/native/forces.h."""
+    whether a scene uses it (``used(spec, call)``; a force a scene does not use is not
+    evaluated), and what one evaluation costs per item in each tier: (flops, words loaded or
+    stored), per lane in the fast tier, counted from the loops as they execute (an FMA two
+    flops, a square root or a division one), ``repeat(call)`` times an item. Keep the costs in
+    step with kite/forces.py and kite/native/forces.h.
+
+    The planes are a row too, though not a force: the projection after each step
+    (kite/planes.py), per point and plane, in both tiers."""
 
     name: str
     per: str
     params: tuple[str, ...]
     fields: tuple[str, ...]
-    used: Callable[[KiteSpec], bool]
+    used: Callable[[KiteSpec, Call], bool]
     cost: dict[str, tuple[int, int]]
+    repeat: Callable[[Call], int] = lambda c: 1
 
 
 FORCES: tuple[Force, ...] = (
-    Force("gravity", "point", ("g",), ("mass",), lambda s: True, {"reference": (3, 4), "fast": (3, 0)}),
-    Force("drag", "point", ("mu_d",), (), lambda s: True, {"reference": (6, 3), "fast": (6, 3)}),
-    Force("spring", "spring", ("one",), ("k", "rest"), lambda s: True, {"reference": (27, 29), "fast": (19, 9)}),
+    Force("gravity", "point", ("g",), ("mass",), lambda s, c: True, {"reference": (3, 4), "fast": (3, 0)}),
+    Force("drag", "point", ("mu_d",), (), lambda s, c: True, {"reference": (6, 3), "fast": (6, 3)}),
+    # mu_d w: a constant per point, folded into the fast tier's broadcast of m g (a scalar add a point)
     Force(
-        "spring_damping", "spring", ("damped",), ("c",), lambda s: s.spring_damping > 0,
+        "drag_wind", "point", ("relative", "drag_wind"), (), lambda s, c: s.relative_air,
+        {"reference": (3, 6), "fast": (0, 0)},
+    ),
+    Force("spring", "spring", ("one",), ("k", "rest"), lambda s, c: True, {"reference": (27, 29), "fast": (19, 9)}),
+    Force(
+        "spring_damping", "spring", ("damped",), ("c",), lambda s, c: s.spring_damping > 0,
         {"reference": (19, 19), "fast": (11, 3)},
     ),
+    # wind and skin friction run in one loop over the triangles (kite/forces.py's ``wind``): the
+    # reference tier's adds the skin friction's 7 flops always (a branch cost more than it saved),
+    # the fast tier's only in its sweep with skin friction
     Force(
-        "wind", "triangle", ("wind_k", "wind", "third"), (), lambda s: s.wind_coefficient > 0,
-        {"reference": (61, 48), "fast": (51, 30)},
+        "wind", "triangle", ("wind_k", "skin_k", "wind", "third"), (), lambda s, c: s.wind_coefficient > 0,
+        {"reference": (68, 48), "fast": (51, 30)},
+    ),
+    Force(
+        "skin_friction", "triangle", ("skin_k", "mu_t", "wind", "third"), (), lambda s, c: s.mu_skin > 0,
+        {"reference": (0, 0), "fast": (7, 0)},
+    ),
+    Force(
+        "planes", "point", ("n_planes", "planes", "friction", "tiny"), ("inv_mass",), lambda s, c: len(c.planes) > 0,
+        {"reference": (48, 12), "fast": (46, 0)}, lambda c: len(c.planes),
     ),
 )  # fmt: skip
 
@@ -278,20 +341,24 @@ for _force in FORCES:  # the table names only what it declares
     assert _force.per in ("point", "spring", "triangle") and set(_force.cost) == {"reference", "fast"}, _force.name
 
 
-def step_cost(spec: KiteSpec, topo: Topology, tier: str, itemsize: int = 4, fast_rsqrt: bool = True) -> tuple[int, int]:
+def step_cost(
+    spec: KiteSpec, topo: Topology, tier: str, itemsize: int = 4, fast_rsqrt: bool = True, planes: int = 0
+) -> tuple[int, int]:
     """(flops, bytes) of one verlet step of one kite of ``spec`` in ``tier`` ("reference" or
-    "fast"): the forces the spec uses and the update, as their loops execute them. Bytes are
-    the loads and stores the loops issue (``itemsize`` each), what the core moves to and from
-    L1/L2; the fast tier's copies into and out of a block, once a call, are not counted."""
+    "fast") among ``planes`` planes: the forces the spec uses and the update, as their loops
+    execute them. Bytes are the loads and stores the loops issue (``itemsize`` each), what the
+    core moves to and from L1/L2; the fast tier's copies into and out of a block, once a call,
+    are not counted."""
+    call = Call(dt=0.0, wind=(0.0, 0.0, 0.0), cg_tol=0.0, planes=(Plane((0.0, 0.0, 1.0), 0.0),) * planes)
     count = {"point": topo.n_points, "spring": len(topo.springs), "triangle": len(topo.triangles)}
     flops, words = (n * topo.n_points for n in VERLET_UPDATE_COST[tier])
     for force in FORCES:
-        if force.used(spec):
+        if force.used(spec, call):
             f, w = force.cost[tier]
             if tier == "fast" and force.name in ("spring", "wind"):
                 f += FAST_RSQRT_FLOPS[fast_rsqrt]
-            flops += f * count[force.per]
-            words += w * count[force.per]
+            flops += f * count[force.per] * force.repeat(call)
+            words += w * count[force.per] * force.repeat(call)
     return flops, words * itemsize
 
 

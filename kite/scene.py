@@ -17,6 +17,11 @@ A scene file has four tables; only ``[[kites]]`` is required::
     preset = "default"        # a name from kite.spec.PRESETS; default "default"
     k_bend = 500.0            # any KiteSpec field (kite.spec.SPEC_FIELDS)
 
+    [[planes]]                # default: none; at most 6 (kite.planes.MAX_PLANES)
+    point = [0.0, 0.0, 0.0]   # required: a point of the plane, m, 3 finite numbers
+    normal = [0.0, 0.0, 1.0]  # required: towards the open side, any length but zero (it is normalised)
+    friction = 0.5            # Coulomb's coefficient, 0 <= friction <= 10; default 0.5
+
     [[kites]]                 # one table per kite: at least 1, at most 10000
     name = "chicago-1"        # required, unique, [A-Za-z0-9_-]{1,64} (it becomes part of a network key)
     site = "Chicago"          # free text; default ""
@@ -26,8 +31,14 @@ A scene file has four tables; only ``[[kites]]`` is required::
 
 A kite's spec is its preset (its own ``preset``, else ``[kite]``'s, else "default"), then the
 fields of ``[kite]``, then its own fields. ``[kite]`` must be a valid spec on its own. ``pinned``
-is one of kite.spec.PIN_LAYOUTS or a list of ``[row, col]`` pairs; ``point_mass`` and ``drag``
-are left out for their defaults (TOML has no null).
+is one of kite.spec.PIN_LAYOUTS or a list of ``[row, col]`` pairs; ``point_mass``, ``drag`` and
+``skin_friction`` are left out for their defaults (TOML has no null). ``air`` is one of
+kite.spec.AIR_MODELS: "relative" (the default: every air force acts on the velocity relative to
+the air) or "paper" (the 2002 paper's model, the ``paper`` preset's).
+
+Planes (kite/planes.py) are the room's: every kite rests on them and slides along them, and each
+kite must be released (flat, at rest, from its head along its heading) on the open side of every
+plane.
 
 Every error is a SceneError whose one-line message is ``<file>: <key>: <reason>``: the key is a
 dotted path (``wind.velocity``, ``kites[2].k_bend``; kites count from 0) and the reason says what
@@ -49,10 +60,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from kite.flock import Flock
+from kite.flock import Flock, heading_rotation
 from kite.integrators import INTEGRATORS
 from kite.keys import NAME_PATTERN
+from kite.planes import DEFAULT_FRICTION, FRICTION_MAX, MAX_PLANES, Plane
 from kite.spec import PIN_LAYOUTS, SPEC_FIELDS, WIND_MAX, KiteSpec, SpecError, preset
+from kite.topology import build_topology
 
 DT_MIN, DT_MAX = 1e-6, 0.05  # s
 FPS_MIN, FPS_MAX = 1, 240  # frames/s
@@ -60,7 +73,8 @@ MAX_KITES = 10_000
 DTYPES = ("float32", "float64")
 WHOLE_FILE = "-"  # the key of an error about the file as a whole, which its message leaves out
 
-TOP_KEYS = ("scene", "wind", "kite", "kites")
+TOP_KEYS = ("scene", "wind", "kite", "planes", "kites")
+PLANE_KEYS = ("point", "normal", "friction")
 SCENE_KEYS = ("name", "integrator", "dt", "dtype", "fps")
 WIND_KEYS = ("velocity", "direction", "speed")
 OVERRIDE_KEYS = ("preset", *SPEC_FIELDS)
@@ -102,6 +116,7 @@ class Scene:
     fps: float  # display frames/s
     kites: tuple[SceneKite, ...]
     source: str  # the file it came from, or "<string>"
+    planes: tuple[Plane, ...] = ()  # what the kites rest on (kite/planes.py)
 
 
 class _Invalid(Exception):
@@ -177,8 +192,10 @@ def _scene(data: dict, source: str) -> Scene:
     base_preset = _preset_name("kite", overrides)
     base_fields = _spec_fields("kite", overrides)
     _spec("kite", base_preset, base_fields)
+    planes = _planes(data.get("planes", []))
     kites = _kites(data.get("kites"), base_preset, base_fields)
-    return Scene(name, integrator, dt, dtype, wind, fps, kites, source)
+    _released_clear_of(kites, planes)
+    return Scene(name, integrator, dt, dtype, wind, fps, kites, source, planes)
 
 
 def _default_name(source: str) -> str:
@@ -212,6 +229,48 @@ def _wind(value) -> tuple[float, float, float]:
         x, y, z = (c / norm * speed for c in unit)
         return (x, y, z)
     return (0.0, 0.0, 0.0)
+
+
+def _planes(value) -> tuple[Plane, ...]:
+    if not (isinstance(value, list) and all(isinstance(t, dict) for t in value)):
+        raise _Invalid("planes", f"must be an array of tables ([[planes]]), {_got(value)}")
+    if len(value) > MAX_PLANES:
+        raise _Invalid("planes", f"must list at most {MAX_PLANES} planes, got {len(value)}")
+    planes = []
+    for i, table in enumerate(value):
+        key = f"planes[{i}]"
+        _check_keys(key, table, PLANE_KEYS)
+        for name in ("point", "normal"):
+            if name not in table:
+                raise _Invalid(f"{key}.{name}", "is required")
+        point = _vector(f"{key}.point", table["point"], "must be 3 finite numbers [x, y, z] in m")
+        allowed = "must be 3 finite numbers [x, y, z] towards the open side, not all zero"
+        normal = _vector(f"{key}.normal", table["normal"], allowed)
+        if max(abs(c) for c in normal) == 0:
+            raise _Invalid(f"{key}.normal", f"{allowed}, {_got(table['normal'])}")
+        friction = _number(
+            f"{key}.friction", table.get("friction", DEFAULT_FRICTION), 0, FRICTION_MAX,
+            f"must be a Coulomb coefficient, 0 <= friction <= {FRICTION_MAX:g}",
+        )  # fmt: skip
+        planes.append(Plane.through(point, normal, friction))
+    return tuple(planes)
+
+
+def _released_clear_of(kites: tuple[SceneKite, ...], planes: tuple[Plane, ...]) -> None:
+    """Each kite's release pose (flat, from its head along its heading) on the open side of every
+    plane: a kite released through a plane would be thrown out of it in one step."""
+    if not planes:
+        return
+    for i, kite in enumerate(kites):
+        rest = build_topology(kite.spec).rest_positions @ heading_rotation(kite.heading).T + kite.head
+        for q, plane in enumerate(planes):
+            depth = float(plane.depth(rest).max())
+            if depth > 0:
+                raise _Invalid(
+                    f"kites[{i}].head",
+                    f"the kite is released {depth:.3g} m through planes[{q}]: its head and its flat tail "
+                    f"(from the head along heading_deg) must be on the side the plane's normal points to",
+                )
 
 
 def _kites(value, base_preset: str, base_fields: dict) -> tuple[SceneKite, ...]:
@@ -385,6 +444,7 @@ def scene_flocks(scene: Scene, dtype=None) -> list[tuple[Flock, list[str]]]:
                 dt=scene.dt,
                 dtype=scene.dtype if dtype is None else dtype,
                 wind=scene.wind,
+                planes=scene.planes,
             ),
             [k.name for k in kites],
         )

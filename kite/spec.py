@@ -21,6 +21,30 @@ Interpretation of the 2002 paper's constants (Venkataraman, Leigh, Coffin):
   finely it is meshed; mu_w is then a pressure coefficient in N s/m^3. A flat plate in air
   has a quadratic drag 0.5 rho C_d |v|^2 ~ 0.7 |v|^2 N/m2, which a linear law matches near
   3 m/s with mu_w ~ 2.
+
+The air (``air``): the paper's forces are the wind's pressure on each triangle, which depends
+on the velocity relative to the air, and a viscous drag -mu_d v on the absolute velocity, so
+that still air holds a tail back even when the air itself moves. ``air = "relative"`` (the
+default) makes every air force act on the velocity relative to the air, v - w:
+
+- the viscous drag is -mu_d (v - w): a tail in moving air is carried along by it;
+- the pressure is the paper's, mu_w A (n_hat . (w - v)) n_hat, on each triangle;
+- the skin friction is the air's drag along the surface: mu_t A times the tangential part of
+  (w - v), (I - n_hat n_hat^T)(w - v), on each triangle, a third to each corner.
+
+``air = "paper"`` keeps the paper's model (absolute drag, no skin friction); the ``paper``
+preset flies it.
+
+The skin friction's default, mu_t (``skin_friction`` None: ``flat_plate_skin_friction``),
+comes from a flat plate in a stream along it, linearised as the pressure is: both faces of a
+plate of length L in air at speed U carry a stress 2 x 0.5 rho C_f U^2, with C_f of a boundary
+layer laminar from the leading edge and turbulent past Re = 5e5 (Prandtl and Schlichting's
+mixed formula C_f = 0.074 Re^-1/5 - 1742 / Re, Re = U L / nu; Blasius' laminar 1.328 Re^-1/2
+below 5e5). The linear law mu_t U that matches it at the pressure's U0 = 3 m/s is
+mu_t = rho C_f(U0) U0: for the 9.14 m tail Re = 1.8e6, C_f = 0.0032, mu_t = 0.011 N s/m^3,
+about a two-hundredth of mu_w. Air's skin friction on a flat tail is small; the viscous drag
+(mu_d / area = 20 1/s x 45 g/m2 = 0.9 N s/m^3, the paper's damping read as a rate) is 80 times
+larger, and it, not the skin friction, is what carries a tail that the wind meets edge-on.
 """
 
 from __future__ import annotations
@@ -34,6 +58,12 @@ SPRING_KINDS = ("structural", "shear", "bend")
 
 # Anchor layouts a scene can name instead of listing points.
 PIN_LAYOUTS = ("head_corners", "head_edge", "none")
+# The air models a spec may fly in (see the module docstring).
+AIR_MODELS = ("relative", "paper")
+# Air at 20 C, and the speed the air forces' linear laws are matched at (the pressure's).
+AIR_DENSITY = 1.2  # kg/m^3
+AIR_KINEMATIC_VISCOSITY = 1.5e-5  # m^2/s
+AIR_TYPICAL_SPEED = 3.0  # m/s
 # The strongest wind anything accepts (scene files, the wire), m/s per component and in speed.
 WIND_MAX = 100.0
 PINS_ALLOWED = f"must be one of {', '.join(PIN_LAYOUTS)} or a list of [row, col]"
@@ -58,6 +88,14 @@ def _non_negative(name: str, value: float) -> None:
         raise SpecError(name, f"must be a finite number >= 0, got {value!r}")
 
 
+def flat_plate_skin_friction(length_m: float, speed: float = AIR_TYPICAL_SPEED) -> float:
+    """mu_t, N s/m^3: the linear skin friction matching a flat plate of ``length_m`` in a stream
+    along it at ``speed`` (both faces; see the module docstring)."""
+    re = speed * length_m / AIR_KINEMATIC_VISCOSITY
+    c_f = 1.328 / math.sqrt(re) if re < 5e5 else 0.074 * re**-0.2 - 1742.0 / re
+    return AIR_DENSITY * c_f * speed
+
+
 @dataclass(frozen=True)
 class KiteSpec:
     """One kite tail: its grid, size, mass, springs, air coefficients and anchors."""
@@ -74,6 +112,8 @@ class KiteSpec:
     spring_damping: float = 0.0  # N s/m, along each spring
     drag: float | None = None  # mu_d, N s/m per point; None: 20 1/s times the point mass
     wind_coefficient: float = 2.0  # mu_w, N s/m^3 (force per area per m/s of normal wind)
+    air: str = "relative"  # one of AIR_MODELS: what the air forces act on (see the module docstring)
+    skin_friction: float | None = None  # mu_t, N s/m^3 along the surface; None: the flat-plate estimate
     gravity: float = 9.81  # m/s^2, acting along -z
     pinned: str | tuple[tuple[int, int], ...] = "head_corners"
     imagery: str = "matisse-bands"
@@ -99,6 +139,10 @@ class KiteSpec:
             _positive("point_mass", self.point_mass)
         if self.drag is not None:
             _non_negative("drag", self.drag)
+        if self.skin_friction is not None:
+            _non_negative("skin_friction", self.skin_friction)
+        if self.air not in AIR_MODELS:
+            raise SpecError("air", f"must be one of {', '.join(AIR_MODELS)}, got {self.air!r}")
         _positive("blowup_speed", self.blowup_speed)
         if not (isinstance(self.blowup_stretch, (int, float)) and self.blowup_stretch > 1):
             raise SpecError("blowup_stretch", f"must be a number > 1, got {self.blowup_stretch!r}")
@@ -154,6 +198,18 @@ class KiteSpec:
         return 20.0 * self.mass_per_point if self.drag is None else float(self.drag)
 
     @property
+    def relative_air(self) -> bool:
+        """Whether the drag acts on the velocity relative to the air (and the skin friction acts)."""
+        return self.air == "relative"
+
+    @property
+    def mu_skin(self) -> float:
+        """Skin friction, N s/m^3: 0 in the paper's air."""
+        if not self.relative_air:
+            return 0.0
+        return flat_plate_skin_friction(self.length_m) if self.skin_friction is None else float(self.skin_friction)
+
+    @property
     def total_mass(self) -> float:
         return self.mass_per_point * self.n_points
 
@@ -162,11 +218,11 @@ class KiteSpec:
 
 
 # The paper's text taken literally: k = 1000 N/m for every spring, mu_d = 20 N s/m per point,
-# g = 9.8 m/s^2, and (no mass is given) 1 g per point. Explicit integrators cannot step this
-# drag at any useful dt (its rate is 20,000 1/s); implicit_euler can.
+# g = 9.8 m/s^2, (no mass is given) 1 g per point, and the paper's air. Explicit integrators
+# cannot step this drag at any useful dt (its rate is 20,000 1/s); implicit_euler can.
 PRESETS: dict[str, KiteSpec] = {
     "default": KiteSpec(),
-    "paper": KiteSpec(point_mass=0.001, drag=20.0, gravity=9.8),
+    "paper": KiteSpec(point_mass=0.001, drag=20.0, gravity=9.8, air="paper"),
 }
 
 SPEC_FIELDS = tuple(f.name for f in dataclasses.fields(KiteSpec))
@@ -179,4 +235,7 @@ def preset(name: str) -> KiteSpec:
         raise SpecError("preset", f"must be one of {', '.join(PRESETS)}, got {name!r}") from None
 
 
-__all__ = ["KiteSpec", "SpecError", "PRESETS", "SPEC_FIELDS", "SPRING_KINDS", "PIN_LAYOUTS", "preset"]
+__all__ = [
+    "AIR_MODELS", "KiteSpec", "SpecError", "PRESETS", "SPEC_FIELDS", "SPRING_KINDS", "PIN_LAYOUTS",
+    "flat_plate_skin_friction", "preset",
+]  # fmt: skip

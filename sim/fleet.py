@@ -127,6 +127,7 @@ class Fleet:
             dt=self.scene.dt,
             dtype=self.scene.dtype,
             wind=self.wind,
+            planes=self.scene.planes,
         )
 
     def attach(self, sk: SceneKite, flock: Flock | None) -> Kite:

@@ -10,8 +10,10 @@
  * The sweep (verlet_block.h) calls one function per kind of item, and a new force goes into
  * the one of its kind: `point_forces` when a point is updated, `spring_forces` for every
  * spring from a point, `triangle_forces` for every triangle under it. A force a scene does not
- * use is not evaluated: the sweep is compiled once with and once without spring damping, and
- * skips the triangles when no triangle force is used (`triangles_used`). */
+ * use is not evaluated: the sweep is compiled with and without spring damping and with and
+ * without skin friction, skips the triangles when no triangle force is used (`triangles_used`)
+ * and the planes when there are none. The planes are not a force: `project` runs on a point
+ * right after its move (see kite/planes.py). */
 
 /* 2 / sqrt(l2): twice the inverse length, which saves the Newton step's multiplication by
  * 1/2 (the callers halve their constants instead; exact, as scaling by 2 is). float32 takes
@@ -30,20 +32,22 @@ static inline V SFX(rlen2)(V l2)
 
 /* What every force evaluation of a sweep shares, broadcast once. */
 struct SFX(air) {
-    V mu_d, third, wk_half, wx, wy, wz;
+    V mu_d, third, wk_half, sk_half, wx, wy, wz;
 };
 
 static inline struct SFX(air) SFX(air)(const struct SFX(params) P)
 {
-    return (struct SFX(air)){VB(P.mu_d), VB(P.third), VB((real)0.5 * P.wind_k), VB(P.wind[0]), VB(P.wind[1]), VB(P.wind[2])};
+    return (struct SFX(air)){VB(P.mu_d), VB(P.third), VB((real)0.5 * P.wind_k), VB((real)0.5 * P.skin_k),
+                             VB(P.wind[0]), VB(P.wind[1]), VB(P.wind[2])};
 }
 
-/* gravity and drag, ``forces.gravity`` and ``forces.drag``: m g_d - mu_d v_d on point i,
- * coordinate d, at velocity vp; this starts the point's force sum. */
+/* gravity and drag, ``forces.gravity``, ``forces.drag`` and ``forces.drag_wind``:
+ * m g_d + mu_d w_d - mu_d v_d on point i, coordinate d, at velocity vp (drag_wind, mu_d w, is 0
+ * in the paper's air); this starts the point's force sum. */
 static inline V SFX(point_forces)(const struct SFX(geometry) G, const struct SFX(params) P, const struct SFX(air) *A,
                                   int64_t i, int d, V vp)
 {
-    return VFNMA(A->mu_d, vp, VB(G.mass[i] * P.g[d]));
+    return VFNMA(A->mu_d, vp, VB(G.mass[i] * P.g[d] + P.drag_wind[d]));
 }
 
 /* spring and spring damping, ``forces.spring`` and ``forces.spring_damping``: the force of
@@ -79,17 +83,20 @@ static inline void SFX(spring_forces)(const struct SFX(spring) *S, const int dam
     *f0 = VMUL(fs, dx), *f1 = VMUL(fs, dy), *f2 = VMUL(fs, dz);
 }
 
-/* The forces on a triangle, each corner's share: wind, ``forces.wind``,
- *   wk (n . r) / |n| n, n = e x g (twice the area), r = wind - velocities / 3,
- * given two edges from its first corner and the sum of its corners' velocities; a triangle
- * without area feels none. The sweep skips the triangles where ``triangles_used`` is 0. */
+/* The forces on a triangle, each corner's share: wind, ``forces.wind``, and skin friction,
+ * ``forces.skin_friction`` (where ``skin``),
+ *   wk (n . r) / |n| n  +  sk (|n| r - (n . r) / |n| n),  n = e x g (twice the area),
+ *   r = wind - velocities / 3,
+ * summed as sk |n| r + (wk - sk) (n . r) / |n| n, given two edges from its first corner and the
+ * sum of its corners' velocities; a triangle without area feels none. The sweep skips the
+ * triangles where ``triangles_used`` is 0. */
 static inline int SFX(triangles_used)(const struct SFX(params) P)
 {
-    return P.wind_k != 0;
+    return P.wind_k != 0 || P.skin_k != 0;
 }
 
-static inline void SFX(triangle_forces)(const struct SFX(air) *A, V e0, V e1, V e2, V g0, V g1, V g2, V vs0, V vs1,
-                                        V vs2, V *f0, V *f1, V *f2)
+static inline void SFX(triangle_forces)(const struct SFX(air) *A, const int skin, V e0, V e1, V e2, V g0, V g1, V g2,
+                                        V vs0, V vs1, V vs2, V *f0, V *f1, V *f2)
 {
     const V nx = VFNMA(e2, g1, VMUL(e1, g2));
     const V ny = VFNMA(e0, g2, VMUL(e2, g0));
@@ -100,9 +107,47 @@ static inline void SFX(triangle_forces)(const struct SFX(air) *A, V e0, V e1, V 
     const V nn2 = VFMA(nx, nx, VFMA(ny, ny, VMUL(nz, nz)));
     const V n_dot_r = VFMA(nx, rx, VFMA(ny, ry, VMUL(nz, rz)));
 #if FAST_RSQRT
-    const V sw = VKEEP_POSITIVE(nn2, VMUL(VMUL(A->wk_half, n_dot_r), SFX(rlen2)(nn2)));
+    const V rl2 = SFX(rlen2)(nn2); /* 2 / |n| */
+    const V sw = VKEEP_POSITIVE(nn2, VMUL(VMUL(skin ? VSUB(A->wk_half, A->sk_half) : A->wk_half, n_dot_r), rl2));
 #else
-    const V sw = VKEEP_POSITIVE(nn2, VDIV(VMUL(VMUL(A->wk_half, VB(2.0)), n_dot_r), VSQRT(nn2)));
+    const V len = VSQRT(nn2);
+    const V sw = VKEEP_POSITIVE(
+        nn2, VDIV(VMUL(VMUL(skin ? VSUB(A->wk_half, A->sk_half) : A->wk_half, VB(2.0)), n_dot_r), len));
 #endif
-    *f0 = VMUL(sw, nx), *f1 = VMUL(sw, ny), *f2 = VMUL(sw, nz);
+    if (!skin) {
+        *f0 = VMUL(sw, nx), *f1 = VMUL(sw, ny), *f2 = VMUL(sw, nz);
+        return;
+    }
+#if FAST_RSQRT
+    const V st = VKEEP_POSITIVE(nn2, VMUL(VMUL(A->sk_half, nn2), rl2)); /* sk |n| */
+#else
+    const V st = VMUL(VMUL(A->sk_half, VB(2.0)), len);
+#endif
+    *f0 = VFMA(st, rx, VMUL(sw, nx)), *f1 = VFMA(st, ry, VMUL(sw, ny)), *f2 = VFMA(st, rz, VMUL(sw, nz));
+}
+
+/* The planes, ``integrators.project``: point x (three coordinates of W lanes, just moved by h u)
+ * onto every plane it is below, with its velocity u, and the move by the part of u friction took
+ * taken back; for a lane above a plane every term is zero, so its x and u come out bit for bit
+ * as they went in. Exact square roots and divisions in both precisions,
+ * as the reference tier. */
+static inline void SFX(project)(const struct SFX(params) P, V *x0, V *x1, V *x2, V *u0, V *u1, V *u2)
+{
+    const int n_planes = (int)P.n_planes;
+    for (int q = 0; q < n_planes; q++) {
+        const V nx = VB(P.planes[4 * q]), ny = VB(P.planes[4 * q + 1]), nz = VB(P.planes[4 * q + 2]);
+        const V depth = VSUB(VB(P.planes[4 * q + 3]), VFMA(nx, *x0, VFMA(ny, *x1, VMUL(nz, *x2))));
+        const V lift = VKEEP_POSITIVE(depth, depth);
+        *x0 = VFMA(lift, nx, *x0), *x1 = VFMA(lift, ny, *x1), *x2 = VFMA(lift, nz, *x2);
+        const V un = VFMA(nx, *u0, VFMA(ny, *u1, VMUL(nz, *u2)));
+        const V j = VKEEP_POSITIVE(depth, VMAX(VSUB(VB(0.0), un), VB(0.0)));
+        *u0 = VFMA(j, nx, *u0), *u1 = VFMA(j, ny, *u1), *u2 = VFMA(j, nz, *u2);
+        const V un2 = VADD(un, j);
+        const V t0 = VFNMA(un2, nx, *u0), t1 = VFNMA(un2, ny, *u1), t2 = VFNMA(un2, nz, *u2);
+        const V tl = VSQRT(VFMA(t0, t0, VFMA(t1, t1, VMUL(t2, t2))));
+        const V cut = VMIN(VB(1.0), VDIV(VMUL(VB(P.friction[q]), j), VMAX(tl, VB(P.tiny))));
+        *u0 = VFNMA(cut, t0, *u0), *u1 = VFNMA(cut, t1, *u1), *u2 = VFNMA(cut, t2, *u2);
+        const V hc = VMUL(VB(P.h), cut); /* the step's move by the part of u friction took */
+        *x0 = VFNMA(hc, t0, *x0), *x1 = VFNMA(hc, t1, *x1), *x2 = VFNMA(hc, t2, *x2);
+    }
 }

@@ -35,6 +35,8 @@ typedef __m512 V;
 #define VMUL _mm512_mul_ps
 #define VDIV _mm512_div_ps
 #define VSQRT _mm512_sqrt_ps
+#define VMAX _mm512_max_ps
+#define VMIN _mm512_min_ps
 #define VFMA _mm512_fmadd_ps   /* a b + c */
 #define VFNMA _mm512_fnmadd_ps /* c - a b */
 #define VKEEP_POSITIVE(m, v) _mm512_maskz_mov_ps(_mm512_cmp_ps_mask(m, _mm512_setzero_ps(), _CMP_GT_OQ), v)
@@ -51,6 +53,8 @@ typedef __m256 V;
 #define VMUL _mm256_mul_ps
 #define VDIV _mm256_div_ps
 #define VSQRT _mm256_sqrt_ps
+#define VMAX _mm256_max_ps
+#define VMIN _mm256_min_ps
 #define VFMA _mm256_fmadd_ps
 #define VFNMA _mm256_fnmadd_ps
 #define VKEEP_POSITIVE(m, v) _mm256_and_ps(v, _mm256_cmp_ps(m, _mm256_setzero_ps(), _CMP_GT_OQ))
@@ -68,6 +72,8 @@ typedef __m256 V;
 #undef VMUL
 #undef VDIV
 #undef VSQRT
+#undef VMAX
+#undef VMIN
 #undef VFMA
 #undef VFNMA
 #undef VKEEP_POSITIVE
@@ -91,6 +97,8 @@ typedef __m512d V_f64;
 #define VMUL _mm512_mul_pd
 #define VDIV _mm512_div_pd
 #define VSQRT _mm512_sqrt_pd
+#define VMAX _mm512_max_pd
+#define VMIN _mm512_min_pd
 #define VFMA _mm512_fmadd_pd
 #define VFNMA _mm512_fnmadd_pd
 #define VKEEP_POSITIVE(m, v) _mm512_maskz_mov_pd(_mm512_cmp_pd_mask(m, _mm512_setzero_pd(), _CMP_GT_OQ), v)
@@ -106,6 +114,8 @@ typedef __m256d V_f64;
 #define VMUL _mm256_mul_pd
 #define VDIV _mm256_div_pd
 #define VSQRT _mm256_sqrt_pd
+#define VMAX _mm256_max_pd
+#define VMIN _mm256_min_pd
 #define VFMA _mm256_fmadd_pd
 #define VFNMA _mm256_fnmadd_pd
 #define VKEEP_POSITIVE(m, v) _mm256_and_pd(v, _mm256_cmp_pd(m, _mm256_setzero_pd(), _CMP_GT_OQ))

@@ -87,10 +87,11 @@ static inline void SFX(sub_row)(real *row, V f0, V f1, V f2)
 
 /* One sweep over the cache line of lanes from lane c; mode 0 starts a call (half a kick),
  * 1 is a whole step, 2 ends a call (the closing half kick). Inlined into ``sweep`` with
- * ``damped`` a constant, so the undamped sweep has no trace of the damping. */
+ * ``damped`` and ``skin`` constants, so a sweep without them has no trace of them. */
 static inline __attribute__((always_inline)) void SFX(sweep_body)(
     const struct SFX(params) *restrict params, const struct SFX(geometry) *restrict geometry, real *restrict x,
-    real *restrict xl, real *restrict u, real *restrict an, real *restrict vp, int mode, int c, const int damped)
+    real *restrict xl, real *restrict u, real *restrict an, real *restrict vp, int mode, int c, const int damped,
+    const int skin)
 {
     /* Values, not pointers (see forces.h): their fields stay in registers. */
     const struct SFX(params) P = *params;
@@ -101,6 +102,7 @@ static inline __attribute__((always_inline)) void SFX(sweep_body)(
     const V h = VB(P.h), hh = VB(P.half_h);
     const V kick = mode == 0 ? hh : h; /* a call's first half kick; then the two halves in one */
     const int triangles = SFX(triangles_used)(P);
+    const int planes = P.n_planes != 0;
     /* Each plane from this pass's first lane on: point j's row d is ROW(plane, j) + d * LANES. */
     x += c, xl += c, u += c, an += c, vp += c;
 #define ROW(a, j) ((a) + (j) * (3 * LANES))
@@ -150,7 +152,7 @@ static inline __attribute__((always_inline)) void SFX(sweep_body)(
                     const real *va_ = va + o, *vb_ = vb + o, *vc_ = vc + o;
                     const V xa0 = VL(xa_), xa1 = LD(xa_, 1), xa2 = LD(xa_, 2);
                     V f0, f1, f2;
-                    SFX(triangle_forces)(&air, VSUB(VL(xb_), xa0), VSUB(LD(xb_, 1), xa1), VSUB(LD(xb_, 2), xa2),
+                    SFX(triangle_forces)(&air, skin, VSUB(VL(xb_), xa0), VSUB(LD(xb_, 1), xa1), VSUB(LD(xb_, 2), xa2),
                                     VSUB(VL(xc_), xa0), VSUB(LD(xc_, 1), xa1), VSUB(LD(xc_, 2), xa2),
                                     VADD(VADD(VL(va_), VL(vb_)), VL(vc_)), VADD(VADD(LD(va_, 1), LD(vb_, 1)), LD(vc_, 1)),
                                     VADD(VADD(LD(va_, 2), LD(vb_, 2)), LD(vc_, 2)), &f0, &f1, &f2);
@@ -162,28 +164,39 @@ static inline __attribute__((always_inline)) void SFX(sweep_body)(
                 }
             }
         }
-        /* No force on i is still to come: update it. */
+        /* No force on i is still to come: update it. A free point among planes is projected
+         * after its move (a pinned one moves as its anchor does). */
         const V w = VB(inv_mass[i]);
+        const int project = planes && mode != 2 && inv_mass[i] != 0;
         for (int k = 0; k < NC; k++) {
             const V acc[3] = {a0[k], a1[k], a2[k]};
+            const int64_t r0 = i * (3 * LANES) + k * W;
+            V a_new[3], u_new[3], moved[3];
             for (int d = 0; d < 3; d++) {
-                const int64_t r = i * (3 * LANES) + d * LANES + k * W;
-                real *xd = x + r, *xld = xl + r, *ud = u + r, *ad = an + r, *vpd = vp + r;
-                const V a_new = VMUL(VADD(VL(ad), acc[d]), w);
+                const int64_t r = r0 + d * LANES;
+                real *xd = x + r, *xld = xl + r, *ud = u + r, *ad = an + r;
+                a_new[d] = VMUL(VADD(VL(ad), acc[d]), w);
                 if (mode == 2) {
-                    VS(ud, VFMA(hh, a_new, VL(ud))); /* the closing half kick: u is v again */
+                    VS(ud, VFMA(hh, a_new[d], VL(ud))); /* the closing half kick: u is v again */
                     continue;
                 }
-                const V u_new = VFMA(kick, a_new, VL(ud));
-                VS(ud, u_new);
-                const V v_pred = VFMA(hh, a_new, u_new);
-                VS(vpd, v_pred);
+                u_new[d] = VFMA(kick, a_new[d], VL(ud));
                 const V x_old = VL(xd);
-                const V y = VFMA(h, u_new, VL(xld)); /* the compensated move of integrators._move */
-                const V moved = VADD(x_old, y);
-                VS(xld, VSUB(y, VSUB(moved, x_old)));
-                VS(xd, moved);
-                VS(ad, SFX(point_forces)(G, P, &air, i, d, v_pred));
+                const V y = VFMA(h, u_new[d], VL(xld)); /* the compensated move of integrators._move */
+                moved[d] = VADD(x_old, y);
+                VS(xld, VSUB(y, VSUB(moved[d], x_old)));
+            }
+            if (mode == 2)
+                continue;
+            if (project)
+                SFX(project)(P, &moved[0], &moved[1], &moved[2], &u_new[0], &u_new[1], &u_new[2]);
+            for (int d = 0; d < 3; d++) {
+                const int64_t r = r0 + d * LANES;
+                VS(u + r, u_new[d]);
+                VS(x + r, moved[d]);
+                const V v_pred = VFMA(hh, a_new[d], u_new[d]);
+                VS(vp + r, v_pred);
+                VS(an + r, SFX(point_forces)(G, P, &air, i, d, v_pred));
             }
         }
     }
@@ -191,25 +204,26 @@ static inline __attribute__((always_inline)) void SFX(sweep_body)(
 #undef LD
 }
 
-static __attribute__((noinline)) void SFX(sweep_plain)(const struct SFX(params) *P, const struct SFX(geometry) *G,
-                                                       real *x, real *xl, real *u, real *an, real *vp, int mode, int c)
-{
-    SFX(sweep_body)(P, G, x, xl, u, an, vp, mode, c, 0);
-}
-
-static __attribute__((noinline)) void SFX(sweep_damped)(const struct SFX(params) *P, const struct SFX(geometry) *G,
-                                                        real *x, real *xl, real *u, real *an, real *vp, int mode, int c)
-{
-    SFX(sweep_body)(P, G, x, xl, u, an, vp, mode, c, 1);
-}
+#define SWEEP(name, damped, skin)                                                                                  \
+    static __attribute__((noinline)) void SFX(name)(const struct SFX(params) *P, const struct SFX(geometry) *G,    \
+                                                    real *x, real *xl, real *u, real *an, real *vp, int mode, int c) \
+    {                                                                                                              \
+        SFX(sweep_body)(P, G, x, xl, u, an, vp, mode, c, damped, skin);                                            \
+    }
+SWEEP(sweep_plain, 0, 0)
+SWEEP(sweep_damped, 1, 0)
+SWEEP(sweep_skin, 0, 1)
+SWEEP(sweep_damped_skin, 1, 1)
+#undef SWEEP
 
 static inline void SFX(sweep)(const struct SFX(params) *P, const struct SFX(geometry) *G, real *x, real *xl, real *u,
                               real *an, real *vp, int mode, int c)
 {
+    const int skin = P->skin_k != 0;
     if (P->damped != 0)
-        SFX(sweep_damped)(P, G, x, xl, u, an, vp, mode, c);
+        (skin ? SFX(sweep_damped_skin) : SFX(sweep_damped))(P, G, x, xl, u, an, vp, mode, c);
     else
-        SFX(sweep_plain)(P, G, x, xl, u, an, vp, mode, c);
+        (skin ? SFX(sweep_skin) : SFX(sweep_plain))(P, G, x, xl, u, an, vp, mode, c);
 }
 
 /* n_steps verlet steps of one block, u holding v on entry and exit: n_steps + 1 sweeps, a

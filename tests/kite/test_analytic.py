@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
 import pytest
 
@@ -19,15 +18,7 @@ from kite.topology import build_topology
 F64 = np.float64
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_numba_thread():
-    """Step on one thread: the kernels run in parallel over kites, and these tests step one kite
-    in many short calls. On a shared 2-core machine a parallel call cost up to 14 ms (the second
-    thread has to be scheduled) against 13 us on one thread; a kite's arithmetic is the same."""
-    before = numba.get_num_threads()
-    numba.set_num_threads(1)
-    yield
-    numba.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_numba_thread")  # tests/kite/conftest.py
 
 
 def hang_below_head(flock: Flock, k: int, head) -> None:
@@ -61,8 +52,8 @@ def hang_below_head(flock: Flock, k: int, head) -> None:
 # small displacement q the restoring force is -sum_s k_s u_s (u_s . q); the two diagonals' xy
 # terms cancel, so x and y are normal directions with
 #     k_x = 2 k_structural + 2 k_shear 0.8^2,   k_y = k_structural + 2 k_shear 0.6^2,
-# and the point oscillates with period 2 pi sqrt(m / k). With gravity, drag and wind off nothing
-# else acts on it.
+# and the point oscillates with period 2 pi sqrt(m / k). With gravity, drag, wind and skin
+# friction off nothing else acts on it.
 OSCILLATOR = KiteSpec(
     rows=2,
     cols=3,
@@ -74,6 +65,7 @@ OSCILLATOR = KiteSpec(
     k_bend=123.0,  # must not matter
     drag=0.0,
     wind_coefficient=0.0,
+    skin_friction=0.0,
     gravity=0.0,
     pinned=[(0, 0), (0, 2), (1, 0), (1, 1), (1, 2)],
 )
@@ -140,7 +132,7 @@ def test_a_damped_point_follows_the_damped_oscillator(spring_damping, drag):
 # feels no spring force but round-off does, and the compensated position sums (kite/kernels.py)
 # pass that on, so at a step where the springs are unstable (k = 1000 N/m, dt = 1 ms) it grows.
 SOFT = {"k_structural": 1.0, "k_shear": 1.0, "k_bend": 1.0}
-FALLING = KiteSpec(rows=3, cols=8, pinned="none", drag=0.0, wind_coefficient=0.0, **SOFT)
+FALLING = KiteSpec(rows=3, cols=8, pinned="none", drag=0.0, wind_coefficient=0.0, skin_friction=0.0, **SOFT)
 
 # Under constant gravity alone, after n steps of h (t = n h) from rest:
 #   verlet, midpoint, rk4 integrate a constant acceleration exactly:   z = z0 - g t^2 / 2;
@@ -181,7 +173,9 @@ def test_a_free_kite_under_drag_approaches_terminal_velocity_m_g_over_d(integrat
     # z(t) = z0 - v_t (t - tau (1 - exp(-t / tau))). Every point feels the same force, so the
     # kite falls rigidly and its springs never stretch.
     m, d = 0.002, 0.01  # kg, N s/m: v_t = 1.962 m/s, tau = 0.2 s
-    spec = KiteSpec(rows=3, cols=8, pinned="none", point_mass=m, drag=d, wind_coefficient=0.0, **SOFT)
+    spec = KiteSpec(
+        rows=3, cols=8, pinned="none", point_mass=m, drag=d, wind_coefficient=0.0, skin_friction=0.0, **SOFT
+    )
     v_t, tau = m * spec.gravity / d, m / d
     flock = Flock(spec, heads=[(0, 0, 10.0)], integrator=integrator, dt=1e-3, dtype=F64)
     z0 = flock.x[0, :, 2].copy()
@@ -230,7 +224,7 @@ def test_anchor_reactions_of_a_kite_at_rest_equal_the_weight_of_its_pinned_point
 
 # A flat kite, still, in a wind w: each triangle of area A and normal n takes mu_w A (n . w) n,
 # a third at each corner, so the kite as a whole takes mu_w (W L) (n . w) n whatever its mesh.
-WIND_LOAD = dict(gravity=0.0, wind_coefficient=2.0, width_m=0.61, length_m=9.14)
+WIND_LOAD = dict(gravity=0.0, wind_coefficient=2.0, width_m=0.61, length_m=9.14, drag=0.0, skin_friction=0.0)
 
 
 def wind_forces(spec: KiteSpec, wind, velocity=(0.0, 0.0, 0.0)) -> np.ndarray:
@@ -286,8 +280,10 @@ def test_wind_blows_a_hanging_kite_downwind():
     assert flock.x[0, :, 1].min() > -1e-9  # no part of it goes upwind
 
 
-def test_a_kite_with_no_wind_coefficient_does_not_feel_the_wind():
-    spec = KiteSpec(wind_coefficient=0.0)
+def test_a_kite_with_no_wind_coefficient_does_not_feel_the_wind_in_the_papers_air():
+    # In the paper's air the wind acts only through mu_w (in the relative air the drag and the
+    # skin friction carry it too: test_air.py).
+    spec = KiteSpec(wind_coefficient=0.0, air="paper")
     head = (0.0, 0.0, 10.0)
     windy = Flock(spec, heads=[head], headings=[math.pi / 2], integrator="verlet", dtype=F64, wind=(0.0, 3.0, 0.0))
     calm = Flock(spec, heads=[head], headings=[math.pi / 2], integrator="verlet", dtype=F64)

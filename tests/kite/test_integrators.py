@@ -15,6 +15,7 @@ import pytest
 from kite import model, native
 from kite.flock import MAX_SUBDIVISIONS, Flock
 from kite.integrators import INTEGRATORS
+from kite.planes import Plane, floor
 from kite.spec import KiteSpec
 from kite.stability import (
     AUTO_IMPLICIT_DT,
@@ -60,9 +61,10 @@ def limit(spec: KiteSpec, integrator: str) -> float:
 
 # -- energy --------------------------------------------------------------------------------
 
-# A 3 x 8 kite with nothing to take energy away: no drag, no wind, no spring damping. The
-# anchors are still, so they do no work: kinetic + gravitational + spring energy is conserved.
-CONSERVATIVE = KiteSpec(rows=3, cols=8, drag=0.0, wind_coefficient=0.0, spring_damping=0.0)
+# A 3 x 8 kite with nothing to take energy away: no drag, no wind, no skin friction, no spring
+# damping. The anchors are still, so they do no work: kinetic + gravitational + spring energy is
+# conserved.
+CONSERVATIVE = KiteSpec(rows=3, cols=8, drag=0.0, wind_coefficient=0.0, skin_friction=0.0, spring_damping=0.0)
 
 
 def energy_track(integrator: str, dt: float, duration: float, stop_when_caught: bool = False):
@@ -274,25 +276,38 @@ def block_heads(n: int = BLOCK_KITES) -> tuple[list, np.ndarray]:
     return [(2.0 * (k % 10), 2.0 * (k // 10), 10.0) for k in range(n)], np.linspace(0, 2 * np.pi, n, endpoint=False)
 
 
-def block_flock(dtype, n: int = BLOCK_KITES, wind=(3.0, 1.0, 0.5), heads=None, **spec) -> Flock:
+# The tiers are compared in flights that do not flutter: near a flutter a rounding difference
+# grows a billionfold in a second, and the test would measure that instead of the kernels. In
+# the paper's air a lifting wind such as (3, 1, 0.5) brings the tail near it; in the relative
+# air any crosswind of 0.5 m/s or more does (its drag blows the released tails out sideways,
+# measured: a 1e-13 m nudge grew to 1e-4 m in 1 s at (2, 0, 0) and 1e-5 m at (0.5, 0, 0)), and
+# a downdraught with a light crosswind does not (1e-13 m stayed 3e-14 m).
+CROSSWIND = {"paper": (3.0, 1.0, 0.5), "relative": (0.5, 0.0, -2.0)}
+STEADY_WIND = {"paper": (2.0, 0.0, 0.0), "relative": (0.5, 0.0, -2.0)}
+AIRS = pytest.mark.parametrize("air", ["paper", "relative"])
+
+
+def block_flock(dtype, n: int = BLOCK_KITES, wind=None, heads=None, planes=(), **spec) -> Flock:
     if heads is None:
         heads = block_heads(n)
-    flock = Flock(KiteSpec(**spec), heads=heads[0], headings=heads[1], dtype=dtype, wind=wind)
+    wind = CROSSWIND[spec.get("air", "relative")] if wind is None else wind
+    flock = Flock(KiteSpec(**spec), heads=heads[0], headings=heads[1], dtype=dtype, wind=wind, planes=planes)
     if not flock.uses_blocks(flock.n_kites):
         pytest.fail(f"the fast tier should step this flock in blocks here: {native.status().reason}")
     return flock
 
 
+@AIRS
 @pytest.mark.parametrize("spring_damping", [0.0, 0.05], ids=["undamped", "damped"])
-def test_kites_in_the_fast_tier_fly_as_the_reference_tier_flies_them_to_1e_12_m_after_1_s(spring_damping):
-    """float64, 70 kites (a full block and a partial one) for 1 s in a 2 m/s crosswind, three
+def test_kites_in_the_fast_tier_fly_as_the_reference_tier_flies_them_to_1e_12_m_after_1_s(spring_damping, air):
+    """float64, 70 kites (a full block and a partial one) for 1 s in a steady wind, three
     heads dragged by hand (0.3 to 0.6 m/s, 10 moves at 30 Hz), one of them in the partial block.
-    Both tiers sum a point's forces in a different order, so they differ by rounding; a lifting
-    wind (such as (3, 1, 0.5)) brings the tail near its flutter, which multiplies a rounding
-    difference about 3,700-fold in 0.3 s, and would measure that instead of the kernels."""
+    Both tiers sum a point's forces in a different order, so they differ by rounding (and a
+    flutter would multiply that: see CROSSWIND)."""
     heads = ([(1.0 * (k % 10), 1.0 * (k // 10), 3.0) for k in range(BLOCK_KITES)], block_heads()[1])
-    fast = block_flock(F64, heads=heads, wind=(2.0, 0.0, 0.0), spring_damping=spring_damping)
-    ref = Flock(fast.spec, heads=heads[0], headings=heads[1], dtype=F64, wind=(2.0, 0.0, 0.0), use_native=False)
+    wind = STEADY_WIND[air]
+    fast = block_flock(F64, heads=heads, wind=wind, spring_damping=spring_damping, air=air)
+    ref = Flock(fast.spec, heads=heads[0], headings=heads[1], dtype=F64, wind=wind, use_native=False)
     assert not ref.uses_blocks(ref.n_kites)
     steps = int(round(1.0 / fast.dt / 30))
     moves = {0: (0.0, 0.0, 0.02), 33: (0.01, -0.01, 0.0), BLOCK_KITES - 1: (0.0, 0.01, -0.01)}
@@ -308,15 +323,16 @@ def test_kites_in_the_fast_tier_fly_as_the_reference_tier_flies_them_to_1e_12_m_
     np.testing.assert_allclose(fast.v, ref.v, rtol=0, atol=1e-9)
     for k in moves:
         np.testing.assert_array_equal(fast.x[k, fast.topology.pinned], fast.anchors[k])
-    assert np.max(np.abs(fast.x[33] - block_flock(F64, heads=heads, wind=(2.0, 0.0, 0.0)).x[33])) > 0.1  # m: they flew
+    assert np.max(np.abs(fast.x[33] - block_flock(F64, heads=heads, wind=wind, air=air).x[33])) > 0.1  # m: they flew
 
 
+@AIRS
 @pytest.mark.parametrize("spring_damping", [0.0, 0.05], ids=["undamped", "damped"])
-def test_kites_stepped_in_blocks_fly_as_each_flies_alone_in_the_per_kite_kernel(spring_damping):
-    together = block_flock(F64, spring_damping=spring_damping)
+def test_kites_stepped_in_blocks_fly_as_each_flies_alone_in_the_per_kite_kernel(spring_damping, air):
+    together = block_flock(F64, spring_damping=spring_damping, air=air)
     heads, headings = block_heads()
     alone = [
-        Flock(together.spec, heads=[h], headings=[a], dtype=F64, wind=(3.0, 1.0, 0.5))
+        Flock(together.spec, heads=[h], headings=[a], dtype=F64, wind=CROSSWIND[air])
         for h, a in zip(heads, headings, strict=True)
     ]
     assert not alone[0].uses_blocks(1)
@@ -339,14 +355,15 @@ def test_kites_stepped_in_blocks_fly_as_each_flies_alone_in_the_per_kite_kernel(
         np.testing.assert_allclose(together.x[k], flock.x[0], rtol=0, atol=1e-8 if k in jolted else 1e-12)
         np.testing.assert_allclose(together.v[k], flock.v[0], rtol=0, atol=1e-6 if k in jolted else 1e-9)
     np.testing.assert_array_equal(together.x[33, together.topology.pinned], together.anchors[33])
-    assert np.max(np.abs(together.x - block_flock(F64).x)) > 0.1  # m: the wind did move them
+    assert np.max(np.abs(together.x - block_flock(F64, air=air).x)) > 0.1  # m: the wind did move them
 
 
+@AIRS
 @pytest.mark.parametrize("spring_damping", [0.0, 0.05], ids=["undamped", "damped"])
-def test_the_fast_tier_in_float32_stays_within_a_tenth_of_a_millimetre_of_the_reference_in_float64(spring_damping):
-    fast = block_flock(np.float32, spring_damping=spring_damping)
+def test_the_fast_tier_in_float32_stays_within_a_tenth_of_a_millimetre_of_the_reference_in_float64(spring_damping, air):
+    fast = block_flock(np.float32, spring_damping=spring_damping, air=air)
     heads, headings = block_heads()
-    ref = Flock(fast.spec, heads=heads, headings=headings, dtype=F64, wind=(3.0, 1.0, 0.5), use_native=False)
+    ref = Flock(fast.spec, heads=heads, headings=headings, dtype=F64, wind=CROSSWIND[air], use_native=False)
     assert not ref.uses_blocks(ref.n_kites)
     n = int(round(0.2 / fast.dt))
     fast.step(n)
@@ -354,19 +371,67 @@ def test_the_fast_tier_in_float32_stays_within_a_tenth_of_a_millimetre_of_the_re
     assert np.max(np.abs(fast.x.astype(float) - ref.x)) < 1e-4  # m; measured 2.7e-5 (70 kites, 1 thread)
 
 
-def test_spring_damping_changes_the_flight_in_the_fast_tier():
-    """The fast tier runs the damping (not a flock that ignores the coefficient): with it the
-    kites fly apart from undamped ones by far more than rounding (float64, which the tiers
-    share to 1e-12 m), and as far as in the reference tier."""
-    plain, damped = block_flock(F64), block_flock(F64, spring_damping=0.05)
+# A floor and a ramp up from it (kite/planes.py), which the tails of block_heads' kites, released
+# 3 m up in the relative air's downdraught, land on and slide along.
+FLOOR_AND_RAMP = (floor(0.0, 0.5), Plane.through((0.0, 0.0, 1.0), (0.3, 0.0, 1.0), 0.2))
+
+
+def flocks_over_planes(dtype) -> tuple[Flock, Flock]:
+    """The fast tier's flock in ``dtype`` over FLOOR_AND_RAMP, and its twin in the reference tier in float64."""
+    heads = ([(1.0 * (k % 10), 1.0 * (k // 10), 3.0) for k in range(BLOCK_KITES)], block_heads()[1])
+    fast = block_flock(dtype, heads=heads, planes=FLOOR_AND_RAMP)
+    ref = Flock(fast.spec, heads=heads[0], headings=heads[1], dtype=F64, wind=CROSSWIND["relative"],
+                planes=FLOOR_AND_RAMP, use_native=False)  # fmt: skip
+    return fast, ref
+
+
+def test_kites_on_planes_in_the_fast_tier_fly_as_the_reference_tier_flies_them():
+    """float64, 1 s, tails landing on a floor and a ramp. A point touches a plane when the sign of
+    its depth says so, and a rounding difference can make one tier touch a step before the other:
+    measured, the tiers differ by up to 1.9e-11 m during the flight and by 4e-14 m at its end."""
+    fast, ref = flocks_over_planes(F64)
+    steps = int(round(1.0 / fast.dt / 30))
+    touching = 0
+    for _ in range(30):
+        fast.step(steps)
+        ref.step(steps)
+        touching = max(touching, int(sum((p.depth(fast.x) > -1e-9).sum() for p in FLOOR_AND_RAMP)))
+    assert touching > 1000  # points on a plane, of 17,500
+    assert fast.counts.events.sum() == 0 == ref.counts.events.sum()
+    np.testing.assert_allclose(fast.x, ref.x, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(fast.v, ref.v, rtol=0, atol=1e-7)
+    assert max(p.depth(fast.x).max() for p in FLOOR_AND_RAMP) < 1e-12
+
+
+def test_kites_on_planes_in_float32_stay_within_a_tenth_of_a_millimetre_of_the_reference_in_float64():
+    fast, ref = flocks_over_planes(np.float32)
+    n = int(round(1.0 / fast.dt))
+    fast.step(n)
+    ref.step(n)
+    assert np.max(np.abs(fast.x.astype(float) - ref.x)) < 1e-4
+
+
+@pytest.mark.parametrize(
+    "air, coefficient, value, apart_min, agree",
+    [
+        # a 0.05 N s/m damping barely slows the slow modes: measured 5e-5 m apart
+        ("paper", "spring_damping", 0.05, 1e-5, 1e-3),
+        ("relative", "skin_friction", 0.5, 1e-3, 1e-9),
+    ],
+)
+def test_a_coefficient_changes_the_flight_in_the_fast_tier(air, coefficient, value, apart_min, agree):
+    """The fast tier runs the spring damping and the skin friction (not a flock that ignores the
+    coefficient): with it the kites fly apart from kites without it by far more than rounding
+    (float64, which the tiers share to 1e-12 m), and as far as in the reference tier."""
+    plain, other = block_flock(F64, air=air, **{coefficient: 0.0}), block_flock(F64, air=air, **{coefficient: value})
     heads, headings = block_heads()
-    ref = Flock(damped.spec, heads=heads, headings=headings, dtype=F64, wind=(3.0, 1.0, 0.5), use_native=False)
+    ref = Flock(other.spec, heads=heads, headings=headings, dtype=F64, wind=CROSSWIND[air], use_native=False)
     n = int(round(0.2 / plain.dt))
-    for flock in (plain, damped, ref):
+    for flock in (plain, other, ref):
         flock.step(n)
-    apart = np.max(np.abs(plain.x - damped.x))
-    assert apart > 1e-5  # m; measured 5e-5 (a 0.05 N s/m damping barely slows the slow modes)
-    assert np.max(np.abs(ref.x - damped.x)) < 1e-3 * apart
+    apart = np.max(np.abs(plain.x - other.x))
+    assert apart > apart_min  # m
+    assert np.max(np.abs(ref.x - other.x)) < agree * apart
 
 
 @pytest.mark.parametrize("injury", ["nan_velocity", "huge_velocity"])

@@ -209,7 +209,7 @@ def test_missing_file_is_a_scene_error(tmp_path):
 @pytest.mark.parametrize(
     "text, key, allowed",
     [
-        ("colour = 1\n" + ONE_KITE, "colour", "scene, wind, kite, kites"),
+        ("colour = 1\n" + ONE_KITE, "colour", "scene, wind, kite, planes, kites"),
         ("[scene]\nintegrater = 'rk4'\n" + ONE_KITE, "scene.integrater", "name, integrator, dt, dtype, fps"),
         ("[wind]\nvelocty = [1, 0, 0]\n" + ONE_KITE, "wind.velocty", "velocity, direction, speed"),
         ("[kite]\nstiffness = 1\n" + ONE_KITE, "kite.stiffness", ", ".join(("preset", *SPEC_FIELDS))),
@@ -360,3 +360,72 @@ def test_parse_scene_names_its_source():
         parse_scene("")
     with pytest.raises(SceneError, match=r"^inline: scene.fps: "):
         parse_scene("[scene]\nfps = 0\n" + ONE_KITE, source="inline")
+
+
+# -- the air and the planes ---------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", ["default", "igrid2002", "paper"])
+def test_shipped_scenes_have_the_caves_floor(name):
+    scene = load_scene(SCENES / f"{name}.toml")
+    assert [(p.normal, p.offset) for p in scene.planes] == [((0.0, 0.0, 1.0), 0.0)]
+    assert all(flock.planes == scene.planes for flock, _ in scene_flocks(scene))
+
+
+def test_the_default_air_is_relative_and_the_papers_scene_flies_the_papers_air():
+    assert {k.spec.air for k in load_scene(SCENES / "default.toml").kites} == {"relative"}
+    assert {k.spec.air for k in load_scene(SCENES / "paper.toml").kites} == {"paper"}
+
+
+def test_a_plane_is_normalised_and_keeps_its_friction(tmp_path):
+    plane_table = "[[planes]]\npoint = [0, 0, -1]\nnormal = [0, 0, 5]\nfriction = 0.2\n"
+    scene = load_scene(write(tmp_path, plane_table + ONE_KITE))
+    (plane,) = scene.planes
+    assert plane.normal == (0.0, 0.0, 1.0) and plane.offset == -1.0 and plane.friction == 0.2
+
+
+@pytest.mark.parametrize(
+    "table, key, allowed",
+    [
+        ("point = [0, 0, 0]\nnormal = [0, 0, 0]", "planes[0].normal", "not all zero"),
+        ("point = [0, 0, 0]\nnormal = [0, 0, 1]\nfriction = -0.1", "planes[0].friction", "0 <= friction <= 10"),
+        ("point = [0, 0, 0]\nnormal = [0, 0, 1]\nfriction = nan", "planes[0].friction", "0 <= friction <= 10"),
+        ("normal = [0, 0, 1]", "planes[0].point", "is required"),
+        ("point = [0, 0, 0]\nnormal = [0, 0]", "planes[0].normal", "3 finite numbers"),
+        ("point = [0, 0, 0]\nnormal = [0, 0, 1]\nbounce = 1", "planes[0].bounce", "allowed: point, normal, friction"),
+    ],
+)
+def test_a_bad_plane_names_its_key_and_what_is_allowed(tmp_path, table, key, allowed):
+    error = load_error(tmp_path, f"[[planes]]\n{table}\n{ONE_KITE}")
+    assert error.key == key and allowed in error.reason
+
+
+def test_more_planes_than_the_kernels_hold_is_an_error(tmp_path):
+    plane = "[[planes]]\npoint = [0, 0, 0]\nnormal = [0, 0, 1]\n"
+    error = load_error(tmp_path, plane * 7 + ONE_KITE)
+    assert error.key == "planes" and "at most 6" in error.reason
+
+
+def test_a_kite_released_through_a_plane_is_an_error(tmp_path):
+    # the tail is released flat along +x from x = 0 to 9.14 m: a wall at x = 5 cuts it
+    wall = "[[planes]]\npoint = [5, 0, 0]\nnormal = [-1, 0, 0]\n"
+    error = load_error(tmp_path, wall + ONE_KITE)
+    assert error.key == "kites[0].head" and "4.14 m through planes[0]" in error.reason
+    turned = ONE_KITE + "heading_deg = 180.0\n"  # the tail along -x instead: clear of the wall
+    assert load_scene(write(tmp_path, wall + turned)).planes[0].normal == (-1.0, 0.0, 0.0)
+
+
+@pytest.mark.parametrize("where", ["kite", "kites"])
+def test_an_unknown_air_model_names_its_key_and_the_allowed_ones(tmp_path, where):
+    if where == "kite":
+        error = load_error(tmp_path, '[kite]\nair = "water"\n' + ONE_KITE)
+        assert error.key == "kite.air"
+    else:
+        error = load_error(tmp_path, ONE_KITE + 'air = "water"\n')
+        assert error.key == "kites[0].air"
+    assert error.reason == "must be one of relative, paper, got 'water'"
+
+
+def test_a_negative_skin_friction_is_an_error(tmp_path):
+    error = load_error(tmp_path, "[kite]\nskin_friction = -1.0\n" + ONE_KITE)
+    assert error.key == "kite.skin_friction" and ">= 0" in error.reason
