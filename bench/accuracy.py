@@ -18,15 +18,18 @@ its larger steps, to tell the method's order from the kernels' round-off.
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import sys
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 from rich.table import Table
 
 from bench import release
-from bench.release import T_END, WIND, Flight, fly, fmt
-from kite.integrators import INTEGRATORS
+from bench.release import HEAD, HEADING, T_END, WIND, Flight, fly, fmt
+from kite.integrators import INTEGRATORS, project_planes
+from kite.planes import Plane
+from kite.scene import SceneError, load_scene
 from kite.spec import KiteSpec
 from kite.stability import predicted_stable_dt, stiffest_mode
 
@@ -58,6 +61,18 @@ class Sweep:
     reference_dt: float  # s
     t_end: float
     bisection_steps: int
+    # Where the kite is released and what it flies in: the release scene's, or a scene file's
+    # first kite's (``on_scene``).
+    wind: tuple[float, float, float] = WIND
+    head: tuple[float, float, float] = HEAD
+    heading: float = HEADING
+    planes: tuple[Plane, ...] = ()
+    scene: str | None = None
+
+    @property
+    def setting(self) -> dict:
+        """The keywords of ``release.fly`` and ``reference`` that place the kite."""
+        return {"wind": self.wind, "head": self.head, "heading": self.heading, "planes": self.planes}
 
     def dts_for(self, integrator: str) -> tuple[float, ...]:
         return tuple(sorted(set(self.dts) | set(self.extra_dts.get(integrator, ()))))
@@ -109,13 +124,25 @@ def smoke_sweep() -> Sweep:
 # -- the reference ------------------------------------------------------------------------
 
 
-def reference(spec: KiteSpec, dt: float, t_end: float = T_END, wind=WIND, on_chunk=None) -> np.ndarray:
+def on_scene(sweep: Sweep, path: str) -> Sweep:
+    """``sweep`` on a scene file's first kite: its spec (the scene's air included), head, heading,
+    wind and planes. Raises SceneError."""
+    scene = load_scene(path)
+    kite = scene.kites[0]
+    return dataclasses.replace(
+        sweep, spec=kite.spec, wind=scene.wind, head=kite.head, heading=kite.heading, planes=scene.planes, scene=path
+    )
+
+
+def reference(spec: KiteSpec, dt: float, t_end: float = T_END, wind=WIND, on_chunk=None, **where) -> np.ndarray:
     """(N, 3) float64 positions of the release scene at ``t_end``: RK4 at ``dt`` with Kahan-summed updates.
 
     The forces are the kernels' own (``Flock.forces``), so the reference differs from a kernel run
     only in how the integration is carried out. Pinned points have zero acceleration and stay put.
+    ``where``: the head, heading and planes of ``release.release``; over planes each step ends
+    with the kernels' projection (``integrators.project_planes``), as every kernel step does.
     """
-    flock = release.release(spec, "rk4", dt, wind=wind)
+    flock = release.release(spec, "rk4", dt, wind=wind, **where)
     x, v = flock.x[0].astype(np.float64), flock.v[0].astype(np.float64)
     inv_mass = flock.topology.inv_mass[:, None]  # (N, 1), 0 on pinned points
     probe = x + 1.0
@@ -148,6 +175,12 @@ def reference(spec: KiteSpec, dt: float, t_end: float = T_END, wind=WIND, on_chu
         t = v + dv
         cv = (t - v) - dv
         v = t
+        if flock.planes:
+            xs, vs = np.ascontiguousarray(x.T), np.ascontiguousarray(v.T)
+            project_planes(xs, vs, flock._g, flock.params(dt))
+            touched = np.any(xs.T != x, axis=1)
+            cx[touched], cv[touched] = 0.0, 0.0  # what the projection moved is not owed a rounding
+            x, v = xs.T.copy(), vs.T.copy()
         if on_chunk is not None and (done + 1) % chunk == 0:
             on_chunk(chunk / n_total)
     if not np.all(np.isfinite(x)):
@@ -235,8 +268,8 @@ def measure(sweep: Sweep, progress) -> dict:
     def work(case, on_chunk):
         kind, integrator, dt = case
         if kind == "reference":
-            return reference(spec, dt, t_end, on_chunk=on_chunk)
-        return fly(spec, integrator, dt, t_end=t_end, on_chunk=on_chunk)
+            return reference(spec, dt, t_end, on_chunk=on_chunk, **sweep.setting)
+        return fly(spec, integrator, dt, t_end=t_end, on_chunk=on_chunk, **sweep.setting)
 
     # The references first: they are the longest cases.
     cases = [("reference", "rk4", sweep.reference_dt), ("reference", "rk4", 2 * sweep.reference_dt)]
@@ -295,12 +328,17 @@ def measure(sweep: Sweep, progress) -> dict:
         def second(case, on_chunk):
             integrator, lo, hi = case
             if integrator == "rk4 compensated":
-                return reference(spec, lo, t_end, on_chunk=on_chunk)
+                return reference(spec, lo, t_end, on_chunk=on_chunk, **sweep.setting)
             tried = []
 
             def is_stable(dt):
                 ok = fly(
-                    spec, integrator, dt, t_end=t_end, on_chunk=lambda f: on_chunk(f / sweep.bisection_steps)
+                    spec,
+                    integrator,
+                    dt,
+                    t_end=t_end,
+                    on_chunk=lambda f: on_chunk(f / sweep.bisection_steps),
+                    **sweep.setting,
                 ).stable
                 tried.append({"integrator": integrator, "dt": dt, "stable": ok})
                 return ok
@@ -329,7 +367,13 @@ def measure(sweep: Sweep, progress) -> dict:
     return {
         "kite": release.kite_record(spec),
         "t_end_s": t_end,
-        "wind_m_s": list(WIND),
+        "wind_m_s": list(sweep.wind),
+        "scene": sweep.scene,
+        "head": list(sweep.head),
+        "heading": sweep.heading,
+        "planes": [dataclasses.asdict(p) for p in sweep.planes],
+        # points of the reference on a plane at t_end (within 1 um): where contact may cost an order
+        "reference_points_on_planes": int(sum((p.depth(x_ref) > -1e-6).sum() for p in sweep.planes)),
         "dtype": "float64",
         "reference_dt": sweep.reference_dt,
         "reference": {
@@ -364,9 +408,16 @@ def _pivot(result: dict, title: str, cell) -> Table:
 
 def print_tables(result: dict) -> None:
     console = release.console
+    where = f"{result['scene']}'s first kite, " if result.get("scene") else ""
     console.print(
-        f"wind {tuple(result['wind_m_s'])} m/s, released horizontal, flown to t = {result['t_end_s']:g} s, float64"
+        f"{where}wind {tuple(result['wind_m_s'])} m/s, released horizontal, flown to t = {result['t_end_s']:g} s, "
+        "float64"
     )
+    if result.get("planes"):
+        console.print(
+            f"{len(result['planes'])} plane(s); {result['reference_points_on_planes']} points of the reference on one "
+            "at t_end: where points touch, the projection is first order (an order below theory is the contact's)"
+        )
     ref = result["reference"]
     console.print(
         f"reference: {ref['method']}; dt {ref['dt'] * 1e6:.3g} us, error about {ref['error_estimate_m']:.2g} m"
@@ -436,10 +487,7 @@ def plot_frontier(result: dict, path: str) -> None:
     )
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
+    release.save_figure(fig, path)
 
 
 # -- the command ---------------------------------------------------------------------------
@@ -448,10 +496,19 @@ def plot_frontier(result: dict, path: str) -> None:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     release.add_common_arguments(parser, "the 3 x 12 kite and a coarser sweep (under two minutes)")
     parser.add_argument("--plot", metavar="PNG", help="save the error/cost frontier to PNG")
+    parser.add_argument(
+        "--scene", metavar="FILE", help="the sweep on a scene file's first kite (its spec, head, heading, wind, planes)"
+    )
 
 
 def run(args) -> int:
     sweep = smoke_sweep() if args.smoke else quick_sweep() if args.quick else full_sweep()
+    if args.scene:
+        try:
+            sweep = on_scene(sweep, args.scene)
+        except SceneError as error:
+            print(f"error: {error}", file=sys.stderr)  # one line, unwrapped
+            return 2
     result = release.run_benchmark(args, sweep.spec, lambda progress: measure(sweep, progress), print_tables)
     if args.plot:
         plot_frontier(result, args.plot)

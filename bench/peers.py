@@ -61,7 +61,10 @@ class Plan:
 
     @property
     def spec(self) -> KiteSpec:
-        return release.quick_kite() if self.name == "smoke" else release.full_kite()
+        # the peers are written in the paper's air (drag on the absolute velocity, no skin
+        # friction), the model they were measured in; ours flies it beside them
+        kite = release.quick_kite() if self.name == "smoke" else release.full_kite()
+        return kite.replace(air="paper")
 
 
 PLANS = {

@@ -114,18 +114,23 @@ def release(
     guard: bool = False,
     wind=WIND,
     n_kites: int = 1,
+    planes=(),
+    head=HEAD,
+    heading: float = HEADING,
 ) -> Flock:
-    """The scene's flock: ``n_kites`` kites released horizontal, 1 m apart across the wind."""
-    heads = [(HEAD[0], HEAD[1] + i, HEAD[2]) for i in range(n_kites)]
+    """The scene's flock: ``n_kites`` kites released horizontal, 1 m apart along y from ``head``
+    (over ``planes``; another scene's head, heading, wind and planes for `kites bench accuracy --scene`)."""
+    heads = [(head[0], head[1] + i, head[2]) for i in range(n_kites)]
     return Flock(
         spec,
         heads=heads,
-        headings=[HEADING] * n_kites,
+        headings=[heading] * n_kites,
         integrator=integrator,
         dt=dt,
         dtype=dtype,
         wind=wind,
         guard=guard,
+        planes=planes,
     )
 
 
@@ -159,13 +164,18 @@ def fly(
     stretch_limit: float = STABLE_STRETCH,
     stop_early: bool = True,
     on_chunk: Callable[[float], None] | None = None,
+    planes=(),
+    head=HEAD,
+    heading: float = HEADING,
 ) -> Flight:
     """Fly the scene's kite to ``t_end`` in calls of one frame; stop at the first failed check if ``stop_early``.
 
     ``dt`` should divide ``t_end`` (see ``snap_dt``). ``on_chunk(fraction)`` is told how much of the
     flight each call did, for a progress bar.
     """
-    flock = release(spec, integrator, dt, dtype=dtype, guard=guard, wind=wind)
+    flock = release(
+        spec, integrator, dt, dtype=dtype, guard=guard, wind=wind, planes=planes, head=head, heading=heading
+    )
     n_total = max(1, round(t_end / dt))
     chunk = max(1, round(FRAME_S / dt))
     done, cpu, max_stretch, ok = 0, 0.0, 1.0, True
@@ -299,6 +309,16 @@ def fmt(value, digits: int = 3) -> str:
     if isinstance(value, float):
         return "nan" if math.isnan(value) else f"{value:.{digits}g}"
     return str(value)
+
+
+def save_figure(fig, path: str | Path) -> None:
+    """Lay out a matplotlib figure, write it to ``path`` (creating its folders) and close it."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
 
 
 def _plain(value):

@@ -176,6 +176,22 @@ class Flock:
         for name in ("events", "subdivisions", "unrecovered", "cg"):
             setattr(self.counts, name, getattr(self.counts, name)[keep])
 
+    def hang(self, index: int, head, floor: float | None = None) -> None:
+        """Put kite ``index`` at rest hanging straight down from ``head`` in the vertical plane of
+        its head edge, and with a ``floor`` height lying on from there along its heading on the
+        floor, as a tail longer than its head is high settles.
+
+        A kite released flat swings down as a pendulum; at the default drag (20 1/s) that pendulum
+        is overdamped and creeps towards the vertical for tens of seconds, so tests and benchmarks
+        about the hanging state start here instead."""
+        head = np.asarray(head, float)
+        along = self.topology.rest_positions[:, 0]  # the tail along +x, its width along y
+        drop = along if floor is None else np.minimum(along, head[2] - floor)
+        x = np.column_stack([along - drop, self.topology.rest_positions[:, 1], -drop])
+        self.x[index] = x @ heading_rotation(self.headings[index]).T + head
+        self._xl[index] = 0.0
+        self.v[index] = 0.0
+
     def move_head(self, index: int, head, heading: float | None = None) -> None:
         """Grab a kite: its pinned points travel to ``head`` (and ``heading``) during the next step call."""
         head = np.asarray(head, float)

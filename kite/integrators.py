@@ -97,8 +97,8 @@ def project(x0, x1, x2, u0, u1, u2, p):
             u2 += j * nz
             un += j
             t0, t1, t2 = u0 - un * nx, u1 - un * ny, u2 - un * nz
-            tl = np.sqrt(t0 * t0 + t1 * t1 + t2 * t2)
-            cut = min(one, p[P_FRICTION + q] * j / max(tl, tiny))
+            tl = np.sqrt(max(t0 * t0 + t1 * t1 + t2 * t2, tiny))
+            cut = min(one, p[P_FRICTION + q] * j / tl)
             u0 -= cut * t0
             u1 -= cut * t1
             u2 -= cut * t2

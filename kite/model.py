@@ -98,7 +98,7 @@ PARAMS: tuple[Param, ...] = (
         4 * MAX_PLANES,
     ),
     Param("friction", "", _friction, "each plane's Coulomb coefficient", MAX_PLANES),
-    Param("tiny", "m/s", lambda s, c: 1e-30, "a speed below any that matters: keeps a division by zero out"),
+    Param("tiny", "m^2/s^2", lambda s, c: 1e-30, "a squared speed below any that matters: no division by zero"),
     Param("stretch", "", lambda s, c: s.blowup_stretch, "a spring longer than this many rest lengths is a blow-up"),
     Param("speed", "m/s", lambda s, c: s.blowup_speed, "a point faster than this is a blow-up"),
 )

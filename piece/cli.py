@@ -28,6 +28,8 @@ COMMANDS = [
      "kites bench ab --against HEAD~1 --kites 1000 --threads 1"),
     ("bench peers", "bench.peers", "one kite in numpy, Taichi and Warp beside ours: speed, compile time, agreement",
      "kites bench peers --quick --json out/peers.json"),
+    ("bench air", "bench.air", "the relative air and the floor against the paper's: headings, reversal, rest, speed",
+     "kites bench air --quick --json out/air.json --plot out/air.png"),
     ("router", "router.main", "the Zenoh router the others meet at, with the storage that keeps the wind and the scene",
      "kites router --listen tcp/127.0.0.1:7447 --state ~/.local/state/kites/router.msgpack"),
     ("sim", "sim.main", "a worker: fly a scene's kites in real time and stream their frames over a router",

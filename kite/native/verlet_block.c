@@ -40,6 +40,7 @@ typedef __m512 V;
 #define VFMA _mm512_fmadd_ps   /* a b + c */
 #define VFNMA _mm512_fnmadd_ps /* c - a b */
 #define VKEEP_POSITIVE(m, v) _mm512_maskz_mov_ps(_mm512_cmp_ps_mask(m, _mm512_setzero_ps(), _CMP_GT_OQ), v)
+#define VANY_POSITIVE(m) (_mm512_cmp_ps_mask(m, _mm512_setzero_ps(), _CMP_GT_OQ) != 0)
 #define VRSQRT _mm512_rsqrt14_ps
 #define FAST_RSQRT 1
 #else
@@ -58,6 +59,7 @@ typedef __m256 V;
 #define VFMA _mm256_fmadd_ps
 #define VFNMA _mm256_fnmadd_ps
 #define VKEEP_POSITIVE(m, v) _mm256_and_ps(v, _mm256_cmp_ps(m, _mm256_setzero_ps(), _CMP_GT_OQ))
+#define VANY_POSITIVE(m) (_mm256_movemask_ps(_mm256_cmp_ps(m, _mm256_setzero_ps(), _CMP_GT_OQ)) != 0)
 #define VRSQRT _mm256_rsqrt_ps
 #define FAST_RSQRT 1
 #endif
@@ -77,6 +79,7 @@ typedef __m256 V;
 #undef VFMA
 #undef VFNMA
 #undef VKEEP_POSITIVE
+#undef VANY_POSITIVE
 #undef VRSQRT
 #undef FAST_RSQRT
 #define real real_f64
@@ -102,6 +105,7 @@ typedef __m512d V_f64;
 #define VFMA _mm512_fmadd_pd
 #define VFNMA _mm512_fnmadd_pd
 #define VKEEP_POSITIVE(m, v) _mm512_maskz_mov_pd(_mm512_cmp_pd_mask(m, _mm512_setzero_pd(), _CMP_GT_OQ), v)
+#define VANY_POSITIVE(m) (_mm512_cmp_pd_mask(m, _mm512_setzero_pd(), _CMP_GT_OQ) != 0)
 #else
 #define V V_f64
 typedef __m256d V_f64;
@@ -119,5 +123,6 @@ typedef __m256d V_f64;
 #define VFMA _mm256_fmadd_pd
 #define VFNMA _mm256_fnmadd_pd
 #define VKEEP_POSITIVE(m, v) _mm256_and_pd(v, _mm256_cmp_pd(m, _mm256_setzero_pd(), _CMP_GT_OQ))
+#define VANY_POSITIVE(m) (_mm256_movemask_pd(_mm256_cmp_pd(m, _mm256_setzero_pd(), _CMP_GT_OQ)) != 0)
 #endif
 #include "verlet_block.h"

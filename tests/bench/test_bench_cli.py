@@ -172,8 +172,9 @@ def test_numpy_peer_matches_our_kernels_force_for_force():
     from bench.peers_numpy import NumpyKites
     from bench.peers_scene import peer_scene
 
-    # Soft springs, so that a float32 spring force is not mostly the round-off of L - L0.
-    spec = release.with_stiffness_and_mass(release.quick_kite(), 20.0, 0.007).replace(spring_damping=0.05)
+    # Soft springs, so that a float32 spring force is not mostly the round-off of L - L0; the
+    # peers are written in the paper's air.
+    spec = release.with_stiffness_and_mass(release.quick_kite(), 20.0, 0.007).replace(spring_damping=0.05, air="paper")
     flock = release.release(spec, "verlet", "auto", dtype=np.float64, n_kites=3)
     flock.step(40)  # a moving, stretched, tilted state with every force at work
     peer = NumpyKites(peer_scene(spec, 3))

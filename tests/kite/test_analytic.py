@@ -10,7 +10,7 @@ import math
 import numpy as np
 import pytest
 
-from kite.flock import Flock, heading_rotation
+from kite.flock import Flock
 from kite.integrators import INTEGRATORS
 from kite.spec import KiteSpec
 from kite.topology import build_topology
@@ -19,22 +19,6 @@ F64 = np.float64
 
 
 pytestmark = pytest.mark.usefixtures("one_numba_thread")  # tests/kite/conftest.py
-
-
-def hang_below_head(flock: Flock, k: int, head) -> None:
-    """Put kite k at rest hanging straight down from its head, in the vertical plane of its head edge.
-
-    A kite released flat swings down as a pendulum; at the default drag (20 1/s) that pendulum is
-    overdamped and creeps towards the vertical for tens of seconds, so tests about the hanging
-    state start there instead.
-    """
-    rest = flock.topology.rest_positions  # (N, 3): tail along +x, width along y
-    across = np.zeros_like(rest)
-    across[:, 1] = rest[:, 1]
-    x = across @ heading_rotation(flock.headings[k]).T
-    x[:, 2] = -rest[:, 0]
-    flock.x[k] = x + np.asarray(head, float)
-    flock.v[k] = 0.0
 
 
 # -- an oscillator -------------------------------------------------------------------------
@@ -198,7 +182,7 @@ def test_the_anchors_of_a_hanging_kite_carry_its_whole_weight(integrator, dt):
     spec = KiteSpec()  # 5 x 50, 0.25 kg, pinned at the head corners
     head = (0.0, 0.0, 10.0)
     flock = Flock(spec, heads=[head], integrator=integrator, dt=dt, dtype=F64)
-    hang_below_head(flock, 0, head)
+    flock.hang(0, head)
     flock.step(int(round(2.0 / flock.dt)))  # the sag's vibrations decay like exp(-10 t)
     assert flock.counts.events[0] == 0
     assert np.max(np.abs(flock.v)) < 1e-6  # settled
@@ -269,7 +253,7 @@ def test_wind_blows_a_hanging_kite_downwind():
     # Heading pi/2 puts the head edge along x, so the hanging kite faces the +y wind squarely.
     wind, head = (0.0, 3.0, 0.0), (0.0, 0.0, 10.0)
     flock = Flock(KiteSpec(), heads=[head], headings=[math.pi / 2], integrator="verlet", dtype=F64, wind=wind)
-    hang_below_head(flock, 0, head)
+    flock.hang(0, head)
     mean_y = []
     for _ in range(4):
         flock.step(int(round(0.5 / flock.dt)))
@@ -288,7 +272,7 @@ def test_a_kite_with_no_wind_coefficient_does_not_feel_the_wind_in_the_papers_ai
     windy = Flock(spec, heads=[head], headings=[math.pi / 2], integrator="verlet", dtype=F64, wind=(0.0, 3.0, 0.0))
     calm = Flock(spec, heads=[head], headings=[math.pi / 2], integrator="verlet", dtype=F64)
     for flock in (windy, calm):
-        hang_below_head(flock, 0, head)
+        flock.hang(0, head)
         flock.step(int(round(1.0 / flock.dt)))
     np.testing.assert_array_equal(windy.x, calm.x)
     assert np.max(np.abs(windy.x[0, :, 1])) < 1e-9

@@ -108,19 +108,6 @@ def test_tails_blown_onto_the_floor_never_sink_into_it(tier):
     assert flock.counts.events.sum() == 0
 
 
-def lie_on_the_floor(flock: Flock, k: int, head) -> None:
-    """Kite k at rest, hanging straight down from its head to the floor and lying along its
-    heading on it from there (as a tail longer than its head is high settles)."""
-    rest = flock.topology.rest_positions  # tail along +x from the head, width along y
-    along = rest[:, 0]
-    height = head[2]
-    x = np.column_stack([np.maximum(along - height, 0.0), rest[:, 1], np.maximum(height - along, 0.0)])
-    c, s = math.cos(flock.headings[k]), math.sin(flock.headings[k])
-    x = x @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]).T
-    flock.x[k] = x + np.array([head[0], head[1], 0.0])
-    flock.v[k] = 0.0
-
-
 @pytest.mark.parametrize("tier", ["reference", "fast"])
 def test_a_tail_lying_on_the_floor_in_still_air_stays_still(tier):
     """No jitter: the points on the floor move under 1 mm/s, measured from frame to frame (the
@@ -130,7 +117,7 @@ def test_a_tail_lying_on_the_floor_in_still_air_stays_still(tier):
     dtype = np.float32 if tier == "fast" else F64
     flock = Flock(KiteSpec(), heads=heads, dtype=dtype, planes=(floor(0.0, 0.5),))
     for k, head in enumerate(heads):
-        lie_on_the_floor(flock, k, head)
+        flock.hang(k, head, floor=0.0)
     frame = max(1, round(1 / 60 / flock.dt))
     flock.step(60 * frame)  # a second to settle the corner
     speeds = []
