@@ -20,10 +20,13 @@
   the mean tip offset changes sign. Floor: at least twice as fast with the relative air.
 - **floor**: the iGrid 2002 scene (its floor at z = 0) for 60 s in a turning wind (one turn in
   30 s, 0.2 to 2 m/s), checked after every frame for the deepest point below the floor (floor:
-  1 mm); then still air, and after 30 s (the tails settle: an overdamped pendulum, their catenary
-  sliding in) the mean frame-to-frame speed of the points resting on the floor over 5 s (floor:
-  1 mm/s), with its track while they settle; the auto step with and without the floor (floor: unchanged), and
-  the largest stable step measured on the settled kites with and without it.
+  1 mm); then still air, and after 60 s (the tails settle: each hangs as an overdamped pendulum,
+  and where it meets the floor the lying tail is drawn in slowly) the mean frame-to-frame speed
+  of the points resting on the floor over 5 s (floor: 1 mm/s), their jitter (how much a point's
+  velocity changes from one frame to the next: a smooth creep has none), and the track of both
+  while they settle; the
+  auto step with and without the floor (floor: unchanged), and the largest stable step measured
+  on the settled kites with and without it.
 - **speed**: the capacity benchmark's measure (``bench.capacity.steps_per_second``, the release
   scene in float32 at the auto step, a frame of steps a call, 2 threads) at 512 kites with the
   relative air and the floor against the paper's air without it, interleaved in rounds; the kites
@@ -83,7 +86,7 @@ class Plan:
     speed_seconds: float  # per timing
 
 
-FULL = Plan(10.0, 30.0, 10.0, 15.0, 60.0, 30.0, 5.0, 2.0, 5, SPEED_KITES, 8, 1.5)
+FULL = Plan(10.0, 30.0, 10.0, 15.0, 60.0, 60.0, 5.0, 2.0, 5, SPEED_KITES, 8, 1.5)
 QUICK = Plan(10.0, 15.0, 10.0, 15.0, 30.0, 20.0, 2.0, 1.0, 3, SPEED_KITES, 4, 1.0)
 SMOKE = Plan(1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.1, 1, 64, 1, 0.2)
 
@@ -314,23 +317,31 @@ def measure_floor(plan: Plan, progress) -> dict:
     # 1 mm of the floor are the resting ones. The tails settle for tens of seconds (their drag,
     # 20 1/s, makes them an overdamped pendulum, and the catenary from a head to where its tail
     # lies slides in slowly): ``track`` shows that settling; the floor is read after it.
-    track, speeds = [], []
+    track, speeds, jitters = [], [], []
     for second in range(round(plan.rest_settle_s + plan.rest_measure_s)):
-        for _ in range(round(scene.fps) - 1):
+        for _ in range(round(scene.fps) - 2):
             for flock in flocks:
                 flock.step(frame_steps(flock))
-        on, step = [], []
+        on, speed, jitter = [], [], []
         for flock in flocks:
-            before = flock.x.astype(np.float64)
+            frame_s = frame_steps(flock) * flock.dt
+            x0 = flock.x.astype(np.float64)
             flock.step(frame_steps(flock))
+            x1 = flock.x.astype(np.float64)
+            flock.step(frame_steps(flock))
+            x2 = flock.x.astype(np.float64)
             on.append(plane.depth(flock.x) > -1e-3)
-            step.append(np.linalg.norm(flock.x.astype(np.float64) - before, axis=2) / (frame_steps(flock) * flock.dt))
-        on, step = np.concatenate(on), np.concatenate(step)
-        resting = step[on]
-        mean, median = (float(resting.mean()), float(np.median(resting))) if len(resting) else (None, None)
-        track.append([second + 1, int(on.sum()), mean, median])
+            speed.append(np.linalg.norm(x2 - x1, axis=2) / frame_s)
+            jitter.append(np.linalg.norm(x2 - 2 * x1 + x0, axis=2) / frame_s)  # a smooth creep has none
+        on, speed, jitter = np.concatenate(on), np.concatenate(speed), np.concatenate(jitter)
+        resting, shaking = speed[on], jitter[on]
+        stats = (
+            [float(resting.mean()), float(np.median(resting)), float(shaking.mean())] if len(resting) else [None] * 3
+        )
+        track.append([second + 1, int(on.sum()), *stats])
         if second >= plan.rest_settle_s:
             speeds.extend(resting.tolist())
+            jitters.extend(shaking.tolist())
         progress.advance(task, 1.0)
     progress.remove_task(task)
     spec = flocks[0].spec
@@ -355,8 +366,15 @@ def measure_floor(plan: Plan, progress) -> dict:
             "points_resting": track[-1][1],
             "mean_speed_m_s": float(np.mean(speeds)) if speeds else None,
             "median_speed_m_s": float(np.median(speeds)) if speeds else None,
+            "mean_jitter_m_s": float(np.mean(jitters)) if jitters else None,
             "track": {
-                "columns": ["still air s", "points within 1 mm of the floor", "their mean speed m/s", "median m/s"],
+                "columns": [
+                    "still air s",
+                    "points within 1 mm of the floor",
+                    "their mean speed m/s",
+                    "median m/s",
+                    "mean jitter m/s (the change of a point's velocity from one frame to the next)",
+                ],
                 "rows": track,
             },
         },
@@ -514,7 +532,10 @@ def print_tables(result: dict) -> None:
     t.add_row("deepest point below the floor, any frame (m)", fmt(f["deepest_below_floor_m"], 3))
     t.add_row("guard events", str(f["guard_events"]))
     t.add_row(f"points resting on the floor in still air (of {12 * 250})", str(f["rest"]["points_resting"]))
-    t.add_row("their mean speed, frame to frame (m/s)", fmt(f["rest"]["mean_speed_m_s"], 3))
+    t.add_row(
+        f"their mean speed after {f['rest']['settle_s']:g} s, frame to frame (m/s)", fmt(f["rest"]["mean_speed_m_s"], 3)
+    )
+    t.add_row("their jitter, the change of their speed frame to frame (m/s)", fmt(f["rest"]["mean_jitter_m_s"], 3))
     t.add_row(
         "auto dt with / without the floor (ms)",
         f"{f['auto_dt_with_floor'] * 1e3:.6g} / {f['auto_dt_without_floor'] * 1e3:.6g}",
