@@ -2,6 +2,7 @@
 
     [installation]
     name = "cave"                      # the CAVE's name in the key space: its head is kites/display/<name>/head
+    eye = [0.0, 0.0, 1.6]              # m: where the walls are drawn from until a head pose arrives
 
     [[screens]]
     name = "front"
@@ -28,7 +29,7 @@ import numpy as np
 
 from kite import keys
 
-from .projection import Screen
+from .projection import Screen, extents
 
 FT10 = 3.048  # m
 H = FT10 / 2
@@ -38,10 +39,14 @@ class BadInstallation(ValueError):
     """An installation file that cannot be used, with where and why."""
 
 
+EYE = (0.0, 0.0, 1.6)  # m: a standing visitor in the middle of the room (the default ``eye``)
+
+
 @dataclass(frozen=True)
 class Installation:
     name: str
     screens: tuple[Screen, ...]
+    eye: tuple[float, float, float] = EYE  # where the walls are drawn from before any head pose
 
     def screen(self, name: str) -> Screen:
         for s in self.screens:
@@ -79,8 +84,8 @@ def parse(text: str, source: str = "<installation>") -> Installation:
     if unknown:
         raise BadInstallation(f"{source}: unknown section {unknown[0]!r} (allowed: installation, screens)")
     head = data.get("installation", {})
-    if not isinstance(head, dict) or sorted(set(head) - {"name"}):
-        raise BadInstallation(f"{source}: [installation] takes only name")
+    if not isinstance(head, dict) or sorted(set(head) - {"name", "eye"}):
+        raise BadInstallation(f"{source}: [installation] takes only name and eye")
     name = head.get("name", DEFAULT.name)
     try:
         keys.check_name(name, "installation.name")
@@ -118,7 +123,12 @@ def parse(text: str, source: str = "<installation>") -> Installation:
             angle = math.degrees(math.acos(max(-1.0, min(1.0, cosine))))
             raise BadInstallation(f"{where}: its edges from lower_left meet at {angle:.2f} degrees, not 90")
         screens.append(Screen(screen_name, pa, pb, pc))
-    return Installation(name, tuple(screens))
+    eye = _corner(f"{source}: installation.eye", head["eye"]) if "eye" in head else EYE
+    for screen in screens:
+        if extents(screen, eye).distance <= 0:
+            raise BadInstallation(f"{source}: installation.eye {list(eye)} is behind screen {screen.name!r}: "
+                                  "give an eye in front of every screen")  # fmt: skip
+    return Installation(name, tuple(screens), eye)
 
 
 def load(path: Path) -> Installation:
@@ -128,3 +138,8 @@ def load(path: Path) -> Installation:
     except OSError as e:
         raise BadInstallation(f"{path}: {e.strerror or e}") from None
     return parse(text, str(path))
+
+
+def from_option(value: str) -> Installation:
+    """The installation a ``--cave`` option names: ``default`` (the option without a file) or a file's path."""
+    return DEFAULT if value == "default" else load(Path(value).expanduser())

@@ -15,7 +15,8 @@ up has its image plane parallel to the screen, so the screen is an axis-aligned 
 picture: a symmetric frustum holding the whole screen (half extents ``W = max(|left|, |right|)``,
 ``H = max(|bottom|, |top|)``), rendered on a canvas larger than the window and shifted so the
 screen's rectangle fills the window, is the off-axis projection exactly (``Crop``). This module is
-the arithmetic of both, tested against each other; the pages that use it are not built yet.
+the arithmetic of both, tested against each other; the wall pages (viewer/walls.py, viewer/wall.js)
+use it.
 """
 
 from __future__ import annotations
@@ -115,19 +116,28 @@ class Crop:
     stretch: float
 
 
-def crop(screen: Screen, eye, pixels: tuple[int, int]) -> Crop:
-    """The symmetric camera and crop that draw ``screen`` (shown on a window of ``pixels``) from ``eye``."""
+def symmetric_fov(e: Extents, pad: float = 0.0) -> float:
+    """The vertical field of view (radians) of the symmetric camera at the eye that holds the whole screen,
+    and ``pad`` (a fraction of its half height) more above and below."""
+    return 2 * math.atan(max(abs(e.bottom), abs(e.top)) * (1 + pad) / e.distance)
+
+
+def crop(screen: Screen, eye, pixels: tuple[int, int], pad: float = 0.0) -> Crop:
+    """The symmetric camera and crop that draw ``screen`` (shown on a window of ``pixels``) from ``eye``; its
+    picture reaches ``pad`` of its half height past the screen above and below, and as far on either side."""
     e = extents(screen, eye)
     if e.distance <= 0:
         raise ValueError(f"the eye is behind screen {screen.name!r} (distance {e.distance:.3f} m)")
-    half_w, half_h = max(abs(e.left), abs(e.right)), max(abs(e.bottom), abs(e.top))
+    fov = symmetric_fov(e, pad)
+    half_h = e.distance * math.tan(fov / 2)
+    half_w = max(abs(e.left), abs(e.right)) + half_h - max(abs(e.bottom), abs(e.top))
     sx, sy = pixels[0] / (e.right - e.left), pixels[1] / (e.top - e.bottom)  # px a metre on the screen
     vr, vu, vn = screen.axes()
     rotation = np.column_stack([vr, -vu, -vn])  # camera axes (right, down, forward) in scene coordinates
     return Crop(
         position=tuple(float(c) for c in np.asarray(eye, float)),
         wxyz=_wxyz(rotation),
-        fov=2 * math.atan(half_h / e.distance),
+        fov=fov,
         canvas=(2 * half_w * sy, 2 * half_h * sy),
         offset=((e.left + half_w) * sx, (half_h - e.top) * sy),
         stretch=sx / sy,

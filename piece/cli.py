@@ -46,6 +46,8 @@ COMMANDS = [
      "kites bench display --quick --json out/display.json"),
     ("bench replay", "bench.replay", "kites record and replay against the live piece: lossless, on time, keeping up",
      "kites bench replay --quick --json out/replay.json --plot out/replay.png"),
+    ("bench cave", "bench.cave", "the CAVE's wall pages in chromium against the off-axis projection; head to redraw",
+     "kites bench cave --quick --json out/cave.json --plot out/cave.png"),
     ("bench e2e", "bench.e2e", "the most kites `kites up` keeps at real time and 60 fps, with one client",
      "kites bench e2e --quick --json out/e2e.json"),
     ("record", "tape.record", "record every sample of a live piece into an MCAP file, with progress and a summary",

@@ -85,6 +85,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--json", type=Path, metavar="PATH", help="with --exit-after: write what happened as JSON")
     parser.add_argument("--no-viewer", action="store_true", help="run the router and workers only")
+    parser.add_argument("--cave", nargs="?", const="default", metavar="FILE",
+                        help="the viewer also serves a page per screen of this installation file at /wall/<screen> "
+                             "and /head (no FILE: the 10 ft CAVE; see kites viewer --cave)")  # fmt: skip
+    parser.add_argument("--calibrate", action="store_true", help="with --cave: the walls' calibration pattern")
     fabric.add_zenoh_arguments(parser)
 
 
@@ -198,6 +202,10 @@ def run(args: argparse.Namespace) -> int:
     if args.json and args.exit_after is None:
         print("kites up: --json needs --exit-after (the report is written when it stops)", file=sys.stderr)
         return 2
+    room = _installation(args)
+    if isinstance(room, str):
+        print(f"kites up: {room}", file=sys.stderr)
+        return 2
     state_dir = (
         args.state_dir or Path(os.environ.get("XDG_STATE_HOME", Path.home() / ".local" / "state")) / "kites" / "up"
     )
@@ -223,9 +231,10 @@ def run(args: argparse.Namespace) -> int:
         argv += ["--kites", str(copies)] if copies is not None else ["--kites-of", site]  # copies: <name>-<i>
         children.append(Child(name, [*argv, *zenoh_flags], "ready"))
     if not args.no_viewer:
+        cave = [] if room is None else ["--cave", args.cave] + (["--calibrate"] if args.calibrate else [])
         children.append(Child("viewer", _kites_command("viewer", "--connect", endpoint, "--host", args.host,
                                                         "--port", str(args.port), "--report", str(report_path),
-                                                        *zenoh_flags), "http://"))  # fmt: skip
+                                                        *cave, *zenoh_flags), "http://"))  # fmt: skip
 
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
@@ -243,7 +252,7 @@ def run(args: argparse.Namespace) -> int:
                 return status
         if not all(_wait_ready(child, stop, errors) for child in children):
             return status
-        _announce(children, endpoint, args, scene_path, workers)
+        _announce(children, endpoint, args, scene_path, workers, room)
         status = 0
         started = time.monotonic()  # --exit-after counts from here: the piece runs that long, whole
         while not stop.is_set():
@@ -290,7 +299,24 @@ def _warm(stop: threading.Event) -> None:
               "themselves", file=sys.stderr)  # fmt: skip
 
 
-def _announce(children, endpoint, args, scene_path, workers) -> None:
+def _installation(args: argparse.Namespace):
+    """The installation of --cave (None without it), or a one-line reason it cannot be had: checked here,
+    before anything starts, and read again by the viewer."""
+    if args.calibrate and args.cave is None:
+        return "--calibrate is for the walls: give --cave too"
+    if args.cave is None:
+        return None
+    if args.no_viewer:
+        return "--cave: the walls are the viewer's pages: not with --no-viewer"
+    from cave import installation
+
+    try:
+        return installation.from_option(args.cave)
+    except installation.BadInstallation as e:
+        return f"--cave: {e}"
+
+
+def _announce(children, endpoint, args, scene_path, workers, room) -> None:
     print("kites up: running", flush=True)
     for child in children:
         print(f"  {child.name:<12} pid {child.proc.pid:<8} {shlex.join(child.argv[3:])}", flush=True)
@@ -301,6 +327,11 @@ def _announce(children, endpoint, args, scene_path, workers) -> None:
         url = next((w for line in viewer.lines for w in line.split() if w.startswith("http://")), None)
         print(f"kites up: open {url or f'http://{host}:{args.port}'} in a browser (Ctrl-C stops everything)",
               flush=True)  # fmt: skip
+        if room is not None:
+            from viewer import walls
+
+            for line in walls.describe(room, (url or f"http://{host}:{args.port}").rstrip("/")):
+                print("kites up: " + line.removeprefix("viewer: "), flush=True)
         local = args.host in ("127.0.0.1", "localhost", "::1")
         print(f"kites up: the viewer binds {args.host}: " + ("only this machine can open it (--host 0.0.0.0 lets the "
               "network in)" if local else "other machines can open it"), flush=True)  # fmt: skip

@@ -15,10 +15,10 @@ FORBIDDEN = {
     "fabric": {"sim", "router", "viewer", "deploy", "piece", "bench", "tape", "cave"},
     "sim": {"router", "viewer", "deploy", "piece", "bench", "tape", "cave"},
     "router": {"sim", "viewer", "deploy", "piece", "bench", "tape", "cave"},
-    "viewer": {"sim", "router", "deploy", "piece", "bench", "tape", "cave"},
+    "viewer": {"sim", "router", "deploy", "piece", "bench", "tape"},  # it draws the walls of cave's installations
     "deploy": {"piece", "bench", "tape", "cave"},
     "tape": {"sim", "router", "deploy", "piece", "bench", "cave"},  # it may use the viewer's scene (kites export)
-    "cave": {"sim", "router", "deploy", "piece", "bench", "tape"},
+    "cave": {"sim", "router", "viewer", "deploy", "piece", "bench", "tape"},
 }
 
 

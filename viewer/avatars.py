@@ -9,7 +9,9 @@ no one sees; viewers draw every *other* live client, wherever its
 viewer runs, as a small camera frustum with a head and its name. An avatar goes when its
 client's token goes.
 
-Avatars are client-scoped scene nodes (each browser gets its own set, without itself).
+Avatars are client-scoped scene nodes (each browser gets its own set, without itself, and without
+those within ``NEAR_M`` of its own camera: they would fill its view, and a CAVE's walls all stand
+at its one tracked eye).
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import hashlib
 import time
 from dataclasses import dataclass, field
 
+import numpy as np
 import zenoh
 
 from kite import codec, keys
@@ -25,6 +28,7 @@ from viewer.throttle import Throttle
 
 RATE_HZ = 10.0  # camera puts per second at most, per client
 REPEAT_S = 2.0  # a camera still for this long is put again: a worker that starts later learns what is seen
+NEAR_M = 0.5  # an avatar this close to a client's own camera is not drawn for it: the walls of a CAVE share one eye
 COLOURS = [(29, 63, 143), (217, 65, 43), (47, 125, 50), (226, 54, 111), (15, 110, 140), (246, 165, 28)]
 
 
@@ -99,12 +103,14 @@ class Avatars:
             cameras = {name: cam for name, cam in self._feed.cameras.items() if name in self._feed.displays}
         for local in list(self._local.values()):
             scene = local.client.scene
+            own = np.asarray(local.client.camera.position, float)
+            near = {name for name, cam in cameras.items() if np.linalg.norm(np.subtract(cam.position, own)) < NEAR_M}
             for name in list(local.shown):
-                if name not in cameras:
+                if name not in cameras or name in near:
                     handle, _ = local.shown.pop(name)
                     handle.remove()
             for name, cam in cameras.items():
-                if name == local.name:
+                if name == local.name or name in near:
                     continue
                 shown = local.shown.get(name)
                 if shown is None:

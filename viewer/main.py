@@ -402,6 +402,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="also serve the phone's wand at /wand on port P (viewer/phone.py)")  # fmt: skip
     parser.add_argument("--tls", nargs="+", metavar="CERT KEY",
                         help="the phone's wand over HTTPS: CERT KEY files, or 'self-signed' (made once)")  # fmt: skip
+    parser.add_argument("--cave", nargs="?", const="default", metavar="FILE",
+                        help="serve a page per screen of this installation file at /wall/<screen>, drawn from the "
+                             "tracked head, and /head to walk it by keyboard (no FILE: the 10 ft CAVE)")  # fmt: skip
+    parser.add_argument("--calibrate", action="store_true",
+                        help="with --cave: draw markers at the screens' corners and in the room, and lines across "
+                             "the seams, to align the projectors by")  # fmt: skip
     fabric.add_zenoh_arguments(parser)
 
 
@@ -423,6 +429,18 @@ def _tls(args: argparse.Namespace) -> tuple[Path, Path] | None | str:
         if not path.is_file():
             return f"--tls: {what} {path}: no such file"
     return cert, key
+
+
+def _installation(args: argparse.Namespace):
+    """The installation of --cave (None without it), or a one-line reason it cannot be had."""
+    from cave import installation
+
+    if args.cave is None:
+        return None
+    try:
+        return installation.from_option(args.cave)
+    except installation.BadInstallation as e:
+        return f"--cave: {e}"
 
 
 def _open(args: argparse.Namespace, stop: threading.Event) -> zenoh.Session | None:
@@ -469,6 +487,7 @@ def _phone_wand(args: argparse.Namespace, viewer: Viewer, tls):
 
 
 def run(args: argparse.Namespace) -> int:
+    from viewer import walls
     from viewer.page import close_page, viser_server
 
     if not logging.getLogger().handlers:
@@ -488,6 +507,13 @@ def run(args: argparse.Namespace) -> int:
     if tls is not None and args.phone_port is None:
         print("kites viewer: --tls is for the phone's wand: give --phone-port too", file=sys.stderr)
         return 2
+    room = _installation(args)
+    if isinstance(room, str):
+        print(f"kites viewer: {room}", file=sys.stderr)
+        return 2
+    if args.calibrate and room is None:
+        print("kites viewer: --calibrate is for the walls: give --cave too", file=sys.stderr)
+        return 2
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
@@ -495,10 +521,17 @@ def run(args: argparse.Namespace) -> int:
         if session is None:
             return 0 if stop.is_set() else 1
         with session:
-            server = viser_server(args.host, args.port, label="Kites")
+            server = viser_server(args.host, args.port, label="Kites", pages=walls.pages(room) if room else None)
             try:
                 with Viewer(session, server, viewer_id) as viewer:
-                    print(f"viewer: http://{args.host}:{server.get_port()}", flush=True)
+                    base = f"http://{args.host}:{server.get_port()}"
+                    print(f"viewer: {base}", flush=True)
+                    cave = None
+                    if room is not None:
+                        cave = walls.Walls(session, server, room, viewer.rejections, viewer.avatars.client_name)
+                        if args.calibrate:
+                            walls.draw_calibration(server, room)
+                        print("\n".join(walls.describe(room, base)), flush=True)
                     wand = _phone_wand(args, viewer, tls)
                     try:
                         while not stop.wait(0.25):
@@ -506,6 +539,8 @@ def run(args: argparse.Namespace) -> int:
                     finally:
                         if wand is not None:
                             wand.close()
+                        if cave is not None:
+                            cave.close()
                     elapsed = max(time.monotonic() - viewer.perf["started"], 1e-9)
                     print(
                         f"kites viewer: stopping after {elapsed:.0f} s; {viewer.perf['ticks'] / elapsed:.1f} ticks/s, "

@@ -37,24 +37,42 @@ PROBE = "kites-alive"  # what kiosk.js asks for before it lets a socket be tried
 MARK = "<head>"
 
 
-def patched_index(original: str) -> str:
-    """viser's index.html with ``KIOSK_SCRIPT`` first in its head; ValueError if it has no head."""
+def patched_index(original: str, extra: str = "") -> str:
+    """viser's index.html with ``KIOSK_SCRIPT`` (then ``extra``) first in its head; ValueError if it has no head."""
     at = original.find(MARK)
     if at < 0:
         raise ValueError("viser's client index.html has no <head>: cannot add the kiosk script")
     at += len(MARK)
-    return original[:at] + KIOSK_SCRIPT + original[at:]
+    return original[:at] + KIOSK_SCRIPT + extra + original[at:]
 
 
-def viser_server(host: str, port: int, label: str | None = None, verbose: bool = False):
-    """A ``viser.ViserServer`` whose page is ``patched_index`` of viser's; its folder is ``server.kites_page``."""
+def page_file(path: str) -> str:
+    """The file in the page's folder that serves ``path`` (``/wall/front`` -> ``wall/front.html``)."""
+    return path.strip("/") + ".html"
+
+
+def viser_server(host: str, port: int, label: str | None = None, verbose: bool = False,
+                 pages: dict[str, str] | None = None):  # fmt: skip
+    """A ``viser.ViserServer`` whose page is ``patched_index`` of viser's; its folder is ``server.kites_page``.
+
+    ``pages``: more pages of viser's client, each a path without a suffix (``/wall/front``) and
+    what goes into its head after the kiosk script. Each folder they are in has ``PROBE`` too,
+    since the kiosk script asks for it relative to the page.
+    """
     from viewer import viser_seam
 
     folder = Path(tempfile.mkdtemp(prefix="kites-page-"))
     try:
-        (folder / "index.html").write_text(patched_index((viser_seam.client_build() / "index.html").read_text()))
+        original = (viser_seam.client_build() / "index.html").read_text()
+        (folder / "index.html").write_text(patched_index(original))
         (folder / PROBE).write_text("kites viewer\n")
-        server = viser_seam.server_with_page(folder, host, port, label=label, verbose=verbose)
+        for path, extra in (pages or {}).items():
+            file = folder / page_file(path)
+            file.parent.mkdir(parents=True, exist_ok=True)
+            file.write_text(patched_index(original, extra))
+            (file.parent / PROBE).write_text("kites viewer\n")
+        server = viser_seam.server_with_page(folder, host, port, label=label, verbose=verbose,
+                                             pages={path: page_file(path) for path in pages or {}})  # fmt: skip
     except BaseException:
         shutil.rmtree(folder, ignore_errors=True)
         raise

@@ -17,7 +17,9 @@ The server side:
 - ``SerializedVertices``: the same frames recorded into viser's scene serializer instead
   (``StateSerializer._insert_message``), for ``kites export``'s page.
 - ``server_with_page``: a ``ViserServer`` serving another copy of its client
-  (``WebsockServer._http_server_root``, which viser sets to its own build folder).
+  (``WebsockServer._http_server_root``, which viser sets to its own build folder), and pages at
+  paths without a suffix (the ``process_request`` that ``WebsockServer.start`` hands websockets);
+  ``client_path``: the page a client is (its connection's request path).
 - ``client_transports`` and ``abort``: each client's TCP connection, for the frozen-client
   watchdog (``_websock_server``'s ``_live_connections`` and ``_background_event_loop``).
 
@@ -60,9 +62,11 @@ def check_version() -> None:
 check_version()  # before anything below touches viser's private parts
 
 import msgspec  # noqa: E402 (viser's serializer; this and the rest after the check)
+import websockets.asyncio.server  # noqa: E402
 import zstandard  # noqa: E402
 from viser import _messages, infra  # noqa: E402
 from websockets.exceptions import WebSocketException  # noqa: E402
+from websockets.http11 import Request  # noqa: E402
 from websockets.sync.client import connect as open_websocket  # noqa: E402
 
 # -- mesh vertices -------------------------------------------------------------------------------
@@ -292,27 +296,58 @@ def client_build() -> Path:
 _page_lock = threading.Lock()  # one server built at a time while WebsockServer.start is wrapped
 
 
-def server_with_page(root: Path, host: str, port: int, label: str | None = None,
-                     verbose: bool = False) -> viser.ViserServer:  # fmt: skip
+def server_with_page(root: Path, host: str, port: int, label: str | None = None, verbose: bool = False,
+                     pages: dict[str, str] | None = None) -> viser.ViserServer:  # fmt: skip
     """A ``viser.ViserServer`` whose web server serves the files of ``root`` instead of viser's build.
 
     viser 1.1.1 has no option for it: ``ViserServer`` makes its ``WebsockServer`` with its own
     build folder as ``_http_server_root`` and starts it within its constructor, and the server
     thread reads that path once, as it starts. So while the constructor runs,
     ``WebsockServer.start`` sets the path first (and is put back after, whatever happens).
+
+    ``pages`` maps a path without a suffix (``/wall/front``) to an HTML file of ``root``
+    (``wall/front.html``). viser types a reply by the path's suffix, so it would send such a
+    path as ``application/octet-stream`` (a browser downloads it); its ``process_request`` (the
+    handler ``start`` gives ``websockets.asyncio.server.serve``) is wrapped to answer those
+    paths with their file instead. A page's websocket is opened on the page's own path, so
+    ``client_path`` tells which page a client is.
     """
     start = infra.WebsockServer.start
+    aliases = {path: "/" + file.lstrip("/") for path, file in (pages or {}).items()}
 
     def start_on_root(websock) -> None:
         websock._http_server_root = root
         start(websock)
 
+    def serve_pages(handler, *args, process_request=None, **kwargs):
+        def answer(connection, request):
+            path = request.path.partition("?")[0]
+            if process_request is not None and path in aliases and request.headers.get("Upgrade") != "websocket":
+                request = Request(aliases[path] + request.path[len(path):], request.headers)
+            return process_request(connection, request) if process_request is not None else None
+
+        return serve(handler, *args, process_request=answer, **kwargs)
+
+    serve = websockets.asyncio.server.serve
     with _page_lock:
         infra.WebsockServer.start = start_on_root
+        if aliases:
+            websockets.asyncio.server.serve = serve_pages  # read by viser's server thread before start returns
         try:
             return viser.ViserServer(host=host, port=port, label=label, verbose=verbose)
         finally:
             infra.WebsockServer.start = start
+            websockets.asyncio.server.serve = serve
+
+
+def client_path(server: viser.ViserServer, client_id: int) -> str | None:
+    """The path (without its query) of the page whose websocket is client ``client_id``; None once it closed.
+
+    viser's page opens its websocket on its own URL, so a page served at ``/wall/front`` is a
+    client whose connection's request path is ``/wall/front``.
+    """
+    connection = server._websock_server._live_connections.get(client_id)
+    return None if connection is None or connection.request is None else connection.request.path.partition("?")[0]
 
 
 # -- the clients' connections --------------------------------------------------------------------

@@ -42,20 +42,23 @@ def test_kooimas_matrix_draws_each_point_where_its_ray_meets_the_screen(screen, 
         assert screen_pixel(screen, eye, p, PIXELS) == pytest.approx(ray_pixel(screen, eye, p, PIXELS), abs=1e-6)
 
 
+@pytest.mark.parametrize("pad", [0.0, 0.25], ids=["no margin", "the walls' margin"])
 @pytest.mark.parametrize("head", HEADS, ids=list(HEADS))
 @pytest.mark.parametrize("screen", DEFAULT.screens, ids=[s.name for s in DEFAULT.screens])
-def test_a_symmetric_camera_cropped_is_the_off_axis_projection(screen, head):
+def test_a_symmetric_camera_cropped_is_the_off_axis_projection(screen, head, pad):
     eye = HEADS[head]
-    c = crop(screen, eye, PIXELS)
+    c = crop(screen, eye, PIXELS, pad)
     for p in points_behind(screen, eye, seed=1):
         assert crop_pixel(c, p, PIXELS) == pytest.approx(screen_pixel(screen, eye, p, PIXELS), abs=1e-6)
     # the screen's corners are the window's
     assert crop_pixel(c, screen.lower_left, PIXELS) == pytest.approx((0, PIXELS[1]), abs=1e-6)
     assert crop_pixel(c, screen.upper_left, PIXELS) == pytest.approx((0, 0), abs=1e-6)
     assert crop_pixel(c, screen.lower_right, PIXELS) == pytest.approx((PIXELS[0], PIXELS[1]), abs=1e-6)
-    # the picture holds the window: nothing of the screen is outside the canvas
-    assert 0 <= c.offset[0] and c.offset[0] + PIXELS[0] <= c.canvas[0] * c.stretch + 1e-6
-    assert 0 <= c.offset[1] and c.offset[1] + PIXELS[1] <= c.canvas[1] + 1e-6
+    # the picture holds the window and, with a margin, reaches past it on every side by at least
+    # pad of half the window (viser's gizmo in the canvas's corner stays off the wall)
+    margin = pad * PIXELS[1] / 2 * min(1.0, c.stretch) - 1e-6
+    assert margin <= c.offset[0] and c.offset[0] + PIXELS[0] + margin <= c.canvas[0] * c.stretch + 1e-6
+    assert margin <= c.offset[1] and c.offset[1] + PIXELS[1] + margin <= c.canvas[1] + 1e-6
 
 
 @pytest.mark.parametrize("head", HEADS, ids=list(HEADS))
@@ -110,6 +113,9 @@ upper_left = [-2.0, 3.0, 2.25]
 def test_an_installation_file_is_read():
     got = parse(GOOD, "room.toml")
     assert got.name == "gallery" and got.screen("wall").size == pytest.approx((4.0, 2.25))
+    assert got.eye == installation.EYE  # the walls are drawn from there until a head pose arrives
+    moved = parse(GOOD.replace('name = "gallery"', 'name = "gallery"\neye = [0.5, 1.0, 1.2]', 1), "room.toml")
+    assert moved.eye == (0.5, 1.0, 1.2)
 
 
 @pytest.mark.parametrize(("change", "says"), [
@@ -122,6 +128,10 @@ def test_an_installation_file_is_read():
     (('name = "gallery"', "name = 7"), "installation.name: must match"),
     (("[[screens]]", "[[screens]]\ncolour = 1"), "unknown key 'colour'"),
     (("lower_left", "lower_left = ["), "not TOML"),
+    (('name = "gallery"', 'name = "gallery"\neye = [0.0, 5.0, 1.6]'),
+     "installation.eye [0.0, 5.0, 1.6] is behind screen 'wall'"),
+    (('name = "gallery"', 'name = "gallery"\neye = [0.0, 1.6]'), "installation.eye: must be [x, y, z]"),
+    (('name = "gallery"', 'name = "gallery"\nscale = 2'), "[installation] takes only name and eye"),
 ])  # fmt: skip
 def test_a_bad_installation_file_is_one_line_naming_the_key(change, says):
     with pytest.raises(BadInstallation, match="^room.toml: ") as e:

@@ -8,11 +8,13 @@ import subprocess
 import sys
 import threading
 import time
+import urllib.error
 import urllib.request
 
 import numpy as np
 import pytest
 import viser
+import websockets.asyncio.server
 from viser import _messages, infra
 
 from tests import rig
@@ -247,6 +249,31 @@ def test_a_server_serves_the_page_it_is_given_and_later_servers_viser_s_own(tmp_
     finally:
         ours.stop()
     assert (viser_seam.client_build() / "index.html").is_file()
+
+
+def test_a_page_at_a_path_without_a_suffix_is_served_as_html_and_its_clients_know_their_path(tmp_path):
+    (tmp_path / "index.html").write_text("<html><head></head><body>the main page</body></html>")
+    (tmp_path / "wall").mkdir()
+    (tmp_path / "wall" / "front.html").write_text("<html><head></head><body>the front wall</body></html>")
+    serve = websockets.asyncio.server.serve
+    ours = viser_seam.server_with_page(tmp_path, "127.0.0.1", 0, pages={"/wall/front": "wall/front.html"})
+    try:
+        assert websockets.asyncio.server.serve is serve  # put back
+        base = f"http://127.0.0.1:{ours.get_port()}"
+        with urllib.request.urlopen(f"{base}/wall/front?x=1", timeout=10) as response:
+            assert response.headers["Content-Type"].startswith("text/html")
+            assert "the front wall" in response.read().decode()
+        with urllib.request.urlopen(f"{base}/", timeout=10) as response:
+            assert "the main page" in response.read().decode()
+        with pytest.raises(urllib.error.HTTPError):
+            urllib.request.urlopen(f"{base}/wall/back", timeout=10)
+        with viser_seam.connect(f"{base}/wall/front?x=1", CAMERA), viser_seam.connect(base, CAMERA):
+            rig.wait_until(lambda: len(ours.get_clients()) == 2, 10.0, 0.02)
+            paths = sorted(viser_seam.client_path(ours, client_id) for client_id in ours.get_clients())
+            assert paths == ["/", "/wall/front"]
+        assert viser_seam.client_path(ours, 999) is None
+    finally:
+        ours.stop()
 
 
 # -- the clients' connections --------------------------------------------------------------------
