@@ -23,6 +23,7 @@ import argparse
 import dataclasses
 import json
 import logging
+import math
 import os
 import re
 import signal
@@ -405,6 +406,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cave", nargs="?", const="default", metavar="FILE",
                         help="serve a page per screen of this installation file at /wall/<screen>, drawn from the "
                              "tracked head, and /head to walk it by keyboard (no FILE: the 10 ft CAVE)")  # fmt: skip
+    parser.add_argument("--eye-separation", type=float, default=0.065, metavar="M",
+                        help="with --cave: the stereo pages' distance between the eyes (default 0.065 m)")  # fmt: skip
     parser.add_argument("--calibrate", action="store_true",
                         help="with --cave: draw markers at the screens' corners and in the room, and lines across "
                              "the seams, to align the projectors by")  # fmt: skip
@@ -514,6 +517,9 @@ def run(args: argparse.Namespace) -> int:
     if args.calibrate and room is None:
         print("kites viewer: --calibrate is for the walls: give --cave too", file=sys.stderr)
         return 2
+    if not (math.isfinite(args.eye_separation) and 0 <= args.eye_separation <= 0.5):
+        print(f"kites viewer: --eye-separation: must be 0 to 0.5 m, got {args.eye_separation}", file=sys.stderr)
+        return 2
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
@@ -521,14 +527,16 @@ def run(args: argparse.Namespace) -> int:
         if session is None:
             return 0 if stop.is_set() else 1
         with session:
-            server = viser_server(args.host, args.port, label="Kites", pages=walls.pages(room) if room else None)
+            server = viser_server(args.host, args.port, label="Kites", pages=walls.pages(room) if room else None,
+                                  documents=walls.documents(room) if room else None)  # fmt: skip
             try:
                 with Viewer(session, server, viewer_id) as viewer:
                     base = f"http://{args.host}:{server.get_port()}"
                     print(f"viewer: {base}", flush=True)
                     cave = None
                     if room is not None:
-                        cave = walls.Walls(session, server, room, viewer.rejections, viewer.avatars.client_name)
+                        cave = walls.Walls(session, server, room, viewer.rejections, viewer.avatars.client_name,
+                                           args.eye_separation)  # fmt: skip
                         if args.calibrate:
                             walls.draw_calibration(server, room)
                         print("\n".join(walls.describe(room, base)), flush=True)

@@ -52,12 +52,13 @@ def page_file(path: str) -> str:
 
 
 def viser_server(host: str, port: int, label: str | None = None, verbose: bool = False,
-                 pages: dict[str, str] | None = None):  # fmt: skip
+                 pages: dict[str, str] | None = None, documents: dict[str, str] | None = None):  # fmt: skip
     """A ``viser.ViserServer`` whose page is ``patched_index`` of viser's; its folder is ``server.kites_page``.
 
     ``pages``: more pages of viser's client, each a path without a suffix (``/wall/front``) and
     what goes into its head after the kiosk script. Each folder they are in has ``PROBE`` too,
-    since the kiosk script asks for it relative to the page.
+    since the kiosk script asks for it relative to the page. ``documents``: pages of their own (a path
+    without a suffix and the whole HTML), e.g. a frame of two viser pages side by side.
     """
     from viewer import viser_seam
 
@@ -71,8 +72,12 @@ def viser_server(host: str, port: int, label: str | None = None, verbose: bool =
             file.parent.mkdir(parents=True, exist_ok=True)
             file.write_text(patched_index(original, extra))
             (file.parent / PROBE).write_text("kites viewer\n")
-        server = viser_seam.server_with_page(folder, host, port, label=label, verbose=verbose,
-                                             pages={path: page_file(path) for path in pages or {}})  # fmt: skip
+        for path, html in (documents or {}).items():
+            file = folder / page_file(path)
+            file.parent.mkdir(parents=True, exist_ok=True)
+            file.write_text(html)
+        served = {path: page_file(path) for path in [*(pages or {}), *(documents or {})]}
+        server = viser_seam.server_with_page(folder, host, port, label=label, verbose=verbose, pages=served)
     except BaseException:
         shutil.rmtree(folder, ignore_errors=True)
         raise

@@ -16,6 +16,9 @@ viser's camera is a symmetric frustum, so a wall is drawn in two halves that mee
 - in the page (``viewer/wall.js``): the canvas is made larger than the window and moved, so that
   the screen's rectangle of the camera's picture fills the window (``projection.Crop``).
 
+For a 3D projector, ``/wall/<screen>/stereo`` holds the screen's left eye's page and its right
+eye's side by side, each half the window's width (squeezed, as side-by-side 3D is sent); an eye's page
+(``/wall/<screen>/left``, ``/right``) is drawn from half the eye separation along the head's right ear.
 Until a head pose arrives the walls are drawn from the installation's ``eye``. A pose behind a
 screen (the eye outside the room) leaves that wall as it was, with a line in the log. ``/head`` is
 a page whose own camera is the head: walk it with viser's keys (W A S D, Q and E down and up, the
@@ -66,10 +69,30 @@ def wall_page() -> str:
     return "<script>" + Path(__file__).with_name("wall.js").read_text() + "</script>"
 
 
+EYES = {"left": -1.0, "right": 1.0}  # each eye's page, /wall/<screen>/<eye>: half the separation along the right ear
+STEREO = "stereo"  # /wall/<screen>/stereo: both eyes side by side in one window, for a 3D projector
+EYE_SEPARATION = 0.065  # m, between the pupils
+
+
 def pages(installation: Installation) -> dict[str, str]:
-    """The pages a viewer with ``installation`` serves besides its own: a wall per screen and the head."""
+    """The viser pages a viewer with ``installation`` serves besides its own: a wall per screen (and one per
+    eye of it), and the head."""
     script = wall_page()
-    return {**{WALL_PATH + s.name: script for s in installation.screens}, HEAD_PATH: ""}
+    walls = {}
+    for s in installation.screens:
+        walls[WALL_PATH + s.name] = script
+        walls.update({f"{WALL_PATH}{s.name}/{eye}": script for eye in EYES})
+    return {**walls, HEAD_PATH: ""}
+
+
+def documents(installation: Installation) -> dict[str, str]:
+    """The plain pages: each screen's stereo page, its left eye's page beside its right eye's (side by side,
+    each squeezed to half the width, as a 3D projector takes them)."""
+    frame = ('<!doctype html><html><head><meta charset="utf-8"><title>Kites: {name} in stereo</title>'
+             "<style>html,body{{margin:0;height:100%;overflow:hidden;background:#000}}"
+             "iframe{{border:0;width:50%;height:100%;float:left}}</style></head><body>"
+             '<iframe src="left"></iframe><iframe src="right"></iframe></body></html>')  # fmt: skip
+    return {f"{WALL_PATH}{s.name}/{STEREO}": frame.format(name=s.name) for s in installation.screens}
 
 
 def head_of_camera(wxyz) -> tuple[float, float, float, float]:
@@ -81,13 +104,17 @@ def head_of_camera(wxyz) -> tuple[float, float, float, float]:
 class Walls:
     """The wall and head pages of one viewer. ``aimed``: poses applied to walls (for tests and tools)."""
 
-    def __init__(self, session: zenoh.Session, server, installation: Installation, rejections, name_of):
+    def __init__(self, session: zenoh.Session, server, installation: Installation, rejections, name_of,
+                 eye_separation: float = EYE_SEPARATION):  # fmt: skip
         self.installation = installation
         self.server = server
         self._session = session
         self._rejections = rejections
         self._name_of = name_of  # client -> its name in the key space (for a head page's origin)
-        self._screens = {WALL_PATH + s.name: s for s in installation.screens}
+        self._screens = {WALL_PATH + s.name: (s, 0.0) for s in installation.screens}  # path -> (screen, eye offset)
+        for s in installation.screens:
+            self._screens.update({f"{WALL_PATH}{s.name}/{eye}": (s, side * eye_separation / 2)
+                                  for eye, side in EYES.items()})  # fmt: skip
         self._key = keys.head(installation.name)
         self._lock = threading.Lock()
         self._pose = codec.HeadPose(installation.eye, IDENTITY, "installation", 0.0)
@@ -139,9 +166,8 @@ class Walls:
 
     def _connect(self, client) -> None:
         path = viser_seam.client_path(self.server, client.client_id)
-        screen = self._screens.get(path)
-        if screen is not None:
-            wall = _Wall(client, screen)
+        if path in self._screens:
+            wall = _Wall(client, *self._screens[path])
             client.camera.on_update(lambda camera: self._drawn(wall, camera))
             with self._lock:
                 self._walls[client.client_id] = wall
@@ -176,7 +202,10 @@ class Walls:
         """Point the wall's camera at its screen from the eye of ``pose``, and give its page the screen's edges."""
         client, screen = wall.client, wall.screen
         wall.pose = pose
-        e = extents(screen, pose.position)
+        eye = np.asarray(pose.position, float)
+        if wall.offset:  # an eye's page: along the head's right ear
+            eye = eye + wall.offset * tf.SO3(np.asarray(pose.wxyz, float)).as_matrix()[:, 0]
+        e = extents(screen, eye)
         if e.distance <= 1e-3:
             if screen.name not in self._behind:
                 self._behind.add(screen.name)
@@ -185,7 +214,6 @@ class Walls:
             return
         self._behind.discard(screen.name)
         _, vu, vn = screen.axes()
-        eye = np.asarray(pose.position, float)
         fov = symmetric_fov(e, PAD)
         crop = {"left": e.left, "right": e.right, "bottom": e.bottom, "top": e.top, "distance": e.distance,
                 "fov": fov, "time": pose.time, "screen": screen.name}  # fmt: skip
@@ -229,6 +257,7 @@ class _Wall:
 
     client: object
     screen: Screen
+    offset: float = 0.0  # m along the head's right ear: an eye's page (stereo), 0 for the head's own
     pose: codec.HeadPose | None = None  # the pose last sent (or found behind the screen)
     sent_eye: np.ndarray | None = None
     sent_at: float = -1e9  # time.monotonic()
@@ -239,6 +268,7 @@ def describe(installation: Installation, base: str) -> list[str]:
     """One line per page: what a technician opens where."""
     lines = [f"viewer: wall {s.name!r} ({s.size[0]:.2f} x {s.size[1]:.2f} m) at {base}{WALL_PATH}{s.name}"
              for s in installation.screens]  # fmt: skip
+    lines.append(f"viewer: in stereo (side by side, for a 3D projector) at {base}{WALL_PATH}<screen>/{STEREO}")
     lines.append(f"viewer: walk the head of CAVE {installation.name!r} with the keyboard at {base}{HEAD_PATH}")
     return lines
 

@@ -121,6 +121,36 @@ def test_the_head_page_walks_the_head_with_the_keyboard_and_the_walls_follow(sta
         subscriber.undeclare()
 
 
+def test_the_stereo_page_draws_each_eye_from_its_own_place_side_by_side(stack):
+    from io import BytesIO
+
+    from PIL import Image
+
+    pages = bench.WallPages(stack.url, stack.session, ["front"])
+    try:
+        head = (0.3, -0.4, 1.5)  # upright, looking along +y: the right ear towards +x
+        pages.aim(head)
+        page = pages.browser.new_context(viewport={"width": 1200, "height": 600}).new_page()
+        page.goto(f"{stack.url}{walls.WALL_PATH}front/{walls.STEREO}")
+        eyes = {"left": page.frames[1], "right": page.frames[2]}
+        for frame in eyes.values():
+            frame.wait_for_function("window.kitesWall && window.kitesWall.log.length > 0", timeout=60_000)
+        page.wait_for_timeout(1000)
+        image = np.asarray(Image.open(BytesIO(page.screenshot())).convert("RGB"))
+        halves = {"left": image[:, :600], "right": image[:, 600:]}
+        half = walls.EYE_SEPARATION / 2
+        at = {"left": (head[0] - half, head[1], head[2]), "right": (head[0] + half, head[1], head[2])}
+        front = rooms.DEFAULT.screen("front")
+        for eye in eyes:
+            errors, missing, _ = bench.marker_errors(halves[eye], front, at[eye])
+            assert len(errors) >= 5 and missing == 0 and max(errors) <= bench.FLOOR_PX, (eye, errors, missing)
+        # and the two pictures differ as the eyes' places do: against the other eye, markers are off
+        crossed, _, _ = bench.marker_errors(halves["left"], front, at["right"])
+        assert not crossed or max(crossed) > bench.FLOOR_PX
+    finally:
+        pages.close()
+
+
 @pytest.mark.parametrize(("argv", "says"), [
     (["viewer", "--cave", "{bad}"], "kites viewer: --cave: {bad}: screens[0]: missing upper_left"),
     (["viewer", "--calibrate"], "kites viewer: --calibrate is for the walls: give --cave too"),
