@@ -14,12 +14,14 @@ measurements:
 - **the seam**: the calibration's straight line across the edge the front wall shares with the left
   wall, fitted on each page near that edge and carried to it: where it meets the edge on the front
   page against where it meets it on the left page. Floor: within 3 px, at every head.
-- **head to redraw**: head poses put at ``POSE_HZ`` (stamped with the time of the put) while one
-  wall page is in front; the page notes the second animation frame after each pose's crop arrived
-  (the first frame draws the new camera, the next the canvas resized to it). Latency: that
-  frame's time minus the pose's stamp (one clock: the same machine). Floor: p99 <= 50 ms on
-  loopback. Headless chromium draws WebGL in software (SwiftShader), slower than a projector's
-  machine with a GPU would.
+- **head to redraw**: head poses put at ``pose_hz`` (stamped with the time of the put) along a
+  small circle while one wall page is in front; the page notes when each pose's crop arrived and the
+  animation frames after it. A pose is drawn in the first frame after it, unless its canvas had to
+  be resized (the picture's size goes in steps, viewer/walls.py's ``STEP``), which the page draws a
+  frame later. Latency: that frame's time minus the pose's stamp (one clock: the same machine).
+  Floor: p99 <= 50 ms on loopback. Headless chromium draws WebGL in software here, with SwiftShader
+  (what the browser tests use) and with Mesa's llvmpipe; both are reported, and the table says
+  what arrived at the page (the system's part) apart from the drawing (the renderer's).
 
     kites bench cave [--quick] [--json PATH] [--plot PATH]
 """
@@ -344,9 +346,9 @@ def latency(stack: Stack, plan: Plan, progress, gl: str) -> dict:
         pages.close()
     arrived = 1e3 * np.array([e[3] - e[0] for e in entries])
     first = 1e3 * np.array([e[1] - e[0] for e in entries])
-    redrawn = 1e3 * np.array([e[2] - e[0] for e in entries])
+    redrawn = 1e3 * np.array([(e[2] if e[4] else e[1]) - e[0] for e in entries])  # a resized canvas: next frame
     out = {"gl": gl, "renderer": renderer, "poses": plan.poses, "pose_hz": plan.pose_hz, "drawn": len(entries),
-           "window": list(WINDOW), "page_fps": fps}  # fmt: skip
+           "resized": sum(1 for e in entries if e[4]), "window": list(WINDOW), "page_fps": fps}  # fmt: skip
     for name, values in (("arrived_ms", arrived), ("first_frame_ms", first), ("redrawn_ms", redrawn)):
         out[name] = ({"p50": float(np.percentile(values, 50)), "p99": float(np.percentile(values, 99)),
                       "max": float(values.max())} if len(values) else None)  # fmt: skip
@@ -414,7 +416,7 @@ def print_tables(result: dict) -> None:
                   release.fmt(r["max_error_px"]), release.fmt(r["mean_error_px"]),
                   release.fmt(seam["gap_px"]) if seam else "")  # fmt: skip
     release.console.print(t)
-    t = release.table("head pose put -> wall page redrawn, loopback", "WebGL", "poses", "drawn", "idle fps",
+    t = release.table("head pose put -> wall page redrawn, loopback", "WebGL", "poses", "drawn", "resized", "idle fps",
                       "at the page p50/p99 ms", "first frame p50/p99 ms", "redrawn p50/p99/max ms")  # fmt: skip
 
     def pair(d):
@@ -422,7 +424,8 @@ def print_tables(result: dict) -> None:
 
     for gl, lat in result["latency"].items():
         r = lat["redrawn_ms"]
-        t.add_row(gl, str(lat["poses"]), str(lat["drawn"]), release.fmt(lat["page_fps"]), pair(lat["arrived_ms"]),
+        t.add_row(gl, str(lat["poses"]), str(lat["drawn"]), str(lat["resized"]), release.fmt(lat["page_fps"]),
+                  pair(lat["arrived_ms"]),
                   pair(lat["first_frame_ms"]), f"{pair(r)} / {release.fmt(r['max'])}" if r else "")  # fmt: skip
     release.console.print(t)
     failed = [k for k, ok in result["floors"].items() if not ok]

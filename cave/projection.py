@@ -116,21 +116,31 @@ class Crop:
     stretch: float
 
 
-def symmetric_fov(e: Extents, pad: float = 0.0) -> float:
-    """The vertical field of view (radians) of the symmetric camera at the eye that holds the whole screen,
-    and ``pad`` (a fraction of its half height) more above and below."""
-    return 2 * math.atan(max(abs(e.bottom), abs(e.top)) * (1 + pad) / e.distance)
+def picture(e: Extents, pad: float = 0.0, step: float = 0.0) -> tuple[float, float]:
+    """Half the width and half the height (m, in the screen's plane) of the symmetric camera's picture: the
+    whole screen, ``pad`` of its half height past it on every side, each then rounded up to a multiple of
+    ``step`` of the screen's height, so that a head moving a little keeps the picture's size in pixels."""
+    reach = max(abs(e.bottom), abs(e.top))
+    half_w, half_h = max(abs(e.left), abs(e.right)) + pad * reach, reach * (1 + pad)
+    if step > 0:
+        q = step * (e.top - e.bottom)
+        half_w, half_h = math.ceil(half_w / q - 1e-9) * q, math.ceil(half_h / q - 1e-9) * q
+    return half_w, half_h
 
 
-def crop(screen: Screen, eye, pixels: tuple[int, int], pad: float = 0.0) -> Crop:
+def symmetric_fov(e: Extents, pad: float = 0.0, step: float = 0.0) -> float:
+    """The vertical field of view (radians) of the symmetric camera at the eye holding ``picture``."""
+    return 2 * math.atan(picture(e, pad, step)[1] / e.distance)
+
+
+def crop(screen: Screen, eye, pixels: tuple[int, int], pad: float = 0.0, step: float = 0.0) -> Crop:
     """The symmetric camera and crop that draw ``screen`` (shown on a window of ``pixels``) from ``eye``; its
-    picture reaches ``pad`` of its half height past the screen above and below, and as far on either side."""
+    picture is ``picture(pad, step)``."""
     e = extents(screen, eye)
     if e.distance <= 0:
         raise ValueError(f"the eye is behind screen {screen.name!r} (distance {e.distance:.3f} m)")
-    fov = symmetric_fov(e, pad)
-    half_h = e.distance * math.tan(fov / 2)
-    half_w = max(abs(e.left), abs(e.right)) + half_h - max(abs(e.bottom), abs(e.top))
+    fov = symmetric_fov(e, pad, step)
+    half_w, half_h = picture(e, pad, step)
     sx, sy = pixels[0] / (e.right - e.left), pixels[1] / (e.top - e.bottom)  # px a metre on the screen
     vr, vu, vn = screen.axes()
     rotation = np.column_stack([vr, -vu, -vn])  # camera axes (right, down, forward) in scene coordinates

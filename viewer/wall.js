@@ -8,8 +8,10 @@
   // perspective projection (cave/projection.py, Crop: the same arithmetic, tested against it).
   const KEY = "viser-user:kites-wall";
   const wall = (window.kitesWall = Object.assign(window.kitesWall || {}, {
-    extents: null, // {left, right, bottom, top, distance} m, in the screen's plane, from the head; fov rad
-    log: [], // [the pose's time at its source, the first frame after it, the next frame, its arrival], unix s
+    extents: null, // {left, right, bottom, top, distance, half_width, half_height} m, in the screen's plane; fov rad
+    // [the pose's time at its source, the first frame after it, the next frame, its arrival (unix s), and
+    // whether the canvas was resized for it (then it is drawn in the next frame, else in the first)]
+    log: [],
     applied: 0, // how many poses were applied
   }));
   const nowS = () => Date.now() / 1000; // the system clock, as the pose's source stamps it (same machine: the same clock)
@@ -53,11 +55,13 @@
     const h = window.innerHeight;
     const sx = w / (e.right - e.left); // px a metre across the screen
     const sy = h / (e.top - e.bottom);
-    // the picture's half height at the screen's distance (the camera's fov holds the screen and a
-    // margin past it), and its half width: the screen's and the same margin
-    const halfH = e.distance * Math.tan(e.fov / 2);
-    const halfW = Math.max(Math.abs(e.left), Math.abs(e.right)) + halfH - Math.max(Math.abs(e.bottom), Math.abs(e.top));
+    // the camera's picture, in the screen's plane: the screen and a margin past it (cave.projection.picture)
+    const halfW = e.half_width;
+    const halfH = e.half_height;
     const stretch = sx / sy; // 1 when the window has the screen's aspect
+    const size = `${2 * halfW * sy}px x ${2 * halfH * sy}px`;
+    wall.resized = size !== wall.size;
+    wall.size = size;
     Object.assign(box.style, {
       position: "fixed",
       inset: "auto",
@@ -82,10 +86,11 @@
         wall.applied += 1;
         const arrived = nowS();
         apply();
+        const resized = wall.resized;
         requestAnimationFrame(() => {
           const first = nowS();
           requestAnimationFrame(() => {
-            wall.log.push([pose.time, first, nowS(), arrived]);
+            wall.log.push([pose.time, first, nowS(), arrived, resized]);
             if (wall.log.length > 10000) wall.log.splice(0, 5000);
           });
         });

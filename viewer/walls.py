@@ -40,7 +40,7 @@ import viser.transforms as tf
 import zenoh
 
 from cave.installation import Installation
-from cave.projection import Screen, extents, symmetric_fov
+from cave.projection import Screen, extents, picture, symmetric_fov
 from kite import codec, keys
 from kite.codec import Rejected
 from viewer import viser_seam
@@ -54,6 +54,9 @@ STORE_KEY = "kites-wall"  # viewer/wall.js reads it (with viser's prefix)
 # The camera's picture reaches this much (of its half height, and as much across) past the screen on every
 # side: viser draws its orientation gizmo in the canvas's lower left corner, which must stay off the wall.
 PAD = 0.25
+# ... and its size goes in steps of this much of the screen's height: each new size is a canvas resized,
+# which the page draws a frame later, so a head moving a little keeps the size and is drawn in one frame.
+STEP = 0.05
 HEAD_RATE_HZ = 60.0  # a head page's poses, at most
 REDRAW_WAIT_S = 0.5  # a wall page not heard from this long after a pose is sent the next one anyway
 ORIGIN = "head-page"
@@ -214,9 +217,11 @@ class Walls:
             return
         self._behind.discard(screen.name)
         _, vu, vn = screen.axes()
-        fov = symmetric_fov(e, PAD)
+        fov = symmetric_fov(e, PAD, STEP)
+        half_w, half_h = picture(e, PAD, STEP)
         crop = {"left": e.left, "right": e.right, "bottom": e.bottom, "top": e.top, "distance": e.distance,
-                "fov": fov, "time": pose.time, "screen": screen.name}  # fmt: skip
+                "half_width": half_w, "half_height": half_h, "fov": fov, "time": pose.time,
+                "screen": screen.name}  # fmt: skip
         with self._lock:
             wall.sent_eye, wall.sent_at, wall.drawn = eye, now, False
         try:

@@ -136,6 +136,8 @@ def test_the_stereo_page_draws_each_eye_from_its_own_place_side_by_side(stack):
         for frame in eyes.values():
             frame.wait_for_function("window.kitesWall && window.kitesWall.log.length > 0", timeout=60_000)
         page.wait_for_timeout(1000)
+        for frame in eyes.values():  # each eye's page has drawn again since (software WebGL is slow)
+            frame.evaluate("new Promise(r => requestAnimationFrame(() => requestAnimationFrame(r)))")
         image = np.asarray(Image.open(BytesIO(page.screenshot())).convert("RGB"))
         halves = {"left": image[:, :600], "right": image[:, 600:]}
         half = walls.EYE_SEPARATION / 2

@@ -42,12 +42,13 @@ def test_kooimas_matrix_draws_each_point_where_its_ray_meets_the_screen(screen, 
         assert screen_pixel(screen, eye, p, PIXELS) == pytest.approx(ray_pixel(screen, eye, p, PIXELS), abs=1e-6)
 
 
-@pytest.mark.parametrize("pad", [0.0, 0.25], ids=["no margin", "the walls' margin"])
+@pytest.mark.parametrize(("pad", "step"), [(0.0, 0.0), (0.25, 0.0), (0.25, 0.05)],
+                         ids=["no margin", "the walls' margin", "and its steps"])  # fmt: skip
 @pytest.mark.parametrize("head", HEADS, ids=list(HEADS))
 @pytest.mark.parametrize("screen", DEFAULT.screens, ids=[s.name for s in DEFAULT.screens])
-def test_a_symmetric_camera_cropped_is_the_off_axis_projection(screen, head, pad):
+def test_a_symmetric_camera_cropped_is_the_off_axis_projection(screen, head, pad, step):
     eye = HEADS[head]
-    c = crop(screen, eye, PIXELS, pad)
+    c = crop(screen, eye, PIXELS, pad, step)
     for p in points_behind(screen, eye, seed=1):
         assert crop_pixel(c, p, PIXELS) == pytest.approx(screen_pixel(screen, eye, p, PIXELS), abs=1e-6)
     # the screen's corners are the window's
@@ -59,6 +60,14 @@ def test_a_symmetric_camera_cropped_is_the_off_axis_projection(screen, head, pad
     margin = pad * PIXELS[1] / 2 * min(1.0, c.stretch) - 1e-6
     assert margin <= c.offset[0] and c.offset[0] + PIXELS[0] + margin <= c.canvas[0] * c.stretch + 1e-6
     assert margin <= c.offset[1] and c.offset[1] + PIXELS[1] + margin <= c.canvas[1] + 1e-6
+
+
+def test_a_head_moving_a_little_keeps_the_pictures_size_in_steps():
+    front = DEFAULT.screen("front")
+    sizes = [crop(front, (0.01 * i, 0.0, 1.6), PIXELS, 0.25, 0.05).canvas for i in range(11)]  # 10 cm across
+    assert len({(round(w, 6), round(h, 6)) for w, h in sizes}) <= 2  # one step crossed at most
+    assert len({round(w, 6) for w, _ in (crop(front, (0.01 * i, 0.0, 1.6), PIXELS, 0.25).canvas
+                                         for i in range(11))}) == 11  # without steps, every move resizes
 
 
 @pytest.mark.parametrize("head", HEADS, ids=list(HEADS))
