@@ -390,7 +390,7 @@ BASE, WITH, RESTING = "paper air, no floor", "relative air and the floor", "rela
 def measure_speed(plan: Plan, progress) -> dict:
     """The capacity benchmark's flock (the release scene) in the paper's air without a floor and
     in the relative air over the floor at z = 0, and a third: the same kites hung from heads 2.6 m
-    up with their tails lying on the floor (54 % of the points on it), the projection's worst
+    up with their tails lying on the floor (two thirds of the points on it), the projection's worst
     case. Timed in rounds, the order turning each round; a round's ratio is against the base."""
     threads = min(2, numba.config.NUMBA_NUM_THREADS)
     floor_ = (floor(0.0),)

@@ -314,13 +314,16 @@ FORCES: tuple[Force, ...] = (
     # reference tier's adds the skin friction's 7 flops always (a branch cost more than it saved),
     # the fast tier's only in its sweep with skin friction
     Force(
-        "wind", "triangle", ("wind_k", "skin_k", "wind", "third"), (), lambda s, c: s.wind_coefficient > 0,
+        "wind", "triangle", ("wind_k", "skin_k", "wind", "third"), (),
+        lambda s, c: s.wind_coefficient > 0 or s.mu_skin > 0,  # the loop runs for either
         {"reference": (68, 48), "fast": (51, 30)},
     ),
     Force(
         "skin_friction", "triangle", ("skin_k", "mu_t", "wind", "third"), (), lambda s, c: s.mu_skin > 0,
         {"reference": (0, 0), "fast": (7, 0)},
     ),
+    # the planes' cost when a point touches (the fast tier: a general plane's; a horizontal one
+    # takes about half, and a vector of lanes none of which is below a plane 6 flops)
     Force(
         "planes", "point", ("n_planes", "planes", "friction", "tiny"), ("inv_mass",), lambda s, c: len(c.planes) > 0,
         {"reference": (48, 12), "fast": (46, 0)}, lambda c: len(c.planes),

@@ -129,26 +129,48 @@ static inline void SFX(triangle_forces)(const struct SFX(air) *A, const int skin
 /* The planes, ``integrators.project``: point x (three coordinates of W lanes, just moved by h u)
  * onto every plane it is below, with its velocity u, and the move by the part of u friction took
  * taken back; for a lane above a plane every term is zero, so its x and u come out bit for bit
- * as they went in. */
-static inline V SFX(friction_cut)(const struct SFX(params) P, int q, V j, V tt)
-{
-    return VMIN(VB(1.0), VDIV(VMUL(VB(P.friction[q]), j), VSQRT(VMAX(tt, VB(P.tiny)))));
-}
-
-static inline void SFX(project)(const struct SFX(params) P, V *x0, V *x1, V *x2, V *u0, V *u1, V *u2)
+ * as they went in. Returns whether a lane was below a plane. */
+/* min(1, mu j / |t|), tt = |t|^2: float32 from the estimate of 1 / |t| and a Newton step, as a
+ * spring's 1 / |d| (relative error below 2e-7), float64 exactly, as the reference tier. */
+/* Whether any lane of x is below any plane. */
+static inline __attribute__((always_inline)) int SFX(below_a_plane)(const struct SFX(params) P, V x0, V x1, V x2)
 {
     const int n_planes = (int)P.n_planes;
+    for (int q = 0; q < n_planes; q++) {
+        const V n_dot_x =
+            VFMA(VB(P.planes[4 * q]), x0, VFMA(VB(P.planes[4 * q + 1]), x1, VMUL(VB(P.planes[4 * q + 2]), x2)));
+        if (VANY_POSITIVE(VSUB(VB(P.planes[4 * q + 3]), n_dot_x)))
+            return 1;
+    }
+    return 0;
+}
+
+static inline __attribute__((always_inline)) V SFX(friction_cut)(const struct SFX(params) P, int q, V j, V tt)
+{
+#if FAST_RSQRT
+    return VMIN(VB(1.0), VMUL(VMUL(VB((real)0.5 * P.friction[q]), j), SFX(rlen2)(VMAX(tt, VB(P.tiny)))));
+#else
+    return VMIN(VB(1.0), VDIV(VMUL(VB(P.friction[q]), j), VSQRT(VMAX(tt, VB(P.tiny)))));
+#endif
+}
+
+static inline __attribute__((always_inline)) int SFX(project)(const struct SFX(params) P, V *x0, V *x1, V *x2, V *u0,
+                                                              V *u1, V *u2)
+{
+    const int n_planes = (int)P.n_planes;
+    int touched = 0;
     for (int q = 0; q < n_planes; q++) {
         const V off = VB(P.planes[4 * q + 3]);
         if (P.planes[4 * q] == 0 && P.planes[4 * q + 1] == 0) {
             /* A floor or a ceiling, n = (0, 0, +-1): the same operations without the products
-             * by the normal's zeros (measured, half the cost of tails resting on a floor). */
+             * by the normal's zeros (measured: it took a third off what tails resting on a floor cost). */
             const V nz = VB(P.planes[4 * q + 2]);
             const V depth = VFNMA(nz, *x2, off);
             if (!VANY_POSITIVE(depth))
                 continue;
+            touched = 1;
             *x2 = VFMA(VKEEP_POSITIVE(depth, depth), nz, *x2);
-            const V j = VKEEP_POSITIVE(depth, VMAX(VMUL(VB(-1.0), VMUL(nz, *u2)), VB(0.0)));
+            const V j = VKEEP_POSITIVE(depth, VMAX(VMUL(VB(-P.planes[4 * q + 2]), *u2), VB(0.0)));
             *u2 = VFMA(j, nz, *u2);
             const V cut = SFX(friction_cut)(P, q, j, VFMA(*u0, *u0, VMUL(*u1, *u1)));
             const V hc = VMUL(VB(P.h), cut);
@@ -159,7 +181,8 @@ static inline void SFX(project)(const struct SFX(params) P, V *x0, V *x1, V *x2,
         const V nx = VB(P.planes[4 * q]), ny = VB(P.planes[4 * q + 1]), nz = VB(P.planes[4 * q + 2]);
         const V depth = VSUB(off, VFMA(nx, *x0, VFMA(ny, *x1, VMUL(nz, *x2))));
         if (!VANY_POSITIVE(depth))
-            continue; /* no lane below this plane: the rest would change nothing (it cost 20 % of a step) */
+            continue; /* no lane below this plane: the rest would change nothing */
+        touched = 1;
         const V lift = VKEEP_POSITIVE(depth, depth);
         *x0 = VFMA(lift, nx, *x0), *x1 = VFMA(lift, ny, *x1), *x2 = VFMA(lift, nz, *x2);
         const V un = VFMA(nx, *u0, VFMA(ny, *u1, VMUL(nz, *u2)));
@@ -172,4 +195,5 @@ static inline void SFX(project)(const struct SFX(params) P, V *x0, V *x1, V *x2,
         const V hc = VMUL(VB(P.h), cut); /* the step's move by the part of u friction took */
         *x0 = VFNMA(hc, t0, *x0), *x1 = VFNMA(hc, t1, *x1), *x2 = VFNMA(hc, t2, *x2);
     }
+    return touched;
 }

@@ -87,11 +87,13 @@ static inline void SFX(sub_row)(real *row, V f0, V f1, V f2)
 
 /* One sweep over the cache line of lanes from lane c; mode 0 starts a call (half a kick),
  * 1 is a whole step, 2 ends a call (the closing half kick). Inlined into ``sweep`` with
- * ``damped`` and ``skin`` constants, so a sweep without them has no trace of them. */
+ * ``damped``, ``skin`` and ``planes`` constants, so a sweep without them has no trace of them
+ * (the planes' path alone, never taken, cost 8 % of a step without planes: measured against the
+ * sweep of before the planes, which the sweep without them now matches). */
 static inline __attribute__((always_inline)) void SFX(sweep_body)(
     const struct SFX(params) *restrict params, const struct SFX(geometry) *restrict geometry, real *restrict x,
     real *restrict xl, real *restrict u, real *restrict an, real *restrict vp, int mode, int c, const int damped,
-    const int skin)
+    const int skin, const int planes)
 {
     /* Values, not pointers (see forces.h): their fields stay in registers. */
     const struct SFX(params) P = *params;
@@ -102,7 +104,6 @@ static inline __attribute__((always_inline)) void SFX(sweep_body)(
     const V h = VB(P.h), hh = VB(P.half_h);
     const V kick = mode == 0 ? hh : h; /* a call's first half kick; then the two halves in one */
     const int triangles = SFX(triangles_used)(P);
-    const int planes = P.n_planes != 0;
     /* Each plane from this pass's first lane on: point j's row d is ROW(plane, j) + d * LANES. */
     x += c, xl += c, u += c, an += c, vp += c;
 #define ROW(a, j) ((a) + (j) * (3 * LANES))
@@ -170,33 +171,49 @@ static inline __attribute__((always_inline)) void SFX(sweep_body)(
         const int project = planes && mode != 2 && inv_mass[i] != 0;
         for (int k = 0; k < NC; k++) {
             const V acc[3] = {a0[k], a1[k], a2[k]};
-            const int64_t r0 = i * (3 * LANES) + k * W;
-            V a_new[3], u_new[3], moved[3];
             for (int d = 0; d < 3; d++) {
-                const int64_t r = r0 + d * LANES;
-                real *xd = x + r, *xld = xl + r, *ud = u + r, *ad = an + r;
-                a_new[d] = VMUL(VADD(VL(ad), acc[d]), w);
+                const int64_t r = i * (3 * LANES) + d * LANES + k * W;
+                real *xd = x + r, *xld = xl + r, *ud = u + r, *ad = an + r, *vpd = vp + r;
+                const V a_new = VMUL(VADD(VL(ad), acc[d]), w);
                 if (mode == 2) {
-                    VS(ud, VFMA(hh, a_new[d], VL(ud))); /* the closing half kick: u is v again */
+                    VS(ud, VFMA(hh, a_new, VL(ud))); /* the closing half kick: u is v again */
                     continue;
                 }
-                u_new[d] = VFMA(kick, a_new[d], VL(ud));
+                const V u_new = VFMA(kick, a_new, VL(ud));
+                VS(ud, u_new);
+                const V v_pred = VFMA(hh, a_new, u_new);
+                VS(vpd, v_pred);
                 const V x_old = VL(xd);
-                const V y = VFMA(h, u_new[d], VL(xld)); /* the compensated move of integrators._move */
-                moved[d] = VADD(x_old, y);
-                VS(xld, VSUB(y, VSUB(moved[d], x_old)));
+                const V y = VFMA(h, u_new, VL(xld)); /* the compensated move of integrators._move */
+                const V moved = VADD(x_old, y);
+                VS(xld, VSUB(y, VSUB(moved, x_old)));
+                VS(xd, moved);
+                VS(ad, SFX(point_forces)(G, P, &air, i, d, v_pred));
             }
-            if (mode == 2)
+            /* Among planes, a free point is checked from the row just written and, if a lane is
+             * below a plane, projected and written again. The projection changes u by du, so the
+             * predicted velocity by du and the point's force, linear in it, by -mu_d du. The
+             * check costs (measured, 256 kites, one thread, no point touching) 13 % of a step:
+             * holding the coordinates for it instead, the projection out of line, or reading z
+             * alone for a floor cost as much or more. */
+            if (!project)
                 continue;
-            if (project)
-                SFX(project)(P, &moved[0], &moved[1], &moved[2], &u_new[0], &u_new[1], &u_new[2]);
+            const int64_t r0 = i * (3 * LANES) + k * W;
+            real *xr = x + r0, *ur = u + r0, *vr = vp + r0, *ar = an + r0;
+            V p0 = VL(xr), p1 = VL(xr + LANES), p2 = VL(xr + 2 * LANES);
+            if (!SFX(below_a_plane)(P, p0, p1, p2))
+                continue;
+            const V o0 = VL(ur), o1 = VL(ur + LANES), o2 = VL(ur + 2 * LANES);
+            V q0 = o0, q1 = o1, q2 = o2;
+            SFX(project)(P, &p0, &p1, &p2, &q0, &q1, &q2);
+            const V du[3] = {VSUB(q0, o0), VSUB(q1, o1), VSUB(q2, o2)};
+            const V pk[3] = {p0, p1, p2}, qk[3] = {q0, q1, q2};
             for (int d = 0; d < 3; d++) {
-                const int64_t r = r0 + d * LANES;
-                VS(u + r, u_new[d]);
-                VS(x + r, moved[d]);
-                const V v_pred = VFMA(hh, a_new[d], u_new[d]);
-                VS(vp + r, v_pred);
-                VS(an + r, SFX(point_forces)(G, P, &air, i, d, v_pred));
+                const int64_t o = d * LANES;
+                VS(xr + o, pk[d]);
+                VS(ur + o, qk[d]);
+                VS(vr + o, VADD(VL(vr + o), du[d]));
+                VS(ar + o, VFNMA(air.mu_d, du[d], VL(ar + o)));
             }
         }
     }
@@ -204,26 +221,35 @@ static inline __attribute__((always_inline)) void SFX(sweep_body)(
 #undef LD
 }
 
-#define SWEEP(name, damped, skin)                                                                                  \
-    static __attribute__((noinline)) void SFX(name)(const struct SFX(params) *P, const struct SFX(geometry) *G,    \
-                                                    real *x, real *xl, real *u, real *an, real *vp, int mode, int c) \
+/* The sweep compiled for each combination of spring damping (d), skin friction (s) and planes
+ * (p): sweep_000 ... sweep_111. */
+#define SWEEP(d, s, p)                                                                                             \
+    static __attribute__((noinline)) void SFX(sweep_##d##s##p)(const struct SFX(params) *P,                       \
+                                                              const struct SFX(geometry) *G, real *x, real *xl,   \
+                                                              real *u, real *an, real *vp, int mode, int c)       \
     {                                                                                                              \
-        SFX(sweep_body)(P, G, x, xl, u, an, vp, mode, c, damped, skin);                                            \
+        SFX(sweep_body)(P, G, x, xl, u, an, vp, mode, c, d, s, p);                                                 \
     }
-SWEEP(sweep_plain, 0, 0)
-SWEEP(sweep_damped, 1, 0)
-SWEEP(sweep_skin, 0, 1)
-SWEEP(sweep_damped_skin, 1, 1)
+SWEEP(0, 0, 0)
+SWEEP(0, 0, 1)
+SWEEP(0, 1, 0)
+SWEEP(0, 1, 1)
+SWEEP(1, 0, 0)
+SWEEP(1, 0, 1)
+SWEEP(1, 1, 0)
+SWEEP(1, 1, 1)
 #undef SWEEP
+
+typedef void (*SFX(sweep_fn))(const struct SFX(params) *, const struct SFX(geometry) *, real *, real *, real *, real *,
+                              real *, int, int);
 
 static inline void SFX(sweep)(const struct SFX(params) *P, const struct SFX(geometry) *G, real *x, real *xl, real *u,
                               real *an, real *vp, int mode, int c)
 {
-    const int skin = P->skin_k != 0;
-    if (P->damped != 0)
-        (skin ? SFX(sweep_damped_skin) : SFX(sweep_damped))(P, G, x, xl, u, an, vp, mode, c);
-    else
-        (skin ? SFX(sweep_skin) : SFX(sweep_plain))(P, G, x, xl, u, an, vp, mode, c);
+    static const SFX(sweep_fn) by_kind[8] = {SFX(sweep_000), SFX(sweep_001), SFX(sweep_010), SFX(sweep_011),
+                                             SFX(sweep_100), SFX(sweep_101), SFX(sweep_110), SFX(sweep_111)};
+    const int kind = 4 * (P->damped != 0) + 2 * (P->skin_k != 0) + (P->n_planes != 0);
+    by_kind[kind](P, G, x, xl, u, an, vp, mode, c);
 }
 
 /* n_steps verlet steps of one block, u holding v on entry and exit: n_steps + 1 sweeps, a
