@@ -535,8 +535,7 @@ def run(args: argparse.Namespace) -> int:
                     print(f"viewer: {base}", flush=True)
                     cave = None
                     if room is not None:
-                        cave = walls.Walls(session, server, room, viewer.rejections, viewer.avatars.client_name,
-                                           args.eye_separation)  # fmt: skip
+                        cave = walls.Walls(session, server, room, viewer.rejections, args.eye_separation)
                         if args.calibrate:
                             walls.draw_calibration(server, room)
                         print("\n".join(walls.describe(room, base)), flush=True)

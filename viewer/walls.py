@@ -107,13 +107,12 @@ def head_of_camera(wxyz) -> tuple[float, float, float, float]:
 class Walls:
     """The wall and head pages of one viewer. ``aimed``: poses applied to walls (for tests and tools)."""
 
-    def __init__(self, session: zenoh.Session, server, installation: Installation, rejections, name_of,
+    def __init__(self, session: zenoh.Session, server, installation: Installation, rejections,
                  eye_separation: float = EYE_SEPARATION):  # fmt: skip
         self.installation = installation
         self.server = server
         self._session = session
         self._rejections = rejections
-        self._name_of = name_of  # client -> its name in the key space (for a head page's origin)
         self._screens = {WALL_PATH + s.name: (s, 0.0) for s in installation.screens}  # path -> (screen, eye offset)
         for s in installation.screens:
             self._screens.update({f"{WALL_PATH}{s.name}/{eye}": (s, side * eye_separation / 2)
@@ -278,16 +277,15 @@ def describe(installation: Installation, base: str) -> list[str]:
     return lines
 
 
-
 MARKER_RGB = (255, 128, 0)  # the calibration's points: a colour nothing else in the room has
 SEAM_RGB = (0, 190, 0)  # its lines across the seams between screens
 MARKER_SIZE = 0.04  # m across
-LATTICE = 60  # points in the room, anywhere in the middle 70% of the screens' bounding box (not its centre)
+SCATTER = 60  # points in the room, anywhere in the middle 70% of the screens' bounding box (not its centre)
 LIFT = 0.01  # m: the screens' own markers stand this far in front of them (on a screen, a floor hides them)
 
 
 def calibration_points(installation: Installation) -> np.ndarray:
-    """(N, 3) points to align projectors by: each screen's corners and centre, and a lattice in the room."""
+    """(N, 3) points to align projectors by: each screen's corners and centre, and a scatter in the room."""
     corners = []
     for s in installation.screens:
         pa, pb, pc = (np.asarray(p, float) for p in (s.lower_left, s.lower_right, s.upper_left))
@@ -296,7 +294,7 @@ def calibration_points(installation: Installation) -> np.ndarray:
     corners = np.array(corners)
     low, high = corners.min(axis=0), corners.max(axis=0)
     # a fixed scatter, so that no two points line up from the room's middle (a lattice would, on its diagonals)
-    fractions = np.random.default_rng(2002).uniform(0.15, 0.85, (LATTICE, 3))
+    fractions = np.random.default_rng(2002).uniform(0.15, 0.85, (SCATTER, 3))
     far = np.linalg.norm(fractions - 0.5, axis=1) > 0.12
     return np.vstack([corners, low + (high - low) * fractions[far]])
 
