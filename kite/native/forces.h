@@ -145,6 +145,23 @@ static inline __attribute__((always_inline)) int SFX(below_a_plane)(const struct
     return 0;
 }
 
+/* Whether any lane of the NC vectors of a point's row (three coordinates, LANES apart) is below
+ * any plane. */
+static inline __attribute__((always_inline)) int SFX(row_below_a_plane)(const struct SFX(params) P, const real *xr)
+{
+    const int n_planes = (int)P.n_planes;
+    for (int q = 0; q < n_planes; q++) {
+        const V nx = VB(P.planes[4 * q]), ny = VB(P.planes[4 * q + 1]), nz = VB(P.planes[4 * q + 2]);
+        const V off = VB(P.planes[4 * q + 3]);
+        for (int k = 0; k < NC; k++) {
+            const real *r = xr + k * W;
+            if (VANY_POSITIVE(VSUB(off, VFMA(nx, VL(r), VFMA(ny, VL(r + LANES), VMUL(nz, VL(r + 2 * LANES)))))))
+                return 1;
+        }
+    }
+    return 0;
+}
+
 static inline __attribute__((always_inline)) V SFX(friction_cut)(const struct SFX(params) P, int q, V j, V tt)
 {
 #if FAST_RSQRT

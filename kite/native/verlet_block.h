@@ -190,32 +190,31 @@ static inline __attribute__((always_inline)) void SFX(sweep_body)(
                 VS(xd, moved);
                 VS(ad, SFX(point_forces)(G, P, &air, i, d, v_pred));
             }
-            /* Among planes, a free point is checked from the row just written and, if a lane is
-             * below a plane, projected and written again. The projection changes u by du, so the
-             * predicted velocity by du and the point's force, linear in it, by -mu_d du. The
-             * check costs (measured, 256 kites, one thread, no point touching) 13 % of a step:
-             * holding the coordinates for it instead, the projection out of line, or reading z
-             * alone for a floor cost as much or more. */
-            if (!project)
-                continue;
-            const int64_t r0 = i * (3 * LANES) + k * W;
-            real *xr = x + r0, *ur = u + r0, *vr = vp + r0, *ar = an + r0;
-            V p0 = VL(xr), p1 = VL(xr + LANES), p2 = VL(xr + 2 * LANES);
-            if (!SFX(below_a_plane)(P, p0, p1, p2))
-                continue;
-            const V o0 = VL(ur), o1 = VL(ur + LANES), o2 = VL(ur + 2 * LANES);
-            V q0 = o0, q1 = o1, q2 = o2;
-            SFX(project)(P, &p0, &p1, &p2, &q0, &q1, &q2);
-            const V du[3] = {VSUB(q0, o0), VSUB(q1, o1), VSUB(q2, o2)};
-            const V pk[3] = {p0, p1, p2}, qk[3] = {q0, q1, q2};
-            for (int d = 0; d < 3; d++) {
-                const int64_t o = d * LANES;
-                VS(xr + o, pk[d]);
-                VS(ur + o, qk[d]);
-                VS(vr + o, VADD(VL(vr + o), du[d]));
-                VS(ar + o, VFNMA(air.mu_d, du[d], VL(ar + o)));
-            }
         }
+        /* Among planes, a free point is checked from the rows just written (its NC vectors
+         * together: checked vector by vector inside the loop above, it cost 13 % of a step where
+         * nothing touched, now 2 %) and, where a lane is below a plane, projected and written
+         * again. The projection changes u by du, so the predicted velocity by du and the
+         * point's force, linear in it, by -mu_d du. */
+        if (project && SFX(row_below_a_plane)(P, x + i * (3 * LANES)))
+            for (int k = 0; k < NC; k++) {
+                const int64_t r0 = i * (3 * LANES) + k * W;
+                real *xr = x + r0, *ur = u + r0, *vr = vp + r0, *ar = an + r0;
+                V p0 = VL(xr), p1 = VL(xr + LANES), p2 = VL(xr + 2 * LANES);
+                const V o0 = VL(ur), o1 = VL(ur + LANES), o2 = VL(ur + 2 * LANES);
+                V q0 = o0, q1 = o1, q2 = o2;
+                if (!SFX(project)(P, &p0, &p1, &p2, &q0, &q1, &q2))
+                    continue;
+                const V du[3] = {VSUB(q0, o0), VSUB(q1, o1), VSUB(q2, o2)};
+                const V pk[3] = {p0, p1, p2}, qk[3] = {q0, q1, q2};
+                for (int d = 0; d < 3; d++) {
+                    const int64_t o = d * LANES;
+                    VS(xr + o, pk[d]);
+                    VS(ur + o, qk[d]);
+                    VS(vr + o, VADD(VL(vr + o), du[d]));
+                    VS(ar + o, VFNMA(air.mu_d, du[d], VL(ar + o)));
+                }
+            }
     }
 #undef ROW
 #undef LD
