@@ -27,7 +27,10 @@ KITE = "kite-2"  # of scenes/default.toml, head at (0, 0, 2.5)
 
 
 def head_of(frame: codec.Frame) -> np.ndarray:
-    return frame.positions.reshape(frame.rows, frame.cols, 3)[:, 0].mean(axis=0)
+    """The head's centre: the mean of its two pinned corners (points (0, 0) and (rows - 1, 0)), which sit
+    on the anchor; the free points between them sag as the tail pulls, more or less as it lies."""
+    edge = frame.positions.reshape(frame.rows, frame.cols, 3)[:, 0]
+    return (edge[0] + edge[-1]) / 2
 
 
 @pytest.fixture(scope="module")
