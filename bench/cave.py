@@ -233,6 +233,16 @@ class WallPages:
 
         page = self.pages[name]
         page.bring_to_front()
+        # the canvas resized to its box and stretched as the page asked (viser's page does it a frame or more
+        # after the box changed; its drawing buffer may be smaller: viser lowers the resolution when frames
+        # are slow), then two frames drawn since
+        page.wait_for_function("""() => { const box = document.querySelector('.kites-wall-box');
+            const canvas = box && [...box.querySelectorAll('canvas')].reduce((a, b) => b.width * b.height >
+                a.width * a.height ? b : a, {width: 0, height: 0, style: {}});
+            return canvas && canvas.width > 0 && canvas.style.transform === window.kitesWall.transform
+                && Math.abs(parseFloat(canvas.style.width) - parseFloat(box.style.width)) <= 1
+                && Math.abs(parseFloat(canvas.style.height) - parseFloat(box.style.height)) <= 1; }""",
+                               polling=100, timeout=30_000)  # fmt: skip
         page.evaluate("new Promise(r => requestAnimationFrame(() => requestAnimationFrame(r)))")
         return np.asarray(Image.open(BytesIO(page.screenshot())).convert("RGB"))
 
