@@ -81,6 +81,10 @@ def decode_control(payload, scene: Scene, kite_defaults: dict | None = None) -> 
 def parse_kite(table: dict, scene: Scene, kite_defaults: dict) -> SceneKite:
     """One ``[[kites]]`` table validated as part of ``scene``; raises ``codec.Rejected("spec", ...)``."""
     settings = {"integrator": scene.integrator, "dt": scene.dt, "dtype": scene.dtype}
+    planes = []  # the scene's, so that a kite released through one is refused as a scene file's would be
+    for plane in scene.planes:
+        point = [float(c) * plane.offset for c in plane.normal]
+        planes += ["[[planes]]", *_lines({"point": point, "normal": list(plane.normal), "friction": plane.friction})]
     try:
         text = "\n".join(
             [
@@ -88,6 +92,7 @@ def parse_kite(table: dict, scene: Scene, kite_defaults: dict) -> SceneKite:
                 *_lines(settings),
                 "[kite]",
                 *_lines(kite_defaults),
+                *planes,
                 "[[kites]]",
                 *_lines(table),
             ]

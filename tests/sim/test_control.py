@@ -64,6 +64,27 @@ def test_a_bad_kite_is_rejected_naming_the_field(kite, error):
     assert error in str(caught.value)
 
 
+def test_a_kite_added_through_the_scenes_floor_is_refused_and_one_above_it_flies():
+    floored = parse_scene(
+        """
+[scene]
+integrator = "verlet"
+[[planes]]
+point = [0.0, 0.0, 0.0]
+normal = [0.0, 0.0, 1.0]
+friction = 0.3
+[[kites]]
+name = "a"
+head = [0, 0, 2]
+"""
+    )
+    with pytest.raises(codec.Rejected, match=r"kite.head: the kite is released 0.5 m through planes\[0\]"):
+        decode_control(add({"name": "b", "head": [0, 0, -0.5]}), floored, {})
+    kite = decode_control(add({"name": "b", "head": [0, 0, 0.5]}), floored, {}).kite
+    assert kite.head == (0.0, 0.0, 0.5)
+    assert decode_control(add({"name": "b", "head": [0, 0, -0.5]}), SCENE, DEFAULTS).kite  # no floor: it may
+
+
 def test_a_remove_names_a_kite():
     assert decode_control(codec.encode_map({"op": "remove", "kite": "a"}), SCENE) == RemoveKite("a")
 
