@@ -199,6 +199,13 @@ class WallPages:
 
         self._stack = ExitStack()
         self.session = session
+        try:
+            self._open(sync_playwright, url, screens, window, gl)
+        except BaseException:
+            self._stack.close()  # a playwright left running would refuse the next one in this process
+            raise
+
+    def _open(self, sync_playwright, url: str, screens: list[str], window: tuple[int, int], gl: str) -> None:
         playwright = self._stack.enter_context(sync_playwright())
         self.browser = playwright.chromium.launch(executable_path=CHROMIUM, args=GL_ARGS[gl])
         self._stack.callback(self.browser.close)
@@ -243,8 +250,18 @@ class WallPages:
                 && Math.abs(parseFloat(canvas.style.width) - parseFloat(box.style.width)) <= 1
                 && Math.abs(parseFloat(canvas.style.height) - parseFloat(box.style.height)) <= 1; }""",
                                polling=100, timeout=30_000)  # fmt: skip
-        page.evaluate("new Promise(r => requestAnimationFrame(() => requestAnimationFrame(r)))")
-        return np.asarray(Image.open(BytesIO(page.screenshot())).convert("RGB"))
+        # then until the calibration's markers stand still in two shots in a row (viser's page may ease its
+        # camera to a new pose over a few frames; the wand's traces move always)
+        last = None
+        for _ in range(8):
+            page.evaluate("new Promise(r => requestAnimationFrame(() => requestAnimationFrame(r)))")
+            image = np.asarray(Image.open(BytesIO(page.screenshot())).convert("RGB"))
+            mask = colour_mask(image, walls.MARKER_RGB)
+            if last is not None and np.count_nonzero(mask != last) <= 0.001 * mask.size:
+                break
+            last = mask
+            page.wait_for_timeout(200)
+        return image
 
     def log(self, name: str) -> list[list[float]]:
         return self.pages[name].evaluate("window.kitesWall.log")

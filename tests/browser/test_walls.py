@@ -91,7 +91,7 @@ def test_the_head_page_walks_the_head_with_the_keyboard_and_the_walls_follow(sta
     subscriber = stack.session.declare_subscriber(keys.head(rooms.DEFAULT.name), heard)
     pages = bench.WallPages(stack.url, stack.session, ["front"])
     try:
-        start = (0.0, -0.5, 1.6)
+        start = (0.0, -20.0, 1.6)  # far out of the room's open side, facing the front wall 21.5 m away
         pages.aim(start)
         page = pages.browser.new_context(viewport={"width": 640, "height": 480}).new_page()
         page.goto(stack.url + walls.HEAD_PATH)
@@ -100,25 +100,29 @@ def test_the_head_page_walks_the_head_with_the_keyboard_and_the_walls_follow(sta
         page.mouse.click(320, 240)  # the canvas takes the keys once it has been clicked
         heads.clear()
         page.keyboard.down("w")  # forward: along the head's +y, towards the front wall
-        page.wait_for_timeout(800)
-        page.keyboard.up("w")
-        rig.wait_until(lambda: any(h.origin == walls.ORIGIN for h in heads), 10.0)
-        page.wait_for_timeout(500)
+        try:  # held until the head has walked 0.3 m (viser walks metres a second: a busy machine overshoots)
+            rig.wait_until(lambda: any(h.origin == walls.ORIGIN and h.position[1] - start[1] > 0.3 for h in heads),
+                           20.0)  # fmt: skip
+        finally:
+            page.keyboard.up("w")
+        page.wait_for_timeout(1000)
         walked = [h for h in heads if h.origin == walls.ORIGIN]
         last = walked[-1].position
-        assert last[1] - start[1] > 0.2 and abs(last[0] - start[0]) < 0.1 and abs(last[2] - start[2]) < 0.1, last
+        assert 0.3 < last[1] - start[1] < 21.0 and abs(last[0] - start[0]) < 0.1 and abs(last[2] - start[2]) < 0.1, last
         forward = tf.SO3(np.asarray(walked[-1].wxyz)).as_matrix()[:, 1]  # the head looks along its +y
         assert forward == pytest.approx((0.0, 1.0, 0.0), abs=1e-3)
         pages.pages["front"].bring_to_front()
         try:
             rig.wait_until(lambda: pages.pages["front"].evaluate("window.kitesWall.extents.distance")
-                           < 1.524 - start[1] - 0.2, 10.0)  # fmt: skip
+                           == pytest.approx(1.524 - last[1], abs=0.05), 10.0)  # fmt: skip
         except TimeoutError:
             raise AssertionError(f"the front wall is at {pages.pages['front'].evaluate('window.kitesWall.extents')}, "
                                  f"the head walked to {last}") from None
     finally:
         pages.close()
         subscriber.undeclare()
+        time.sleep(0.5)
+        pages.put_head(bench.HEADS[0][1])  # the head back in the room for the tests after
 
 
 def test_the_stereo_page_draws_each_eye_from_its_own_place_side_by_side(stack):
@@ -132,7 +136,7 @@ def test_the_stereo_page_draws_each_eye_from_its_own_place_side_by_side(stack):
         pages.aim(head)
         page = pages.browser.new_context(viewport={"width": 1200, "height": 600}).new_page()
         page.goto(f"{stack.url}{walls.WALL_PATH}front/{walls.STEREO}")
-        eyes = {"left": page.frames[1], "right": page.frames[2]}
+        eyes = {eye: next(f for f in page.frames if f.url.endswith(f"/front/{eye}")) for eye in ("left", "right")}
         for frame in eyes.values():
             frame.wait_for_function("window.kitesWall && window.kitesWall.log.length > 0", timeout=60_000)
         page.wait_for_timeout(1000)
