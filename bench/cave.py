@@ -329,13 +329,12 @@ def geometry(stack: Stack, plan: Plan, progress, window: tuple[int, int] = WINDO
             seam = None
             if crossing is not None and "front" in shots and "left" in shots:
                 point, _ = crossing
-                h = window[1]
-                on_front = seam_row(shots["front"], True, screen_pixel(front, eye, point, window)[1])
-                on_left = seam_row(shots["left"], False, screen_pixel(left, eye, point, window)[1])
                 predicted = screen_pixel(front, eye, point, window)[1]
+                on_front = seam_row(shots["front"], True, predicted)
+                on_left = seam_row(shots["left"], False, screen_pixel(left, eye, point, window)[1])
                 seam = {"front_row": on_front, "left_row": on_left, "predicted_row": predicted,
                         "gap_px": None if on_front is None or on_left is None else abs(on_front - on_left),
-                        "rows": h}  # fmt: skip
+                        "rows": window[1]}  # fmt: skip
             for name in names:
                 errors, missing, hidden = marker_errors(shots[name], rooms.DEFAULT.screen(name), eye)
                 rows.append({"head": head, "eye": list(eye), "screen": name, "window": list(window),

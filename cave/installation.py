@@ -143,3 +143,14 @@ def load(path: Path) -> Installation:
 def from_option(value: str) -> Installation:
     """The installation a ``--cave`` option names: ``default`` (the option without a file) or a file's path."""
     return DEFAULT if value == "default" else load(Path(value).expanduser())
+
+
+def from_option_or_reason(value: str | None) -> Installation | str | None:
+    """``from_option`` for a command line: None without the option, else the installation or the one line
+    (``--cave: ...``) saying why it cannot be had."""
+    if value is None:
+        return None
+    try:
+        return from_option(value)
+    except BadInstallation as e:
+        return f"--cave: {e}"

@@ -308,12 +308,9 @@ def _installation(args: argparse.Namespace):
         return None
     if args.no_viewer:
         return "--cave: the walls are the viewer's pages: not with --no-viewer"
-    from cave import installation
+    from cave.installation import from_option_or_reason
 
-    try:
-        return installation.from_option(args.cave)
-    except installation.BadInstallation as e:
-        return f"--cave: {e}"
+    return from_option_or_reason(args.cave)
 
 
 def _announce(children, endpoint, args, scene_path, workers, room) -> None:

@@ -434,18 +434,6 @@ def _tls(args: argparse.Namespace) -> tuple[Path, Path] | None | str:
     return cert, key
 
 
-def _installation(args: argparse.Namespace):
-    """The installation of --cave (None without it), or a one-line reason it cannot be had."""
-    from cave import installation
-
-    if args.cave is None:
-        return None
-    try:
-        return installation.from_option(args.cave)
-    except installation.BadInstallation as e:
-        return f"--cave: {e}"
-
-
 def _open(args: argparse.Namespace, stop: threading.Event) -> zenoh.Session | None:
     """A client session on the router, retrying every second for CONNECT_WAIT_S; None if stopped or given up."""
     try:
@@ -510,7 +498,9 @@ def run(args: argparse.Namespace) -> int:
     if tls is not None and args.phone_port is None:
         print("kites viewer: --tls is for the phone's wand: give --phone-port too", file=sys.stderr)
         return 2
-    room = _installation(args)
+    from cave.installation import from_option_or_reason
+
+    room = from_option_or_reason(args.cave)
     if isinstance(room, str):
         print(f"kites viewer: {room}", file=sys.stderr)
         return 2

@@ -34,6 +34,7 @@ import logging
 import threading
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import viser.transforms as tf
@@ -67,8 +68,6 @@ HEAD_IN_CAMERA = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
 
 def wall_page() -> str:
     """What goes into a wall page's head after the kiosk script (viewer/page.py)."""
-    from pathlib import Path
-
     return "<script>" + Path(__file__).with_name("wall.js").read_text() + "</script>"
 
 
@@ -105,7 +104,7 @@ def head_of_camera(wxyz) -> tuple[float, float, float, float]:
 
 
 class Walls:
-    """The wall and head pages of one viewer. ``aimed``: poses applied to walls (for tests and tools)."""
+    """The wall and head pages of one viewer."""
 
     def __init__(self, session: zenoh.Session, server, installation: Installation, rejections,
                  eye_separation: float = EYE_SEPARATION):  # fmt: skip
@@ -123,7 +122,6 @@ class Walls:
         self._walls: dict[int, _Wall] = {}  # client id -> its wall
         self._heads: dict[int, tuple[object, Throttle]] = {}  # client id -> (client, its poses' rate limit)
         self._behind: set[str] = set()  # screens told once that the eye is behind them
-        self.aimed = 0
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="kites-viewer-walls", daemon=True)
@@ -193,11 +191,11 @@ class Walls:
 
     def _drawn(self, wall: _Wall, camera) -> None:
         """A wall's page reported its camera: if it is where the last pose put it, the page has drawn that pose."""
+        position = np.asarray(camera.position, float)
         with self._lock:
-            sent = wall.sent_eye
-        if sent is not None and np.linalg.norm(np.asarray(camera.position, float) - sent) < 1e-4:
-            with self._lock:
-                wall.drawn = True
+            drawn = wall.sent_eye is not None and np.linalg.norm(position - wall.sent_eye) < 1e-4
+            wall.drawn = wall.drawn or drawn
+        if drawn:
             self._wake.set()
 
     def _aim(self, wall: _Wall, pose: codec.HeadPose, now: float) -> None:
@@ -233,8 +231,6 @@ class Walls:
             client.flush()  # now, not at the end of viser's 1/60 s window
         except (ValueError, RuntimeError) as error:  # a client gone meanwhile, or a degenerate pose
             log.debug("walls: could not aim client %s: %s", client.client_id, error)
-            return
-        self.aimed += 1
 
     def _loop(self) -> None:
         """Each wall gets the newest pose once its page has drawn the one before (its camera came back where
