@@ -22,6 +22,18 @@ A scene file has four tables; only ``[[kites]]`` is required::
     normal = [0.0, 0.0, 1.0]  # required: towards the open side, any length but zero (it is normalised)
     friction = 0.5            # Coulomb's coefficient, 0 <= friction <= 10; default 0.5
 
+    [water]                   # default: none (kite/water.py)
+    level = 0.0               # m, the still surface's height; default 0
+    density = 1000.0          # kg/m^3, 1 .. 20000; default 1000 (the sea: 1025)
+    current = [0.2, 0.0]      # m/s, [x, y] or [x, y, z], each |c| <= 10; default none
+    drag = 200.0              # 1/s, a wet point's drag rate relative to the water, 0 .. 1000; default 200
+    layer = 0.01              # m, the depth over which a point goes from dry to wet, 0.001 .. 1; default 0.01
+    [[water.waves]]           # at most 4 Gerstner waves
+    amplitude = 0.05          # required, m, > 0, with 2 pi amplitude / wavelength <= 0.5
+    wavelength = 3.0          # required, m, 0.1 .. 1000
+    direction = [1.0, 0.0]    # required, the way the crests travel, [x, y], not both zero
+    phase = 0.0               # rad at t = 0; default 0
+
     [[kites]]                 # one table per kite: at least 1, at most 10000
     name = "chicago-1"        # required, unique, [A-Za-z0-9_-]{1,64} (it becomes part of a network key)
     site = "Chicago"          # free text; default ""
@@ -35,6 +47,9 @@ is one of kite.spec.PIN_LAYOUTS or a list of ``[row, col]`` pairs; ``point_mass`
 ``skin_friction`` are left out for their defaults (TOML has no null). ``air`` is one of
 kite.spec.AIR_MODELS: "relative" (the default: every air force acts on the velocity relative to
 the air) or "paper" (the 2002 paper's model, the ``paper`` preset's).
+
+Water (kite/water.py) is the room's too: a point below its surface floats or sinks by its kite's
+``material_density`` and is carried by the current and the waves.
 
 Planes (kite/planes.py) are the room's: every kite rests on them and slides along them, and each
 kite must be released (flat, at rest, from its head along its heading) on the open side of every
@@ -66,6 +81,7 @@ from kite.keys import NAME_PATTERN
 from kite.planes import DEFAULT_FRICTION, FRICTION_MAX, MAX_PLANES, Plane
 from kite.spec import PIN_LAYOUTS, SPEC_FIELDS, WIND_MAX, KiteSpec, SpecError, preset
 from kite.topology import build_topology
+from kite.water import MAX_WAVES, Water, water, wave
 
 DT_MIN, DT_MAX = 1e-6, 0.05  # s
 FPS_MIN, FPS_MAX = 1, 240  # frames/s
@@ -73,7 +89,9 @@ MAX_KITES = 10_000
 DTYPES = ("float32", "float64")
 WHOLE_FILE = "-"  # the key of an error about the file as a whole, which its message leaves out
 
-TOP_KEYS = ("scene", "wind", "kite", "planes", "kites")
+TOP_KEYS = ("scene", "wind", "kite", "planes", "water", "kites")
+WATER_KEYS = ("level", "density", "current", "drag", "layer", "waves")
+WAVE_KEYS = ("amplitude", "wavelength", "direction", "phase")
 PLANE_KEYS = ("point", "normal", "friction")
 SCENE_KEYS = ("name", "integrator", "dt", "dtype", "fps")
 WIND_KEYS = ("velocity", "direction", "speed")
@@ -117,6 +135,7 @@ class Scene:
     kites: tuple[SceneKite, ...]
     source: str  # the file it came from, or "<string>"
     planes: tuple[Plane, ...] = ()  # what the kites rest on (kite/planes.py)
+    water: Water | None = None  # what they float in (kite/water.py)
 
 
 class _Invalid(Exception):
@@ -195,7 +214,8 @@ def _scene(data: dict, source: str) -> Scene:
     planes = _planes(data.get("planes", []))
     kites = _kites(data.get("kites"), base_preset, base_fields)
     _released_clear_of(kites, planes)
-    return Scene(name, integrator, dt, dtype, wind, fps, kites, source, planes)
+    sea = _water(data["water"]) if "water" in data else None
+    return Scene(name, integrator, dt, dtype, wind, fps, kites, source, planes, sea)
 
 
 def _default_name(source: str) -> str:
@@ -254,6 +274,33 @@ def _planes(value) -> tuple[Plane, ...]:
         )  # fmt: skip
         planes.append(Plane.through(point, normal, friction))
     return tuple(planes)
+
+
+def _water(value) -> Water:
+    table = _table("water", value, WATER_KEYS)
+    waves_value = table.get("waves", [])
+    if not (isinstance(waves_value, list) and all(isinstance(t, dict) for t in waves_value)):
+        raise _Invalid("water.waves", f"must be an array of tables ([[water.waves]]), {_got(waves_value)}")
+    if len(waves_value) > MAX_WAVES:
+        raise _Invalid("water.waves", f"must list at most {MAX_WAVES} waves, got {len(waves_value)}")
+    waves = []
+    for i, t in enumerate(waves_value):
+        key = f"water.waves[{i}]"
+        _check_keys(key, t, WAVE_KEYS)
+        for name in ("amplitude", "wavelength", "direction"):
+            if name not in t:
+                raise _Invalid(f"{key}.{name}", "is required")
+        try:
+            waves.append(wave(t["amplitude"], t["wavelength"], t["direction"], t.get("phase", 0.0)))
+        except ValueError as e:
+            field, _, reason = str(e).partition(": ")
+            raise _Invalid(f"{key}.{field}", reason) from None
+    args = {name: table[name] for name in ("level", "density", "current", "drag", "layer") if name in table}
+    try:
+        return water(**args, waves=tuple(waves))
+    except ValueError as e:
+        field, _, reason = str(e).partition(": ")
+        raise _Invalid(f"water.{field}", reason) from None
 
 
 def _released_clear_of(kites: tuple[SceneKite, ...], planes: tuple[Plane, ...]) -> None:

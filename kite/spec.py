@@ -115,6 +115,7 @@ class KiteSpec:
     air: str = "relative"  # one of AIR_MODELS: what the air forces act on (see the module docstring)
     skin_friction: float | None = None  # mu_t, N s/m^3 along the surface; None: the flat-plate estimate
     gravity: float = 9.81  # m/s^2, acting along -z
+    material_density: float = 500.0  # kg/m^3 of the tail's material, for buoyancy in water (crepe ~500 floats, Teflon 2200 sinks)
     pinned: str | tuple[tuple[int, int], ...] = "head_corners"
     imagery: str = "matisse-bands"
     blowup_stretch: float = 10.0  # a spring longer than this many rest lengths is a blow-up
@@ -131,7 +132,7 @@ class KiteSpec:
             raise SpecError("cols", f"must be >= 3 (bend springs span 3 points), got {self.cols}")
         if self.rows * self.cols > 100_000:
             raise SpecError("rows", f"rows * cols must be <= 100000, got {self.rows * self.cols}")
-        for name in ("width_m", "length_m", "areal_density", "k_structural", "k_shear", "k_bend"):
+        for name in ("width_m", "length_m", "areal_density", "k_structural", "k_shear", "k_bend", "material_density"):
             _positive(name, getattr(self, name))
         for name in ("spring_damping", "wind_coefficient", "gravity"):
             _non_negative(name, getattr(self, name))
