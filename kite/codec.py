@@ -54,7 +54,9 @@ from numba import njit
 
 from kite import keys
 from kite.keys import NAME_PATTERN
+from kite.planes import FRICTION_MAX, MAX_PLANES, Plane
 from kite.spec import WIND_MAX
+from kite.water import MAX_WAVES, Water, water, wave
 
 VERSION = 1  # of every payload but frames
 FRAME_VERSION = 2  # frames: 2 added wind_time; a frame of v 1 (before it) is still read, without it
@@ -1434,7 +1436,8 @@ class SceneEntry:
 
     ``spec`` is the map of ``kite.spec.KiteSpec`` fields the worker flies the kite with, as sent
     (a worker sends every field); only its ``rows`` and ``cols`` are checked, since only they
-    shape what a display builds.
+    shape what a display builds. ``planes`` and ``water`` are the world the kite flies in (its
+    scene's ``[[planes]]`` and ``[water]``), for a display to draw.
     """
 
     kite: str  # the name in the key
@@ -1444,6 +1447,8 @@ class SceneEntry:
     head: tuple[float, float, float] | None  # m, the head's centre; None if the entry does not say
     heading: float | None  # rad about z, the direction the tail points from the head (0: +x)
     spec: dict  # KiteSpec field -> value
+    planes: tuple[Plane, ...] | None = None  # what the kite rests on; None if the entry does not say (an older worker)
+    water: Water | None = None  # what it floats in; None if none, or the entry does not say
 
     @property
     def rows(self) -> int | None:
@@ -1461,6 +1466,10 @@ def encode_scene_entry(entry: SceneEntry) -> bytes:
         fields["head"] = [float(c) for c in entry.head]
     if entry.heading is not None:
         fields["heading"] = float(entry.heading)
+    if entry.planes is not None:
+        fields["planes"] = [[*(float(c) for c in p.normal), float(p.offset), float(p.friction)] for p in entry.planes]
+    if entry.water is not None:
+        fields["water"] = _water_map(entry.water)
     return _pack(fields)
 
 
@@ -1470,7 +1479,8 @@ def decode_scene_entry(payload, kite: str) -> SceneEntry:
     The entry's own ``kite`` field, when it has one, must be ``kite``. ``worker`` and ``site``
     are names or empty, ``head`` three finite numbers, ``heading`` a finite angle, ``imagery``
     a short string, ``spec`` a map whose ``rows`` and ``cols`` (if given) are integers from 1
-    to ``SPEC_ROWS_COLS_LIMIT``.
+    to ``SPEC_ROWS_COLS_LIMIT``; ``planes`` and ``water``, if given, as ``_planes`` and
+    ``_water`` check them.
     """
     d = _unpack(payload)
     name = _name(d, "kite", optional=True)
@@ -1485,7 +1495,86 @@ def decode_scene_entry(payload, kite: str) -> SceneEntry:
         if value is not None and (type(value) is not int or not 1 <= value <= SPEC_ROWS_COLS_LIMIT):
             raise Rejected("field:spec", f"{side} must be an integer in [1, {SPEC_ROWS_COLS_LIMIT}], got {value!r}")
     imagery = _text(d, "imagery") or _text(spec, "imagery")
-    return SceneEntry(kite, worker, site, imagery, head, heading, spec)
+    return SceneEntry(kite, worker, site, imagery, head, heading, spec, _planes(d), _water(d))
+
+
+UNIT_TOLERANCE = 1e-3  # a plane's normal on the wire: its length within this of 1
+
+
+def _planes(d: dict) -> tuple[Plane, ...] | None:
+    """An entry's ``planes``: at most MAX_PLANES arrays [nx, ny, nz, offset, friction], the normal of length 1
+    (within UNIT_TOLERANCE; it is normalised), the offset within +-POSITION_LIMIT m, the friction 0 to
+    FRICTION_MAX. None if the entry has none."""
+    value = _field(d, "planes", (list, tuple), optional=True)
+    if value is None:
+        return None
+    if len(value) > MAX_PLANES:
+        raise Rejected("shape", f"planes has {len(value)} entries, at most {MAX_PLANES}")
+    planes = []
+    for i, row in enumerate(value):
+        if not isinstance(row, (list, tuple)):
+            raise Rejected("field:planes", f"planes[{i}] of type {type(row).__name__}, not [nx, ny, nz, offset, mu]")
+        nx, ny, nz, offset, friction = _vector({"planes": row}, "planes", 5, POSITION_LIMIT)
+        norm = math.sqrt(nx * nx + ny * ny + nz * nz)
+        if abs(norm - 1) > UNIT_TOLERANCE:
+            raise Rejected("range:planes", f"planes[{i}]'s normal has length {norm:.6g}, not 1")
+        if not 0 <= friction <= FRICTION_MAX:
+            raise Rejected("range:planes", f"planes[{i}]'s friction {friction!r} not in [0, {FRICTION_MAX:g}]")
+        scale = 1.0 if abs(norm - 1) < 1e-12 else norm  # a worker's unit normal as sent, to the bit
+        planes.append(Plane((nx / scale, ny / scale, nz / scale), offset, friction))
+    return tuple(planes)
+
+
+WATER_FIELDS = ("level", "density", "current", "drag", "layer", "waves")
+WAVE_FIELDS = ("amplitude", "wavelength", "direction", "phase")
+
+
+def _water_map(sea: Water) -> dict:
+    return {"level": sea.level, "density": sea.density, "current": [float(c) for c in sea.current], "drag": sea.drag,
+            "layer": sea.layer, "waves": [{"amplitude": w.amplitude, "wavelength": w.wavelength,
+                                           "direction": [float(c) for c in w.direction], "phase": w.phase}
+                                          for w in sea.waves]}  # fmt: skip
+
+
+def _water(d: dict) -> Water | None:
+    """An entry's ``water``: a map of every WATER_FIELDS (``current`` 3 numbers, ``layer`` a number or nil for
+    kite.water's default, ``waves`` at most MAX_WAVES maps of every WAVE_FIELDS, ``direction`` 2 numbers), each
+    finite and in kite.water's ranges (checked there, by ``water`` and ``wave``); reasons name the field as
+    ``water.<field>`` or ``water.waves.<field>``. Keys it does not know are ignored (a later worker's). None if
+    the entry has none."""
+    value = _field(d, "water", dict, optional=True)
+    if value is None:
+        return None
+    sea = {f"water.{k}": v for k, v in value.items()}
+    numbers = {k: _number(sea, f"water.{k}", -math.inf, math.inf) for k in ("level", "density", "drag")}
+    layer = _number(sea, "water.layer", -math.inf, math.inf, optional=True)  # nil: kite.water's default
+    if layer is not None:
+        numbers["layer"] = layer
+    current = _vector(sea, "water.current", 3, math.inf)
+    waves_value = _field(sea, "water.waves", (list, tuple))
+    if len(waves_value) > MAX_WAVES:
+        raise Rejected("shape", f"water.waves has {len(waves_value)} entries, at most {MAX_WAVES}")
+    waves = []
+    for i, one in enumerate(waves_value):
+        if not isinstance(one, dict):
+            raise Rejected("field:water.waves", f"waves[{i}] of type {type(one).__name__}, not a map")
+        w = {f"water.waves.{k}": v for k, v in one.items()}
+        amplitude, wavelength, phase = (_number(w, f"water.waves.{k}", -math.inf, math.inf)
+                                        for k in ("amplitude", "wavelength", "phase"))  # fmt: skip
+        direction = _vector(w, "water.waves.direction", 2, math.inf)
+        try:
+            checked = wave(amplitude, wavelength, direction, phase)
+        except ValueError as e:
+            field, _, reason = str(e).partition(": ")
+            raise Rejected(f"range:water.waves.{field}", f"waves[{i}]: {reason}") from None
+        if abs(math.hypot(*direction) - 1) < 1e-12:  # a worker's unit direction as sent, to the bit
+            checked = dataclasses.replace(checked, direction=direction)
+        waves.append(checked)
+    try:
+        return water(current=current, waves=tuple(waves), **numbers)
+    except ValueError as e:
+        field, _, reason = str(e).partition(": ")
+        raise Rejected(f"range:water.{field}", reason) from None
 
 
 # -- replayed samples ----------------------------------------------------------------------------

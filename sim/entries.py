@@ -2,7 +2,8 @@
 kite's mesh before its first frame.
 
 An entry is a map: ``kite``, ``worker``, ``site``, ``head`` (m), ``heading`` (rad), ``imagery``,
-``spec`` (every KiteSpec field). It is put when the kite starts to fly and again after every
+``spec`` (every KiteSpec field), and the world the kite flies in, its scene's ``planes`` and ``water``
+(for a display to draw the floor and the sea). It is put when the kite starts to fly and again after every
 reconnection (a router may have restarted empty); an imagery change is put at once, head moves
 at most every status period (``moved`` marks, ``flush`` puts). A clean stop deletes every entry,
 so stopped kites do not linger in the store; a killed worker cannot, which is why an entry names
@@ -31,7 +32,9 @@ class SceneEntries:
     def entry(self, name: str) -> codec.SceneEntry:
         kite = self.fleet.kites[name]
         spec = dataclasses.asdict(kite.batch.flock.spec.replace(imagery=kite.imagery))
-        return codec.SceneEntry(name, self.worker, kite.site, kite.imagery, kite.head, kite.heading, spec)
+        scene = self.fleet.scene
+        return codec.SceneEntry(name, self.worker, kite.site, kite.imagery, kite.head, kite.heading, spec,
+                                scene.planes, scene.water)  # fmt: skip
 
     def put(self, name: str) -> None:
         self._moved.discard(name)

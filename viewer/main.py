@@ -7,7 +7,8 @@ it stops drawing, withdraws its tokens and subscriptions, stops the viser server
 the Zenoh session, in that order, and exits 0.
 
 The parts, each in its own module: ``feed`` (what arrives), ``kites`` (merged meshes),
-``imagery`` (patterns), ``scene`` (the room), ``wand`` (wind and traces), ``avatars``
+``imagery`` (patterns), ``scene`` (the room), ``world`` (the floor and the water the entries
+say the kites fly in), ``wand`` (wind and traces), ``avatars``
 (tracked cameras), ``grab`` (picking and moving a kite), ``hud`` (the network made visible),
 ``watchdog`` (a frozen browser is dropped), ``page`` (viser's page, reconnecting without focus).
 ``Viewer`` wires them together and owns the render loop: one thread at ``FPS`` that takes
@@ -49,6 +50,7 @@ from viewer.link import LinkSummary
 from viewer.scene import build_room
 from viewer.wand import Traces, Wand
 from viewer.watchdog import Watchdog
+from viewer.world import World
 
 log = logging.getLogger("kites.viewer")
 
@@ -79,6 +81,7 @@ class Viewer:
         self.rejections = Rejections(log)
         self.feed = Feed(session, self.rejections)
         build_room(server)
+        self.world = World(server)
         self.meshes = KiteMeshes(server)
         server.scene.on_click()(self._on_scene_click)
         self.traces = Traces(server.scene)
@@ -102,6 +105,7 @@ class Viewer:
         self._entries_version = -1
         self._alive: set[str] = set()
         self._shown_key: tuple = ()
+        self._world_key: tuple = ()  # (entries version, shown) the world was last shown for
         self._sent_winds: set[tuple[str, float]] = set()  # (origin, time) of winds put here: their echoes
         self._shown: tuple = ()
         self.kites_seen: set[str] = set()  # every kite ever shown
@@ -284,6 +288,11 @@ class Viewer:
                 if kite in self._positions:
                     self._stacked[layout.span(kite)] = self._positions[kite]
             self.perf["draws"] += self.meshes.draw(self._stacked)
+        wall = time.time()  # the waves' clock
+        if (self._entries_version, shown) != self._world_key:
+            self._world_key = (self._entries_version, shown)
+            self.perf["draws"] += self.world.show([entries[k] for k, *_rest in shown if k in entries], wall)
+        self.perf["draws"] += self.world.draw(wall)
         self.perf["decode_s"] += c1 - c0
         self.perf["draw_s"] += time.thread_time() - c1
         if wind is not None and (wind.origin, wind.time) not in self._sent_winds:

@@ -23,7 +23,9 @@ import fabric
 from kite import codec, keys
 from kite.codec import Rejected, Rejections
 from kite.flock import Flock
+from kite.planes import Plane, floor
 from kite.spec import SPEC_FIELDS, WIND_MAX, KiteSpec
+from kite.water import water, wave
 from tests.fuzz import payloads
 
 WIRE_MD = Path(__file__).resolve().parents[2] / "docs" / "wire.md"
@@ -312,6 +314,115 @@ def test_camera_round_trips():
 def test_map_round_trips():
     sent = {"kite": "a", "head": [0.0, 1.0, 2.0], "blob": b"\x00\xff", "nested": {"n": 3}}
     assert codec.decode_map(codec.encode_map(sent)) == {"v": 1, **sent}
+
+
+# -- a scene entry's world: the planes and the water -------------------------------------------------
+
+SEA = water(level=0.4, density=1025.0, current=(0.2, -0.1, 0.0), drag=150.0, layer=0.02,
+            waves=(wave(0.05, 3.0, (1.0, 0.0)), wave(0.02, 1.2, (0.6, 0.8), phase=1.5)))  # fmt: skip
+WALL = Plane.through((1.524, 0.0, 0.0), (-1.0, 0.0, 0.0), friction=0.3)
+ROOM = (floor(), WALL)
+
+
+def world_entry(planes=ROOM, sea=SEA) -> codec.SceneEntry:
+    return codec.SceneEntry("sea-1", "w1", "Chicago", "matisse-waves", (0.0, 1.0, 2.5), 0.5, {"rows": 5, "cols": 50},
+                            planes, sea)  # fmt: skip
+
+
+def decoded_entry(payload) -> codec.SceneEntry:
+    return codec.decode_scene_entry(payload, "sea-1")
+
+
+def test_a_scene_entry_carries_the_world_it_flies_in():
+    entry = world_entry()
+    assert decoded_entry(codec.encode_scene_entry(entry)) == entry
+    assert decoded_entry(codec.encode_scene_entry(world_entry(planes=(), sea=None))).planes == ()
+    still = world_entry(sea=water(level=-1.0))  # no waves, no current, the default layer
+    assert decoded_entry(codec.encode_scene_entry(still)).water == still.water
+    no_layer = repack(codec.encode_scene_entry(entry), water=water_with(layer=...))
+    assert decoded_entry(no_layer).water == dataclasses.replace(SEA, layer=water().layer)
+
+
+def test_an_entry_without_the_world_stays_valid():
+    older = codec.encode_scene_entry(world_entry(planes=None, sea=None))
+    assert "planes" not in fields(older) and "water" not in fields(older)
+    decoded = decoded_entry(older)
+    assert (decoded.planes, decoded.water, decoded.rows) == (None, None, 5)
+
+
+def test_a_plane_normal_a_little_off_unit_is_normalised():
+    payload = repack(codec.encode_scene_entry(world_entry()), planes=[[0.0, 0.0, 1.0005, 0.0, 0.5]])
+    (plane,) = decoded_entry(payload).planes
+    assert plane.normal == pytest.approx((0.0, 0.0, 1.0), abs=1e-12) and plane.friction == 0.5
+
+
+def water_with(**changes) -> dict:
+    sea = fields(codec.encode_scene_entry(world_entry()))["water"]
+    for name, value in changes.items():
+        if value is ...:
+            del sea[name]
+        else:
+            sea[name] = value
+    return sea
+
+
+def wave_with(**changes) -> dict:
+    one = water_with()["waves"][0]
+    one.update(changes)
+    return water_with(waves=[one])
+
+
+@pytest.mark.parametrize(
+    ("changes", "expected"),
+    [
+        ({"planes": {"n": 1}}, "field:planes"),
+        ({"planes": [[0, 0, 1, 0, 0.5]] * 7}, "shape"),
+        ({"planes": [[0, 0, 1, 0]]}, "shape"),
+        ({"planes": [7]}, "field:planes"),
+        ({"planes": [[0, 0, "up", 0, 0.5]]}, "field:planes"),
+        ({"planes": [[0, 0, True, 0, 0.5]]}, "field:planes"),
+        ({"planes": [[0, 0, 1, math.nan, 0.5]]}, "non-finite:planes"),
+        ({"planes": [[0, 0, 1, 2e4, 0.5]]}, "range:planes"),
+        ({"planes": [[0, 0, 2, 0, 0.5]]}, "range:planes"),
+        ({"planes": [[0, 0, 0, 0, 0.5]]}, "range:planes"),
+        ({"planes": [[0, 0, 1, 0, -0.1]]}, "range:planes"),
+        ({"planes": [[0, 0, 1, 0, 11.0]]}, "range:planes"),
+        ({"water": [0.0]}, "field:water"),
+        ({"water": water_with(level=...)}, "field:water.level"),
+        ({"water": water_with(level="sea")}, "field:water.level"),
+        ({"water": water_with(level=math.inf)}, "non-finite:water.level"),
+        ({"water": water_with(level=2000.0)}, "range:water.level"),
+        ({"water": water_with(density=0.5)}, "range:water.density"),
+        ({"water": water_with(drag=-1.0)}, "range:water.drag"),
+        ({"water": water_with(layer=5.0)}, "range:water.layer"),
+        ({"water": water_with(current=[0.1, 0.0])}, "shape"),
+        ({"water": water_with(current=[0.1, math.nan, 0.0])}, "non-finite:water.current"),
+        ({"water": water_with(current=[20.0, 0.0, 0.0])}, "range:water.current"),
+        ({"water": water_with(waves={"amplitude": 1})}, "field:water.waves"),
+        ({"water": water_with(waves=[water_with()["waves"][0]] * 5)}, "shape"),
+        ({"water": water_with(waves=[3])}, "field:water.waves"),
+        ({"water": wave_with(amplitude=-0.1)}, "range:water.waves.amplitude"),
+        ({"water": wave_with(amplitude=1.0)}, "range:water.waves.amplitude"),  # too steep on a 3 m wave
+        ({"water": wave_with(wavelength=0.01)}, "range:water.waves.wavelength"),
+        ({"water": wave_with(wavelength=math.nan)}, "non-finite:water.waves.wavelength"),
+        ({"water": wave_with(direction=[0.0, 0.0])}, "range:water.waves.direction"),
+        ({"water": wave_with(direction=[1.0, 0.0, 0.0])}, "shape"),
+        ({"water": wave_with(phase=math.inf)}, "non-finite:water.waves.phase"),
+        ({"water": wave_with(phase=None)}, "field:water.waves.phase"),
+    ],
+    ids=repr,
+)
+def test_a_bad_world_in_a_scene_entry_is_rejected_naming_its_field(changes, expected):
+    with pytest.raises(Rejected) as refused:
+        decoded_entry(repack(codec.encode_scene_entry(world_entry()), **changes))
+    assert refused.value.reason == expected
+    name = next(iter(changes))
+    assert name in f"{refused.value.reason} {refused.value.detail}"
+
+
+def test_a_water_field_a_later_worker_adds_is_ignored():
+    payload = repack(codec.encode_scene_entry(world_entry()), water={**water_with(), "salinity": 35})
+    assert decoded_entry(payload).water == SEA
 
 
 # -- rejections: each with its reason --------------------------------------------------------------
@@ -906,7 +1017,12 @@ def test_every_spec_field_of_a_scene_entry_is_documented():
     cells = re.findall(r"^\| ((?:`[a-z_0-9]+`(?:, )?)+) \|", section, re.M)
     documented = {name.strip("`") for cell in cells for name in cell.split(", ")}
     assert set(SPEC_FIELDS) <= documented
-    assert documented - set(SPEC_FIELDS) == {"v", "kite", "worker", "site", "head", "heading", "spec"}
+    world = {"planes", "water", *codec.WATER_FIELDS, *codec.WAVE_FIELDS}
+    assert documented - set(SPEC_FIELDS) == {"v", "kite", "worker", "site", "head", "heading", "spec", *world} - {
+        "drag"
+    }
+    sent = fields(codec.encode_scene_entry(world_entry()))
+    assert set(sent["water"]) == set(codec.WATER_FIELDS) and set(sent["water"]["waves"][0]) == set(codec.WAVE_FIELDS)
 
 
 def test_every_field_a_frame_carries_is_documented(flown):
