@@ -32,6 +32,7 @@ from kite.planes import Plane
 from kite.scene import SceneError, load_scene
 from kite.spec import KiteSpec
 from kite.stability import predicted_stable_dt, stiffest_mode
+from kite.water import Water
 
 THEORY_ORDER = {"euler": 1, "symplectic_euler": 1, "midpoint": 2, "verlet": 2, "rk4": 4, "implicit_euler": 1}
 
@@ -67,12 +68,14 @@ class Sweep:
     head: tuple[float, float, float] = HEAD
     heading: float = HEADING
     planes: tuple[Plane, ...] = ()
+    water: Water | None = None
     scene: str | None = None
 
     @property
     def setting(self) -> dict:
         """The keywords of ``release.fly`` and ``reference`` that place the kite."""
-        return {"wind": self.wind, "head": self.head, "heading": self.heading, "planes": self.planes}
+        return {"wind": self.wind, "head": self.head, "heading": self.heading, "planes": self.planes,
+                "water": self.water}  # fmt: skip
 
     def dts_for(self, integrator: str) -> tuple[float, ...]:
         return tuple(sorted(set(self.dts) | set(self.extra_dts.get(integrator, ()))))
@@ -126,11 +129,18 @@ def smoke_sweep() -> Sweep:
 
 def on_scene(sweep: Sweep, path: str) -> Sweep:
     """``sweep`` on a scene file's first kite: its spec (the scene's air included), head, heading,
-    wind and planes. Raises SceneError."""
+    wind, planes and water. Raises SceneError."""
     scene = load_scene(path)
     kite = scene.kites[0]
     return dataclasses.replace(
-        sweep, spec=kite.spec, wind=scene.wind, head=kite.head, heading=kite.heading, planes=scene.planes, scene=path
+        sweep,
+        spec=kite.spec,
+        wind=scene.wind,
+        head=kite.head,
+        heading=kite.heading,
+        planes=scene.planes,
+        water=scene.water,
+        scene=path,
     )
 
 
@@ -150,23 +160,24 @@ def reference(spec: KiteSpec, dt: float, t_end: float = T_END, wind=WIND, on_chu
     if not np.array_equal(flock.x[0], probe):
         raise RuntimeError("Flock.x is no longer a writable view: the reference cannot set the state")
 
-    def acc(xs: np.ndarray, vs: np.ndarray) -> np.ndarray:
+    def acc(xs: np.ndarray, vs: np.ndarray, t: float) -> np.ndarray:
         flock.x[0] = xs
         flock.v[0] = vs
-        return flock.forces()[0] * inv_mass
+        return flock.forces(t)[0] * inv_mass
 
     cx, cv = np.zeros_like(x), np.zeros_like(v)  # Kahan compensation: the low bits the sums lost
     n_total = max(1, round(t_end / dt))
     chunk = max(1, round(release.FRAME_S / dt))
     h, hh, h6 = dt, dt / 2, dt / 6
     for done in range(n_total):
-        a1 = acc(x, v)
+        t0 = done * h  # the waves' time
+        a1 = acc(x, v, t0)
         v2 = v + hh * a1
-        a2 = acc(x + hh * v, v2)
+        a2 = acc(x + hh * v, v2, t0 + hh)
         v3 = v + hh * a2
-        a3 = acc(x + hh * v2, v3)
+        a3 = acc(x + hh * v2, v3, t0 + hh)
         v4 = v + h * a3
-        a4 = acc(x + h * v3, v4)
+        a4 = acc(x + h * v3, v4, t0 + h)
         dx = h6 * (v + 2 * v2 + 2 * v3 + v4) - cx
         t = x + dx
         cx = (t - x) - dx
@@ -372,6 +383,7 @@ def measure(sweep: Sweep, progress) -> dict:
         "head": list(sweep.head),
         "heading": sweep.heading,
         "planes": [dataclasses.asdict(p) for p in sweep.planes],
+        "water": None if sweep.water is None else dataclasses.asdict(sweep.water),
         # points of the reference on a plane at t_end (within 1 um): where contact may cost an order
         "reference_points_on_planes": int(sum((p.depth(x_ref) > -1e-6).sum() for p in sweep.planes)),
         "dtype": "float64",

@@ -115,6 +115,7 @@ def release(
     wind=WIND,
     n_kites: int = 1,
     planes=(),
+    water=None,
     head=HEAD,
     heading: float = HEADING,
 ) -> Flock:
@@ -131,6 +132,7 @@ def release(
         wind=wind,
         guard=guard,
         planes=planes,
+        water=water,
     )
 
 
@@ -165,6 +167,7 @@ def fly(
     stop_early: bool = True,
     on_chunk: Callable[[float], None] | None = None,
     planes=(),
+    water=None,
     head=HEAD,
     heading: float = HEADING,
 ) -> Flight:
@@ -174,7 +177,16 @@ def fly(
     flight each call did, for a progress bar.
     """
     flock = release(
-        spec, integrator, dt, dtype=dtype, guard=guard, wind=wind, planes=planes, head=head, heading=heading
+        spec,
+        integrator,
+        dt,
+        dtype=dtype,
+        guard=guard,
+        wind=wind,
+        planes=planes,
+        water=water,
+        head=head,
+        heading=heading,
     )
     n_total = max(1, round(t_end / dt))
     chunk = max(1, round(FRAME_S / dt))

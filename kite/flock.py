@@ -28,6 +28,7 @@ from kite.planes import MAX_PLANES, Plane
 from kite.spec import KiteSpec
 from kite.stability import auto_dt
 from kite.topology import build_topology
+from kite.water import MAX_WAVES, WAVE_PARAMS, Water
 
 MAX_SUBDIVISIONS = 4  # the guard retries down to dt / 16
 CG_MAX_ITER = 300
@@ -88,6 +89,7 @@ class Flock:
         guard: bool = True,
         use_native: bool = True,
         planes: tuple[Plane, ...] = (),
+        water: Water | None = None,
     ):
         self.method = integrator_named(integrator)  # raises ValueError naming the allowed ones
         self.spec = spec
@@ -103,7 +105,11 @@ class Flock:
         if len(planes) > MAX_PLANES:
             raise ValueError(f"planes: at most {MAX_PLANES}, got {len(planes)}")
         self.planes = tuple(planes)  # kite/planes.py: the points rest on them after every step
+        self.water = water  # kite/water.py: what the points float in
         self.time = 0.0
+        # The wave clock at self.time = 0, s: a worker sets the wall clock's (sim.fleet), so that
+        # kites on different hosts ride the same waves at the same moment.
+        self.wave_epoch = 0.0
         self._wind = np.zeros(3)
         self._params: dict[float, np.ndarray] = {}
         t = self.dtype
@@ -216,11 +222,18 @@ class Flock:
         self._params.clear()
 
     def params(self, dt: float) -> np.ndarray:
-        """The kernels' params for a call at step ``dt`` (model.pack_params), kept per dt."""
+        """The kernels' params for a call at step ``dt`` from now (model.pack_params), kept per dt;
+        the waves' phases, which move with the clock, are written again for each call."""
         p = self._params.get(dt)
         if p is None:
-            call = model.Call(dt=dt, wind=tuple(self._wind), cg_tol=CG_TOL[self.dtype], planes=self.planes)
+            call = model.Call(
+                dt=dt, wind=tuple(self._wind), cg_tol=CG_TOL[self.dtype], planes=self.planes, water=self.water,
+                wave_time=self.wave_epoch + self.time,
+            )  # fmt: skip
             p = self._params[dt] = model.pack_params(self.spec, call, self.dtype)
+        elif self.water is not None and self.water.waves:
+            at = model.P_WAVES
+            p[at : at + WAVE_PARAMS * MAX_WAVES] = self.water.params(self.wave_epoch + self.time)
         return p
 
     # -- stepping ----------------------------------------------------------------------
@@ -291,14 +304,15 @@ class Flock:
 
     # -- measurements ------------------------------------------------------------------
 
-    def forces(self) -> np.ndarray:
-        """(K, N, 3) total force on every point, N, pinned points included, at the current state."""
+    def forces(self, t: float = 0.0) -> np.ndarray:
+        """(K, N, 3) total force on every point, N, pinned points included, at the current state,
+        ``t`` s after the flock's time (the waves move)."""
         out = np.empty_like(self._x)
         g = self._g._replace(inv_mass=np.ones_like(self._g.inv_mass))
         f = np.empty((3, max(len(g.si), len(g.tris))), self.dtype)
         p = self.params(self.dt)
         for k in range(self.n_kites):
-            accelerations(self._x[k], self._v[k], out[k], f, g, p)
+            accelerations(self._x[k], self._v[k], out[k], f, g, p, t)
         return out.transpose(0, 2, 1)
 
     def anchor_reactions(self) -> np.ndarray:

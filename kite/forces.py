@@ -9,6 +9,7 @@ is not evaluated (its coefficient is tested once per call, not multiplied in).
 Arrays, for one kite of N points, S springs and T triangles:
 
     x, v: (3, N)      positions (m) and the velocities the forces see (m/s)
+    t: s              the time since the call's start (only the waves read it)
     a: (3, N)         the forces, summed per point (N), and then divided by the mass (m/s^2)
     f: (3, max(S, T)) scratch: the force of each spring (on its first end) or triangle (on
                       each corner), gathered into the points by ``scatter_springs`` and
@@ -36,19 +37,30 @@ import numpy as np
 from numba import njit
 
 from kite.model import (
+    P_BUOYANCY,
+    P_CREST,
+    P_CURRENT,
     P_DAMPED,
     P_DRAG_WIND,
     P_G,
+    P_INV_AFLOAT,
+    P_INV_LAYER,
+    P_LEVEL,
     P_MU_D,
     P_MU_T,
     P_MU_W,
+    P_N_WAVES,
     P_ONE,
     P_RELATIVE,
     P_SKIN_K,
     P_THIRD,
+    P_WATER,
+    P_WATER_DRAG,
+    P_WAVES,
     P_WIND,
     P_WIND_K,
 )
+from kite.water import WAVE_PARAMS
 
 # The kernels' compile options: fast math without reassociation. The elementwise loops
 # vectorize without it, and it would fold away the compensated position sums
@@ -118,6 +130,77 @@ def drag_wind(a, g, p):
         ad, push = a[d], p[P_DRAG_WIND + d]
         for i in range(ad.shape[0]):
             ad[i] += push
+
+
+# -- water: buoyancy and drag relative to the water below its moving surface (kite/water.py) -------
+
+
+@njit(**FAST)
+def wet(x0, x1, x2, t, p, cs):
+    """A point's depth below the surface at time t and, in cs (2, MAX_WAVES), each wave's cosine
+    and sine of its phase there; the depth is negative above it (and is not worked out above the
+    highest crest, where it returns crest - z <= 0 and leaves cs alone)."""
+    crest = p[P_CREST]
+    if x2 >= crest:
+        return crest - x2
+    eta = p[P_LEVEL]
+    for q in range(int(p[P_N_WAVES])):
+        o = P_WAVES + WAVE_PARAMS * q
+        theta = p[o] * x0 + p[o + 1] * x1 + p[o + 4] - p[o + 3] * t
+        c = np.cos(theta)
+        cs[0, q] = c
+        cs[1, q] = np.sin(theta)
+        eta += p[o + 2] * c
+    return eta - x2
+
+
+@njit(**FAST)
+def water(x, v, a, f, g, p, t):
+    """Adds each wet point's buoyancy f m b (up), drag f m rate (u - v) relative to the water and
+    the air's viscous drag given back, f_air (mu_d v - mu_d w), where f = min(1, depth / layer) is
+    how wet it is and f_air = min(1, depth / afloat) how far it has sunk to where it floats (a
+    floating point feels no air drag, so that it drifts with the current); ``f`` is the forces'
+    scratch (free until the springs), its first rows hold each wave's cosine and sine. The
+    buoyancy's derivative by position is left out of the Jacobian (as the wind's normal turning
+    is); the drag's is ``water_jacobian``."""
+    mass = g.mass
+    one, inv_layer, rate, lift, mu_d = p[P_ONE], p[P_INV_LAYER], p[P_WATER_DRAG], p[P_BUOYANCY], p[P_MU_D]
+    inv_afloat = p[P_INV_AFLOAT]
+    dw0, dw1, dw2 = p[P_DRAG_WIND], p[P_DRAG_WIND + 1], p[P_DRAG_WIND + 2]
+    n_waves = int(p[P_N_WAVES])
+    for i in range(x.shape[1]):
+        x0, x1, x2 = x[0, i], x[1, i], x[2, i]
+        depth = wet(x0, x1, x2, t, p, f)
+        if depth <= 0:
+            continue
+        fw = min(one, depth * inv_layer)
+        fa = min(one, depth * inv_afloat)
+        u0, u1, u2 = p[P_CURRENT], p[P_CURRENT + 1], p[P_CURRENT + 2]
+        for q in range(n_waves):
+            o = P_WAVES + WAVE_PARAMS * q
+            kq = p[o + 5] * depth
+            fade = one / (one + kq * (one + kq * (0.5 + kq * (one / 6))))
+            c, sn = f[0, q] * fade, f[1, q] * fade
+            u0 += p[o + 6] * c
+            u1 += p[o + 7] * c
+            u2 += p[o + 8] * sn
+        mr = mass[i] * rate
+        v0, v1, v2 = v[0, i], v[1, i], v[2, i]
+        a[0, i] += fw * (mr * (u0 - v0)) + fa * (mu_d * v0 - dw0)
+        a[1, i] += fw * (mr * (u1 - v1)) + fa * (mu_d * v1 - dw1)
+        a[2, i] += fw * (mr * (u2 - v2) + mass[i] * lift) + fa * (mu_d * v2 - dw2)
+
+
+@njit(**FAST)
+def water_jacobian(x, h, g, p, t, j_point, cs):
+    """-h dF/dv = h (f m rate - f_air mu_d) I on a wet point (>= -h mu_d f_air: with the drag's
+    h mu_d, the point's multiple stays at least its mass)."""
+    mass = g.mass
+    one, inv_layer, rate, mu_d, inv_afloat = p[P_ONE], p[P_INV_LAYER], p[P_WATER_DRAG], p[P_MU_D], p[P_INV_AFLOAT]
+    for i in range(x.shape[1]):
+        depth = wet(x[0, i], x[1, i], x[2, i], t, p, cs)
+        if depth > 0:
+            j_point[i] += h * (min(one, depth * inv_layer) * mass[i] * rate - min(one, depth * inv_afloat) * mu_d)
 
 
 # -- spring: k (|d| - rest) d / |d| on its first end, d = x_j - x_i -------------------------------
@@ -325,12 +408,14 @@ def scatter_triangles(a, f, g, p):
 
 
 @njit(**FAST)
-def accelerations(x, v, a, f, g, p):
-    """a = F(x, v) / m for one kite: every force the scene uses."""
+def accelerations(x, v, a, f, g, p, t):
+    """a = F(x, v, t) / m for one kite: every force the scene uses, t s after the call's start."""
     gravity(a, g, p)
     drag(v, a, g, p)
     if p[P_RELATIVE] != 0:
         drag_wind(a, g, p)
+    if p[P_WATER] != 0:
+        water(x, v, a, f, g, p, t)
     spring(x, f, g, p)
     if p[P_DAMPED] != 0:
         spring_damping(x, v, f, g, p)
@@ -346,13 +431,16 @@ def accelerations(x, v, a, f, g, p):
 
 
 @njit(**FAST)
-def jacobians(x, v, h, g, p, j_point, j_spring, u, j_tri, b):
-    """The three forms of A = M - h dF/dv - h^2 dF/dx at (x, v) (see the module docstring),
-    and h dF/dx v added into b."""
+def jacobians(x, v, h, g, p, j_point, j_spring, u, j_tri, b, t):
+    """The three forms of A = M - h dF/dv - h^2 dF/dx at (x, v, t) (see the module docstring),
+    and h dF/dx v added into b. j_tri's rows 0-1 are scratch for the water's waves until the
+    triangles write them."""
     mass = g.mass
     for i in range(j_point.shape[0]):
         j_point[i] = mass[i]
     drag_jacobian(h, g, p, j_point)
+    if p[P_WATER] != 0:
+        water_jacobian(x, h, g, p, t, j_point, j_tri)
     spring_jacobian(x, v, h, g, p, j_spring, u, b)
     if p[P_DAMPED] != 0:
         spring_damping_jacobian(h, g, p, j_spring)

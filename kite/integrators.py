@@ -7,8 +7,9 @@ numba caches no function that takes another compiled function as an argument (me
 cache miss and a fresh compile in every process), so the compiled side looks up the step by
 the record's ``code`` in one switch.
 
-Steps work on one kite, (3, N) planes; ``ws`` is (WORKSPACE, 3, N) scratch, ``f`` the forces'
-(3, max(S, T)) scratch (kite/forces.py), g the model.Geometry and p the params (model.P_*).
+Steps work on one kite, (3, N) planes, from t s after the call's start (the waves' clock);
+``ws`` is (WORKSPACE, 3, N) scratch, ``f`` the forces' (3, max(S, T)) scratch (kite/forces.py),
+g the model.Geometry and p the params (model.P_*).
 """
 
 from __future__ import annotations
@@ -123,38 +124,38 @@ def project_planes(x, v, g, p):
 
 
 @njit(**FAST)
-def step_euler(x, xl, v, ws, f, g, p):
+def step_euler(x, xl, v, ws, f, g, p, t):
     a = ws[0]
     h = p[P_H]
-    accelerations(x, v, a, f, g, p)
+    accelerations(x, v, a, f, g, p, t)
     _move_all(x, xl, h, v)
     _axpy(v, v, h, a)
 
 
 @njit(**FAST)
-def step_symplectic_euler(x, xl, v, ws, f, g, p):
+def step_symplectic_euler(x, xl, v, ws, f, g, p, t):
     """The paper's equations: v' = v + dt a(x, v), then x' = x + dt v'."""
     a = ws[0]
     h = p[P_H]
-    accelerations(x, v, a, f, g, p)
+    accelerations(x, v, a, f, g, p, t)
     _axpy(v, v, h, a)
     _move_all(x, xl, h, v)
 
 
 @njit(**FAST)
-def step_midpoint(x, xl, v, ws, f, g, p):
+def step_midpoint(x, xl, v, ws, f, g, p, t):
     a, xm, vm = ws[0], ws[1], ws[2]
     h, hh = p[P_H], p[P_HALF_H]
-    accelerations(x, v, a, f, g, p)
+    accelerations(x, v, a, f, g, p, t)
     _axpy(xm, x, hh, v)
     _axpy(vm, v, hh, a)
-    accelerations(xm, vm, a, f, g, p)
+    accelerations(xm, vm, a, f, g, p, t + hh)
     _move_all(x, xl, h, vm)
     _axpy(v, v, h, a)
 
 
 @njit(**FAST)
-def step_verlet(x, xl, v, ws, f, g, p):
+def step_verlet(x, xl, v, ws, f, g, p, t):
     """Velocity Verlet; ws[0] carries a(x, v) from the previous step (``start_verlet``).
 
     Drag, wind and spring damping depend on velocity, which velocity Verlet does not know at
@@ -172,7 +173,7 @@ def step_verlet(x, xl, v, ws, f, g, p):
             _move(x, xl, d, i, h * vd[i] + hh2 * ad[i])
     if p[P_N_PLANES] != 0:
         _project_verlet(x, v, a, vp, g, p)
-    accelerations(x, vp, a_new, f, g, p)
+    accelerations(x, vp, a_new, f, g, p, t + h)
     for d in range(3):
         vd, ad, and_ = v[d], a[d], a_new[d]
         for i in range(vd.shape[0]):
@@ -212,22 +213,22 @@ def _rk4_stage(x, v, a, xs, vs, sx, sv, two, c):
 
 
 @njit(**FAST)
-def step_rk4(x, xl, v, ws, f, g, p):
+def step_rk4(x, xl, v, ws, f, g, p, t):
     a, xs, vs, sx, sv = ws[0], ws[1], ws[2], ws[3], ws[4]
     h, hh, h6, two = p[P_H], p[P_HALF_H], p[P_SIXTH_H], p[P_TWO]
     n = x.shape[1]
-    accelerations(x, v, a, f, g, p)  # k1
+    accelerations(x, v, a, f, g, p, t)  # k1
     for d in range(3):
         for i in range(n):
             sx[d, i] = v[d, i]
             sv[d, i] = a[d, i]
             xs[d, i] = x[d, i] + hh * v[d, i]
             vs[d, i] = v[d, i] + hh * a[d, i]
-    accelerations(xs, vs, a, f, g, p)  # k2
+    accelerations(xs, vs, a, f, g, p, t + hh)  # k2
     _rk4_stage(x, v, a, xs, vs, sx, sv, two, hh)
-    accelerations(xs, vs, a, f, g, p)  # k3
+    accelerations(xs, vs, a, f, g, p, t + hh)  # k3
     _rk4_stage(x, v, a, xs, vs, sx, sv, two, h)
-    accelerations(xs, vs, a, f, g, p)  # k4
+    accelerations(xs, vs, a, f, g, p, t + h)  # k4
     for d in range(3):
         for i in range(n):
             _move(x, xl, d, i, h6 * (sx[d, i] + vs[d, i]))
@@ -308,7 +309,7 @@ def _dot(a, b):
 
 
 @njit(**FAST)
-def step_implicit_euler(x, xl, v, ws, f, g, p, jac, max_iter):
+def step_implicit_euler(x, xl, v, ws, f, g, p, jac, max_iter, t):
     """Backward Euler, one Newton step, solved by Jacobi-preconditioned CG (Baraff and Witkin 1998).
 
     (M - h dF/dv - h^2 dF/dx) dv = h (F0 + h dF/dx v0);  v' = v0 + dv;  x' = x0 + h v'.
@@ -322,12 +323,12 @@ def step_implicit_euler(x, xl, v, ws, f, g, p, jac, max_iter):
     n = x.shape[1]
     ns, nt = g.si.shape[0], g.tris.shape[0]
     j_point, j_spring, u, j_tri = jac[0, 0, :n], jac[0, 1:3, :ns], jac[1, :3, :ns], jac[2, :, :nt]
-    accelerations(x, v, f0, f, g, p)
+    accelerations(x, v, f0, f, g, p, t)
     for dd in range(3):
         for i in range(n):
             f0[dd, i] *= mass[i]  # back to forces; pinned rows are filtered below
             b[dd, i] = 0
-    jacobians(x, v, h, g, p, j_point, j_spring, u, j_tri, b)
+    jacobians(x, v, h, g, p, j_point, j_spring, u, j_tri, b, t)
     _jacobi_diagonal(g, j_point, j_spring, u, j_tri, diag)
     for dd in range(3):
         for i in range(n):

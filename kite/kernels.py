@@ -74,34 +74,35 @@ def _steps(method, x, xl, v, n_steps, g, p, max_iter, cg):
     ws = np.zeros((WORKSPACE, 3, n), x.dtype)
     f = np.zeros((3, nst), x.dtype)
     planes = p[P_N_PLANES] != 0  # velocity Verlet projects inside its step, the others after it
+    h = p[P_H]  # each step is given its start from the call's, t = s h (the waves' clock)
     if method == EULER:
-        for _ in range(n_steps):
-            step_euler(x, xl, v, ws, f, g, p)
+        for s in range(n_steps):
+            step_euler(x, xl, v, ws, f, g, p, s * h)
             if planes:
                 project_planes(x, v, g, p)
     elif method == SYMPLECTIC_EULER:
-        for _ in range(n_steps):
-            step_symplectic_euler(x, xl, v, ws, f, g, p)
+        for s in range(n_steps):
+            step_symplectic_euler(x, xl, v, ws, f, g, p, s * h)
             if planes:
                 project_planes(x, v, g, p)
     elif method == MIDPOINT:
-        for _ in range(n_steps):
-            step_midpoint(x, xl, v, ws, f, g, p)
+        for s in range(n_steps):
+            step_midpoint(x, xl, v, ws, f, g, p, s * h)
             if planes:
                 project_planes(x, v, g, p)
     elif method == VERLET:
-        accelerations(x, v, ws[0], f, g, p)  # the acceleration velocity Verlet carries
-        for _ in range(n_steps):
-            step_verlet(x, xl, v, ws, f, g, p)
+        accelerations(x, v, ws[0], f, g, p, 0 * h)  # the acceleration velocity Verlet carries
+        for s in range(n_steps):
+            step_verlet(x, xl, v, ws, f, g, p, s * h)
     elif method == RK4:
-        for _ in range(n_steps):
-            step_rk4(x, xl, v, ws, f, g, p)
+        for s in range(n_steps):
+            step_rk4(x, xl, v, ws, f, g, p, s * h)
             if planes:
                 project_planes(x, v, g, p)
     else:
         jac = np.zeros((3, 6, max(n, nst)), x.dtype)
-        for _ in range(n_steps):
-            iters = step_implicit_euler(x, xl, v, ws, f, g, p, jac, max_iter)
+        for s in range(n_steps):
+            iters = step_implicit_euler(x, xl, v, ws, f, g, p, jac, max_iter, s * h)
             cg[0] += iters
             if iters >= max_iter:
                 cg[1] += 1

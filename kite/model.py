@@ -29,18 +29,21 @@ import numpy as np
 from kite.planes import MAX_PLANES, Plane
 from kite.spec import KiteSpec
 from kite.topology import Topology
+from kite.water import MAX_WAVES, WAVE_PARAMS, Water
 
 LANES = 64  # kites per block in the fast tier: 64 float32 lanes keep a block (1 MB) in this core's L2
 
 
 @dataclass(frozen=True)
 class Call:
-    """What a call of the kernels is given beyond the spec: its step, the wind and the planes."""
+    """What a call of the kernels is given beyond the spec: its step, the wind, the planes and the water."""
 
     dt: float  # s
     wind: tuple[float, float, float]  # m/s
     cg_tol: float  # implicit_euler: the relative residual at which CG stops
     planes: tuple[Plane, ...] = ()  # at most MAX_PLANES
+    water: Water | None = None  # kite/water.py
+    wave_time: float = 0.0  # s: the wave clock at the call's start (the kernels count from 0 within a call)
 
 
 def _planes(spec: KiteSpec, call: Call) -> list[float]:
@@ -53,6 +56,16 @@ def _planes(spec: KiteSpec, call: Call) -> list[float]:
 
 def _friction(spec: KiteSpec, call: Call) -> list[float]:
     return [plane.friction for plane in call.planes] + [0.0] * (MAX_PLANES - len(call.planes))
+
+
+def _water(spec: KiteSpec, call: Call, value: Callable[[KiteSpec, Water], float | tuple[float, ...]], size: int = 1):
+    if call.water is None:
+        return 0.0 if size == 1 else (0.0,) * size
+    return value(spec, call.water)
+
+
+def _waves(spec: KiteSpec, call: Call) -> list[float]:
+    return [0.0] * (WAVE_PARAMS * MAX_WAVES) if call.water is None else call.water.params(call.wave_time)
 
 
 @dataclass(frozen=True)
@@ -98,6 +111,38 @@ PARAMS: tuple[Param, ...] = (
         4 * MAX_PLANES,
     ),
     Param("friction", "", _friction, "each plane's Coulomb coefficient", MAX_PLANES),
+    Param("water", "", lambda s, c: float(c.water is not None), "1 if the kites fly over (or in) water"),
+    Param("level", "m", lambda s, c: _water(s, c, lambda s, w: w.level), "the water's still level"),
+    Param("crest", "m", lambda s, c: _water(s, c, lambda s, w: w.crest), "the highest the surface reaches"),
+    Param(
+        "buoyancy",
+        "m/s^2",
+        lambda s, c: _water(s, c, lambda s, w: s.gravity * w.density / s.material_density),
+        "g rho_water / rho_material: a wet point's lift per kg",
+    ),
+    Param("water_drag", "1/s", lambda s, c: _water(s, c, lambda s, w: w.drag), "a wet point's drag rate in water"),
+    Param(
+        "inv_layer",
+        "1/m",
+        lambda s, c: _water(s, c, lambda s, w: 1.0 / (w.layer or s.thickness)),
+        "1 / the wetting layer (the tail's thickness unless the water sets one)",
+    ),
+    Param(
+        "inv_afloat",
+        "1/m",
+        lambda s, c: _water(s, c, lambda s, w: max(1.0, w.density / s.material_density) / (w.layer or s.thickness)),
+        "1 / the depth a floating point sinks to (the layer for a material that sinks): where the air lets go",
+    ),
+    Param("current", "m/s", lambda s, c: _water(s, c, lambda s, w: w.current, 3), "the current", 3),
+    Param("n_waves", "", lambda s, c: 0.0 if c.water is None else float(len(c.water.waves)), "how many waves"),
+    Param(
+        "waves",
+        "",
+        _waves,
+        "per wave: k d_x, k d_y (1/m), A (m), omega (1/s), the phase at the call's start (rad), k (1/m), "
+        "A omega d_x, A omega d_y, A omega (m/s) (kite/water.py's Water.params)",
+        WAVE_PARAMS * MAX_WAVES,
+    ),
     Param("tiny", "m^2/s^2", lambda s, c: 1e-30, "a squared speed below any that matters: no division by zero"),
     Param("stretch", "", lambda s, c: s.blowup_stretch, "a spring longer than this many rest lengths is a blow-up"),
     Param("speed", "m/s", lambda s, c: s.blowup_speed, "a point faster than this is a blow-up"),
@@ -138,6 +183,16 @@ P_CG_TOL = PARAM_OFFSET["cg_tol"]
 P_N_PLANES = PARAM_OFFSET["n_planes"]
 P_PLANES = PARAM_OFFSET["planes"]
 P_FRICTION = PARAM_OFFSET["friction"]
+P_WATER = PARAM_OFFSET["water"]
+P_LEVEL = PARAM_OFFSET["level"]
+P_CREST = PARAM_OFFSET["crest"]
+P_BUOYANCY = PARAM_OFFSET["buoyancy"]
+P_WATER_DRAG = PARAM_OFFSET["water_drag"]
+P_INV_LAYER = PARAM_OFFSET["inv_layer"]
+P_INV_AFLOAT = PARAM_OFFSET["inv_afloat"]
+P_CURRENT = PARAM_OFFSET["current"]
+P_N_WAVES = PARAM_OFFSET["n_waves"]
+P_WAVES = PARAM_OFFSET["waves"]
 P_TINY = PARAM_OFFSET["tiny"]
 P_STRETCH = PARAM_OFFSET["stretch"]
 P_SPEED = PARAM_OFFSET["speed"]
@@ -322,6 +377,19 @@ FORCES: tuple[Force, ...] = (
         "skin_friction", "triangle", ("skin_k", "mu_t", "wind", "third"), (), lambda s, c: s.mu_skin > 0,
         {"reference": (0, 0), "fast": (7, 0)},
     ),
+    # the water, per point: above every crest a compare; below, per wave a phase, a sine and cosine
+    # (the fast tier's polynomial, float32: 25 flops), the orbital velocity's decay, and the force
+    Force(
+        "water", "point",
+        ("water", "level", "crest", "buoyancy", "water_drag", "inv_layer", "inv_afloat", "current", "n_waves",
+         "waves", "mu_d", "drag_wind"),
+        ("mass",), lambda s, c: c.water is not None,
+        {"reference": (24, 10), "fast": (24, 6)},
+    ),
+    Force(
+        "waves", "point", ("waves",), (), lambda s, c: c.water is not None and len(c.water.waves) > 0,
+        {"reference": (40, 9), "fast": (44, 0)}, lambda c: len(c.water.waves) if c.water is not None else 0,
+    ),
     # the planes' cost when a point touches (the fast tier: a general plane's; a horizontal one
     # takes about half, and a vector of lanes none of which is below a plane 6 flops)
     Force(
@@ -391,6 +459,8 @@ def c_header() -> str:
 {fields}
  */
 #define KITES_LANES {LANES}
+#define KITES_MAX_WAVES {MAX_WAVES}
+#define KITES_WAVE_PARAMS {WAVE_PARAMS}
 #define KITES_PARAMS(SCALAR, VECTOR) {params}
 #define KITES_GEOMETRY(COUNT, INDEX, REAL) {counts} {index} {real}
 """

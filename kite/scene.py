@@ -27,7 +27,7 @@ A scene file has four tables; only ``[[kites]]`` is required::
     density = 1000.0          # kg/m^3, 1 .. 20000; default 1000 (the sea: 1025)
     current = [0.2, 0.0]      # m/s, [x, y] or [x, y, z], each |c| <= 10; default none
     drag = 200.0              # 1/s, a wet point's drag rate relative to the water, 0 .. 1000; default 200
-    layer = 0.01              # m, the depth over which a point goes from dry to wet, 0.001 .. 1; default 0.01
+    layer = 0.0001            # m, the depth a point goes from dry to wet over, 1e-6 .. 1; default: the tail's thickness
     [[water.waves]]           # at most 4 Gerstner waves
     amplitude = 0.05          # required, m, > 0, with 2 pi amplitude / wavelength <= 0.5
     wavelength = 3.0          # required, m, 0.1 .. 1000
@@ -492,6 +492,7 @@ def scene_flocks(scene: Scene, dtype=None) -> list[tuple[Flock, list[str]]]:
                 dtype=scene.dtype if dtype is None else dtype,
                 wind=scene.wind,
                 planes=scene.planes,
+                water=scene.water,
             ),
             [k.name for k in kites],
         )

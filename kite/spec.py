@@ -115,7 +115,7 @@ class KiteSpec:
     air: str = "relative"  # one of AIR_MODELS: what the air forces act on (see the module docstring)
     skin_friction: float | None = None  # mu_t, N s/m^3 along the surface; None: the flat-plate estimate
     gravity: float = 9.81  # m/s^2, acting along -z
-    material_density: float = 500.0  # kg/m^3 of the tail's material, for buoyancy in water (crepe ~500 floats, Teflon 2200 sinks)
+    material_density: float = 500.0  # kg/m^3, the tail's material in water: crepe ~500 floats, Teflon 2200 sinks
     pinned: str | tuple[tuple[int, int], ...] = "head_corners"
     imagery: str = "matisse-bands"
     blowup_stretch: float = 10.0  # a spring longer than this many rest lengths is a blow-up
@@ -209,6 +209,11 @@ class KiteSpec:
         if not self.relative_air:
             return 0.0
         return flat_plate_skin_friction(self.length_m) if self.skin_friction is None else float(self.skin_friction)
+
+    @property
+    def thickness(self) -> float:
+        """m: the tail's mass per area over its material's density (90 um of crepe by default)."""
+        return self.mass_per_point * self.n_points / (self.width_m * self.length_m) / self.material_density
 
     @property
     def total_mass(self) -> float:

@@ -18,19 +18,33 @@ e^-q for q <= 1, positive, and cheap in the fast tier (an exponential per point 
 
 What the water does to a free point of mass m at depth s = eta - z (kite/forces.py's ``water``,
 kite/native/forces.h's twin): nothing above the surface; below it, by its wet fraction
-f = min(1, s / layer), which rises over ``layer`` (1 cm) instead of jumping, so that a floating
-point neither jitters nor needs a smaller step,
+f = min(1, s / layer), where ``layer`` is by default the tail's thickness (its areal density over
+its material density: 90 um for 45 g/m^2 of crepe), so that the buoyancy is what a sheet of that
+thickness displaces, and its stiffness the hydrostatic rho_water g A per point (219 N/m for the
+default tail's 0.022 m^2: far below a spring's, so the stable step is unchanged),
 
     buoyancy    f m g rho_water / rho_material   (up; the tail's material density is a KiteSpec field)
     drag        f m drag (u - v)                   (a rate, 1/s, relative to the water)
-    dry air     the air's viscous drag on the point scaled by (1 - f): f mu_d (v - w) is given back
+    dry air     the air's viscous drag on the point given back as it sinks to where it floats:
+                f_air mu_d (v - w), f_air = min(1, s / afloat), afloat the depth a floating point
+                rests at (layer rho_material / rho_water, the layer for a material that sinks)
 
-so crepe (500 kg/m^3 by default) floats with f = rho_material / rho_water of a layer under the
-surface (5 mm) and Teflon (2200 kg/m^3) sinks. The default drag rate, 200 1/s, is ten times the
-air's 20 1/s; a floating tail is carried along at the current's speed (the air's drag, mostly
-given back, holds it back by a few per cent), and the step stays stable for every integrator at
-its auto step (h drag < 2 wants h < 10 ms). The air's pressure and skin friction act on every
-triangle, wet or dry: a floating tail's top face is in the air.
+so crepe (500 kg/m^3 by default) floats with f = rho_material / rho_water of its thickness under
+the surface and Teflon (2200 kg/m^3) sinks. (A thicker ``layer`` softens the surface: tried at
+1 cm, the buoyancy's stiffness was a hundredth of the hydrostatic one, below the air's pressure
+on a tail rising with a wave, and floating tails rode up to 12 cm off a 6 cm swell.)
+
+The default drag rate, 200 1/s, is ten times the air's 20 1/s, and the air's drag is given back
+to a point afloat: a floating tail drifts at the current's speed (without waves 0.2 m/s in a
+0.2 m/s current; the air's skin friction holds it back by a few mm/s), and the step stays stable
+for every integrator at its auto step (h drag < 2 wants h < 10 ms). The air's pressure and skin
+friction act on every triangle, wet or dry: a floating tail's top face is in the air.
+
+What the model leaves out: capillary adhesion (a wet sheet clings to the surface) and the air's
+quadratic pressure. Under the linear pressure the default tail falls through still air at
+0.15 m/s at most, so a surface that falls faster than that (A omega > 0.15 m/s) leaves a floating
+tail's edges behind it, up to 12 cm off a 4 cm swell of 4 m; the shipped scene's waves fall at
+under 0.13 m/s together.
 """
 
 from __future__ import annotations
@@ -41,10 +55,10 @@ from dataclasses import dataclass
 import numpy as np
 
 MAX_WAVES = 4  # the C tier's params hold this many
-WAVE_PARAMS = 6  # per wave in the params: k d_x, k d_y, A, omega, phase at the call's start, k
+# per wave in the params: k d_x, k d_y, A, omega, the phase at the call's start, k, A omega d_x, A omega d_y, A omega
+WAVE_PARAMS = 9
 DEFAULT_DENSITY = 1000.0  # kg/m^3, fresh water (the sea: 1025)
 DEFAULT_DRAG = 200.0  # 1/s
-DEFAULT_LAYER = 0.01  # m
 CURRENT_MAX = 10.0  # m/s
 STEEPNESS_MAX = 0.5  # A k: a Gerstner wave past about 1 loops over itself
 GRAVITY = 9.81  # m/s^2: the waves' dispersion (deep water)
@@ -81,7 +95,7 @@ class Water:
     density: float = DEFAULT_DENSITY  # kg/m^3
     current: tuple[float, float, float] = (0.0, 0.0, 0.0)  # m/s
     drag: float = DEFAULT_DRAG  # 1/s: a wet point's drag rate relative to the water
-    layer: float = DEFAULT_LAYER  # m: the depth over which a point goes from dry to wet
+    layer: float | None = None  # m: the depth over which a point goes from dry to wet; None: the tail's thickness
     waves: tuple[Wave, ...] = ()
 
     @property
@@ -91,14 +105,14 @@ class Water:
 
     def params(self, time: float) -> list[float]:
         """(WAVE_PARAMS * MAX_WAVES,) each wave's k d_x, k d_y, A, omega, its phase at ``time``
-        (s, the wave clock, in float64 and reduced to [-pi, pi) so that float32 kernels keep its
-        digits) and k; zeros past the last."""
+        (s, the wave clock, in float64 and reduced to [-pi, pi] so that float32 kernels keep its
+        digits), k, and its orbital speed A omega along d_x, d_y and alone; zeros past the last."""
         out = [0.0] * (WAVE_PARAMS * MAX_WAVES)
         for q, w in enumerate(self.waves):
             phase = math.remainder(w.phase - w.omega * time, 2 * math.pi)
-            k = w.k
-            out[WAVE_PARAMS * q : WAVE_PARAMS * (q + 1)] = [k * w.direction[0], k * w.direction[1], w.amplitude,
-                                                             w.omega, phase, k]  # fmt: skip
+            k, dx, dy, speed = w.k, w.direction[0], w.direction[1], w.amplitude * w.omega
+            out[WAVE_PARAMS * q : WAVE_PARAMS * (q + 1)] = [k * dx, k * dy, w.amplitude, w.omega, phase, k,
+                                                             speed * dx, speed * dy, speed]  # fmt: skip
         return out
 
     # -- the surface, in numpy: the viewer, the benchmarks and the tests read the same one --------
@@ -160,7 +174,7 @@ def water(
     density: float = DEFAULT_DENSITY,
     current=(0.0, 0.0, 0.0),
     drag: float = DEFAULT_DRAG,
-    layer: float = DEFAULT_LAYER,
+    layer: float | None = None,
     waves: tuple[Wave, ...] = (),
 ) -> Water:
     """A checked ``Water``; ValueError naming the field and what is allowed."""
@@ -178,11 +192,12 @@ def water(
         )
     if not (_finite(drag) and 0 <= drag <= 1000):
         raise ValueError(f"drag: must be a rate in 1/s, 0 <= drag <= 1000, got {drag!r}")
-    if not (_finite(layer) and 0.001 <= layer <= 1):
-        raise ValueError(f"layer: must be a number of metres, 0.001 <= layer <= 1, got {layer!r}")
+    if layer is not None and not (_finite(layer) and 1e-6 <= layer <= 1):
+        raise ValueError(f"layer: must be a number of metres, 1e-6 <= layer <= 1, got {layer!r}")
     if len(waves) > MAX_WAVES:
         raise ValueError(f"waves: at most {MAX_WAVES}, got {len(waves)}")
-    return Water(float(level), float(density), tuple(float(v) for v in c), float(drag), float(layer), tuple(waves))
+    layer = None if layer is None else float(layer)
+    return Water(float(level), float(density), tuple(float(v) for v in c), float(drag), layer, tuple(waves))
 
 
 def _finite(value) -> bool:

@@ -14,6 +14,7 @@ of the clock, whatever its dt.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -53,6 +54,10 @@ class Fleet:
         self.wind: tuple[float, float, float] = tuple(scene.wind)  # m/s, what every flock flies in now
         self.wind_time: float | None = None  # the ``time`` of that wind, from kites/wind; None: the scene's own
         self.sim_time = 0.0  # s: the worker's sim clock; every flock is stepped to it
+        # The waves' clock is the wall clock's (Unix time) when the sim clock started, plus the
+        # sim clock: workers on different hosts ride the same waves at the same moment, and a
+        # viewer draws the surface at its own wall clock (kite/water.py).
+        self.wave_epoch = time.time()
         self.batches: list[Batch] = []
         self.kites: dict[str, Kite] = {}
         self.guard_events = 0  # kites the guard caught, summed over step calls
@@ -62,6 +67,7 @@ class Fleet:
         self.removed = 0
         by_name = {k.name: k for k in scene.kites}
         for flock, names in scene_flocks(scene):
+            flock.wave_epoch = self.wave_epoch
             batch = Batch(flock, list(names))
             self.batches.append(batch)
             for k, kite_name in enumerate(names):
@@ -128,6 +134,7 @@ class Fleet:
             dtype=self.scene.dtype,
             wind=self.wind,
             planes=self.scene.planes,
+            water=self.scene.water,
         )
 
     def attach(self, sk: SceneKite, flock: Flock | None) -> Kite:
@@ -138,6 +145,7 @@ class Fleet:
             batch.names.append(sk.name)
         else:
             flock.time = self.sim_time
+            flock.wave_epoch = self.wave_epoch
             flock.set_wind(self.wind)  # it may have changed while the flock was built
             batch = Batch(flock, [sk.name])
             self.batches.append(batch)

@@ -15,6 +15,9 @@
  * and the planes when there are none. The planes are not a force: `project` runs on a point
  * right after its move (see kite/planes.py). */
 
+/* a b - c */
+#define VFMSUB_(a, b, c) VSUB(VMUL(a, b), c)
+
 /* 2 / sqrt(l2): twice the inverse length, which saves the Newton step's multiplication by
  * 1/2 (the callers halve their constants instead; exact, as scaling by 2 is). float32 takes
  * the CPU's estimate and one Newton step (relative error below 1e-8 after AVX-512's 14-bit
@@ -124,6 +127,80 @@ static inline void SFX(triangle_forces)(const struct SFX(air) *A, const int skin
     const V st = VMUL(VMUL(A->sk_half, VB(2.0)), len);
 #endif
     *f0 = VFMA(st, rx, VMUL(sw, nx)), *f1 = VFMA(st, ry, VMUL(sw, ny)), *f2 = VFMA(st, rz, VMUL(sw, nz));
+}
+
+/* The water, ``forces.water`` (kite/water.py): sine and cosine of W phases at once, and a wet
+ * point's buoyancy, drag in the water and the air's drag given back.
+ *
+ * sincos: theta reduced to r in [-pi, pi] by the nearest multiple of 2 pi (in two parts, so that
+ * the reduction loses nothing for the phases a scene makes), then the half angle's Taylor series
+ * (|r/2| <= pi/2: to (r/2)^21 in double, rounding's error, to (r/2)^13 in float, below 6e-8), and
+ * sin r = 2 s c, cos r = 1 - 2 s^2. */
+static inline __attribute__((always_inline)) void SFX(sincos)(V theta, V *s, V *c)
+{
+    const int wide = sizeof(real) == 8;
+    const real two_pi_hi = wide ? (real)6.283185307179586 : (real)6.2831854820251465;
+    const real two_pi_lo = wide ? (real)2.4492935982947064e-16 : (real)-1.7484556000744883e-07;
+    const V n = VROUND(VMUL(theta, VB((real)0.15915494309189535)));
+    const V r = VFNMA(n, VB(two_pi_lo), VFNMA(n, VB(two_pi_hi), theta));
+    const V half = VMUL(r, VB(0.5)), h2 = VMUL(half, half);
+    /* sin(x)/x and cos(x) in x^2, Horner from the highest term: (-1)^j / (2j+1)! and (-1)^j / (2j)! */
+    static const double sin_c[11] = {1.0, -1.0 / 6, 1.0 / 120, -1.0 / 5040, 1.0 / 362880, -1.0 / 39916800,
+                                     1.0 / 6227020800.0, -1.0 / 1307674368000.0, 1.0 / 355687428096000.0,
+                                     -1.0 / 121645100408832000.0, 1.0 / 51090942171709440000.0};
+    static const double cos_c[11] = {1.0, -1.0 / 2, 1.0 / 24, -1.0 / 720, 1.0 / 40320, -1.0 / 3628800,
+                                     1.0 / 479001600, -1.0 / 87178291200.0, 1.0 / 20922789888000.0,
+                                     -1.0 / 6402373705728000.0, 1.0 / 2432902008176640000.0};
+    const int top = wide ? 10 : 6;
+    V ps = VB((real)sin_c[top]), pc = VB((real)cos_c[top]);
+    for (int j = top - 1; j >= 0; j--) {
+        ps = VFMA(ps, h2, VB((real)sin_c[j]));
+        pc = VFMA(pc, h2, VB((real)cos_c[j]));
+    }
+    const V sh = VMUL(ps, half);
+    *s = VMUL(VB(2.0), VMUL(sh, pc));
+    *c = VFNMA(VADD(sh, sh), sh, VB(1.0));
+}
+
+/* The water's force on one point (three coordinates of W lanes at x, velocity vp), t = tau s into
+ * the call; returns 0, leaving f alone, when no lane is below the surface. A dry lane's share is
+ * zero (its wet fraction is), and its depth, clamped at 0, keeps the fade finite. */
+static inline __attribute__((always_inline)) int SFX(water_forces)(const struct SFX(params) P, real mass, real tau,
+                                                                   V x0, V x1, V x2, V v0, V v1, V v2, V *f0, V *f1,
+                                                                   V *f2)
+{
+    if (!VANY_POSITIVE(VSUB(VB(P.crest), x2)))
+        return 0;
+    const int n_waves = (int)P.n_waves;
+    V cw[KITES_MAX_WAVES], sw[KITES_MAX_WAVES];
+    V eta = VB(P.level);
+    for (int q = 0; q < n_waves; q++) {
+        const real *w = P.waves + KITES_WAVE_PARAMS * q;
+        const V theta = VFMA(VB(w[0]), x0, VFMA(VB(w[1]), x1, VB(w[4] - w[3] * tau)));
+        SFX(sincos)(theta, &sw[q], &cw[q]);
+        eta = VFMA(VB(w[2]), cw[q], eta);
+    }
+    const V depth = VSUB(eta, x2);
+    if (!VANY_POSITIVE(depth))
+        return 0;
+    const V wet = VKEEP_POSITIVE(depth, VMIN(VB(1.0), VMUL(depth, VB(P.inv_layer))));
+    const V deep = VMAX(depth, VB(0.0));
+    V u0 = VB(P.current[0]), u1 = VB(P.current[1]), u2 = VB(P.current[2]);
+    for (int q = 0; q < n_waves; q++) {
+        const real *w = P.waves + KITES_WAVE_PARAMS * q;
+        const V kq = VMUL(VB(w[5]), deep);
+        const V fade = VDIV(VB(1.0), VFMA(kq, VFMA(kq, VFMA(kq, VB((real)(1.0 / 6)), VB(0.5)), VB(1.0)), VB(1.0)));
+        u0 = VFMA(VB(w[6]), VMUL(cw[q], fade), u0);
+        u1 = VFMA(VB(w[7]), VMUL(cw[q], fade), u1);
+        u2 = VFMA(VB(w[8]), VMUL(sw[q], fade), u2);
+    }
+    /* how far it has sunk towards where it floats: the air's drag given back */
+    const V afloat = VKEEP_POSITIVE(depth, VMIN(VB(1.0), VMUL(depth, VB(P.inv_afloat))));
+    const V mr = VB(mass * P.water_drag), mu_d = VB(P.mu_d);
+    *f0 = VFMA(afloat, VFMSUB_(mu_d, v0, VB(P.drag_wind[0])), VMUL(wet, VMUL(mr, VSUB(u0, v0))));
+    *f1 = VFMA(afloat, VFMSUB_(mu_d, v1, VB(P.drag_wind[1])), VMUL(wet, VMUL(mr, VSUB(u1, v1))));
+    *f2 = VFMA(afloat, VFMSUB_(mu_d, v2, VB(P.drag_wind[2])), VMUL(wet, VFMA(mr, VSUB(u2, v2), VB(mass * P.buoyancy))));
+    return 1;
 }
 
 /* The planes, ``integrators.project``: point x (three coordinates of W lanes, just moved by h u)

@@ -42,6 +42,7 @@ typedef __m512 V;
 #define VKEEP_POSITIVE(m, v) _mm512_maskz_mov_ps(_mm512_cmp_ps_mask(m, _mm512_setzero_ps(), _CMP_GT_OQ), v)
 #define VANY_POSITIVE(m) (_mm512_cmp_ps_mask(m, _mm512_setzero_ps(), _CMP_GT_OQ) != 0)
 #define VRSQRT _mm512_rsqrt14_ps
+#define VROUND(v) _mm512_roundscale_ps(v, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC)
 #define FAST_RSQRT 1
 #else
 typedef __m256 V;
@@ -61,6 +62,7 @@ typedef __m256 V;
 #define VKEEP_POSITIVE(m, v) _mm256_and_ps(v, _mm256_cmp_ps(m, _mm256_setzero_ps(), _CMP_GT_OQ))
 #define VANY_POSITIVE(m) (_mm256_movemask_ps(_mm256_cmp_ps(m, _mm256_setzero_ps(), _CMP_GT_OQ)) != 0)
 #define VRSQRT _mm256_rsqrt_ps
+#define VROUND(v) _mm256_round_ps(v, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC)
 #define FAST_RSQRT 1
 #endif
 #include "verlet_block.h"
@@ -81,6 +83,7 @@ typedef __m256 V;
 #undef VKEEP_POSITIVE
 #undef VANY_POSITIVE
 #undef VRSQRT
+#undef VROUND
 #undef FAST_RSQRT
 #define real real_f64
 
@@ -106,6 +109,7 @@ typedef __m512d V_f64;
 #define VFNMA _mm512_fnmadd_pd
 #define VKEEP_POSITIVE(m, v) _mm512_maskz_mov_pd(_mm512_cmp_pd_mask(m, _mm512_setzero_pd(), _CMP_GT_OQ), v)
 #define VANY_POSITIVE(m) (_mm512_cmp_pd_mask(m, _mm512_setzero_pd(), _CMP_GT_OQ) != 0)
+#define VROUND(v) _mm512_roundscale_pd(v, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC)
 #else
 #define V V_f64
 typedef __m256d V_f64;
@@ -124,5 +128,6 @@ typedef __m256d V_f64;
 #define VFNMA _mm256_fnmadd_pd
 #define VKEEP_POSITIVE(m, v) _mm256_and_pd(v, _mm256_cmp_pd(m, _mm256_setzero_pd(), _CMP_GT_OQ))
 #define VANY_POSITIVE(m) (_mm256_movemask_pd(_mm256_cmp_pd(m, _mm256_setzero_pd(), _CMP_GT_OQ)) != 0)
+#define VROUND(v) _mm256_round_pd(v, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC)
 #endif
 #include "verlet_block.h"

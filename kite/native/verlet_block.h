@@ -90,10 +90,25 @@ static inline void SFX(sub_row)(real *row, V f0, V f1, V f2)
  * ``damped``, ``skin`` and ``planes`` constants, so a sweep without them has no trace of them
  * (the planes' path alone, never taken, cost 8 % of a step without planes: measured against the
  * sweep of before the planes, which the sweep without them now matches). */
+/* The water's force on point i of NC vectors of lanes (its rows of x, vp and an, from this pass's
+ * first lane), added into its force row. */
+static inline __attribute__((always_inline)) void SFX(add_water)(const struct SFX(params) P, real mass, real tau,
+                                                                 const real *xr, const real *vr, real *ar)
+{
+    for (int k = 0; k < NC; k++) {
+        const real *xk = xr + k * W, *vk = vr + k * W;
+        real *ak = ar + k * W;
+        V f0, f1, f2;
+        if (SFX(water_forces)(P, mass, tau, VL(xk), VL(xk + LANES), VL(xk + 2 * LANES), VL(vk), VL(vk + LANES),
+                              VL(vk + 2 * LANES), &f0, &f1, &f2))
+            SFX(add_row)(ak, f0, f1, f2);
+    }
+}
+
 static inline __attribute__((always_inline)) void SFX(sweep_body)(
     const struct SFX(params) *restrict params, const struct SFX(geometry) *restrict geometry, real *restrict x,
-    real *restrict xl, real *restrict u, real *restrict an, real *restrict vp, int mode, int c, const int damped,
-    const int skin, const int planes)
+    real *restrict xl, real *restrict u, real *restrict an, real *restrict vp, int mode, int c, real tau,
+    const int damped, const int skin, const int planes, const int water)
 {
     /* Values, not pointers (see forces.h): their fields stay in registers. */
     const struct SFX(params) P = *params;
@@ -215,40 +230,44 @@ static inline __attribute__((always_inline)) void SFX(sweep_body)(
                     VS(ar + o, VFNMA(air.mu_d, du[d], VL(ar + o)));
                 }
             }
+        /* In water, a free point's force for the next sweep gains the water's at its new position
+         * and predicted velocity (after the planes), tau into the call. */
+        if (water && mode != 2 && inv_mass[i] != 0)
+            SFX(add_water)(P, G.mass[i], tau, x + i * (3 * LANES), vp + i * (3 * LANES), an + i * (3 * LANES));
     }
 #undef ROW
 #undef LD
 }
 
-/* The sweep compiled for each combination of spring damping (d), skin friction (s) and planes
- * (p): sweep_000 ... sweep_111. */
-#define SWEEP(d, s, p)                                                                                             \
-    static __attribute__((noinline)) void SFX(sweep_##d##s##p)(const struct SFX(params) *P,                       \
-                                                              const struct SFX(geometry) *G, real *x, real *xl,   \
-                                                              real *u, real *an, real *vp, int mode, int c)       \
+/* The sweep compiled for each combination of spring damping (d), skin friction (s), planes (p)
+ * and water (w): sweep_0000 ... sweep_1111. */
+#define SWEEP(d, s, p, w)                                                                                          \
+    static __attribute__((noinline)) void SFX(sweep_##d##s##p##w)(const struct SFX(params) *P,                    \
+                                                                 const struct SFX(geometry) *G, real *x,          \
+                                                                 real *xl, real *u, real *an, real *vp, int mode, \
+                                                                 int c, real tau)                                 \
     {                                                                                                              \
-        SFX(sweep_body)(P, G, x, xl, u, an, vp, mode, c, d, s, p);                                                 \
+        SFX(sweep_body)(P, G, x, xl, u, an, vp, mode, c, tau, d, s, p, w);                                         \
     }
-SWEEP(0, 0, 0)
-SWEEP(0, 0, 1)
-SWEEP(0, 1, 0)
-SWEEP(0, 1, 1)
-SWEEP(1, 0, 0)
-SWEEP(1, 0, 1)
-SWEEP(1, 1, 0)
-SWEEP(1, 1, 1)
+#define SWEEPS(d, s) SWEEP(d, s, 0, 0) SWEEP(d, s, 0, 1) SWEEP(d, s, 1, 0) SWEEP(d, s, 1, 1)
+SWEEPS(0, 0)
+SWEEPS(0, 1)
+SWEEPS(1, 0)
+SWEEPS(1, 1)
+#undef SWEEPS
 #undef SWEEP
 
 typedef void (*SFX(sweep_fn))(const struct SFX(params) *, const struct SFX(geometry) *, real *, real *, real *, real *,
-                              real *, int, int);
+                              real *, int, int, real);
 
 static inline void SFX(sweep)(const struct SFX(params) *P, const struct SFX(geometry) *G, real *x, real *xl, real *u,
-                              real *an, real *vp, int mode, int c)
+                              real *an, real *vp, int mode, int c, real tau)
 {
-    static const SFX(sweep_fn) by_kind[8] = {SFX(sweep_000), SFX(sweep_001), SFX(sweep_010), SFX(sweep_011),
-                                             SFX(sweep_100), SFX(sweep_101), SFX(sweep_110), SFX(sweep_111)};
-    const int kind = 4 * (P->damped != 0) + 2 * (P->skin_k != 0) + (P->n_planes != 0);
-    by_kind[kind](P, G, x, xl, u, an, vp, mode, c);
+#define SWEEPS(d, s) SFX(sweep_##d##s##00), SFX(sweep_##d##s##01), SFX(sweep_##d##s##10), SFX(sweep_##d##s##11)
+    static const SFX(sweep_fn) by_kind[16] = {SWEEPS(0, 0), SWEEPS(0, 1), SWEEPS(1, 0), SWEEPS(1, 1)};
+#undef SWEEPS
+    const int kind = 8 * (P->damped != 0) + 4 * (P->skin_k != 0) + 2 * (P->n_planes != 0) + (P->water != 0);
+    by_kind[kind](P, G, x, xl, u, an, vp, mode, c, tau);
 }
 
 /* n_steps verlet steps of one block, u holding v on entry and exit: n_steps + 1 sweeps, a
@@ -266,10 +285,17 @@ static void SFX(verlet_block)(const struct SFX(params) *P, const struct SFX(geom
                     VS(vp + r, v);
                     VS(an + r, SFX(point_forces)(*G, *P, &air, i, d, v));
                 }
-        SFX(sweep)(P, G, x, xl, u, an, vp, 0, c);
+        if (P->water != 0)
+            for (int64_t i = 0; i < G->n; i++)
+                if (G->inv_mass[i] != 0)
+                    SFX(add_water)(*P, G->mass[i], 0, x + c + i * (3 * LANES), vp + c + i * (3 * LANES),
+                                   an + c + i * (3 * LANES));
+        /* Sweep j evaluates the forces at the positions of step j + 1: (j + 1) h into the call. */
+        const double h = P->h;
+        SFX(sweep)(P, G, x, xl, u, an, vp, 0, c, (real)h);
         for (int64_t s = 0; s < n_steps - 1; s++)
-            SFX(sweep)(P, G, x, xl, u, an, vp, 1, c);
-        SFX(sweep)(P, G, x, xl, u, an, vp, 2, c);
+            SFX(sweep)(P, G, x, xl, u, an, vp, 1, c, (real)(h * (double)(s + 2)));
+        SFX(sweep)(P, G, x, xl, u, an, vp, 2, c, 0);
     }
 }
 

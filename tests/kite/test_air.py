@@ -96,7 +96,7 @@ def test_the_air_forces_jacobian_is_their_derivative_by_velocity(air):
     h = 1e-10  # s: the springs' h^2 k q is then 1e-9 of the air's h mu q
     jac = np.zeros((3, 6, max(n, ns, nt)))
     j_point, j_spring, u, j_tri = jac[0, 0, :n], jac[0, 1:3, :ns], jac[1, :3, :ns], jac[2, :, :nt]
-    jacobians(x, v, h, g, p, j_point, j_spring, u, j_tri, np.zeros((3, n)))
+    jacobians(x, v, h, g, p, j_point, j_spring, u, j_tri, np.zeros((3, n)), 0.0)
     q = rng.standard_normal((3, n))
     aq = np.zeros((3, n))
     implicit_operator(q, aq, g, j_point, j_spring, u, j_tri)
