@@ -95,6 +95,13 @@ static inline void SFX(sub_row)(real *row, V f0, V f1, V f2)
 static inline __attribute__((always_inline)) void SFX(add_water)(const struct SFX(params) P, real mass, real tau,
                                                                  const real *xr, const real *vr, real *ar)
 {
+    /* above the highest crest in every lane (a sea below the kites): one compare a vector */
+    const V crest = VB(P.crest);
+    int below = 0;
+    for (int k = 0; k < NC; k++)
+        below |= VANY_POSITIVE(VSUB(crest, VL(xr + k * W + 2 * LANES)));
+    if (!below)
+        return;
     for (int k = 0; k < NC; k++) {
         const real *xk = xr + k * W, *vk = vr + k * W;
         real *ak = ar + k * W;
