@@ -74,7 +74,10 @@ def run(args: argparse.Namespace) -> int:
                     "name": name,
                     "integrator": flock.integrator,
                     "dt": flock.dt,
-                    "head": flock.anchors[k].mean(axis=0).tolist(),
+                    # the pinned points' anchors, or where a free kite's head edge (column 0) is
+                    "head": (flock.anchors[k] if flock.anchors.shape[1] else flock.x[k, :: flock.topology.cols])
+                    .mean(axis=0)
+                    .tolist(),
                     "tail_tip": flock.x[k, flock.topology.cols - 1].tolist(),
                     "max_stretch": float(stretch[k]),
                     "guard_events": int(flock.counts.events[k]),

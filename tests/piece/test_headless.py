@@ -49,3 +49,17 @@ def test_piped_the_report_fits_100_columns_with_a_line_a_kite(tmp_path):
     rows = [line for line in lines if line.startswith("│")]
     assert not [row for row in rows if re.match(r"│\s+│", row)], done.stdout  # no row wrapped onto a second line
     assert len(rows) == len(json.loads(report.read_text())["kites"]) == 12
+
+
+def test_the_sea_tails_scene_flies_headless_with_free_kites_reported_where_their_heads_are(tmp_path):
+    """Free kites (no pinned point) have no anchor: their head is where their head edge is."""
+    out = tmp_path / "sea.json"
+    done = kites("run", "--scene", str(ROOT / "scenes" / "sea-tails.toml"), "--seconds", "1", "--json", str(out),
+                 cwd=tmp_path)  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert "Warning" not in done.stderr, done.stderr
+    report = {k["name"]: k for k in json.loads(out.read_text())["kites"]}
+    assert len(report) == 10 and all(k["guard_events"] == 0 for k in report.values())
+    head = report["drift-1"]["head"]
+    assert abs(head[0] - -9.0) < 0.5 and abs(head[2] - 1.0) < 0.1  # released at (-9, -4.5, 1), afloat
+    assert report["teflon-1"]["tail_tip"][2] < 1.0  # sinking
