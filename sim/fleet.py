@@ -101,6 +101,8 @@ class Fleet:
 
     def move_head(self, kite: Kite, anchor: codec.Anchor) -> None:
         """A grab: ``kite``'s head travels to the anchor during the next step call."""
+        if not len(kite.batch.flock.topology.pinned):
+            raise Rejected("free-kite", f"{kite.name} has no pinned point to move: it floats free")
         kite.batch.flock.move_head(kite.batch.names.index(kite.name), anchor.head, anchor.heading)
         kite.head = anchor.head
         if anchor.heading is not None:
