@@ -282,6 +282,7 @@ def largest_stable_dt(flocks: list[Flock], planes, lo: float, hi: float, plan: P
                 dtype=source.dtype,
                 guard=False,
                 planes=planes,
+                sleep=False,  # in still air a settled kite would sleep, and a sleeping one never fails
             )
             flock._x[:], flock._xl[:], flock._v[:] = source._x, source._xl, source._v
             flock.anchors[:] = source.anchors
@@ -300,6 +301,8 @@ def measure_floor(plan: Plan, progress) -> dict:
     scene = load_scene(IGRID)
     (plane,) = scene.planes
     flocks = [flock for flock, _ in scene_flocks(scene)]
+    for flock in flocks:
+        flock.sleep = False  # the resting tails' speed and jitter are the physics', not frozen by sleeping
     total = plan.floor_s + plan.rest_settle_s + plan.rest_measure_s
     task = progress.add_task("floor: iGrid 2002 scene", total=total)
     deepest, frames = 0.0, 0
@@ -400,7 +403,13 @@ def measure_speed(plan: Plan, progress) -> dict:
         BASE: release.release(KiteSpec(air="paper"), capacity.INTEGRATOR, "auto", **kw),
         WITH: release.release(KiteSpec(), capacity.INTEGRATOR, "auto", planes=floor_, **kw),
         RESTING: Flock(
-            KiteSpec(), heads=heads, integrator=capacity.INTEGRATOR, dtype=capacity.DTYPE, guard=True, planes=floor_
+            KiteSpec(),
+            heads=heads,
+            integrator=capacity.INTEGRATOR,
+            dtype=capacity.DTYPE,
+            guard=True,
+            planes=floor_,
+            sleep=False,  # what tails resting on the floor cost to step
         ),
     }
     for k, head in enumerate(heads):

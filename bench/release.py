@@ -120,7 +120,10 @@ def release(
     heading: float = HEADING,
 ) -> Flock:
     """The scene's flock: ``n_kites`` kites released horizontal, 1 m apart along y from ``head``
-    (over ``planes``; another scene's head, heading, wind and planes for `kites bench accuracy --scene`)."""
+    (over ``planes``; another scene's head, heading, wind and planes for `kites bench accuracy --scene`).
+
+    No kite of it sleeps (kite.flock, "Sleeping"): the benchmarks measure the physics; `kites
+    bench capacity` builds its sleeping kites itself."""
     heads = [(head[0], head[1] + i, head[2]) for i in range(n_kites)]
     return Flock(
         spec,
@@ -133,6 +136,7 @@ def release(
         guard=guard,
         planes=planes,
         water=water,
+        sleep=False,
     )
 
 

@@ -10,6 +10,23 @@ springs. A kite that failed is put back to its state before the call and redone 
 halved, then quartered, ... (``MAX_SUBDIVISIONS`` times); if it still fails it is frozen at
 that last good state with its velocity zeroed. Every event is counted per kite. Either way no
 non-finite number ever leaves the flock.
+
+Sleeping (``sleep=True``, the default): a kite that has settled in still air is not stepped until
+something wakes it. At the end of a step call in still air (the wind exactly zero), every
+``sleep.CHECK_S`` of sim time, each awake kite is checked (kite/sleep.py): one whose points all
+stayed within ``sleep.SETTLE_DISTANCE`` (1 mm) for ``sleep.SETTLE_S`` (1 s), that the guard did
+not catch in that time, whose anchors are where its pinned points are (no grab pending) and, in
+water that moves (waves, a current), all of whose points are above the highest crest, falls
+asleep: its velocity is zeroed, and from then on its state is left exactly as it is while the
+flock's time goes on. Still air and not a steady wind: a tail balanced in a wind is held there
+by it, and may sit near a flutter that a disturbance grows out of (docs/bench/notes.md), which
+a sleeping kite would never show; moving water is a wind, still water still air. What wakes a
+kite, in time for the next step call to step it: ``set_wind`` with a different wind (every
+kite), ``move_head`` and ``hang`` (that kite), anchors written directly (noticed at the next
+call), and ``wake``, for anything else that changes a kite's state or world: writes through
+``x`` and ``v``, a new ``water``, and contacts between kites when they come. Planes do not
+move, so a kite resting on the floor stays asleep. A flock whose kites all
+sleep costs a few numpy operations a call, no compiled call.
 """
 
 from __future__ import annotations
@@ -25,6 +42,7 @@ from kite.forces import accelerations
 from kite.integrators import integrator as integrator_named
 from kite.model import LANES
 from kite.planes import MAX_PLANES, Plane
+from kite.sleep import CHECK_S, SETTLE_DISTANCE, SETTLE_S, still_for
 from kite.spec import KiteSpec
 from kite.stability import auto_dt
 from kite.topology import build_topology
@@ -90,6 +108,7 @@ class Flock:
         use_native: bool = True,
         planes: tuple[Plane, ...] = (),
         water: Water | None = None,
+        sleep: bool = True,
     ):
         self.method = integrator_named(integrator)  # raises ValueError naming the allowed ones
         self.spec = spec
@@ -132,6 +151,11 @@ class Flock:
         self.anchors = np.zeros((0, len(topo.pinned), 3), t)
         self.headings = np.zeros(0)
         self.counts = GuardCounts(*(np.zeros(0, np.int64) for _ in range(3)), np.zeros((0, 2), np.int64))
+        self._sleep = sleep
+        self._asleep = np.zeros(0, np.bool_)  # (K,) the kites not stepped
+        self._still_x = np.zeros((0, 3, n), t)  # (K, 3, N) where each kite was when it last moved (sleep.still_for)
+        self._still_since = np.zeros(0)  # (K,) sim time of that, s; inf: not yet known
+        self._checked_at = -math.inf  # sim time of the last check, s
         heads = np.asarray(heads, float).reshape(-1, 3)
         headings = np.zeros(len(heads)) if headings is None else np.asarray(headings, float).reshape(-1)
         for head, heading in zip(heads, headings, strict=True):
@@ -170,6 +194,7 @@ class Flock:
         for name in ("events", "subdivisions", "unrecovered"):
             setattr(self.counts, name, np.append(getattr(self.counts, name), 0))
         self.counts.cg = np.concatenate([self.counts.cg, np.zeros((1, 2), np.int64)])
+        self._add_sleeper()
         return self.n_kites - 1
 
     def remove_kite(self, index: int) -> None:
@@ -181,6 +206,7 @@ class Flock:
         self.headings = self.headings[keep]
         for name in ("events", "subdivisions", "unrecovered", "cg"):
             setattr(self.counts, name, getattr(self.counts, name)[keep])
+        self._keep_sleepers(keep)
 
     def hang(self, index: int, head, floor: float | None = None) -> None:
         """Put kite ``index`` at rest hanging straight down from ``head`` in the vertical plane of
@@ -197,6 +223,7 @@ class Flock:
         self.x[index] = x @ heading_rotation(self.headings[index]).T + head
         self._xl[index] = 0.0
         self.v[index] = 0.0
+        self.wake(index)
 
     def move_head(self, index: int, head, heading: float | None = None) -> None:
         """Grab a kite: its pinned points travel to ``head`` (and ``heading``) during the next step call."""
@@ -207,6 +234,7 @@ class Flock:
             self.headings[index] = heading
         rot = heading_rotation(self.headings[index])
         self.anchors[index] = (self.topology.rest_positions[self.topology.pinned] @ rot.T + head).astype(self.dtype)
+        self.wake(index)
 
     # -- the world ---------------------------------------------------------------------
 
@@ -218,6 +246,8 @@ class Flock:
         w = np.asarray(wind, float)
         if w.shape != (3,) or not np.all(np.isfinite(w)):
             raise ValueError(f"wind: must be 3 finite numbers (m/s), got {wind!r}")
+        if not np.array_equal(w, self._wind):
+            self.wake()
         self._wind = w
         self._params.clear()
 
@@ -271,21 +301,28 @@ class Flock:
         return ok
 
     def step(self, n_steps: int = 1) -> int:
-        """Advance every kite by ``n_steps`` steps of dt; returns how many kites the guard caught."""
+        """Advance every awake kite by ``n_steps`` steps of dt (the sleeping ones keep their state,
+        the flock's time goes on); returns how many kites the guard caught."""
         if n_steps < 1 or self.n_kites == 0:
             return 0
-        which = np.arange(self.n_kites)
+        which = self._awake()
+        if not len(which):
+            self.time += n_steps * self.dt
+            return 0
         if self._backup[0].shape != self._x.shape:
             self._backup = tuple(np.empty_like(self._x) for _ in range(3))
         x0, xl0, v0 = self._backup  # kept between calls: a fresh copy each call cost page faults
         blocks = self.uses_blocks(len(which))
-        if not blocks:
+        if not blocks and len(which) == self.n_kites:
             np.copyto(x0, self._x)
             np.copyto(xl0, self._xl)
             np.copyto(v0, self._v)
+        elif not blocks:  # the guard restores only the kites it stepped
+            x0[which], xl0[which], v0[which] = self._x[which], self._xl[which], self._v[which]
         bad = which[~self._advance(which, self.dt, n_steps)]
         caught = len(bad)
         if caught:
+            self._still_since[bad] = math.inf  # a kite the guard caught has not settled
             if blocks:  # the fast tier does not write back a kite that fails
                 x0[bad], xl0[bad], v0[bad] = self._x[bad], self._xl[bad], self._v[bad]
             self.counts.events[bad] += 1
@@ -300,7 +337,82 @@ class Flock:
                 self._x[bad], self._xl[bad], self._v[bad] = x0[bad], xl0[bad], 0
                 self.counts.unrecovered[bad] += 1
         self.time += n_steps * self.dt
+        self._fall_asleep(which)
         return caught
+
+    # -- sleeping (the module docstring) -----------------------------------------------
+
+    @property
+    def sleep(self) -> bool:
+        """Whether settled kites in still air sleep; switching it (either way) wakes every kite."""
+        return self._sleep
+
+    @sleep.setter
+    def sleep(self, on: bool) -> None:
+        self._sleep = bool(on)
+        self.wake()
+
+    @property
+    def asleep(self) -> np.ndarray:
+        """(K,) bool: the kites the next step call leaves as they are (a copy)."""
+        return self._asleep.copy()
+
+    @property
+    def n_asleep(self) -> int:
+        return int(np.count_nonzero(self._asleep))
+
+    def wake(self, index=None) -> None:
+        """Step kite ``index`` (an index, an array of them, or None: every kite) from the next
+        call on, and start its settling again. Call it after changing a kite's state through
+        ``x`` or ``v``; ``set_wind``, ``move_head`` and ``hang`` call it themselves."""
+        index = slice(None) if index is None else index
+        self._asleep[index] = False
+        self._still_since[index] = math.inf
+
+    def _awake(self) -> np.ndarray:
+        """The indices of the kites this call steps: the awake ones, and any sleeping kite whose
+        anchors were moved without ``move_head``."""
+        if not self._asleep.any():
+            return np.arange(self.n_kites)
+        self.wake(np.flatnonzero(self._asleep & ~self._held()))
+        return np.flatnonzero(~self._asleep)
+
+    def _held(self) -> np.ndarray:
+        """(K,) bool: each kite's pinned points are on its anchors (no grab pending)."""
+        pinned = self._x[:, :, self.topology.pinned]  # (K, 3, P)
+        return np.all(self.anchors == pinned.transpose(0, 2, 1), axis=(1, 2))
+
+    def _fall_asleep(self, which: np.ndarray) -> None:
+        """After a call that stepped ``which``, every ``CHECK_S`` in still air: the kites
+        that have settled fall asleep, their velocities zeroed."""
+        if not self._sleep or self._wind.any() or self.time - self._checked_at < CHECK_S * (1 - 1e-9):
+            return
+        self._checked_at = self.time
+        still = np.empty(len(which))
+        still_for(self._x, self._still_x, self._still_since, which, self.time, SETTLE_DISTANCE, still)
+        settled = which[still >= SETTLE_S * (1 - 1e-9)]
+        if len(settled):
+            settled = settled[self._held()[settled] & self._out_of_moving_water(settled)]
+            self._asleep[settled] = True
+            self._v[settled] = 0.0
+
+    def _out_of_moving_water(self, which: np.ndarray) -> np.ndarray:
+        """(W,) bool: no point of kite ``which[w]`` is where moving water (waves, a current) can
+        reach it: below the highest crest. Still water holds a settled kite as still air does."""
+        w = self.water
+        if w is None or not (w.waves or any(w.current)):
+            return np.ones(len(which), np.bool_)
+        return self._x[which, 2].min(axis=1) >= w.crest
+
+    def _add_sleeper(self) -> None:
+        """The sleeping state of a kite just added: awake, not yet settled."""
+        self._asleep = np.append(self._asleep, False)
+        self._still_x = np.concatenate([self._still_x, self._x[-1:]])
+        self._still_since = np.append(self._still_since, math.inf)
+
+    def _keep_sleepers(self, keep: np.ndarray) -> None:
+        self._asleep, self._still_x = self._asleep[keep], self._still_x[keep]
+        self._still_since = self._still_since[keep]
 
     # -- measurements ------------------------------------------------------------------
 

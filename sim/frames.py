@@ -23,8 +23,9 @@ own key (``kites/sim/<worker>/<kite>/frame``). Runs on the loop thread, after th
   dpcm8; sequence number; sim and send times) and the ``time`` of the wind it was computed in
   (``Fleet.wind_time``: the wind applied before the frame's steps), so a client can tell which
   frames follow a wind change.
-- **Skipping what no one sees.** The physics steps every kite at the full rate, always; only
-  frames are left out. The worker keeps every display client's tracked camera
+- **Skipping what no one sees.** The physics steps every awake kite at the full rate, seen or not
+  (a kite settled in still air sleeps, ``kite.flock``: it does not move, so it is at rest here);
+  only frames are left out. The worker keeps every display client's tracked camera
   (``kites/display/<client>/camera``, counted while the client's liveliness token is up:
   ``sim.view.Views``) and, each frame, tests every kite's bounding sphere against their
   views. A kite no camera sees goes out at ``unseen_fps`` (4 by default: not frozen when a
