@@ -1119,6 +1119,7 @@ class Status:
     kites_unseen: int  # at the last frame
     kites_at_rest: int
     frames_skipped: int  # kite frames left out (unseen or at rest), in total
+    kites_asleep: int = 0  # not stepped at the last frame (kite.flock, "Sleeping"); optional: 0 from older workers
 
 
 _STATUS_FIELDS = tuple(f.name for f in dataclasses.fields(Status))
@@ -1203,11 +1204,17 @@ def _flag(data: dict, name: str) -> bool:
     return _field(data, name, bool)
 
 
+def _optional_count(data: dict, name: str) -> int:
+    """A count a sender may leave out (a field newer than some workers): 0 when absent."""
+    return _count(data, name) if name in data else 0
+
+
 def _wind_latency(data: dict, name: str) -> WindLatency:
     return _record(data, name, WindLatency, lambda m, f: _count(m, f) if f == "n" else _latency(m, f))
 
 
-# How each field of a status is read: every one required, checked for type, range and finiteness.
+# How each field of a status is read: every one checked for type, range and finiteness, and
+# required but for ``kites_asleep`` (a worker from before sleeping does not send it).
 _STATUS_READ = {
     "worker": _name,
     "site": lambda d, n: _text(d, n, optional=False),  # free text (``kites sim --site``)
@@ -1232,6 +1239,7 @@ _STATUS_READ = {
     "rejected": _rejected,
     "frame_rates": lambda d, n: _record(d, n, FrameRates, _positive_rate),
     "cameras": lambda d, n: _names(d, n, MAX_LISTED),
+    "kites_asleep": _optional_count,
 }  # fmt: skip
 
 

@@ -4,7 +4,7 @@ frames, and only ``new_flock`` runs elsewhere (on ``sim.control``'s builder thre
 
     fleet = Fleet(scene, site="Tokyo")
     fleet.sim_time += period
-    steps, kite_steps = fleet.step()   # every flock brought to the sim clock
+    steps, kite_steps = fleet.step()   # every flock brought to the sim clock; its sleeping kites stay as they are
 
 Kites of one spec (imagery aside: it does not change how a kite moves) share one ``Flock``
 (``kite.scene.scene_flocks``). Each display frame advances every flock to the sim clock:
@@ -87,11 +87,17 @@ class Fleet:
             if n < 1 or flock.n_kites == 0:
                 continue
             frozen = int(flock.counts.unrecovered.sum())
+            awake = flock.n_kites - flock.n_asleep  # a kite woken since the last frame steps in this call
             self.guard_events += flock.step(n)
             self.unrecovered += int(flock.counts.unrecovered.sum()) - frozen
             steps += n
-            kite_steps += n * flock.n_kites
+            kite_steps += n * awake
         return steps, kite_steps
+
+    @property
+    def asleep(self) -> int:
+        """Kites not stepped now: settled in still air (kite.flock, "Sleeping")."""
+        return sum(batch.flock.n_asleep for batch in self.batches)
 
     def set_wind(self, wind: codec.Wind) -> None:
         """Fly every flock in ``wind`` from the next step on (microseconds)."""

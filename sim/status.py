@@ -115,4 +115,5 @@ class Report:
             kites_unseen=frames.unseen,
             kites_at_rest=frames.at_rest,
             frames_skipped=frames.skipped,
+            kites_asleep=fleet.asleep,
         )

@@ -48,7 +48,7 @@ STATUS = codec.Status(
     frames_sent=750, anchors=0, kites_added=0, kites_removed=0, wind=(1.0, 2.0, 0.0), wind_applied=2,
     wind_latency_ms=codec.WindLatency(0.2, 0.4, 0.4, 2), connected=True, reconnects=0,
     rejected={"kites/wind": {"range:velocity": 1}}, rejected_total=1, frame_rates=codec.FrameRates(60.0, 4.0, 10.0),
-    rest_speed=0.01, cameras=("v1-0",), kites_unseen=0, kites_at_rest=0, frames_skipped=3,
+    rest_speed=0.01, cameras=("v1-0",), kites_unseen=0, kites_at_rest=0, frames_skipped=3, kites_asleep=0,
 )  # fmt: skip
 # A viewer's status as `kites viewer` sends it.
 DISPLAY_STATUS = codec.DisplayStatus(

@@ -262,6 +262,13 @@ def test_status_round_trips_typed_with_every_field_it_sends():
     assert codec.decode_status(repack(codec.encode_status(payloads.STATUS), extra={"anything": [1]})) == status
 
 
+def test_a_status_without_the_sleeping_count_reads_as_none_asleep():
+    """A worker from before sleeping sends no ``kites_asleep``; its status is not dropped."""
+    sleeping = dataclasses.replace(payloads.STATUS, kites_asleep=4)
+    assert codec.decode_status(codec.encode_status(sleeping)).kites_asleep == 4
+    assert codec.decode_status(repack(codec.encode_status(sleeping), kites_asleep=...)).kites_asleep == 0
+
+
 def test_every_status_field_has_its_reader():
     assert set(codec._STATUS_READ) == set(codec._STATUS_FIELDS)
 
@@ -649,6 +656,8 @@ def test_bad_anchor_and_imagery_are_rejected():
         ({"steps_per_s": math.nan}, "non-finite:steps_per_s"),
         ({"frames_skipped": ...}, "field:frames_skipped"),  # every field is required
         ({"frames_sent": -1}, "range:frames_sent"),
+        ({"kites_asleep": -1}, "range:kites_asleep"),
+        ({"kites_asleep": 1.0}, "field:kites_asleep"),
         ({"behind": 1}, "field:behind"),
         ({"encoding": "png"}, "field:encoding"),
         ({"segments": 0}, "range:segments"),
