@@ -11,6 +11,12 @@ Real time: a flock of K kites keeps up when it makes 1/dt flock steps per simula
 i.e. K / dt kite-steps per second; we measure at each candidate K rather than extrapolating
 from one kite, because memory traffic and thread balance change with K.
 
+Sleeping (kite.flock, "Sleeping"): the same search on flocks in still air of which half the kites
+sleep (hung at rest and stepped until they fall asleep) and half fly (released flat beside
+them, they swing down for tens of seconds, awake through every timing), and what a sleeping
+kite costs against a flying one: a flock of ``Plan.sleeping_kites`` kites all asleep against
+the same number flying, per kite and step call.
+
 Flocks of 32 kites a thread or more step in blocks of 64 (``kite.flock.steps_in_blocks``) in the
 fast tier, kite/native's C block step, where this machine could build it, else one kite at a time
 in the reference tier; each row names its kernel. The real-time setting's error is measured for
@@ -36,7 +42,7 @@ from numba import njit, prange
 from bench import accuracy, release
 from bench.release import FRAME_S, T_END, fmt
 from kite import native
-from kite.flock import steps_in_blocks
+from kite.flock import Flock, steps_in_blocks
 from kite.model import LANES, step_cost
 from kite.spec import KiteSpec
 from kite.stability import auto_dt
@@ -47,6 +53,7 @@ DTYPE = np.float32  # Flock's default
 MIDPOINT_FLOOR = 60_000  # flock steps/s, one kite, one core
 REALTIME_FLOOR = 500  # kites (issue 7)
 REALTIME_ERROR_FLOOR_M = 1e-3
+SLEEPING_COST_FLOOR = 0.1  # a sleeping kite's cost over a flying one's (issue 15)
 # Each point is timed in this many equal windows and the median window reported: the machine is
 # shared, and one burst of someone else's work should not decide a row.
 WINDOWS = 5
@@ -64,6 +71,7 @@ class Plan:
     t_end: float  # s, when that error is measured
     peak_seconds: float = 0.2  # each peak measurement runs about this long (the best of PEAK_REPEATS)
     memory_floats: int = 32 << 20  # float32 elements per triad array for the memory bandwidth (128 MB)
+    sleeping_kites: int = 2 * LANES  # kites of each flock timed for a sleeping kite's cost
 
 
 def full_plan() -> Plan:
@@ -91,6 +99,7 @@ class Rate:
 
     median: float  # what we report: robust to a burst of other work on the machine
     best: float  # the least disturbed window
+    asleep: int  # kites of the flock asleep after the timing
 
 
 def steps_per_second(
@@ -112,7 +121,44 @@ def steps_per_second(
             if elapsed >= seconds / WINDOWS:
                 break
         rates.append(steps / elapsed)
-    return Rate(float(np.median(rates)), max(rates))
+    return Rate(float(np.median(rates)), max(rates), flock.n_asleep)
+
+
+def still_air(spec: KiteSpec, asleep: int, flying: int) -> Flock:
+    """A flock in still air of ``asleep`` kites hung at rest and stepped a frame at a time until
+    they all sleep (kite.sleep: about 1.2 s of sim time), then ``flying`` kites released flat
+    beside them, which swing down for tens of seconds (awake through any timing here). Both
+    rows 1 m apart along y; the guard on, as a worker flies."""
+    hung = [(release.HEAD[0], release.HEAD[1] + k, release.HEAD[2]) for k in range(asleep)]
+    flock = Flock(spec, heads=hung, integrator=INTEGRATOR, dtype=DTYPE, guard=True)
+    for k, head in enumerate(hung):
+        flock.hang(k, head)
+    chunk = max(1, round(FRAME_S / flock.dt))
+    while flock.n_asleep < asleep:
+        if flock.time > 10.0:
+            raise RuntimeError(f"{asleep - flock.n_asleep} of {asleep} hung kites did not fall asleep in 10 s")
+        flock.step(chunk)
+    for k in range(flying):
+        flock.add_kite((release.HEAD[0] + spec.length_m + 1.0, release.HEAD[1] + k, release.HEAD[2]))
+    return flock
+
+
+def sleeping_cost(spec: KiteSpec, n_kites: int, threads: int, seconds: float) -> dict:
+    """A sleeping kite's cost against a flying one's in still air: ``n_kites`` kites all asleep and
+    ``n_kites`` all flying, each flock's wall time a step call over its kites."""
+    flocks = {"asleep": still_air(spec, n_kites, 0), "flying": still_air(spec, 0, n_kites)}
+    rates = {name: steps_per_second(spec, INTEGRATOR, n_kites, threads, seconds, flock=f) for name, f in flocks.items()}
+    chunk = max(1, round(FRAME_S / flocks["flying"].dt))
+    per_call = {name: chunk / rate.median for name, rate in rates.items()}  # s a step call
+    return {
+        "kites": n_kites,
+        "threads": threads,
+        "s_per_call_asleep": per_call["asleep"],
+        "s_per_call_flying": per_call["flying"],
+        "asleep_after": rates["asleep"].asleep,
+        "flying_asleep_after": rates["flying"].asleep,
+        "ratio": per_call["asleep"] / per_call["flying"],
+    }
 
 
 # -- this CPU's limits ------------------------------------------------------------------------
@@ -242,13 +288,17 @@ def limits(spec: KiteSpec, rows: list[dict], peaks: dict[int, dict], frame_steps
     }
 
 
-def realtime_kites(plan: Plan, rate_at, needed: float, progress) -> tuple[int, bool, list[dict]]:
-    """The largest K in ``plan.realtime_range`` whose flock makes ``needed`` steps/s; bisection on K.
+def realtime_kites(
+    plan: Plan, rate_at, needed: float, progress, span: tuple[int, int] | None = None, start: int | None = None,
+    what: str = "real-time search",
+) -> tuple[int, bool, list[dict]]:  # fmt: skip
+    """The largest K in ``span`` (``plan.realtime_range``) whose flock makes ``needed`` steps/s; bisection
+    on K from ``start`` (100, clamped to the span).
 
-    Returns (K, whether K is only a lower bound because the range's top kept up, the points tried).
+    Returns (K, whether K is only a lower bound because the span's top kept up, the points tried).
     """
     tried: list[dict] = []
-    task = progress.add_task("real-time search", total=None)
+    task = progress.add_task(what, total=None)
 
     def keeps_up(k: int) -> bool:
         rate = rate_at(k)
@@ -260,14 +310,15 @@ def realtime_kites(plan: Plan, rate_at, needed: float, progress) -> tuple[int, b
                 "steps_per_s_best": rate.best,
                 "kite_steps_per_s": k * rate.median,
                 "realtime": ok,
+                "kites_asleep": rate.asleep,
             }
         )
-        progress.update(task, description=f"real-time search: K = {k} {'keeps up' if ok else 'falls behind'}")
+        progress.update(task, description=f"{what}: K = {k} {'keeps up' if ok else 'falls behind'}")
         return ok
 
-    lo, hi = plan.realtime_range
+    lo, hi = span or plan.realtime_range
     # Start from the middle of the decades the answer usually lies in.
-    start = min(max(100, lo), hi)
+    start = min(max(100 if start is None else start, lo), hi)
     if keeps_up(start):
         lo = start
         if keeps_up(hi):
@@ -339,6 +390,20 @@ def measure(plan: Plan, progress) -> dict:
         found, lower_bound, search = realtime_kites(
             plan, lambda k: steps_per_second(spec, INTEGRATOR, k, most, plan.seconds), 1.0 / dt, progress
         )
+        # Half asleep: a sleeping kite costs next to nothing, so the answer lies near twice the
+        # one above; the search starts there and its span ends at three times it.
+        lo, hi = plan.realtime_range
+        half_span = (max(2, lo), max(4, min(2 * hi, 3 * found)))
+
+        def half_asleep(k: int) -> Rate:
+            return steps_per_second(spec, INTEGRATOR, k, most, plan.seconds, flock=still_air(spec, k // 2, k - k // 2))
+
+        half_found, half_lower_bound, half_search = realtime_kites(
+            plan, half_asleep, 1.0 / dt, progress, span=half_span, start=2 * found, what="real-time search, half asleep"
+        )
+        task = progress.add_task("a sleeping kite's cost", total=None)
+        sleeping = sleeping_cost(spec, plan.sleeping_kites, most, plan.seconds)
+        progress.remove_task(task)
 
         task = progress.add_task("this CPU's peaks", total=len(plan.threads))
         peaks = {}
@@ -383,6 +448,11 @@ def measure(plan: Plan, progress) -> dict:
         "realtime_needed_steps_per_s": 1.0 / dt,
         "realtime_threads": most,
         "realtime_search": search,
+        "realtime_kites_half_asleep": int(half_found),
+        "realtime_kites_half_asleep_is_lower_bound": half_lower_bound,
+        "realtime_half_asleep_search": half_search,
+        "sleeping_cost": sleeping,
+        "sleeping_cost_ratio": sleeping["ratio"],
         "realtime_rms_error_m": error,
         "realtime_rms_error_m_float64": error64,
         "realtime_rms_error_m_blocks": error_blocks,
@@ -397,6 +467,7 @@ def measure(plan: Plan, progress) -> dict:
             "realtime_kites_ge_500": found >= REALTIME_FLOOR,
             "realtime_rms_error_le_1mm": worst is not None and worst <= REALTIME_ERROR_FLOOR_M,
             "midpoint_ge_60000": best_midpoint >= MIDPOINT_FLOOR,
+            "sleeping_cost_le_tenth": sleeping["ratio"] <= SLEEPING_COST_FLOOR,
         },
     }
 
@@ -426,10 +497,20 @@ def print_tables(result: dict) -> None:
         )
     console.print(t)
 
-    s = release.table("Real-time search (most threads)", "kites", "steps/s", "kite-steps/s", "keeps up")
-    for p in result["realtime_search"]:
-        s.add_row(str(p["kites"]), fmt(p["steps_per_s"], 4), fmt(p["kite_steps_per_s"], 4), fmt(p["realtime"]))
-    console.print(s)
+    for title, points in (
+        ("Real-time search (most threads)", result["realtime_search"]),
+        ("Real-time search, half the flock asleep in still air (most threads)", result["realtime_half_asleep_search"]),
+    ):
+        s = release.table(title, "kites", "asleep", "steps/s", "kite-steps/s", "keeps up")
+        for p in points:
+            s.add_row(
+                str(p["kites"]),
+                str(p["kites_asleep"]),
+                fmt(p["steps_per_s"], 4),
+                fmt(p["kite_steps_per_s"], 4),
+                fmt(p["realtime"]),
+            )
+        console.print(s)
 
     lim = result["limits"]
     caption = (
@@ -482,6 +563,16 @@ def print_tables(result: dict) -> None:
         str(result["realtime_kites"]),
         f">= {REALTIME_FLOOR}",
         fmt(f["realtime_kites_ge_500"]),
+    )
+    bound = " (lower bound: the search's top)" if result["realtime_kites_half_asleep_is_lower_bound"] else ""
+    summary.add_row("  half of them asleep in still air" + bound, str(result["realtime_kites_half_asleep"]), "", "")
+    c = result["sleeping_cost"]
+    summary.add_row(
+        f"a sleeping kite's cost over a flying one's ({c['kites']} kites each: "
+        f"{c['s_per_call_asleep'] * 1e6:.3g} us a call asleep, {c['s_per_call_flying'] * 1e3:.3g} ms flying)",
+        fmt(result["sleeping_cost_ratio"], 2),
+        f"<= {SLEEPING_COST_FLOOR:g}",
+        fmt(f["sleeping_cost_le_tenth"]),
     )
     summary.add_row(
         f"RMS error of that setting at t = {e['t_end_s']:g} s, one kite (m)",

@@ -63,6 +63,16 @@ def test_capacity_reports_steps_per_second_and_realtime_kites(tmp_path):
         assert r["steps_per_s"] > 0
         assert r["kite_steps_per_s"] == pytest.approx(r["kites"] * r["steps_per_s"])
     assert isinstance(result["realtime_kites"], int) and result["realtime_kites"] >= 1
+    # Half asleep: each point of its search had exactly half its kites asleep after the timing.
+    assert isinstance(result["realtime_kites_half_asleep"], int) and result["realtime_kites_half_asleep"] >= 2
+    assert result["realtime_half_asleep_search"]
+    for p in result["realtime_half_asleep_search"]:
+        assert p["kites_asleep"] == p["kites"] // 2
+    assert all(p["kites_asleep"] == 0 for p in result["realtime_search"])  # the release scene never sleeps
+    sleeping = result["sleeping_cost"]
+    assert sleeping["asleep_after"] == sleeping["kites"] and sleeping["flying_asleep_after"] == 0
+    assert result["sleeping_cost_ratio"] == pytest.approx(sleeping["s_per_call_asleep"] / sleeping["s_per_call_flying"])
+    assert 0 < result["sleeping_cost_ratio"] and isinstance(result["floors"]["sleeping_cost_le_tenth"], bool)
     assert 0 < result["realtime_rms_error_m"] < 1e-3
     assert 0 < result["realtime_rms_error_m_blocks"] < 1e-3
     # This machine has a C compiler (./kites test installs one), so blocks step in kite/native.
