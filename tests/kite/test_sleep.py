@@ -14,6 +14,7 @@ from kite.model import LANES
 from kite.planes import floor
 from kite.sleep import SETTLE_S
 from kite.spec import KiteSpec
+from kite.water import water, wave
 
 F64 = np.float64
 SPEC = KiteSpec(rows=3, cols=12)  # the benchmarks' quick kite: same size and drag, fewer points
@@ -153,6 +154,33 @@ def test_a_kite_resting_on_the_floor_falls_asleep_and_the_floor_does_not_wake_it
     assert flock.asleep[0]
     np.testing.assert_array_equal(flock.x, x)
     assert (x[0, :, 2] < 1e-3).mean() > 0.5
+
+
+@pytest.mark.parametrize(
+    "sea, sleeps",
+    [
+        (water(), True),  # still water holds a settled tail as still air does
+        (water(current=(0.3, 0.0)), False),  # a current is a wind: held still by it, the tail stays awake
+        (water(waves=(wave(0.025, 5.0, [1.0, 0.3]),)), False),
+    ],
+    ids=["still", "current", "waves"],
+)
+def test_a_tail_lying_in_water_sleeps_only_where_the_water_is_still(sea, sleeps):
+    low, high = (0.0, 0.0, 0.5), (0.0, 3.0, 12.0)  # the high one's tail ends 2.9 m above every crest
+    flock = Flock(SPEC, heads=[low, high], water=sea)
+    flock.hang(0, low, floor=sea.level)
+    flock.hang(1, high)
+    awake_until = None
+    for _ in range(20 * 60):
+        flock.step(frame(flock))
+        if flock.asleep[0] and awake_until is None:
+            awake_until = flock.time
+    assert flock.asleep[1]  # out of the water's reach, it sleeps whatever the water does
+    assert flock.asleep[0] == sleeps, awake_until
+    if any(sea.current):  # measured: 2 um in the last second, at rest in the current
+        x = flock.x[0].copy()
+        flock.step(60 * frame(flock))
+        assert np.abs(flock.x[0] - x).max() < 1e-4
 
 
 def test_without_sleep_no_kite_sleeps_and_switching_it_off_wakes_them():
