@@ -9,16 +9,24 @@ floor or water) to above the highest head.
 
 - A **plane** is one translucent polygon, where it crosses the area's box (the floor at z = 0:
   the square; a wall: a rectangle from the floor to the top), sunk ``SINK`` into its solid side
-  so that a tail resting on the plane is drawn on it, not through it.
-- The **water** is a translucent blue grid over the square, its heights the surface
+  so that a tail resting on the plane is drawn on it, not through it, and under the room's
+  ground grid (2 mm down).
+- The **water** is a translucent blue grid over the square, ending at the walls, its heights the surface
   ``Water.height(x, y, time.time())`` (the wave clock is Unix time: workers step the waves at
   wall-clock time), moved ``WAVES_HZ`` times a second through viser's own mesh update. Its
   spacing gives the shortest wave ``PER_WAVELENGTH`` vertices, with at most ``MAX_SIDE`` a side;
   a still sea is one flat quad, sent once and free afterwards. Measured for the largest grid
-  (16,641 vertices, 4 waves, 30 updates a second): 0.5 ms an update in the render loop (viser's
-  setter copies the array twice), 0.6 ms of the process's CPU without a browser and about 1 ms
-  more per browser (viser's loop packs, compresses and sends 200 kB): 2 % of a core, and 3 %
-  more per browser. viser's own path is cheap enough here; the kites' ``VertexStream`` is not needed.
+  (9,409 vertices, 4 waves, 30 updates a second, on a busy 2-core machine): 0.5 ms an update in
+  the render loop (viser's setter compares and copies the array), 0.6 ms of the process's CPU
+  without a browser and about 0.6 ms more per browser (viser's loop packs, compresses and sends
+  113 kB): 2 % of a core, and 2 % more per browser, so viser's own path serves (the kites'
+  ``VertexStream`` is not needed). The grid is coarse because a page without a GPU draws it
+  slowly: in headless chromium's software WebGL a 76 x 76 grid took the page from about 30
+  frames a second (a still sea's quad) to 2 to 6.
+
+three.js draws translucent meshes far to near by their origins, so each mesh's origin is where it
+lies (a plane's centre, the water's still level): seen from above, the floor is drawn first, the
+ground grid over it, the water last.
 """
 
 from __future__ import annotations
@@ -40,15 +48,15 @@ AREA_MAX = 100.0  # m: and at the most
 AREA_STEP = 5.0  # m: the half side grows in steps, so that a kite moved a little rebuilds nothing
 REACH = 1.0  # m beyond a kite's head and tail that the square still covers
 HEADROOM = 1.0  # m above the highest head: the top of a wall
-PER_WAVELENGTH = 6  # grid vertices along the shortest wave
-MAX_SIDE = 129  # grid vertices along a side of the water at the most: 16,641 vertices, 200 kB an update
+PER_WAVELENGTH = 4  # grid vertices along the shortest wave
+MAX_SIDE = 97  # grid vertices along a side of the water at the most: 9,409 vertices, 113 kB an update
 WAVES_HZ = 30.0  # water updates a second (the render loop runs at 60)
 SINK = 0.004  # m: a plane is drawn this far into its solid side, under what rests on it
 MAX_WATERS = 4  # distinct waters drawn at the most (kites of several scenes)
-PLANE_COLOUR = (196, 186, 164)  # sand; saturation under 0.25, so no imagery colour is read from it
-PLANE_OPACITY = 0.5
-WATER_COLOUR = (36, 118, 204)
-WATER_OPACITY = 0.45
+PLANE_COLOUR = (186, 172, 146)  # sand; saturation under 0.25, so no imagery colour is read from it
+PLANE_OPACITY = 0.55
+WATER_COLOUR = (16, 78, 160)
+WATER_OPACITY = 0.6
 
 
 @dataclass(frozen=True)
@@ -136,15 +144,16 @@ def _clip(polygon: list[np.ndarray], axis: int, bound: float, side: float) -> li
     return out
 
 
-def plane_mesh(plane: Plane, box: Area) -> tuple[np.ndarray, np.ndarray] | None:
-    """(vertices (V, 3) float32, faces (V - 2, 3) uint32) of the plane's polygon sunk SINK into its solid side,
-    a fan; None where it misses the box."""
+def plane_mesh(plane: Plane, box: Area) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """(origin (3,), vertices (V, 3) float32 from it, faces (V - 2, 3) uint32: a fan) of the plane's polygon sunk
+    SINK into its solid side; None where it misses the box."""
     corners = plane_polygon(plane, box)
     if len(corners) < 3:
         return None
-    vertices = (corners - SINK * np.asarray(plane.normal)).astype(np.float32)
+    corners = corners - SINK * np.asarray(plane.normal)
+    origin = corners.mean(axis=0)
     fan = np.arange(1, len(corners) - 1, dtype=np.uint32)
-    return vertices, np.stack([np.zeros_like(fan), fan, fan + 1], axis=1)
+    return origin, (corners - origin).astype(np.float32), np.stack([np.zeros_like(fan), fan, fan + 1], axis=1)
 
 
 # -- the water: a grid whose heights follow the waves ------------------------------------------------
@@ -170,21 +179,36 @@ def grid(side: int, half: float) -> tuple[np.ndarray, np.ndarray]:
     return xy, faces
 
 
+def held_back(xy: np.ndarray, planes: Iterable[Plane]) -> np.ndarray:
+    """(V, 2) the points ``xy`` (V, 2) with those behind a wall (a vertical plane) moved onto it: the water
+    ends at the walls (a cell across one is squashed to end there, one wholly behind it to nothing)."""
+    out = np.array(xy, float)
+    for plane in planes:
+        nx, ny, nz = plane.normal
+        if abs(nz) > 1e-9:
+            continue
+        depth = plane.offset - (out[:, 0] * nx + out[:, 1] * ny)
+        behind = depth > 0
+        out[behind] += depth[behind, None] * np.array([nx, ny])
+    return out
+
+
 class WaterMesh:
     """One water's grid on a viser scene; ``update(t)`` moves its heights to ``Water.height`` at wave clock ``t``.
 
-    ``Water.height`` takes a cosine per vertex and wave (4.5 ms an update for the largest grid,
-    16,641 vertices, and 4 waves, on this project's 2-core machine); with cos(s - w t) =
-    cos s cos w t + sin s sin w t, each wave's A cos s and A sin s are taken once per grid
-    (s = k d . (x, y) + phase), and an update is one product of those columns with each wave's
-    cosine and sine of w t (0.07 ms). The heights agree with ``Water.height`` to float64's
-    rounding of w t (1e-6 rad at Unix times).
+    ``Water.height`` takes a cosine per vertex and wave (4.5 ms for 16,641 vertices and 4 waves on
+    this project's 2-core machine); with cos(s - w t) = cos s cos w t + sin s sin w t, each wave's
+    A cos s and A sin s are taken once per grid (s = k d . (x, y) + phase), and an update is one
+    product of those columns with each wave's cosine and sine of w t (0.05 ms for the largest
+    grid). The heights agree with ``Water.height`` to float64's rounding of w t (1e-6 rad at Unix
+    times).
     """
 
-    def __init__(self, scene, name: str, sea: Water, half: float, t: float):
+    def __init__(self, scene, name: str, sea: Water, half: float, t: float, walls: Iterable[Plane] = ()):
         self.sea = sea
         self.side = grid_side(sea, half)
-        self.xy, faces = grid(self.side, half)
+        xy, faces = grid(self.side, half)
+        self.xy = held_back(xy, walls)
         columns = []
         for w in sea.waves:
             s = w.k * (w.direction[0] * self.xy[:, 0] + w.direction[1] * self.xy[:, 1]) + w.phase
@@ -196,23 +220,26 @@ class WaterMesh:
         # A copy: the message that adds the mesh is serialized later, on viser's loop, and the buffer moves on.
         self.handle = scene.add_mesh_simple(name, vertices=self.vertices(t).copy(), faces=faces, color=WATER_COLOUR,
                                             opacity=WATER_OPACITY, side="double", cast_shadow=False,
-                                            receive_shadow=False)  # fmt: skip
+                                            receive_shadow=False, position=(0.0, 0.0, sea.level))  # fmt: skip
 
     @property
     def moves(self) -> bool:
         return bool(self.sea.waves)
 
     def vertices(self, t: float) -> np.ndarray:
-        """(V, 3) float32: the grid at the surface's height at wave clock ``t``, in one buffer reused: viser
-        copies what it is given (into the mesh's state and into the message)."""
+        """(V, 3) float32: the grid at the surface's height at wave clock ``t`` above the mesh's origin, the
+        still level; in one buffer reused: viser copies what it is given (into the mesh's state and the message)."""
         out = self._vertices
-        out[:, 2] = self.heights(t)
+        out[:, 2] = self._swell(t)
         return out
 
     def heights(self, t: float) -> np.ndarray:
         """(V,) float64 the surface's height at each grid vertex at wave clock ``t``, m: ``Water.height``'s."""
+        return self.sea.level + self._swell(t)
+
+    def _swell(self, t: float) -> np.ndarray:
         clock = np.array([f(w.omega * t) for w in self.sea.waves for f in (math.cos, math.sin)])
-        return self.sea.level + self._basis @ clock
+        return self._basis @ clock
 
     def update(self, t: float) -> bool:
         """The heights at ``t``; False (nothing sent) for a still sea."""
@@ -248,9 +275,9 @@ class World:
             mesh = plane_mesh(plane, wanted.area)
             if mesh is not None:
                 self.planes.append(self._scene.add_mesh_simple(
-                    f"{ROOT}/plane-{p}", vertices=mesh[0], faces=mesh[1], color=PLANE_COLOUR, opacity=PLANE_OPACITY,
-                    side="double", cast_shadow=False, receive_shadow=False))  # fmt: skip
-        self.waters = [WaterMesh(self._scene, f"{ROOT}/water-{w}", sea, wanted.area.half, t)
+                    f"{ROOT}/plane-{p}", vertices=mesh[1], faces=mesh[2], color=PLANE_COLOUR, opacity=PLANE_OPACITY,
+                    side="double", cast_shadow=False, receive_shadow=False, position=tuple(mesh[0])))  # fmt: skip
+        self.waters = [WaterMesh(self._scene, f"{ROOT}/water-{w}", sea, wanted.area.half, t, wanted.planes)
                        for w, sea in enumerate(wanted.waters)]  # fmt: skip
         self._drawn = t
         return True
@@ -273,4 +300,15 @@ class World:
         self.planes, self.waters, self.sight = [], [], None
 
 
-__all__ = ["Area", "Sight", "World", "WaterMesh", "grid", "grid_side", "plane_mesh", "plane_polygon", "sight"]
+__all__ = [
+    "Area",
+    "Sight",
+    "WaterMesh",
+    "World",
+    "grid",
+    "grid_side",
+    "held_back",
+    "plane_mesh",
+    "plane_polygon",
+    "sight",
+]

@@ -86,12 +86,15 @@ class Tab:
         self.context.close()
 
 
-def open_tab(browser, url: str, cameras: Cameras, timeout: float = 30.0) -> Tab:
-    """A new client on ``url``: returns once the viewer published its first camera pose."""
+def open_tab(browser, url: str, cameras: Cameras, timeout: float = 30.0, script: str | None = None) -> Tab:
+    """A new client on ``url``: returns once the viewer published its first camera pose. ``script``, if
+    given, runs in the page before viser's own."""
     cameras.poll()
     before = set(cameras.latest)
     context = browser.new_context(viewport={"width": SIZE[0], "height": SIZE[1]})
     try:
+        if script is not None:
+            context.add_init_script(script)
         page = context.new_page()
         page.set_default_timeout(timeout * 1000)
         page.goto(url)

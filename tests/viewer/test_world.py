@@ -79,10 +79,12 @@ def test_a_plane_is_drawn_a_little_into_its_solid_side(server):
     drawn = World(server)
     drawn.show([entry(planes=(floor(), WALL), sea=None)], NOW)
     assert len(drawn.planes) == 2
-    floor_vertices = drawn.planes[0].vertices
-    assert np.allclose(floor_vertices[:, 2], -world.SINK) and len(drawn.planes[0].faces) == 2
+    floor_corners = drawn.planes[0].vertices + drawn.planes[0].position
+    assert np.allclose(floor_corners[:, 2], -world.SINK) and len(drawn.planes[0].faces) == 2
+    assert np.allclose(drawn.planes[0].position, (0.0, 0.0, -world.SINK))  # its origin where it lies
     assert drawn.planes[0].opacity == world.PLANE_OPACITY
-    assert np.allclose(drawn.planes[1].vertices[:, 0], 1.524 + world.SINK)  # the wall faces -x: its solid side is +x
+    wall_corners = drawn.planes[1].vertices + drawn.planes[1].position
+    assert np.allclose(wall_corners[:, 0], 1.524 + world.SINK)  # the wall faces -x: its solid side is +x
 
 
 def test_the_grid_resolves_the_shortest_wave_within_its_vertex_budget():
@@ -107,10 +109,14 @@ def test_the_water_mesh_heights_are_water_height_at_the_time_of_the_update(serve
     assert mesh.time == t
     vertices = mesh.handle.vertices
     assert vertices.shape == (mesh.side**2, 3) and vertices.dtype == np.float32
-    assert np.allclose(vertices[:, :2], mesh.xy, atol=1e-6)
+    assert mesh.handle.position == pytest.approx((0.0, 0.0, SEA.level))  # the mesh's origin: the still level
+    drawn_at = vertices + np.asarray(mesh.handle.position, np.float32)
+    assert np.allclose(drawn_at[:, :2], mesh.xy, atol=1e-6)
     expected = SEA.height(mesh.xy[:, 0], mesh.xy[:, 1], t)
-    assert np.abs(vertices[:, 2] - expected).max() < 1e-5  # m: float32 of heights within 0.5 m, and w t's rounding
-    assert np.ptp(vertices[:, 2]) > 0.1  # the waves are there (amplitudes 0.08 and 0.03 m)
+    # m: w t's rounding in float64 at Unix times (1e-6 rad: 1e-7 m here) and float32's of a swell within 0.11 m
+    assert np.abs(mesh.heights(t) - expected).max() < 1e-6
+    assert np.abs(drawn_at[:, 2] - expected).max() < 2e-6
+    assert np.ptp(drawn_at[:, 2]) > 0.1  # the waves are there (amplitudes 0.08 and 0.03 m)
 
 
 def test_the_waves_move_at_the_rate_asked_and_a_still_sea_costs_nothing_per_frame(server):
@@ -123,7 +129,7 @@ def test_the_waves_move_at_the_rate_asked_and_a_still_sea_costs_nothing_per_fram
     calm = World(server)
     calm.show([entry(sea=STILL)], NOW)
     (mesh,) = calm.waters
-    assert mesh.side == 2 and np.allclose(mesh.handle.vertices[:, 2], -0.5)
+    assert mesh.side == 2 and np.allclose(mesh.handle.vertices[:, 2] + mesh.handle.position[2], -0.5)
     assert sum(calm.draw(t) for t in ticks) == 0
 
 
@@ -136,3 +142,15 @@ def test_a_changed_world_replaces_the_meshes_and_the_same_one_keeps_them(server)
     assert drawn.show([entry(sea=STILL)], NOW)
     assert drawn.waters[0].sea == STILL and drawn.waters[0].handle is not handles[1]
     assert math.isclose(drawn.sight.area.half, 15.0)
+
+
+def test_the_water_ends_at_the_walls(server):
+    drawn = World(server)
+    drawn.show([entry(planes=(floor(), WALL))], NOW)
+    (mesh,) = drawn.waters
+    x = mesh.xy[:, 0]
+    assert x.max() == pytest.approx(1.524) and x.min() == pytest.approx(-15.0)  # the floor holds nothing back
+    assert np.isclose(x, 1.524).sum() > mesh.side  # the cells across the wall end on it
+    assert drawn.draw(NOW + 1.0)
+    drawn_at = mesh.handle.vertices + np.asarray(mesh.handle.position, np.float32)
+    assert np.abs(drawn_at[:, 2] - SEA.height(mesh.xy[:, 0], mesh.xy[:, 1], NOW + 1.0)).max() < 2e-6
