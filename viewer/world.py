@@ -11,9 +11,10 @@ floor or water) to above the highest head.
   the square; a wall: a rectangle from the floor to the top), sunk ``SINK`` into its solid side
   so that a tail resting on the plane is drawn on it, not through it, and under the room's
   ground grid (2 mm down).
-- The **water** is a translucent blue grid over the square, ending at the walls, its heights the surface
-  ``Water.height(x, y, time.time())`` (the wave clock is Unix time: workers step the waves at
-  wall-clock time), moved ``WAVES_HZ`` times a second through viser's own mesh update. Its
+- The **water** is a translucent blue grid over the square, ending at the walls, its heights the
+  surface ``Water.height(x, y, time.time())`` (the wave clock is Unix time: workers step the
+  waves at wall-clock time) less ``WATER_SINK``, so that a floating tail is drawn on it, moved
+  ``WAVES_HZ`` times a second through viser's own mesh update. Its
   spacing gives the shortest wave ``PER_WAVELENGTH`` vertices, with at most ``MAX_SIDE`` a side;
   a still sea is one flat quad, sent once and free afterwards. Measured for the largest grid
   (9,409 vertices, 4 waves, 30 updates a second, on a busy 2-core machine): 0.5 ms an update in
@@ -52,6 +53,11 @@ PER_WAVELENGTH = 4  # grid vertices along the shortest wave
 MAX_SIDE = 97  # grid vertices along a side of the water at the most: 9,409 vertices, 113 kB an update
 WAVES_HZ = 30.0  # water updates a second (the render loop runs at 60)
 SINK = 0.004  # m: a plane is drawn this far into its solid side, under what rests on it
+# m: the water is drawn this far under its surface, so that a tail floating on it (0.1 mm deep) is drawn
+# on it, not half through it: the grid's straight cells stray up to 5 mm from the waves' curve (the
+# shipped sea's), an update is up to 1/30 s old (3 mm of its rise), and the depth buffer resolves about
+# 2 mm at 20 m.
+WATER_SINK = 0.02
 MAX_WATERS = 4  # distinct waters drawn at the most (kites of several scenes)
 PLANE_COLOUR = (186, 172, 146)  # sand; saturation under 0.25, so no imagery colour is read from it
 PLANE_OPACITY = 0.55
@@ -217,18 +223,20 @@ class WaterMesh:
         self._vertices = np.empty((len(self.xy), 3), np.float32)
         self._vertices[:, :2] = self.xy
         self.time = t  # the wave clock of the heights drawn, s
+        self.origin = sea.level - WATER_SINK  # m: the mesh's height; its vertices are the swell above it
         # A copy: the message that adds the mesh is serialized later, on viser's loop, and the buffer moves on.
         self.handle = scene.add_mesh_simple(name, vertices=self.vertices(t).copy(), faces=faces, color=WATER_COLOUR,
                                             opacity=WATER_OPACITY, side="double", cast_shadow=False,
-                                            receive_shadow=False, position=(0.0, 0.0, sea.level))  # fmt: skip
+                                            receive_shadow=False, position=(0.0, 0.0, self.origin))  # fmt: skip
 
     @property
     def moves(self) -> bool:
         return bool(self.sea.waves)
 
     def vertices(self, t: float) -> np.ndarray:
-        """(V, 3) float32: the grid at the surface's height at wave clock ``t`` above the mesh's origin, the
-        still level; in one buffer reused: viser copies what it is given (into the mesh's state and the message)."""
+        """(V, 3) float32: the grid at the surface's height at wave clock ``t`` over the mesh's origin (the
+        still level, WATER_SINK under); in one buffer reused: viser copies what it is given (into the mesh's
+        state and the message)."""
         out = self._vertices
         out[:, 2] = self._swell(t)
         return out

@@ -191,7 +191,8 @@ def fitted_time(upload: dict, seen: world.Sight) -> tuple[float, float]:
     looked for within FIT_S before it, at 2 ms and then 0.02 ms."""
     vertices = np.asarray(upload["data"], float).reshape(-1, 3)
     sea = seen.waters[0]
-    x, y, z = vertices.T + [[0.0], [0.0], [sea.level]]  # the mesh's origin is at the still level
+    # The swell over the mesh's origin (the level, WATER_SINK under): with the level, Water.height's.
+    x, y, z = vertices.T + [[0.0], [0.0], [sea.level]]
 
     def error(t: float) -> float:
         return float(np.abs(sea.height(x, y, t) - z).max())

@@ -175,7 +175,15 @@ FIELDS: dict[str, dict[str, str]] = {
         "time": "number?:0:1e11",
     },
     "control": {"op": "op", "kite": "kite-table"},
-    "scene": {"worker": "name?", "head": "vector3?:inf", "spec": "spec", "site": "text?", "imagery": "text?"},
+    "scene": {
+        "worker": "name?",
+        "head": "vector3?:inf",
+        "spec": "spec",
+        "site": "text?",
+        "imagery": "text?",
+        "planes": "planes?",
+        "water": "water?",
+    },
 }
 
 _not_number = st.one_of(st.text(max_size=8), st.binary(max_size=8), st.lists(_int, max_size=3),
@@ -291,6 +299,41 @@ def bad_value(kind: str, field: str):
         return st.one_of(_not_number.filter(lambda v: v and not isinstance(v, dict)),  # a falsy spec means none
                          st.fixed_dictionaries({"rows": st.one_of(st.floats(), st.text(max_size=3)),
                                                 "cols": st.integers(2, 50)}))  # fmt: skip
+    if base == "planes":  # [[nx, ny, nz, offset, friction], ...], at most 6, the normal a unit vector
+        row = [0.0, 0.0, 1.0, 0.0, 0.5]
+        return st.one_of(
+            _not_number.filter(lambda v: v != []),  # no planes is fine
+            st.just([row] * 7),
+            st.lists(st.floats(-1.0, 1.0), max_size=8).filter(lambda r: len(r) != 5).map(lambda r: [r]),
+            st.tuples(st.integers(0, 4), st.one_of(_non_finite, _not_number)).map(
+                lambda t: [row[: t[0]] + [t[1]] + row[t[0] + 1 :]]),
+            st.floats(1.01, 1e3).map(lambda n: [[0.0, 0.0, n, 0.0, 0.5]]),  # not a unit normal
+            st.floats(10.01, 1e3).map(lambda mu: [[0.0, 0.0, 1.0, 0.0, mu]]),
+        )  # fmt: skip
+    if base == "water":  # a map of level, density, current, drag, layer, waves: each checked as kite.water does
+        sea = {
+            "level": 0.0,
+            "density": 1000.0,
+            "current": [0.2, 0.0, 0.0],
+            "drag": 200.0,
+            "layer": None,
+            "waves": [{"amplitude": 0.05, "wavelength": 3.0, "direction": [1.0, 0.0], "phase": 0.0}],
+        }
+        scalar = st.one_of(_non_finite, _not_number.filter(lambda v: not isinstance(v, list)), st.floats(1e5, 1e9))
+        wave = sea["waves"][0]
+        return st.one_of(
+            _not_number.filter(lambda v: not isinstance(v, dict)),
+            st.sampled_from(["level", "density", "current", "drag", "waves"]).map(
+                lambda k: {f: v for f, v in sea.items() if f != k}),  # one missing
+            st.tuples(st.sampled_from(["level", "density", "drag", "layer"]), scalar).map(
+                lambda t: {**sea, t[0]: t[1]}),
+            _bad_vector(3, 10.0, False).map(lambda c: {**sea, "current": c}),
+            st.tuples(st.sampled_from(["amplitude", "wavelength", "phase"]), scalar).map(
+                lambda t: {**sea, "waves": [{**wave, t[0]: t[1]}]}),
+            st.one_of(_bad_vector(2, math.inf, False), st.just([0.0, 0.0])).map(
+                lambda d: {**sea, "waves": [{**wave, "direction": d}]}),
+            st.just({**sea, "waves": [wave] * 5}),
+        )  # fmt: skip
     raise AssertionError(f"no bad values for {kind}.{field} ({spec})")
 
 

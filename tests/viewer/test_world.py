@@ -1,6 +1,6 @@
 """The world the entries say the kites fly in, on a real viser server: the distinct planes as polygons
 where they cross the area drawn, the water as a grid whose heights are ``Water.height`` at the time
-of each update, and nothing at all when no entry says."""
+of each update (drawn WATER_SINK under it), and nothing at all when no entry says."""
 
 from __future__ import annotations
 
@@ -109,8 +109,8 @@ def test_the_water_mesh_heights_are_water_height_at_the_time_of_the_update(serve
     assert mesh.time == t
     vertices = mesh.handle.vertices
     assert vertices.shape == (mesh.side**2, 3) and vertices.dtype == np.float32
-    assert mesh.handle.position == pytest.approx((0.0, 0.0, SEA.level))  # the mesh's origin: the still level
-    drawn_at = vertices + np.asarray(mesh.handle.position, np.float32)
+    assert mesh.handle.position == pytest.approx((0.0, 0.0, SEA.level - world.WATER_SINK))  # the still level, sunk
+    drawn_at = vertices + np.asarray(mesh.handle.position, np.float32) + [0.0, 0.0, world.WATER_SINK]
     assert np.allclose(drawn_at[:, :2], mesh.xy, atol=1e-6)
     expected = SEA.height(mesh.xy[:, 0], mesh.xy[:, 1], t)
     # m: w t's rounding in float64 at Unix times (1e-6 rad: 1e-7 m here) and float32's of a swell within 0.11 m
@@ -129,7 +129,7 @@ def test_the_waves_move_at_the_rate_asked_and_a_still_sea_costs_nothing_per_fram
     calm = World(server)
     calm.show([entry(sea=STILL)], NOW)
     (mesh,) = calm.waters
-    assert mesh.side == 2 and np.allclose(mesh.handle.vertices[:, 2] + mesh.handle.position[2], -0.5)
+    assert mesh.side == 2 and np.allclose(mesh.handle.vertices[:, 2] + mesh.handle.position[2], -0.5 - world.WATER_SINK)
     assert sum(calm.draw(t) for t in ticks) == 0
 
 
@@ -152,5 +152,5 @@ def test_the_water_ends_at_the_walls(server):
     assert x.max() == pytest.approx(1.524) and x.min() == pytest.approx(-15.0)  # the floor holds nothing back
     assert np.isclose(x, 1.524).sum() > mesh.side  # the cells across the wall end on it
     assert drawn.draw(NOW + 1.0)
-    drawn_at = mesh.handle.vertices + np.asarray(mesh.handle.position, np.float32)
-    assert np.abs(drawn_at[:, 2] - SEA.height(mesh.xy[:, 0], mesh.xy[:, 1], NOW + 1.0)).max() < 2e-6
+    drawn_at = mesh.handle.vertices[:, 2] + mesh.handle.position[2] + world.WATER_SINK
+    assert np.abs(drawn_at - SEA.height(mesh.xy[:, 0], mesh.xy[:, 1], NOW + 1.0)).max() < 2e-6
