@@ -15,7 +15,8 @@ Sleeping (kite.flock, "Sleeping"): the same search on flocks in still air of whi
 sleep (hung at rest and stepped until they fall asleep) and half fly (released flat beside
 them, they swing down for tens of seconds, awake through every timing), and what a sleeping
 kite costs against a flying one: a flock of ``Plan.sleeping_kites`` kites all asleep against
-the same number flying, per kite and step call.
+the same number flying, per kite and step call; and, as a timing the machine's load cannot tilt,
+the real-time number of kites flying against twice as many half asleep, interleaved.
 
 Flocks of 32 kites a thread or more step in blocks of 64 (``kite.flock.steps_in_blocks``) in the
 fast tier, kite/native's C block step, where this machine could build it, else one kite at a time
@@ -288,6 +289,29 @@ def limits(spec: KiteSpec, rows: list[dict], peaks: dict[int, dict], frame_steps
     }
 
 
+def doubled_by_sleep(spec: KiteSpec, n_kites: int, threads: int, seconds: float, rounds: int = 3) -> dict:
+    """Flock steps/s of ``2 n_kites`` kites half asleep (``still_air``) over those of ``n_kites`` kites
+    all flying (the release scene), interleaved in ``rounds`` (the order alternating), so that the
+    machine's slow minutes fall on both: 1 when a sleeping kite costs nothing."""
+    flocks = {
+        "flying": release.release(spec, INTEGRATOR, "auto", dtype=DTYPE, guard=True, n_kites=n_kites),
+        "half asleep": still_air(spec, n_kites, n_kites),
+    }
+    rates: dict[str, list[float]] = {name: [] for name in flocks}
+    for r in range(rounds):
+        for name in list(flocks) if r % 2 == 0 else list(flocks)[::-1]:
+            rates[name].append(steps_per_second(spec, INTEGRATOR, n_kites, threads, seconds, flock=flocks[name]).median)
+    ratios = [h / f for h, f in zip(rates["half asleep"], rates["flying"], strict=True)]
+    return {
+        "kites_flying": n_kites,
+        "threads": threads,
+        "steps_per_s_flying": rates["flying"],
+        "steps_per_s_half_asleep": rates["half asleep"],
+        "asleep_after": flocks["half asleep"].n_asleep,
+        "ratio": float(np.median(ratios)),
+    }
+
+
 def realtime_kites(
     plan: Plan, rate_at, needed: float, progress, span: tuple[int, int] | None = None, start: int | None = None,
     what: str = "real-time search",
@@ -391,9 +415,9 @@ def measure(plan: Plan, progress) -> dict:
             plan, lambda k: steps_per_second(spec, INTEGRATOR, k, most, plan.seconds), 1.0 / dt, progress
         )
         # Half asleep: a sleeping kite costs next to nothing, so the answer lies near twice the
-        # one above; the search starts there and its span ends at three times it.
+        # one above; the search starts there and its span ends at four times it.
         lo, hi = plan.realtime_range
-        half_span = (max(2, lo), max(4, min(2 * hi, 3 * found)))
+        half_span = (max(2, lo), max(4, min(2 * hi, 4 * found)))
 
         def half_asleep(k: int) -> Rate:
             return steps_per_second(spec, INTEGRATOR, k, most, plan.seconds, flock=still_air(spec, k // 2, k - k // 2))
@@ -403,6 +427,8 @@ def measure(plan: Plan, progress) -> dict:
         )
         task = progress.add_task("a sleeping kite's cost", total=None)
         sleeping = sleeping_cost(spec, plan.sleeping_kites, most, plan.seconds)
+        progress.update(task, description=f"{max(found, 1)} kites flying against twice as many half asleep")
+        doubled = doubled_by_sleep(spec, max(found, 1), most, plan.seconds)
         progress.remove_task(task)
 
         task = progress.add_task("this CPU's peaks", total=len(plan.threads))
@@ -453,6 +479,7 @@ def measure(plan: Plan, progress) -> dict:
         "realtime_half_asleep_search": half_search,
         "sleeping_cost": sleeping,
         "sleeping_cost_ratio": sleeping["ratio"],
+        "doubled_by_sleep": doubled,
         "realtime_rms_error_m": error,
         "realtime_rms_error_m_float64": error64,
         "realtime_rms_error_m_blocks": error_blocks,
@@ -566,6 +593,13 @@ def print_tables(result: dict) -> None:
     )
     bound = " (lower bound: the search's top)" if result["realtime_kites_half_asleep_is_lower_bound"] else ""
     summary.add_row("  half of them asleep in still air" + bound, str(result["realtime_kites_half_asleep"]), "", "")
+    twice = result["doubled_by_sleep"]
+    summary.add_row(
+        f"  steps/s of {2 * twice['kites_flying']} kites half asleep over {twice['kites_flying']} flying, interleaved",
+        fmt(twice["ratio"], 3),
+        "",
+        "",
+    )
     c = result["sleeping_cost"]
     summary.add_row(
         f"a sleeping kite's cost over a flying one's ({c['kites']} kites each: "

@@ -73,6 +73,9 @@ def test_capacity_reports_steps_per_second_and_realtime_kites(tmp_path):
     assert sleeping["asleep_after"] == sleeping["kites"] and sleeping["flying_asleep_after"] == 0
     assert result["sleeping_cost_ratio"] == pytest.approx(sleeping["s_per_call_asleep"] / sleeping["s_per_call_flying"])
     assert 0 < result["sleeping_cost_ratio"] and isinstance(result["floors"]["sleeping_cost_le_tenth"], bool)
+    doubled = result["doubled_by_sleep"]
+    assert doubled["kites_flying"] == result["realtime_kites"] and doubled["asleep_after"] == doubled["kites_flying"]
+    assert doubled["ratio"] > 0 and len(doubled["steps_per_s_flying"]) == len(doubled["steps_per_s_half_asleep"])
     assert 0 < result["realtime_rms_error_m"] < 1e-3
     assert 0 < result["realtime_rms_error_m_blocks"] < 1e-3
     # This machine has a C compiler (./kites test installs one), so blocks step in kite/native.
