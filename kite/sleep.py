@@ -2,11 +2,12 @@
 one compiled pass.
 
 A kite has settled when none of its points has moved more than ``SETTLE_DISTANCE`` from where it
-was ``SETTLE_S`` of sim time ago. Positions, not speeds: a kite at rest in float32 keeps a
-velocity of round-off (measured: 1 mm/s on average, 4 to 6 mm/s at its fastest point hanging
-in still air, 17 mm/s at the fastest point of one lying on the floor) that goes nowhere (its
-points move 3 to 6 um in a second), while a tail that still creeps towards its rest (the
-overdamped pendulum of a 20 1/s drag) moves millimetres a second. 1 mm is the grid the frames
+was ``SETTLE_S`` of sim time ago. Positions, not speeds: the velocity a kite at rest carries goes
+nowhere (measured in float32: hanging in still air, 1 mm/s of round-off on average and 4 to 6
+mm/s at its fastest point; lying on the floor, up to 17 mm/s, velocity Verlet's half kick h a / 2
+that the floor takes back each step) while its points move 3 to 6 um in a second, and a tail
+that still creeps towards its rest (the overdamped pendulum of a 20 1/s drag) moves
+millimetres a second. 1 mm is the grid the frames
 are sent on (kite/codec.py): a kite stopped within it of where it would be a second later looks
 the same on every screen. What a creeping kite gives up by sleeping is its creep's remaining
 travel, its speed (under 1 mm/s) times the creep's time constant (measured: 40 s for an iGrid
