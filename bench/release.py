@@ -36,11 +36,14 @@ from piece.console import stdout_console
 
 HEAD = (0.0, 0.0, 3.0)  # m, the head centre
 HEADING = 0.0  # rad: the tail along +x
-# m/s, a crosswind. Not (0, 2, 1): a crosswind with lift holds the tail near a flutter
-# instability where a 1e-10 m disturbance grows 3,700-fold between t = 0.6 and 0.93 s, so the
-# error at t = 2 s measures that amplification (of round-off, at any dt), not the integrator.
-# In (0, 2, 0) float32 and float64 runs agree to 23 um at t = 2 s; in (0, 2, 1) to 7.7 mm.
-WIND = (0.0, 2.0, 0.0)
+# m/s: a downdraught with a light breeze along the tail. In the paper's air this was a 2 m/s
+# crosswind, (0, 2, 0) (not (0, 2, 1): a crosswind with lift held the tail near a flutter where
+# a 1e-10 m disturbance grew 3,700-fold in a third of a second). In the relative air a tail in a
+# crosswind flutters, and its flight is chaotic: measured in (0, 2, 0), verlet at the auto step,
+# at half of it and at a quarter all ended 4 to 6 cm from the reference at t = 2 s (in (0, 1, 0)
+# the same), so the accuracy benchmark measured the flutter, not the integrators. In this wind
+# the three ended 7.8, 2.0 and 0.49 um from it: the integrator's second order.
+WIND = (0.5, 0.0, -2.0)
 T_END = 2.0  # s, simulated
 FRAME_S = 1 / 60  # s of simulated time per Flock.step call
 # A flight is stable while no spring is longer than this many rest lengths. The scene stretches
