@@ -135,7 +135,43 @@ def drag_wind(a, g, p):
 # -- water: buoyancy and drag relative to the water below its moving surface (kite/water.py) -------
 
 
-@njit(**FAST)
+@njit(inline="always", **FAST)
+def sincos(theta, one):
+    """sin and cos of ``theta`` in its own precision (``one`` is 1 in it): the fast tier's
+    polynomial (kite/native/forces.h's ``sincos``: the nearest multiple of 2 pi taken off, the half
+    angle's Taylor series to its 21st power, sin = 2 s c, cos = 1 - 2 s^2), a third of the time of
+    libm's two calls here and the same numbers in both tiers."""
+    n = np.floor(theta * (one * 0.15915494309189535) + one * 0.5)
+    r = theta - n * (one * 6.283185307179586) - n * (one * 2.4492935982947064e-16)
+    half = r * (one * 0.5)
+    h2 = half * half
+    ps = one * 1.9572941063391263e-20
+    pc = one * 4.110317623312165e-19
+    ps = ps * h2 - one * 8.22063524662433e-18
+    pc = pc * h2 - one * 1.5619206968586225e-16
+    ps = ps * h2 + one * 2.8114572543455206e-15
+    pc = pc * h2 + one * 4.779477332387385e-14
+    ps = ps * h2 - one * 7.647163731819816e-13
+    pc = pc * h2 - one * 1.1470745597729725e-11
+    ps = ps * h2 + one * 1.6059043836821613e-10
+    pc = pc * h2 + one * 2.08767569878681e-09
+    ps = ps * h2 - one * 2.505210838544172e-08
+    pc = pc * h2 - one * 2.755731922398589e-07
+    ps = ps * h2 + one * 2.7557319223985893e-06
+    pc = pc * h2 + one * 2.48015873015873e-05
+    ps = ps * h2 - one * 0.0001984126984126984
+    pc = pc * h2 - one * 0.001388888888888889
+    ps = ps * h2 + one * 0.008333333333333333
+    pc = pc * h2 + one * 0.041666666666666664
+    ps = ps * h2 - one * 0.16666666666666666
+    pc = pc * h2 - one * 0.5
+    ps = ps * h2 + one
+    pc = pc * h2 + one
+    sh = ps * half
+    return (one + one) * sh * pc, one - (sh + sh) * sh
+
+
+@njit(inline="always", **FAST)
 def wet(x0, x1, x2, t, p, cs):
     """A point's depth below the surface at time t and, in cs (2, MAX_WAVES), each wave's cosine
     and sine of its phase there; the depth is negative above it (and is not worked out above the
@@ -147,9 +183,9 @@ def wet(x0, x1, x2, t, p, cs):
     for q in range(int(p[P_N_WAVES])):
         o = P_WAVES + WAVE_PARAMS * q
         theta = p[o] * x0 + p[o + 1] * x1 + p[o + 4] - p[o + 3] * t
-        c = np.cos(theta)
+        sn, c = sincos(theta, p[P_ONE])
         cs[0, q] = c
-        cs[1, q] = np.sin(theta)
+        cs[1, q] = sn
         eta += p[o + 2] * c
     return eta - x2
 
@@ -168,8 +204,11 @@ def water(x, v, a, f, g, p, t):
     inv_afloat = p[P_INV_AFLOAT]
     dw0, dw1, dw2 = p[P_DRAG_WIND], p[P_DRAG_WIND + 1], p[P_DRAG_WIND + 2]
     n_waves = int(p[P_N_WAVES])
+    crest = p[P_CREST]
     for i in range(x.shape[1]):
         x0, x1, x2 = x[0, i], x[1, i], x[2, i]
+        if x2 >= crest:
+            continue  # dry whatever the waves do
         depth = wet(x0, x1, x2, t, p, f)
         if depth <= 0:
             continue

@@ -74,35 +74,44 @@ def _steps(method, x, xl, v, n_steps, g, p, max_iter, cg):
     ws = np.zeros((WORKSPACE, 3, n), x.dtype)
     f = np.zeros((3, nst), x.dtype)
     planes = p[P_N_PLANES] != 0  # velocity Verlet projects inside its step, the others after it
-    h = p[P_H]  # each step is given its start from the call's, t = s h (the waves' clock)
+    h = p[P_H]
+    # Each step is given its start from the call's (the waves' clock), summed in the batch's
+    # dtype: s * h would be float64 for a float32 batch, and so would every wave's phase.
+    t = h - h
     if method == EULER:
-        for s in range(n_steps):
-            step_euler(x, xl, v, ws, f, g, p, s * h)
+        for _ in range(n_steps):
+            step_euler(x, xl, v, ws, f, g, p, t)
+            t += h
             if planes:
                 project_planes(x, v, g, p)
     elif method == SYMPLECTIC_EULER:
-        for s in range(n_steps):
-            step_symplectic_euler(x, xl, v, ws, f, g, p, s * h)
+        for _ in range(n_steps):
+            step_symplectic_euler(x, xl, v, ws, f, g, p, t)
+            t += h
             if planes:
                 project_planes(x, v, g, p)
     elif method == MIDPOINT:
-        for s in range(n_steps):
-            step_midpoint(x, xl, v, ws, f, g, p, s * h)
+        for _ in range(n_steps):
+            step_midpoint(x, xl, v, ws, f, g, p, t)
+            t += h
             if planes:
                 project_planes(x, v, g, p)
     elif method == VERLET:
-        accelerations(x, v, ws[0], f, g, p, 0 * h)  # the acceleration velocity Verlet carries
-        for s in range(n_steps):
-            step_verlet(x, xl, v, ws, f, g, p, s * h)
+        accelerations(x, v, ws[0], f, g, p, t)  # the acceleration velocity Verlet carries
+        for _ in range(n_steps):
+            step_verlet(x, xl, v, ws, f, g, p, t)
+            t += h
     elif method == RK4:
-        for s in range(n_steps):
-            step_rk4(x, xl, v, ws, f, g, p, s * h)
+        for _ in range(n_steps):
+            step_rk4(x, xl, v, ws, f, g, p, t)
+            t += h
             if planes:
                 project_planes(x, v, g, p)
     else:
         jac = np.zeros((3, 6, max(n, nst)), x.dtype)
-        for s in range(n_steps):
-            iters = step_implicit_euler(x, xl, v, ws, f, g, p, jac, max_iter, s * h)
+        for _ in range(n_steps):
+            iters = step_implicit_euler(x, xl, v, ws, f, g, p, jac, max_iter, t)
+            t += h
             cg[0] += iters
             if iters >= max_iter:
                 cg[1] += 1
