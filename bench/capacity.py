@@ -125,12 +125,19 @@ def steps_per_second(
     return Rate(float(np.median(rates)), max(rates), flock.n_asleep)
 
 
+ROW = 64  # kites a row in ``still_air``
+
+
 def still_air(spec: KiteSpec, asleep: int, flying: int) -> Flock:
     """A flock in still air of ``asleep`` kites hung at rest and stepped a frame at a time until
     they all sleep (kite.sleep: about 1.2 s of sim time), then ``flying`` kites released flat
     beside them, which swing down for tens of seconds (awake through any timing here). Both
-    rows 1 m apart along y; the guard on, as a worker flies."""
-    hung = [(release.HEAD[0], release.HEAD[1] + k, release.HEAD[2]) for k in range(asleep)]
+    in rows of ``ROW`` kites 1 m apart along y, the rows 2 m apart along x (the flying kites'
+    beyond the hung ones by a tail's length); the guard on, as a worker flies. Rows, not one line:
+    float32 positions 1 km out have a spacing of 0.12 mm, and there a hung kite's round-off moved
+    its points by 9 of them (1.1 mm) a second, so the last 27 of 1,052 kites in one line never
+    settled."""
+    hung = [(release.HEAD[0] - 2.0 * (k // ROW), release.HEAD[1] + k % ROW, release.HEAD[2]) for k in range(asleep)]
     flock = Flock(spec, heads=hung, integrator=INTEGRATOR, dtype=DTYPE, guard=True)
     for k, head in enumerate(hung):
         flock.hang(k, head)
@@ -140,7 +147,8 @@ def still_air(spec: KiteSpec, asleep: int, flying: int) -> Flock:
             raise RuntimeError(f"{asleep - flock.n_asleep} of {asleep} hung kites did not fall asleep in 10 s")
         flock.step(chunk)
     for k in range(flying):
-        flock.add_kite((release.HEAD[0] + spec.length_m + 1.0, release.HEAD[1] + k, release.HEAD[2]))
+        flock.add_kite((release.HEAD[0] + spec.length_m + 1.0 + 2.0 * (k // ROW), release.HEAD[1] + k % ROW,
+                        release.HEAD[2]))  # fmt: skip
     return flock
 
 
