@@ -430,6 +430,12 @@ def print_tables(result: dict) -> None:
             f"{len(result['planes'])} plane(s); {result['reference_points_on_planes']} points of the reference on one "
             "at t_end: where points touch, the projection is first order (an order below theory is the contact's)"
         )
+    if result.get("water"):
+        console.print(
+            f"water at z = {result['water']['level']:g} m with {len(result['water']['waves'])} wave(s): a point's "
+            "wet fraction has a kink where it meets the surface and where it is wholly wet, so the force is only "
+            "continuous there (an order below theory for midpoint and rk4 is the water's)"
+        )
     ref = result["reference"]
     console.print(
         f"reference: {ref['method']}; dt {ref['dt'] * 1e6:.3g} us, error about {ref['error_estimate_m']:.2g} m"

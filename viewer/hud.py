@@ -172,8 +172,9 @@ class Hud:
         head = f"**{worker}**" + (f" at *{', '.join(sites)}*" if sites else "") + f" · {len(mine)} kites"
         parts = [head]
         if status is not None:
+            asleep = f" · {status.kites_asleep} asleep" if status.kites_asleep else ""
             parts.append(f"reports {_num(status.steps_per_s, ',.0f')} steps/s, "
-                         f"{_num(status.realtime_factor, '.2f')}x real time")  # fmt: skip
+                         f"{_num(status.realtime_factor, '.2f')}x real time{asleep}")  # fmt: skip
         parts.append(f"receiving {_num(total.fps, '.0f')} fps · latency {_num(total.latency_ms, '.1f')} ms · loss "
                      f"{_num(total.loss, '.1f', 100)} % · jitter {_num(total.jitter_ms, '.1f')} ms")  # fmt: skip
         if mine:
