@@ -416,22 +416,9 @@ def measure_speed(plan: Plan, progress) -> dict:
         flocks[RESTING].hang(k, head, floor=0.0)
     numba.set_num_threads(threads)
     fast = {name: flock.uses_blocks(flock.n_kites) for name, flock in flocks.items()}
-    rates: dict[str, list[float]] = {name: [] for name in flocks}
-    bests: dict[str, list[float]] = {name: [] for name in flocks}
-    task = progress.add_task(
-        f"speed: {plan.speed_kites} kites, {threads} threads, interleaved", total=plan.speed_rounds * len(flocks)
+    rates, bests = capacity.interleaved(
+        flocks, threads, plan.speed_rounds, plan.speed_seconds, progress, f"speed: {plan.speed_kites} kites"
     )
-    names = list(flocks)
-    for r in range(plan.speed_rounds):
-        for name in names if r % 2 == 0 else names[::-1]:
-            flock = flocks[name]
-            rate = capacity.steps_per_second(
-                flock.spec, capacity.INTEGRATOR, flock.n_kites, threads, plan.speed_seconds, flock=flock
-            )
-            rates[name].append(flock.n_kites * rate.median)
-            bests[name].append(flock.n_kites * rate.best)
-            progress.advance(task)
-    progress.remove_task(task)
     rows = {}
     for name, flock in flocks.items():
         kite_steps = statistics.median(rates[name])
@@ -568,10 +555,7 @@ def print_tables(result: dict) -> None:
         ratio = "" if name == BASE else f"{r['ratio']:.3f} ({r['ratio_of_best']:.3f})"
         t.add_row(name, fmt(r["kite_steps_per_s"], 4), fmt(r["realtime_kites"], 4), ratio, fmt(r["fast_tier"]))
     console.print(t)
-    t = release.table("Floors", "floor", "held")
-    for name, ok in result["floors"].items():
-        t.add_row(name, fmt(ok))
-    console.print(t)
+    release.print_floors(result["floors"])
 
 
 def plot(result: dict, path: str) -> None:

@@ -125,6 +125,25 @@ def steps_per_second(
     return Rate(float(np.median(rates)), max(rates), flock.n_asleep)
 
 
+def interleaved(flocks: dict[str, Flock], threads: int, rounds: int, seconds: float, progress, label: str):
+    """``steps_per_second`` of each flock in ``rounds`` rounds, the order turning each round (so that
+    the machine's drift falls on every flock alike), as kite steps/s: ({name: [median of each
+    round]}, {name: [best window of each round]})."""
+    rates: dict[str, list[float]] = {name: [] for name in flocks}
+    bests: dict[str, list[float]] = {name: [] for name in flocks}
+    task = progress.add_task(f"{label}, {threads} threads, interleaved", total=rounds * len(flocks))
+    names = list(flocks)
+    for r in range(rounds):
+        for name in names if r % 2 == 0 else names[::-1]:
+            flock = flocks[name]
+            rate = steps_per_second(flock.spec, INTEGRATOR, flock.n_kites, threads, seconds, flock=flock)
+            rates[name].append(flock.n_kites * rate.median)
+            bests[name].append(flock.n_kites * rate.best)
+            progress.advance(task)
+    progress.remove_task(task)
+    return rates, bests
+
+
 ROW = 64  # kites a row in ``still_air``
 
 

@@ -330,6 +330,14 @@ def fmt(value, digits: int = 3) -> str:
     return str(value)
 
 
+def print_floors(floors: dict[str, bool]) -> None:
+    """A benchmark's floors, each with whether it held."""
+    t = table("Floors", "floor", "held")
+    for name, ok in floors.items():
+        t.add_row(name, fmt(ok))
+    console.print(t)
+
+
 def save_figure(fig, path: str | Path) -> None:
     """Lay out a matplotlib figure, write it to ``path`` (creating its folders) and close it."""
     import matplotlib.pyplot as plt

@@ -154,20 +154,9 @@ def measure_speed(plan: Plan, progress) -> dict:
     for flock in flocks.values():
         flock.step(round(1.0 / flock.dt))  # a second: afloat, every point is wet
     numba.set_num_threads(threads)
-    rates: dict[str, list[float]] = {name: [] for name in flocks}
-    task = progress.add_task(
-        f"speed: {plan.speed_kites} kites, {threads} threads, interleaved", total=plan.speed_rounds * len(flocks)
+    rates, _ = capacity.interleaved(
+        flocks, threads, plan.speed_rounds, plan.speed_seconds, progress, f"speed: {plan.speed_kites} kites"
     )
-    names = list(flocks)
-    for r in range(plan.speed_rounds):
-        for name in names if r % 2 == 0 else names[::-1]:
-            flock = flocks[name]
-            rate = capacity.steps_per_second(
-                flock.spec, capacity.INTEGRATOR, flock.n_kites, threads, plan.speed_seconds, flock=flock
-            )
-            rates[name].append(flock.n_kites * rate.median)
-            progress.advance(task)
-    progress.remove_task(task)
     base = statistics.median(rates["no water"])
     configs = {}
     for name, flock in flocks.items():
@@ -222,10 +211,7 @@ def print_tables(result: dict) -> None:
         t.add_row(name, fmt(c["kite_steps_per_s"], 4), fmt(c["realtime_kites"], 4), fmt(c["ratio"], 3),
                   fmt(c["fast_tier"]), f"{c['wet_points']:.0%}")  # fmt: skip
     console.print(t)
-    t = release.table("Floors", "floor", "held")
-    for name, ok in result["floors"].items():
-        t.add_row(name, fmt(ok))
-    console.print(t)
+    release.print_floors(result["floors"])
 
 
 def plot(result: dict, path: str) -> None:
