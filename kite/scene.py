@@ -251,18 +251,27 @@ def _wind(value) -> tuple[float, float, float]:
     return (0.0, 0.0, 0.0)
 
 
-def _planes(value) -> tuple[Plane, ...]:
+def _array_of_tables(key: str, value, limit: int, what: str, allowed: tuple[str, ...], required: tuple[str, ...]):
+    """``[[key]]``'s tables, each with its own key (``key[i]``), checked: at most ``limit`` of them, no
+    unknown key, every ``required`` one there."""
     if not (isinstance(value, list) and all(isinstance(t, dict) for t in value)):
-        raise _Invalid("planes", f"must be an array of tables ([[planes]]), {_got(value)}")
-    if len(value) > MAX_PLANES:
-        raise _Invalid("planes", f"must list at most {MAX_PLANES} planes, got {len(value)}")
-    planes = []
+        raise _Invalid(key, f"must be an array of tables ([[{key}]]), {_got(value)}")
+    if len(value) > limit:
+        raise _Invalid(key, f"must list at most {limit} {what}, got {len(value)}")
+    tables = []
     for i, table in enumerate(value):
-        key = f"planes[{i}]"
-        _check_keys(key, table, PLANE_KEYS)
-        for name in ("point", "normal"):
+        item = f"{key}[{i}]"
+        _check_keys(item, table, allowed)
+        for name in required:
             if name not in table:
-                raise _Invalid(f"{key}.{name}", "is required")
+                raise _Invalid(f"{item}.{name}", "is required")
+        tables.append((item, table))
+    return tables
+
+
+def _planes(value) -> tuple[Plane, ...]:
+    planes = []
+    for key, table in _array_of_tables("planes", value, MAX_PLANES, "planes", PLANE_KEYS, ("point", "normal")):
         point = _vector(f"{key}.point", table["point"], "must be 3 finite numbers [x, y, z] in m")
         allowed = "must be 3 finite numbers [x, y, z] towards the open side, not all zero"
         normal = _vector(f"{key}.normal", table["normal"], allowed)
@@ -276,31 +285,25 @@ def _planes(value) -> tuple[Plane, ...]:
     return tuple(planes)
 
 
-def _water(value) -> Water:
-    table = _table("water", value, WATER_KEYS)
-    waves_value = table.get("waves", [])
-    if not (isinstance(waves_value, list) and all(isinstance(t, dict) for t in waves_value)):
-        raise _Invalid("water.waves", f"must be an array of tables ([[water.waves]]), {_got(waves_value)}")
-    if len(waves_value) > MAX_WAVES:
-        raise _Invalid("water.waves", f"must list at most {MAX_WAVES} waves, got {len(waves_value)}")
-    waves = []
-    for i, t in enumerate(waves_value):
-        key = f"water.waves[{i}]"
-        _check_keys(key, t, WAVE_KEYS)
-        for name in ("amplitude", "wavelength", "direction"):
-            if name not in t:
-                raise _Invalid(f"{key}.{name}", "is required")
-        try:
-            waves.append(wave(t["amplitude"], t["wavelength"], t["direction"], t.get("phase", 0.0)))
-        except ValueError as e:
-            field, _, reason = str(e).partition(": ")
-            raise _Invalid(f"{key}.{field}", reason) from None
-    args = {name: table[name] for name in ("level", "density", "current", "drag", "layer") if name in table}
+def _checked_by(key: str, make, *args, **kwargs):
+    """``make(*args, **kwargs)``, kite.water's checked constructors: their ValueError ("field: reason")
+    as the scene's error at ``key.field``."""
     try:
-        return water(**args, waves=tuple(waves))
+        return make(*args, **kwargs)
     except ValueError as e:
         field, _, reason = str(e).partition(": ")
-        raise _Invalid(f"water.{field}", reason) from None
+        raise _Invalid(f"{key}.{field}", reason) from None
+
+
+def _water(value) -> Water:
+    table = _table("water", value, WATER_KEYS)
+    required = ("amplitude", "wavelength", "direction")
+    waves = tuple(
+        _checked_by(key, wave, t["amplitude"], t["wavelength"], t["direction"], t.get("phase", 0.0))
+        for key, t in _array_of_tables("water.waves", table.get("waves", []), MAX_WAVES, "waves", WAVE_KEYS, required)
+    )
+    args = {name: table[name] for name in ("level", "density", "current", "drag", "layer") if name in table}
+    return _checked_by("water", water, **args, waves=waves)
 
 
 def _released_clear_of(kites: tuple[SceneKite, ...], planes: tuple[Plane, ...]) -> None:
