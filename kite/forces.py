@@ -204,12 +204,9 @@ def water(x, v, a, f, g, p, t):
     inv_afloat = p[P_INV_AFLOAT]
     dw0, dw1, dw2 = p[P_DRAG_WIND], p[P_DRAG_WIND + 1], p[P_DRAG_WIND + 2]
     n_waves = int(p[P_N_WAVES])
-    crest = p[P_CREST]
     for i in range(x.shape[1]):
         x0, x1, x2 = x[0, i], x[1, i], x[2, i]
-        if x2 >= crest:
-            continue  # dry whatever the waves do
-        depth = wet(x0, x1, x2, t, p, f)
+        depth = wet(x0, x1, x2, t, p, f)  # above the highest crest: a compare, and dry
         if depth <= 0:
             continue
         fw = min(one, depth * inv_layer)

@@ -115,7 +115,7 @@ class Water:
                                                              speed * dx, speed * dy, speed]  # fmt: skip
         return out
 
-    # -- the surface, in numpy: the viewer, the benchmarks and the tests read the same one --------
+    # -- the surface, in numpy: the viewer, the benchmarks and the tests read the kernels' one -----
 
     def height(self, x, y, time: float) -> np.ndarray:
         """eta(x, y, t), m, for arrays x, y (any shape, broadcast) at ``time`` (the wave clock, s)."""
@@ -125,23 +125,6 @@ class Water:
             k = w.k
             eta += w.amplitude * np.cos(k * (w.direction[0] * x + w.direction[1] * y) + w.phase - w.omega * time)
         return eta
-
-    def velocity(self, x, y, z, time: float) -> np.ndarray:
-        """(..., 3) the water's velocity at points (x, y, z) at ``time`` (below the surface; the
-        formula is evaluated above it too, with the decay of depth 0)."""
-        x, y, z = (np.asarray(c, float) for c in (x, y, z))
-        depth = np.maximum(self.height(x, y, time) - z, 0.0)
-        u = np.zeros((*np.broadcast(x, y, z).shape, 3))
-        u[...] = self.current
-        for w in self.waves:
-            k = w.k
-            theta = k * (w.direction[0] * x + w.direction[1] * y) + w.phase - w.omega * time
-            q = k * depth
-            speed = w.amplitude * w.omega / (1 + q * (1 + q * (0.5 + q / 6)))
-            u[..., 0] += speed * np.cos(theta) * w.direction[0]
-            u[..., 1] += speed * np.cos(theta) * w.direction[1]
-            u[..., 2] += speed * np.sin(theta)
-        return u
 
 
 def wave(amplitude: float, wavelength: float, direction, phase: float = 0.0) -> Wave:
