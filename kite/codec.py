@@ -1120,6 +1120,17 @@ class Status:
     kites_at_rest: int
     frames_skipped: int  # kite frames left out (unseen or at rest), in total
     kites_asleep: int = 0  # not stepped at the last frame (kite.flock, "Sleeping"); optional: 0 from older workers
+    # Contacts (kite/collide.py), optional: a worker from before them sends none.
+    # "" (kites pass through each other), "within" (the worker's kites touch), "async" or "sync" (and other
+    # workers' kites)
+    collisions: str = ""
+    contacts_per_s: float = 0.0  # contacts resolved a second (a pair held apart for a step counts once a step)
+    collision_cost_ms: float = 0.0  # per frame: the broad and narrow phases (kite/collide.py)
+    remote_kites: int = 0  # other workers' kites near its own at the last frame (sim.contacts)
+    remote_penetrating: float = 0.0  # of the frames with such kites near, the share with one of its kites inside theirs
+    lockstep_group: tuple[str, ...] = ()  # sync: the workers its last frame waited for
+    lockstep_wait_ms: float = 0.0  # sync: how long a frame waited for its group, on average
+    peers_left: int = 0  # workers it stopped hearing from (and stopped waiting for)
 
 
 _STATUS_FIELDS = tuple(f.name for f in dataclasses.fields(Status))
@@ -1209,12 +1220,17 @@ def _optional_count(data: dict, name: str) -> int:
     return _count(data, name) if name in data else 0
 
 
+def _optional_amount(data: dict, name: str) -> float:
+    """An amount a sender may leave out (a field newer than some workers): 0 when absent."""
+    return _amount(data, name) if name in data else 0.0
+
+
 def _wind_latency(data: dict, name: str) -> WindLatency:
     return _record(data, name, WindLatency, lambda m, f: _count(m, f) if f == "n" else _latency(m, f))
 
 
 # How each field of a status is read: every one checked for type, range and finiteness, and
-# required but for ``kites_asleep`` (a worker from before sleeping does not send it).
+# required but for ``kites_asleep`` and the contacts' fields (a worker from before them does not send them).
 _STATUS_READ = {
     "worker": _name,
     "site": lambda d, n: _text(d, n, optional=False),  # free text (``kites sim --site``)
@@ -1240,6 +1256,14 @@ _STATUS_READ = {
     "frame_rates": lambda d, n: _record(d, n, FrameRates, _positive_rate),
     "cameras": lambda d, n: _names(d, n, MAX_LISTED),
     "kites_asleep": _optional_count,
+    "collisions": lambda d, n: _one_of(("", "within", *CONTACT_MODES))(d, n) if n in d else "",
+    "remote_kites": _optional_count,
+    "remote_penetrating": lambda d, n: _number(d, n, 0.0, 1.0) if n in d else 0.0,
+    "lockstep_group": lambda d, n: _names(d, n, MAX_LISTED) if n in d else (),
+    "lockstep_wait_ms": _optional_amount,
+    "peers_left": _optional_count,
+    "contacts_per_s": _optional_amount,
+    "collision_cost_ms": _optional_amount,
 }  # fmt: skip
 
 
@@ -1605,3 +1629,110 @@ def replay_shift(attachment) -> float:
     except Rejected:
         return 0.0
     return float(shift) if type(shift) in (int, float) and math.isfinite(shift) and abs(shift) < 1e11 else 0.0
+
+
+# -- contacts between workers (kite/collide.py, sim/contacts.py) ---------------------------------
+# kites/contact/<worker>: every frame of a worker whose scene has [collisions] mode "async" or
+# "sync", a ContactHeader: its kites' boxes, and the workers it sends its kites' states to.
+# kites/contact/<worker>/<peer>: the states (positions and velocities, float32) of its kites whose
+# boxes come near the peer's, in groups of one shape, with what a contact needs of them.
+
+CONTACT_MODES = ("async", "sync")
+MAX_CONTACT_KITES = 4096  # kites a header or a states message may carry
+SPEED_LIMIT = 300.0  # m/s: the guard's blow-up speed (KiteSpec.blowup_speed's default)
+
+
+@dataclass(frozen=True, eq=False)
+class ContactHeader:
+    worker: str
+    mode: str  # one of CONTACT_MODES
+    n: int  # the sender's frame counter
+    time: float  # unix s at the sender, when its kites were where they are
+    kites: tuple[str, ...]
+    boxes: np.ndarray  # (K, 6) float32: each kite's box, min x y z then max x y z, m
+    near: tuple[str, ...]  # the workers it sends its kites' states to with this frame
+
+
+@dataclass(frozen=True, eq=False)
+class ContactGroup:
+    rows: int
+    cols: int
+    thickness: float  # m
+    inv_mass: float  # 1/kg of a free point (every point of a kite weighs the same)
+    pinned: tuple[int, ...]  # point indices held by their anchors (not moved by a contact)
+    kites: tuple[str, ...]
+    x: np.ndarray  # (K, 3, N) float32, m
+    v: np.ndarray  # (K, 3, N) float32, m/s
+
+
+@dataclass(frozen=True, eq=False)
+class ContactStates:
+    worker: str
+    n: int  # the frame the states are of, on the shared clock (sim.contacts.Neighbours.frame)
+    time: float
+    groups: tuple[ContactGroup, ...]
+
+
+def _array(data: dict, name: str, shape: tuple[int, ...], limit: float) -> np.ndarray:
+    raw = _field(data, name, bytes)
+    size = int(np.prod(shape))
+    if len(raw) != 4 * size:
+        raise Rejected("shape", f"{name} has {len(raw)} bytes, expected {4 * size} for {shape}")
+    a = np.frombuffer(raw, "<f4").reshape(shape)
+    if not np.all(np.isfinite(a)):
+        raise Rejected(f"non-finite:{name}", "a non-finite entry")
+    if a.size and float(np.abs(a).max()) > limit:
+        raise Rejected(f"range:{name}", f"an entry beyond +-{limit:g}")
+    return a
+
+
+def encode_contact_header(worker: str, mode: str, n: int, time: float, kites, boxes, near) -> bytes:
+    return _pack({"worker": worker, "mode": mode, "n": int(n), "time": float(time), "kites": list(kites),
+                  "boxes": np.ascontiguousarray(boxes, "<f4").tobytes(), "near": list(near)})  # fmt: skip
+
+
+def decode_contact_header(payload) -> ContactHeader:
+    d = _unpack(payload)
+    kites = _names(d, "kites", MAX_CONTACT_KITES)
+    boxes = _array(d, "boxes", (len(kites), 6), POSITION_LIMIT)
+    if np.any(boxes[:, :3] > boxes[:, 3:]):
+        raise Rejected("range:boxes", "a box whose min is above its max")
+    mode = _one_of(CONTACT_MODES)(d, "mode")
+    return ContactHeader(_name(d, "worker"), mode, _count(d, "n"), _number(d, "time", 0, 1e11), kites, boxes,
+                         _names(d, "near", MAX_CONTACT_KITES))  # fmt: skip
+
+
+def encode_contact_states(worker: str, n: int, time: float, groups) -> bytes:
+    return _pack({"worker": worker, "n": int(n), "time": float(time), "groups": [
+        {"rows": g.rows, "cols": g.cols, "thickness": float(g.thickness), "inv_mass": float(g.inv_mass),
+         "pinned": [int(i) for i in g.pinned], "kites": list(g.kites),
+         "x": np.ascontiguousarray(g.x, "<f4").tobytes(), "v": np.ascontiguousarray(g.v, "<f4").tobytes()}
+        for g in groups]})  # fmt: skip
+
+
+def _contact_group(g) -> ContactGroup:
+    if not isinstance(g, dict):
+        raise Rejected("field:groups", f"an entry of type {type(g).__name__}")
+    rows, cols = _count(g, "rows"), _count(g, "cols")
+    if not (2 <= rows and 3 <= cols and rows * cols <= MAX_POINTS):
+        raise Rejected("range:rows", f"a {rows} x {cols} grid")
+    kites = _names(g, "kites", MAX_CONTACT_KITES)
+    n = rows * cols
+    if len(kites) * n > 64 * MAX_POINTS:
+        raise Rejected("too-large", f"{len(kites)} kites of {n} points")
+    pinned = _field(g, "pinned", list)
+    if len(pinned) > n or any(type(i) is not int or not 0 <= i < n for i in pinned) or len(set(pinned)) != len(pinned):
+        raise Rejected("range:pinned", "must be distinct point indices of the grid")
+    shape = (len(kites), 3, n)
+    x, v = _array(g, "x", shape, POSITION_LIMIT), _array(g, "v", shape, SPEED_LIMIT)
+    return ContactGroup(rows, cols, _number(g, "thickness", 1e-6, 1.0), _number(g, "inv_mass", 1e-6, 1e9),
+                        tuple(pinned), kites, x, v)  # fmt: skip
+
+
+def decode_contact_states(payload) -> ContactStates:
+    d = _unpack(payload)
+    groups = _field(d, "groups", list)
+    if len(groups) > 64:
+        raise Rejected("shape", f"groups has {len(groups)} entries, at most 64")
+    return ContactStates(_name(d, "worker"), _count(d, "n"), _number(d, "time", 0, 1e11),
+                         tuple(_contact_group(g) for g in groups))  # fmt: skip

@@ -300,11 +300,21 @@ class Flock:
         )  # fmt: skip
         return ok
 
-    def step(self, n_steps: int = 1) -> int:
+    def step(self, n_steps: int = 1, share: float = 1.0) -> int:
         """Advance every awake kite by ``n_steps`` steps of dt (the sleeping ones keep their state,
-        the flock's time goes on); returns how many kites the guard caught."""
+        the flock's time goes on); returns how many kites the guard caught. ``share``: the part of
+        the way to their anchors the pinned points travel in this call (a frame stepped in parts,
+        sim.fleet: 1 / the parts left), all of it by default."""
         if n_steps < 1 or self.n_kites == 0:
             return 0
+        if share < 1.0:
+            anchors = self.anchors
+            pinned = self._x[:, :, self.topology.pinned].transpose(0, 2, 1)
+            self.anchors = (pinned + share * (anchors - pinned)).astype(self.dtype)
+            try:
+                return self.step(n_steps)
+            finally:
+                self.anchors = anchors
         which = self._awake()
         if not len(which):
             self.time += n_steps * self.dt
@@ -463,4 +473,8 @@ def compile_kernels(dtype=np.float32) -> list[str]:
             continue  # no fast tier here: native.status() says why
         flock.step(2)
         ran.append(what)
+    from kite import collide  # here: a flock steps without contacts, the kernels need not load for it
+
+    collide.compile_kernels(Flock, dtype)
+    ran.append("contacts")
     return ran

@@ -17,6 +17,8 @@ wildcards (``*`` one chunk, ``**`` any number) and storages that answer ``get``.
 | ``kites/display/<client>/camera``     | stream, <= 10 Hz       | Camera                |
 | ``kites/display/<viewer>/status``     | stream, 2 Hz           | DisplayStatus         |
 | ``kites/display/<cave>/head``         | stream, tracker rate   | HeadPose              |
+| ``kites/contact/<worker>``            | stream, every frame    | ContactHeader         |
+| ``kites/contact/<worker>/<peer>``     | stream, every frame    | ContactStates         |
 | ``kites/alive/sim/<worker>``          | liveliness token       | (none)                |
 | ``kites/alive/display/<client>``      | liveliness token       | (none)                |
 
@@ -48,11 +50,12 @@ DISPLAY_ALL = f"{ROOT}/display/**"
 ALIVE_ALL = f"{ROOT}/alive/**"
 ALIVE_SIMS = f"{ROOT}/alive/sim/*"
 ALIVE_DISPLAYS = f"{ROOT}/alive/display/*"
+CONTACTS_ALL = f"{ROOT}/contact/*"  # every worker's contact header (not the states: one chunk more)
 
 
 # The fixed chunks of the keys above and below; every other chunk of a Kites key is a name.
 WORDS = frozenset({ROOT, "wind", "scene", "sim", "frame", "stream", "status", "anchor", "imagery", "control", "display",
-                   "camera", "alive", "head"})  # fmt: skip
+                   "camera", "alive", "head", "contact"})  # fmt: skip
 
 
 def shape(key: str) -> str:
@@ -138,6 +141,31 @@ def display_status(viewer: str) -> str:
 def head(cave: str) -> str:
     """The tracked head of CAVE ``cave``: its pose drives every wall of that CAVE."""
     return f"{ROOT}/display/{check_name(cave, 'cave')}/head"
+
+
+def contact(worker: str) -> str:
+    """A worker's contact header (kite.codec.ContactHeader), every frame in [collisions] async or sync."""
+    return f"{ROOT}/contact/{check_name(worker, 'worker')}"
+
+
+def contact_states(worker: str, peer: str) -> str:
+    """What ``worker`` sends ``peer``: the states of its kites near the peer's (kite.codec.ContactStates)."""
+    return f"{contact(worker)}/{check_name(peer, 'worker')}"
+
+
+def contact_states_to(peer: str) -> str:
+    """Every worker's states for ``peer``."""
+    return f"{ROOT}/contact/*/{check_name(peer, 'worker')}"
+
+
+def parse_contact(key: str) -> str:
+    return _chunks(key, (ROOT, "contact", ""))[0]
+
+
+def parse_contact_states(key: str) -> tuple[str, str]:
+    """(sender, peer) of a states key."""
+    worker, peer = _chunks(key, (ROOT, "contact", "", ""))
+    return worker, peer
 
 
 def alive_sim(worker: str) -> str:

@@ -124,13 +124,15 @@ PARAMS: tuple[Param, ...] = (
     Param(
         "inv_layer",
         "1/m",
-        lambda s, c: _water(s, c, lambda s, w: 1.0 / (w.layer or s.thickness)),
+        lambda s, c: _water(s, c, lambda s, w: 1.0 / (w.layer or s.material_thickness)),
         "1 / the wetting layer (the tail's thickness unless the water sets one)",
     ),
     Param(
         "inv_afloat",
         "1/m",
-        lambda s, c: _water(s, c, lambda s, w: max(1.0, w.density / s.material_density) / (w.layer or s.thickness)),
+        lambda s, c: _water(
+            s, c, lambda s, w: max(1.0, w.density / s.material_density) / (w.layer or s.material_thickness)
+        ),
         "1 / the depth a floating point sinks to (the layer for a material that sinks): where the air lets go",
     ),
     Param("current", "m/s", lambda s, c: _water(s, c, lambda s, w: w.current, 3), "the current", 3),

@@ -12,6 +12,7 @@ A scene file has four tables; only ``[[kites]]`` is required::
     [wind]                    # default: no wind
     velocity = [3.0, 0.0, 0.0]   # m/s, 3 finite numbers, each |v| <= 100
     # or: direction = [1, 0, 0] (any length but zero; it is normalised) and speed = 3.0 (0..100 m/s)
+    turn_period = 40.0           # s a turn about z, 1 .. 3600 either way (negative: clockwise); default: none
 
     [kite]                    # spec overrides for every kite
     preset = "default"        # a name from kite.spec.PRESETS; default "default"
@@ -27,12 +28,16 @@ A scene file has four tables; only ``[[kites]]`` is required::
     density = 1000.0          # kg/m^3, 1 .. 20000; default 1000 (the sea: 1025)
     current = [0.2, 0.0]      # m/s, [x, y] or [x, y, z], each |c| <= 10; default none
     drag = 200.0              # 1/s, a wet point's drag rate relative to the water, 0 .. 1000; default 200
-    layer = 0.0001            # m, the depth a point goes from dry to wet over, 1e-6 .. 1; default: the tail's thickness
+    layer = 0.0001            # m, the depth a point goes from dry to wet over, 1e-6 .. 1; default: material_thickness
     [[water.waves]]           # at most 4 Gerstner waves
     amplitude = 0.05          # required, m, > 0, with 2 pi amplitude / wavelength <= 0.5
     wavelength = 3.0          # required, m, 0.1 .. 1000
     direction = [1.0, 0.0]    # required, the way the crests travel, [x, y], not both zero
     phase = 0.0               # rad at t = 0; default 0
+
+    [collisions]              # default: none, kites pass through each other (kite/collide.py)
+    mode = "off"              # between workers: "off", "async" or "sync"; default "off"
+    within = true             # kites of one worker touch each other and themselves; default true
 
     [[kites]]                 # one table per kite: at least 1, at most 10000
     name = "chicago-1"        # required, unique, [A-Za-z0-9_-]{1,64} (it becomes part of a network key)
@@ -75,6 +80,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
+from kite.collide import COLLISION_MODES, Collisions
 from kite.flock import Flock, heading_rotation
 from kite.integrators import INTEGRATORS
 from kite.keys import NAME_PATTERN
@@ -89,12 +95,14 @@ MAX_KITES = 10_000
 DTYPES = ("float32", "float64")
 WHOLE_FILE = "-"  # the key of an error about the file as a whole, which its message leaves out
 
-TOP_KEYS = ("scene", "wind", "kite", "planes", "water", "kites")
+TOP_KEYS = ("scene", "wind", "kite", "planes", "water", "collisions", "kites")
+COLLISION_KEYS = ("mode", "within")
+TURN_MIN, TURN_MAX = 1.0, 3600.0  # s a turn of the wind, either way
 WATER_KEYS = ("level", "density", "current", "drag", "layer", "waves")
 WAVE_KEYS = ("amplitude", "wavelength", "direction", "phase")
 PLANE_KEYS = ("point", "normal", "friction")
 SCENE_KEYS = ("name", "integrator", "dt", "dtype", "fps")
-WIND_KEYS = ("velocity", "direction", "speed")
+WIND_KEYS = ("velocity", "direction", "speed", "turn_period")
 OVERRIDE_KEYS = ("preset", *SPEC_FIELDS)
 KITE_KEYS = ("name", "site", "head", "heading_deg", *OVERRIDE_KEYS)
 
@@ -136,6 +144,8 @@ class Scene:
     source: str  # the file it came from, or "<string>"
     planes: tuple[Plane, ...] = ()  # what the kites rest on (kite/planes.py)
     water: Water | None = None  # what they float in (kite/water.py)
+    collisions: Collisions | None = None  # whether and how kites touch (kite/collide.py); None: they do not
+    wind_turn_s: float | None = None  # s a turn of the wind about z (negative: clockwise); None: it does not turn
 
 
 class _Invalid(Exception):
@@ -215,7 +225,31 @@ def _scene(data: dict, source: str) -> Scene:
     kites = _kites(data.get("kites"), base_preset, base_fields)
     _released_clear_of(kites, planes)
     sea = _water(data["water"]) if "water" in data else None
-    return Scene(name, integrator, dt, dtype, wind, fps, kites, source, planes, sea)
+    touch = _collisions(data["collisions"]) if "collisions" in data else None
+    return Scene(
+        name, integrator, dt, dtype, wind, fps, kites, source, planes, sea, touch, _wind_turn(data.get("wind", {}))
+    )
+
+
+def _collisions(value) -> Collisions:
+    table = _table("collisions", value, COLLISION_KEYS)
+    mode = table.get("mode", "off")
+    if mode not in COLLISION_MODES:
+        raise _Invalid("collisions.mode", f"must be one of {', '.join(COLLISION_MODES)}, {_got(mode)}")
+    within = table.get("within", True)
+    if not isinstance(within, bool):
+        raise _Invalid("collisions.within", f"must be true or false, {_got(within)}")
+    return Collisions(mode, within)
+
+
+def _wind_turn(table: dict) -> float | None:
+    if "turn_period" not in table:
+        return None
+    allowed = f"must be a number of seconds a turn, {TURN_MIN:g} <= |turn_period| <= {TURN_MAX:g} (negative: clockwise)"
+    period = _number("wind.turn_period", table["turn_period"], -TURN_MAX, TURN_MAX, allowed)
+    if abs(period) < TURN_MIN:
+        raise _Invalid("wind.turn_period", f"{allowed}, {_got(table['turn_period'])}")
+    return period
 
 
 def _default_name(source: str) -> str:

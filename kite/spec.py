@@ -116,6 +116,7 @@ class KiteSpec:
     skin_friction: float | None = None  # mu_t, N s/m^3 along the surface; None: the flat-plate estimate
     gravity: float = 9.81  # m/s^2, acting along -z
     material_density: float = 500.0  # kg/m^3, the tail's material in water: crepe ~500 floats, Teflon 2200 sinks
+    thickness: float = 0.01  # m: how close another sheet (or its own, away from a point) comes (kite/collide.py)
     pinned: str | tuple[tuple[int, int], ...] = "head_corners"
     imagery: str = "matisse-bands"
     blowup_stretch: float = 10.0  # a spring longer than this many rest lengths is a blow-up
@@ -134,6 +135,9 @@ class KiteSpec:
             raise SpecError("rows", f"rows * cols must be <= 100000, got {self.rows * self.cols}")
         for name in ("width_m", "length_m", "areal_density", "k_structural", "k_shear", "k_bend", "material_density"):
             _positive(name, getattr(self, name))
+        _positive("thickness", self.thickness)
+        if self.thickness > 1.0:
+            raise SpecError("thickness", f"must be at most 1 m, got {self.thickness!r}")
         for name in ("spring_damping", "wind_coefficient", "gravity"):
             _non_negative(name, getattr(self, name))
         if self.point_mass is not None:
@@ -211,8 +215,9 @@ class KiteSpec:
         return flat_plate_skin_friction(self.length_m) if self.skin_friction is None else float(self.skin_friction)
 
     @property
-    def thickness(self) -> float:
-        """m: the tail's mass per area over its material's density (90 um of crepe by default)."""
+    def material_thickness(self) -> float:
+        """m: the tail's mass per area over its material's density (90 um of crepe by default); not
+        ``thickness``, the distance contacts keep (a sheet flutters: 1 cm by default)."""
         return self.mass_per_point * self.n_points / (self.width_m * self.length_m) / self.material_density
 
     @property

@@ -18,7 +18,7 @@ e^-q for q <= 1, positive, and cheap in the fast tier (an exponential per point 
 
 What the water does to a free point of mass m at depth s = eta - z (kite/forces.py's ``water``,
 kite/native/forces.h's twin): nothing above the surface; below it, by its wet fraction
-f = min(1, s / layer), where ``layer`` is by default the tail's thickness (its areal density over
+f = min(1, s / layer), where ``layer`` is by default the tail's material thickness (its areal density over
 its material density: 90 um for 45 g/m^2 of crepe), so that the buoyancy is what a sheet of that
 thickness displaces, and its stiffness the hydrostatic rho_water g A per point (219 N/m for the
 default tail's 0.022 m^2: far below a spring's, so the stable step is unchanged),
@@ -95,7 +95,7 @@ class Water:
     density: float = DEFAULT_DENSITY  # kg/m^3
     current: tuple[float, float, float] = (0.0, 0.0, 0.0)  # m/s
     drag: float = DEFAULT_DRAG  # 1/s: a wet point's drag rate relative to the water
-    layer: float | None = None  # m: the depth over which a point goes from dry to wet; None: the tail's thickness
+    layer: float | None = None  # m: the depth a point goes from dry to wet over; None: KiteSpec.material_thickness
     waves: tuple[Wave, ...] = ()
 
     @property

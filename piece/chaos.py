@@ -34,6 +34,12 @@ The faults, what is done, and when the piece counts as recovered:
   ``tab-focused`` (not run by default), is the same with the page focused: viser's page
   retries then, and the harness sees it come back.
 
+- ``sync-worker-killed``: a second `kites up` of ``scenes/crossing.toml`` without a viewer, whose
+  two workers step in lockstep while their kites are near (``[collisions] mode = "sync"``);
+  once both report the other in their group, SIGKILL one. The other flies on: its frames stall
+  at most 1 s (sim.contacts' GONE_S, then it leaves the group), and its status soon says it waits
+  for nobody and has forgotten the peer.
+
 ``--quick`` runs each fault once (under two minutes of faults, for CI); without it, each is run
 ``--trials`` times (default 3) and the worst recovery is reported.
 JSON: ``{"faults": [{"fault", "recovered", "recovery_s", ...details}], "kites", "workers", "trials"}``.
@@ -57,7 +63,10 @@ import numpy as np
 from kite import codec
 from piece.live import Observer, Piece, ViewerWatch, cmdline, conclude, descendants, rss_bytes, send_signal
 
-FAULTS = ("worker-sigkill", "router-restart", "link-cut", "browser-frozen", "tab-unfocused")
+FAULTS = ("worker-sigkill", "router-restart", "link-cut", "browser-frozen", "tab-unfocused", "sync-worker-killed")
+PIECE_FAULTS = FAULTS[:5]  # run on the one piece; sync-worker-killed starts its own
+SYNC_SCENE = "scenes/crossing.toml"
+SYNC_STALL_FLOOR = 1.0  # s: the longest the survivor's frames may stall once its group's other worker is killed
 POLL = 0.02  # s
 CUT_S = 10.0  # s the link stays cut
 HEALTHY_TIMEOUT = 60.0  # s for the piece to be whole again before a fault
@@ -445,6 +454,48 @@ def _tab_after_restart(live: Live, unfocused: bool) -> dict:
     }
 
 
+def sync_worker_killed(folder: Path, log) -> dict:
+    """The ``sync-worker-killed`` fault, on a piece of its own (the module docstring)."""
+    from fabric import ROOT
+
+    with Piece(folder, "--scene", str(ROOT / SYNC_SCENE), "--no-viewer") as piece:
+        with Observer(piece.endpoint) as seen:
+            names = sorted(n for n in piece.children() if n not in ("router", "viewer"))
+            grouped = until(lambda: all((st := seen.status_of(n)) is not None and st.lockstep_group for n in names),
+                            60.0)  # fmt: skip
+            if len(names) != 2 or grouped is None:
+                groups = {n: getattr(seen.status_of(n), "lockstep_group", None) for n in names}
+                return {"fault": "sync-worker-killed", "recovered": False, "recovery_s": None,
+                        "error": f"no sync group of two workers within 60 s: {groups}"}  # fmt: skip
+            victim, survivor = names
+            theirs = seen.kites_of(survivor)
+            log(f"kites chaos: {victim} and {survivor} step in lockstep; killing {victim}")
+            t0 = time.monotonic()
+            os.kill(piece.children()[victim], signal.SIGKILL)
+            last, stall, frames, left = t0, 0.0, 0, None
+            while time.monotonic() < t0 + 4.0:
+                t = seen.first_frame_after(theirs[0], last)
+                if t is not None:
+                    stall = max(stall, t - last)
+                    last = t
+                    frames += 1
+                st = seen.status_of(survivor, t0)
+                if left is None and st is not None and st.peers_left >= 1 and victim not in st.lockstep_group:
+                    left = time.monotonic()  # it forgot the killed worker (`kites up` restarts it soon after)
+                time.sleep(POLL)
+            stall = max(stall, time.monotonic() - last)
+            return {
+                "fault": "sync-worker-killed",
+                "recovered": stall <= SYNC_STALL_FLOOR + 0.1 and frames > 0 and left is not None,
+                "recovery_s": round(stall, 3),
+                "killed": victim,
+                "survivor": survivor,
+                "longest_stall_s": round(stall, 3),
+                "survivor_left_group_s": _since(left, t0),
+                "floor_s": SYNC_STALL_FLOOR,
+            }
+
+
 RUNS = {"worker-sigkill": worker_sigkill, "router-restart": router_restart, "link-cut": link_cut,
         "browser-frozen": browser_frozen, "tab-unfocused": tab_unfocused, "tab-focused": tab_focused}  # fmt: skip
 
@@ -471,19 +522,33 @@ def _trial(live: Live, fault: str, trial: int) -> dict:
 def chaos(faults: list[str], kites: int, workers: int, trials: int, quick: bool, log=print) -> dict:
     results = []
     with tempfile.TemporaryDirectory(prefix="kites-chaos-") as folder:
-        with Piece(Path(folder), "--kites", str(kites), "--workers", str(workers)) as piece:
-            with Observer(piece.endpoint) as seen, ViewerWatch(piece.url) as client:
-                names = sorted(n for n in piece.children() if n not in ("router", "viewer"))
-                live = Live(piece, seen, client, kites, names, quick, log)
-                live.whole()
-                log(f"kites chaos: the piece is whole: {kites} kites over {names}, viewer at {piece.url}")
-                for fault in faults:
-                    runs = [_trial(live, fault, trial) for trial in range(1 if quick else trials)]
-                    results.append(worst(runs) if len(runs) > 1 else runs[0])
-                try:
+        on_piece = [f for f in faults if f != "sync-worker-killed"]
+        if on_piece:
+            with Piece(Path(folder), "--kites", str(kites), "--workers", str(workers)) as piece:
+                with Observer(piece.endpoint) as seen, ViewerWatch(piece.url) as client:
+                    names = sorted(n for n in piece.children() if n not in ("router", "viewer"))
+                    live = Live(piece, seen, client, kites, names, quick, log)
                     live.whole()
-                except RuntimeError as error:
-                    log(f"kites chaos: after the faults: {error}")
+                    log(f"kites chaos: the piece is whole: {kites} kites over {names}, viewer at {piece.url}")
+                    for fault in on_piece:
+                        runs = [_trial(live, fault, trial) for trial in range(1 if quick else trials)]
+                        results.append(worst(runs) if len(runs) > 1 else runs[0])
+                    try:
+                        live.whole()
+                    except RuntimeError as error:
+                        log(f"kites chaos: after the faults: {error}")
+        if "sync-worker-killed" in faults:
+            runs = []
+            for trial in range(1 if quick else trials):
+                try:
+                    result = sync_worker_killed(Path(folder) / f"sync-{trial}", log)
+                except Exception as error:  # noqa: BLE001 (a fault that cannot be run is reported, not fatal)
+                    result = {"fault": "sync-worker-killed", "recovered": False, "recovery_s": None,
+                              "error": f"{type(error).__name__}: {error}"}  # fmt: skip
+                log(f"  sync-worker-killed (trial {trial + 1}): recovered {result['recovered']}, "
+                    f"recovery {result['recovery_s']} s")  # fmt: skip
+                runs.append(result)
+            results.append(worst(runs) if len(runs) > 1 else runs[0])
     return {"faults": results, "kites": kites, "workers": workers, "trials": 1 if quick else trials}
 
 
@@ -499,7 +564,8 @@ def print_report(report: dict) -> None:
         detail = r.get("error") or ", ".join(
             f"{k} {v}" for k, v in r.items()
             if k in ("vanished_from_viewer_s", "router_ready_after_kill_s", "viewer_draws_again_s", "wind_kept",
-                     "viewer_rss_growth_fraction", "page_had_focus", "viewer_ready_after_kill_s")
+                     "viewer_rss_growth_fraction", "page_had_focus", "viewer_ready_after_kill_s",
+                     "longest_stall_s", "survivor_left_group_s")
         )  # fmt: skip
         seconds = "-" if r["recovery_s"] is None else f"{r['recovery_s']:.2f}"
         table.add_row(r["fault"], "yes" if r["recovered"] else "NO", seconds, detail)

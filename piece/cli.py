@@ -32,6 +32,8 @@ COMMANDS = [
      "kites bench air --quick --json out/air.json --plot out/air.png"),
     ("bench water", "bench.water", "scenes/sea-tails.toml by the water's floors, and what the water costs",
      "kites bench water --quick --json out/water.json --plot out/water.png"),
+    ("bench collisions", "bench.collisions", "a crowd in a turning wind, with and without contacts, on 1 and 2 workers",
+     "kites bench collisions --quick --json out/collisions.json --plot out/collisions.png"),
     ("router", "router.main", "the Zenoh router the others meet at, with the storage that keeps the wind and the scene",
      "kites router --listen tcp/127.0.0.1:7447 --state ~/.local/state/kites/router.msgpack"),
     ("sim", "sim.main", "a worker: fly a scene's kites in real time and stream their frames over a router",

@@ -14,6 +14,7 @@ of the clock, whatever its dt.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
@@ -21,6 +22,7 @@ import numpy as np
 
 from kite import codec
 from kite.codec import Rejected
+from kite.collide import MAX_PASSES, SELECT_EVERY, Bodies, Contacts
 from kite.flock import Flock
 from kite.scene import Scene, SceneKite, scene_flocks
 from kite.spec import KiteSpec
@@ -65,6 +67,11 @@ class Fleet:
         self.anchors = 0  # head moves applied
         self.added = 0
         self.removed = 0
+        # Contacts within the worker (kite/collide.py): the scene's [collisions] within.
+        self.collides = scene.collisions is not None and scene.collisions.within
+        self.contacts = 0  # resolved, summed over narrow phases
+        self.collision_s = 0.0  # s spent in the broad and narrow phases, summed
+        self.last_contacts: Contacts | None = None  # the last frame's, for the benchmarks
         by_name = {k.name: k for k in scene.kites}
         for flock, names in scene_flocks(scene):
             flock.wave_epoch = self.wave_epoch
@@ -78,21 +85,71 @@ class Fleet:
 
     # -- physics -----------------------------------------------------------------------------
 
-    def step(self) -> tuple[int, int]:
-        """Bring every flock to the sim clock; returns (flock steps, kite steps)."""
+    def step(self, remote: tuple = ()) -> tuple[int, int]:
+        """Bring every flock to the sim clock; returns (flock steps, kite steps). ``remote``: other
+        workers' kites as kite.collide.Bodies (owners from 1, sim.contacts), moved on by their
+        velocities through the frame, for this worker's kites to touch.
+
+        With contacts (``collides``, kite/collide.py), the frame's broad phase comes first; then
+        every ``SELECT_EVERY`` steps (of the flock with the shortest dt) the candidates in reach are
+        picked, and while there are some, the narrow phase follows every step; while there are
+        none, those steps go in one call. A grabbed head travels its share of the way in each part."""
+        self._turn_wind()
+        if not self.collides and not remote:
+            return self._step_to(self.sim_time, 1.0)
+        live = [b.flock for b in self.batches if b.flock.n_kites]
+        start = min((f.time for f in live), default=self.sim_time)
+        frame_s = max(self.sim_time - start, 0.0)
+        contacts = Contacts([Bodies.of_flock(f) for f in live] + list(remote), frame_s, within=self.collides)
+        passes = max(1, min(MAX_PASSES, round(frame_s / min((f.dt for f in live), default=frame_s or 1.0))))
+        interval = frame_s / passes
+        steps = kite_steps = 0
+        j = 0
+        while j < passes:
+            active = contacts.select(interval) if contacts.pairs else 0
+            chunk = min(passes - j, 1 if active else SELECT_EVERY)
+            for _ in range(SELECT_EVERY if active else 1):
+                if j >= passes:
+                    break
+                a, b = self._step_to(start + frame_s * (j + chunk) / passes, chunk / (passes - j))
+                steps, kite_steps = steps + a, kite_steps + b
+                if remote:
+                    contacts.carry(interval * chunk)
+                j += chunk
+                if active:
+                    contacts.resolve(interval)
+        self.contacts += contacts.contacts
+        self.collision_s += contacts.seconds
+        self.last_contacts = contacts
+        return steps, kite_steps
+
+    def _step_to(self, t: float, share: float) -> tuple[int, int]:
         steps = kite_steps = 0
         for batch in self.batches:
             flock = batch.flock
-            n = round((self.sim_time - flock.time) / flock.dt)
+            n = round((t - flock.time) / flock.dt)
             if n < 1 or flock.n_kites == 0:
                 continue
             frozen = int(flock.counts.unrecovered.sum())
             awake = flock.n_kites - flock.n_asleep  # a kite woken since the last frame steps in this call
-            self.guard_events += flock.step(n)
+            self.guard_events += flock.step(n, share)
             self.unrecovered += int(flock.counts.unrecovered.sum()) - frozen
             steps += n
             kite_steps += n * awake
         return steps, kite_steps
+
+    def _turn_wind(self) -> None:
+        """A turning wind (the scene's ``wind.turn_period``): the wind as set, turned about z by the
+        wall clock's share of a turn (the waves' clock: workers on different hosts turn together)."""
+        period = self.scene.wind_turn_s
+        if period is None:
+            return
+        angle = 2.0 * math.pi * ((self.wave_epoch + self.sim_time) / period % 1.0)
+        c, s = math.cos(angle), math.sin(angle)
+        x, y, z = self.wind
+        turned = (c * x - s * y, s * x + c * y, z)
+        for batch in self.batches:
+            batch.flock.set_wind(turned)
 
     @property
     def asleep(self) -> int:

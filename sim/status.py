@@ -39,6 +39,8 @@ class Window:
     busy_s: float = 0.0  # wall time working (not waiting for the next frame)
     dropped0: float = 0.0
     lag_max: float = 0.0
+    collision0: float = 0.0  # the fleet's collision_s at the window's start
+    contacts0: int = 0  # and its contacts
 
     def frame(
         self, period: float, steps: int, kite_steps: int, lag: float, t0: float, t1: float, t2: float, t3: float
@@ -54,7 +56,7 @@ class Window:
         self.lag_max = max(self.lag_max, lag)
 
 
-@dataclass(frozen=True, kw_only=True)
+@dataclass(kw_only=True)
 class Report:
     """Builds a worker's status from the pieces that know each field."""
 
@@ -66,6 +68,17 @@ class Report:
     winds: WindFeed
     router: Router
     rejections: Rejections
+    neighbours: object = None  # sim.contacts.Neighbours, when the scene's kites touch other workers'
+
+    def _between(self) -> dict:
+        """The status' fields of the contacts between workers (sim.contacts)."""
+        n = self.neighbours
+        if n is None:
+            return {}
+        t = n.tally
+        wait_ms = 1e3 * t.wait_s / t.waited_frames if t.waited_frames else 0.0
+        return {"remote_kites": t.remote_kites, "remote_penetrating": t.penetrating / t.frames if t.frames else 0.0,
+                "lockstep_group": t.group, "lockstep_wait_ms": wait_ms, "peers_left": t.left}  # fmt: skip
 
     def status(self, w: Window, clock: FrameClock, now: float) -> codec.Status:
         """The status at ``now`` (perf_counter s) over window ``w``."""
@@ -116,4 +129,8 @@ class Report:
             kites_at_rest=frames.at_rest,
             frames_skipped=frames.skipped,
             kites_asleep=fleet.asleep,
+            collisions=self.neighbours.mode if self.neighbours is not None else "within" if fleet.collides else "",
+            **self._between(),
+            contacts_per_s=(fleet.contacts - w.contacts0) / wall,
+            collision_cost_ms=1e3 * (fleet.collision_s - w.collision0) / n_frames,
         )

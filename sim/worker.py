@@ -70,6 +70,7 @@ from kite.codec import Rejected, Rejections
 from kite.flock import Flock
 from kite.scene import Scene, SceneKite
 from sim.clock import FrameClock
+from sim.contacts import Neighbours
 from sim.control import Control
 from sim.entries import SceneEntries
 from sim.fleet import Fleet
@@ -154,6 +155,11 @@ class Worker:
             router=self.router,
             rejections=self.rejections,
         )
+        touch = scene.collisions
+        # Contacts with other workers' kites (sim.contacts), when the scene says async or sync.
+        self.neighbours = (Neighbours(self.name, touch.mode, self.fleet, self.fps, self.rejections)
+                           if touch is not None and touch.mode != "off" else None)  # fmt: skip
+        self.report.neighbours = self.neighbours
         self._session: zenoh.Session | None = None
 
     # -- running ---------------------------------------------------------------------------
@@ -193,6 +199,8 @@ class Worker:
             link = Link(session, self.name)
             try:
                 self.frames.open(session)
+                if self.neighbours is not None:
+                    self.neighbours.open(session)
                 for name in self.fleet.kites:
                     self.frames.declare(session, name)
                 self.router.start(session)
@@ -214,6 +222,8 @@ class Worker:
                 if self.router.connected:
                     self.entries.delete_all()  # see sim.entries
                 link.undeclare()
+                if self.neighbours is not None:
+                    self.neighbours.close()
                 self.frames.undeclare()
                 log.info("%s: stopped after %d frames", self.name, self.frames.sent)
 
@@ -232,9 +242,12 @@ class Worker:
             self.winds.take()
             self._take_commands(link)
             self.control.finish_builds()
+            remote = self.neighbours.before_frame(stop) if self.neighbours is not None else ()
             t1 = time.perf_counter()
             self.fleet.sim_time += self.period
-            steps, kite_steps = self.fleet.step()
+            steps, kite_steps = self.fleet.step(remote)
+            if self.neighbours is not None:
+                self.neighbours.after_frame()
             t2 = time.perf_counter()
             self.frames.publish(self.fleet)
             t3 = time.perf_counter()
@@ -242,7 +255,9 @@ class Worker:
             if t3 - window.wall0 >= STATUS_PERIOD:
                 self.entries.flush()
                 link.status.put(codec.encode_status(self.report.status(window, clock, t3)))
-                window = Window(t3, dropped0=clock.dropped)
+                window = Window(
+                    t3, dropped0=clock.dropped, collision0=self.fleet.collision_s, contacts0=self.fleet.contacts
+                )
 
     def _wait(self, clock: FrameClock, stop: threading.Event) -> bool:
         """Wait until the next frame is due, applying winds as they arrive; True once ``stop`` is set."""

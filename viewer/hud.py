@@ -173,6 +173,14 @@ class Hud:
         parts = [head]
         if status is not None:
             asleep = f" · {status.kites_asleep} asleep" if status.kites_asleep else ""
+            if status.collisions:
+                asleep += f" · touching: {_num(status.contacts_per_s, ',.0f')} contacts/s"
+            if status.collisions in ("async", "sync"):
+                asleep += (f" · {status.collisions}: {status.remote_kites} kites of other workers near, "
+                           f"{_num(status.remote_penetrating, '.0f', 100)} % of frames inside them")  # fmt: skip
+            if status.lockstep_group:
+                asleep += (f" · in lockstep with {', '.join(status.lockstep_group)}, waiting "
+                           f"{_num(status.lockstep_wait_ms, '.1f')} ms a frame")  # fmt: skip
             parts.append(f"reports {_num(status.steps_per_s, ',.0f')} steps/s, "
                          f"{_num(status.realtime_factor, '.2f')}x real time{asleep}")  # fmt: skip
         parts.append(f"receiving {_num(total.fps, '.0f')} fps · latency {_num(total.latency_ms, '.1f')} ms · loss "

@@ -930,6 +930,8 @@ def test_the_documented_key_space_is_the_code_s():
         "kites/display/<client>/camera",
         "kites/display/<viewer>/status",
         "kites/display/<cave>/head",
+        "kites/contact/<worker>",
+        "kites/contact/<worker>/<peer>",
         "kites/alive/sim/<worker>",
         "kites/alive/display/<client>",
     ]
@@ -945,6 +947,7 @@ def test_the_documented_key_space_is_the_code_s():
         keys.HEADS_ALL,
         keys.ALIVE_SIMS,
         keys.ALIVE_DISPLAYS,
+        keys.CONTACTS_ALL,
         *keys.STORED,
     ):
         assert f"`{expr}`" in text, expr
@@ -1046,3 +1049,30 @@ def test_every_field_a_frame_carries_is_documented(flown):
         ]
         for payload in sent:
             assert set(fields(payload)) <= documented, set(fields(payload)) - documented
+
+
+def test_contact_messages_round_trip_and_a_broken_one_is_rejected_by_name():
+    boxes = np.array([[0, 0, 0, 1, 1, 1], [2, 2, 2, 3, 3, 3]], np.float32)
+    header = codec.decode_contact_header(codec.encode_contact_header("w1", "sync", 7, 1.7e9, ["a", "b"], boxes, ["w2"]))
+    assert (header.worker, header.mode, header.n, header.kites, header.near) == ("w1", "sync", 7, ("a", "b"), ("w2",))
+    np.testing.assert_array_equal(header.boxes, boxes)
+    x = np.arange(2 * 3 * 6, dtype=np.float32).reshape(2, 3, 6) * 0.01
+    group = codec.ContactGroup(2, 3, 0.01, 1000.0, (0, 3), ("a", "b"), x, -x)
+    states = codec.decode_contact_states(codec.encode_contact_states("w1", 7, 1.7e9, [group]))
+    g = states.groups[0]
+    assert (g.rows, g.cols, g.pinned, g.kites) == (2, 3, (0, 3), ("a", "b"))
+    np.testing.assert_array_equal(g.x, x)
+    np.testing.assert_array_equal(g.v, -x)
+    bad_x = x.copy()
+    bad_x[0, 0, 0] = np.nan
+    for payload, reason in [
+        (codec.encode_contact_states("w1", 7, 1.7e9, [dataclasses.replace(group, x=bad_x)]), "non-finite:x"),
+        (codec.encode_contact_states("w1", 7, 1.7e9, [dataclasses.replace(group, pinned=(0, 9))]), "range:pinned"),
+        (codec.encode_contact_states("w1", 7, 1.7e9, [dataclasses.replace(group, x=x[:1])]), "shape"),
+        (codec.encode_contact_header("w1", "lockstep", 7, 1.7e9, ["a", "b"], boxes, []), "field:mode"),
+        (codec.encode_contact_header("w1", "sync", 7, 1.7e9, ["a"], boxes, []), "shape"),
+        (codec.encode_contact_header("w1", "sync", 7, 1.7e9, ["a", "b"], boxes[:, ::-1], []), "range:boxes"),
+    ]:
+        with pytest.raises(codec.Rejected) as e:
+            (codec.decode_contact_states if b"groups" in payload else codec.decode_contact_header)(payload)
+        assert e.value.reason == reason, (reason, e.value)

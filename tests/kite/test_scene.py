@@ -209,7 +209,7 @@ def test_missing_file_is_a_scene_error(tmp_path):
 @pytest.mark.parametrize(
     "text, key, allowed",
     [
-        ("colour = 1\n" + ONE_KITE, "colour", "scene, wind, kite, planes, water, kites"),
+        ("colour = 1\n" + ONE_KITE, "colour", "scene, wind, kite, planes, water, collisions, kites"),
         ("[scene]\nintegrater = 'rk4'\n" + ONE_KITE, "scene.integrater", "name, integrator, dt, dtype, fps"),
         ("[wind]\nvelocty = [1, 0, 0]\n" + ONE_KITE, "wind.velocty", "velocity, direction, speed"),
         ("[kite]\nstiffness = 1\n" + ONE_KITE, "kite.stiffness", ", ".join(("preset", *SPEC_FIELDS))),

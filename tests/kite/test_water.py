@@ -101,7 +101,7 @@ def test_a_teflon_tail_sinks_to_the_floor_and_a_crepe_one_does_not():
     assert np.all(teflon.x[0, :, 2] < 1e-3)  # on the floor, half a metre down
     assert teflon.x[0, :, 2].min() > -1e-3
     offset = surface_offset(crepe)
-    assert np.all(offset < 0) and offset.min() > -crepe.spec.thickness  # floating, within its thickness
+    assert np.all(offset < 0) and offset.min() > -crepe.spec.material_thickness  # floating, within its thickness
     speed = np.linalg.norm(crepe.v[0].astype(float), axis=1).max()
     assert speed < 1e-3  # m/s: afloat in still water, at rest
 

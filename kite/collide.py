@@ -1,0 +1,904 @@
+"""Kites that touch: contacts between kites, and of a kite with itself, at a thickness.
+
+A kite is a coarse sheet (the default 5 x 50 tail has cells of 15 x 19 cm) and its thickness
+(``KiteSpec.thickness``, 1 cm) is a tenth of that, so points alone cannot keep two sheets apart
+(particle-particle contacts, Mueller's "Ten Minute Physics" cloth, need points closer than the
+thickness): a contact here is a **point against a triangle** of another kite, or of its own kite
+away from the point's own neighbourhood (grid distance above 1).
+
+    sets = [Bodies.of_flock(flock) for flock in flocks]
+    contacts = Contacts(sets, frame_s)     # once a frame: the broad phase over every pair of sets
+    flock.step(n / passes); contacts.resolve()   # after each part of the frame: the narrow phase
+
+The method (measured against the alternatives in docs/bench/notes.md, "Collisions"):
+
+- **Broad phase, once a frame** (Mueller's: the hash is built once and reused across the frame's
+  steps). Each triangle's box, grown by the frame's margin (the pair's thickness plus twice the
+  farthest any point travels in the frame at its speed at the frame's start), goes into a hashed
+  grid; each point looks in its own cell and keeps the triangles whose grown box holds it. With
+  each candidate goes the side of the triangle the point is on at the frame's start: a point
+  that the frame's steps carry through a triangle is still known to belong on that side.
+- **Narrow phase, after each part of the frame** (positions, Gauss-Seidel, as a plane's contact
+  is, kite/planes.py): a point closer to the triangle than the thickness, or through it from
+  its side, is put back at the thickness from it, the correction shared between the point and
+  the triangle's three corners by their inverse masses and the closest point's barycentric
+  weights (a pinned point's inverse mass is 0: it does not move), and the pair's velocity into
+  each other is taken away, with Coulomb friction (``FRICTION``) on the sliding part. A
+  projection adds no stiffness, so ``dt = "auto"`` is unchanged.
+- Edge-edge crossings (two sheets whose edges pass through each other with no point through a
+  face) are not contacts; at 1 cm on 15 cm cells they are what is left (the README says so).
+
+The same kernels take kites of other workers (sim.contacts): their positions as received, not
+moved (``Bodies.movable`` False: inverse mass 0, a one-sided contact) in ``async``, moved in the
+computation but not written back in ``sync``, where each worker resolves the group's contacts
+from the same states.
+
+Everything is float64 inside the kernels, whatever the flocks' dtype.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+COLLISION_MODES = ("off", "async", "sync")  # between workers: none, one-sided on what arrived, in lockstep
+FRICTION = 0.3  # Coulomb's coefficient between two kites' sheets
+RECOVER = 0.5  # the share of a depth inside the thickness a pair parts by over the next interval
+ITERATIONS = 1  # Gauss-Seidel sweeps over the candidates in each narrow phase
+SPEED_ROOM, SPEED_FLOOR = (
+    1.5,
+    0.3,
+)  # a kite's speed in a frame: at most this times its speed at the start, plus this, m/s
+SELECT_EVERY = 8  # narrow phases between two picks of the candidates in reach
+MAX_PASSES = 64  # narrow phases a frame at most
+FOLD_DEG = 120.0  # a kite turning back on itself by more than this may touch itself (kite_folds)
+FOLD_COS = math.cos(math.radians(FOLD_DEG))
+NEIGHBOURHOOD = 2  # a point never touches its own kite's triangles within this grid distance (the bend springs' span)
+_TOUCHED = 1
+
+
+@dataclass(frozen=True)
+class Collisions:
+    """A scene's ``[collisions]``: ``mode`` between workers (COLLISION_MODES), and whether the kites of
+    one worker touch (``within``)."""
+
+    mode: str = "off"
+    within: bool = True
+
+
+@dataclass
+class Bodies:
+    """K kites of one topology in the kernels' layout: x, v (K, 3, N) (a flock's own arrays or a
+    copy of another worker's), each point's inverse mass (N,) (0 where pinned), the triangles
+    (M, 3), each point's (row, col) (N, 2), the thickness, m, and whether contacts move them."""
+
+    x: np.ndarray
+    v: np.ndarray
+    inv_mass: np.ndarray
+    triangles: np.ndarray
+    grid: np.ndarray
+    thickness: float
+    movable: bool = True
+    owner: int = 0  # whose: 0 this worker's, from 1 other workers' (Contacts)
+    flock: object = None  # the Flock they belong to, to wake the kites a contact moves
+
+    @classmethod
+    def of_flock(cls, flock, owner: int = 0) -> Bodies:
+        topo = flock.topology
+        return cls(flock._x, flock._v, grid_inverse_mass(topo), topo.triangles, grid_of(topo.rows, topo.cols),
+                   flock.spec.thickness, True, owner, flock)  # fmt: skip
+
+
+_GRIDS: dict[tuple[int, int], np.ndarray] = {}
+_MASSES: dict[int, np.ndarray] = {}
+
+
+def grid_of(rows: int, cols: int) -> np.ndarray:
+    """(N, 2) int32: each point's (row, col); cached per shape."""
+    g = _GRIDS.get((rows, cols))
+    if g is None:
+        r, c = np.meshgrid(np.arange(rows), np.arange(cols), indexing="ij")
+        g = _GRIDS[(rows, cols)] = np.stack([r.ravel(), c.ravel()], 1).astype(np.int32)
+    return g
+
+
+def grid_inverse_mass(topo) -> np.ndarray:
+    """(N,) float64: 1 / mass, 0 for pinned points (the topology's, cached per topology)."""
+    w = _MASSES.get(id(topo))
+    if w is None:
+        w = _MASSES[id(topo)] = np.ascontiguousarray(topo.inv_mass, np.float64)
+    return w
+
+
+# -- the kernels ---------------------------------------------------------------------------
+
+
+@njit(cache=True, nogil=True)
+def kite_boxes(x, out):
+    """out (K, 6): each kite's box, min x y z then max x y z, m."""
+    for k in range(x.shape[0]):
+        for d in range(3):
+            lo = hi = x[k, d, 0]
+            for i in range(1, x.shape[2]):
+                value = x[k, d, i]
+                lo = min(lo, value)
+                hi = max(hi, value)
+            out[k, d] = lo
+            out[k, 3 + d] = hi
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _cell(value, inv_cell):
+    return np.int64(math.floor(value * inv_cell))
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _hash(ix, iy, iz, size):
+    h = (ix * 92837111) ^ (iy * 689287499) ^ (iz * 283923481)
+    return abs(h) % size
+
+
+@njit(cache=True, nogil=True)
+def _overlaps(box, lo, hi, grow):
+    return not (box[0] - grow > hi[0] or box[1] - grow > hi[1] or box[2] - grow > hi[2]
+                or box[3] + grow < lo[0] or box[4] + grow < lo[1] or box[5] + grow < lo[2])  # fmt: skip
+
+
+@njit(cache=True, nogil=True)
+def kite_speeds(v, c, out):
+    """out (K,): each kite's fastest point's speed relative to the velocity c (3,), m/s: two points'
+    speeds relative to one velocity bound how fast they close."""
+    for k in range(v.shape[0]):
+        top = 0.0
+        for i in range(v.shape[2]):
+            dx, dy, dz = v[k, 0, i] - c[0], v[k, 1, i] - c[1], v[k, 2, i] - c[2]
+            top = max(top, dx * dx + dy * dy + dz * dz)
+        out[k] = math.sqrt(top)
+
+
+@njit(cache=True, nogil=True)
+def kite_folds(x, rows, cols, out):
+    """out (K,) True where a kite may touch itself: somewhere it turns back on itself, two of its
+    grid's steps along its length (between column centres) or across its width (within a column)
+    more than FOLD_DEG apart. To touch itself beyond its neighbourhood a sheet must face itself:
+    two parts of it nearly opposite (a hairpin, a U, a loop); one that turns less everywhere is
+    not looked at against itself by the broad phase (a tail curling in a turning wind turns by
+    90 degrees and more without coming near itself)."""
+    tan = np.zeros((cols - 1, 3))
+    for k in range(x.shape[0]):
+        folded = False
+        for c in range(cols - 1):
+            norm = 0.0
+            for d in range(3):
+                acc = 0.0
+                for r in range(rows):
+                    acc += x[k, d, r * cols + c + 1] - x[k, d, r * cols + c]
+                tan[c, d] = acc
+                norm += acc * acc
+            norm = math.sqrt(norm)
+            for d in range(3):
+                tan[c, d] = tan[c, d] / norm if norm > 0.0 else 0.0
+        for c in range(cols - 1):
+            for c2 in range(c + 1, cols - 1):
+                if tan[c, 0] * tan[c2, 0] + tan[c, 1] * tan[c2, 1] + tan[c, 2] * tan[c2, 2] < FOLD_COS:
+                    folded = True
+                    break
+            if folded:
+                break
+        if not folded and rows > 2:
+            for c in range(cols):
+                for r in range(rows - 1):
+                    i, j = r * cols + c, (r + 1) * cols + c
+                    ax, ay, az = x[k, 0, j] - x[k, 0, i], x[k, 1, j] - x[k, 1, i], x[k, 2, j] - x[k, 2, i]
+                    for r2 in range(r + 1, rows - 1):
+                        i2, j2 = r2 * cols + c, (r2 + 1) * cols + c
+                        bx, by, bz = x[k, 0, j2] - x[k, 0, i2], x[k, 1, j2] - x[k, 1, i2], x[k, 2, j2] - x[k, 2, i2]
+                        norms = math.sqrt((ax * ax + ay * ay + az * az) * (bx * bx + by * by + bz * bz))
+                        if ax * bx + ay * by + az * bz < FOLD_COS * norms:
+                            folded = True
+        out[k] = folded
+
+
+@njit(cache=True, nogil=True)
+def _strip_boxes(x, grid, grow, boxes):
+    """boxes (K, S, 6): each kite's strips (the points of columns s and s + 1; S = cols - 1),
+    grown by grow[k]."""
+    cols = boxes.shape[1] + 1
+    for k in range(x.shape[0]):
+        g = grow[k]
+        for st in range(cols - 1):
+            for d in range(3):
+                boxes[k, st, d] = np.inf
+                boxes[k, st, 3 + d] = -np.inf
+        for i in range(x.shape[2]):
+            c = np.int64(grid[i, 1])
+            for st in range(max(c - 1, 0), min(c, cols - 2) + 1):
+                if True:
+                    for d in range(3):
+                        boxes[k, st, d] = min(boxes[k, st, d], x[k, d, i] - g)
+                        boxes[k, st, 3 + d] = max(boxes[k, st, 3 + d], x[k, d, i] + g)
+
+
+@njit(cache=True, nogil=True)
+def hot_strips(bp, bt, same, folded, hot_p, hot_t):
+    """Sweep and prune over the strips' boxes of the points' set (bp: (Kp, S, 6)) and the triangles'
+    (bt): hot_p[k, s], hot_t[k, s] = 1 where a strip's box meets one of the other set's (with
+    ``same``: of another kite, or of the same folded kite beyond the neighbourhood). Only hot
+    strips' points and triangles go on to the grid."""
+    kp_n, sp_n = bp.shape[0], bp.shape[1]
+    kt_n, st_n = bt.shape[0], bt.shape[1]
+    n = kp_n * sp_n + (0 if same else kt_n * st_n)
+    # Swept along the axis the boxes spread the most over (tails side by side: across them).
+    spread = np.zeros(3)
+    for d in range(3):
+        spread[d] = max(bp[:, :, d].max(), bt[:, :, d].max()) - min(bp[:, :, d].min(), bt[:, :, d].min())
+    ax = np.int64(np.argmax(spread))
+    lo = np.empty(n)
+    for q in range(kp_n * sp_n):
+        lo[q] = bp[q // sp_n, q % sp_n, ax]
+    if not same:
+        for q in range(kt_n * st_n):
+            lo[kp_n * sp_n + q] = bt[q // st_n, q % st_n, ax]
+    order = np.argsort(lo)
+    for oi in range(n):
+        q = order[oi]
+        if q < kp_n * sp_n:
+            qa, qk, qs = 0, q // sp_n, q % sp_n
+            box_q = bp[qk, qs]
+        else:
+            r = q - kp_n * sp_n
+            qa, qk, qs = 1, r // st_n, r % st_n
+            box_q = bt[qk, qs]
+        for oj in range(oi + 1, n):
+            w = order[oj]
+            if w < kp_n * sp_n:
+                wa, wk, ws = 0, w // sp_n, w % sp_n
+                box_w = bp[wk, ws]
+            else:
+                r = w - kp_n * sp_n
+                wa, wk, ws = 1, r // st_n, r % st_n
+                box_w = bt[wk, ws]
+            if box_w[ax] > box_q[3 + ax]:
+                break
+            if not same and qa == wa:
+                continue
+            if same and qk == wk and (not folded[qk] or abs(qs - ws) <= NEIGHBOURHOOD + 1):
+                continue
+            if (box_w[0] > box_q[3] or box_q[0] > box_w[3] or box_w[1] > box_q[4] or box_q[1] > box_w[4]
+                    or box_w[2] > box_q[5] or box_q[2] > box_w[5]):  # fmt: skip
+                continue
+            if same:
+                hot_p[qk, qs] = hot_p[wk, ws] = 1
+                hot_t[qk, qs] = hot_t[wk, ws] = 1
+            elif qa == 0:
+                hot_p[qk, qs] = 1
+                hot_t[wk, ws] = 1
+            else:
+                hot_t[qk, qs] = 1
+                hot_p[wk, ws] = 1
+
+
+@njit(cache=True, nogil=True)
+def find_candidates(xp, boxes_p, grid_p, grow_p, xt, boxes_t, tris, grid_t, grow_t, same, folded, out):
+    """The broad phase between a set of points (xp: (Kp, 3, Np)) and a set of triangles (xt:
+    (Kt, 3, Nt), tris (M, 3)), the same set when ``same`` (then a kite's points skip its own
+    triangles within NEIGHBOURHOOD of them). A candidate is a point of kite kp inside a triangle's
+    box (of kite a) grown by grow_p[kp] + grow_t[a] (each kite's travel in the frame, the
+    triangles' with the thickness); out (C, 5) int64 rows (point kite, point, triangle kite,
+    triangle, side), side +1 or -1 the side of the triangle's plane the point is on now. Returns
+    the number found; if it is more than out's rows, only those that fit were written: call again
+    with a larger out.
+
+    The triangles' grown boxes go into a hashed grid of cells about a triangle's size; each point
+    looks in the cells its own travel reaches (one, for a kite at rest). With ``same``, a kite not
+    ``folded`` (K,) is not looked at against itself: its own triangles in a cell (they come
+    together, the table is filled in kite order) are stepped over."""
+    kp_n, kt_n, m = xp.shape[0], xt.shape[0], tris.shape[0]
+    if kp_n == 0 or kt_n == 0 or m == 0:
+        return 0
+    # The kites whose grown boxes meet: the others cannot touch.
+    live_t = np.zeros(kt_n, np.bool_)
+    live_p = np.zeros(kp_n, np.bool_)
+    for a in range(kt_n):
+        for b in range(kp_n):
+            if _overlaps(boxes_t[a], boxes_p[b, :3], boxes_p[b, 3:], grow_t[a] + grow_p[b]):
+                live_t[a] = True
+                live_p[b] = True
+    # The strips (two columns' points) whose boxes meet: only their points and triangles go on.
+    sp_n, st_n = np.int64(grid_p[-1, 1]), np.int64(grid_t[-1, 1])  # cols - 1 of each set
+    bp = np.empty((kp_n, sp_n, 6))
+    _strip_boxes(xp, grid_p, np.maximum(grow_p, grow_t) if same else grow_p, bp)
+    bt = bp
+    if not same:
+        bt = np.empty((kt_n, st_n, 6))
+        _strip_boxes(xt, grid_t, grow_t, bt)
+    hot_p = np.zeros((kp_n, sp_n), np.uint8)
+    hot_t = np.zeros((kt_n, st_n), np.uint8) if not same else hot_p
+    hot_strips(bp, bt, same, folded, hot_p, hot_t)
+    # The cell: a triangle's mean extent (of the first kite) and a live kite's mean growth.
+    extent = 0.0
+    for t in range(m):
+        e = 0.0
+        for d in range(3):
+            p0, p1, p2 = xt[0, d, tris[t, 0]], xt[0, d, tris[t, 1]], xt[0, d, tris[t, 2]]
+            e = max(e, max(p0, p1, p2) - min(p0, p1, p2))
+        extent += e
+    grown, n_live = 0.0, 0
+    for a in range(kt_n):
+        if live_t[a]:
+            grown += grow_t[a]
+            n_live += 1
+    if n_live == 0:
+        return 0
+    cell = max(extent / m + 2.0 * grown / n_live, 1e-3)
+    inv = 1.0 / cell
+    # Count the entries, then fill the table by counting sort on the cells' hashes.
+    lo_c = np.empty((kt_n * m, 3), np.int64)
+    hi_c = np.empty((kt_n * m, 3), np.int64)
+    entries = 0
+    for a in range(kt_n):
+        if not live_t[a]:
+            continue
+        g = grow_t[a]
+        for t in range(m):
+            e = a * m + t
+            if not hot_t[a, min(grid_t[tris[t, 0], 1], grid_t[tris[t, 1], 1], grid_t[tris[t, 2], 1])]:
+                lo_c[e, 0], hi_c[e, 0] = 1, 0  # no cells
+                lo_c[e, 1] = hi_c[e, 1] = lo_c[e, 2] = hi_c[e, 2] = 0
+                continue
+            for d in range(3):
+                p0, p1, p2 = xt[a, d, tris[t, 0]], xt[a, d, tris[t, 1]], xt[a, d, tris[t, 2]]
+                lo_c[e, d] = _cell(min(p0, p1, p2) - g, inv)
+                hi_c[e, d] = _cell(max(p0, p1, p2) + g, inv)
+            entries += (hi_c[e, 0] - lo_c[e, 0] + 1) * (hi_c[e, 1] - lo_c[e, 1] + 1) * (hi_c[e, 2] - lo_c[e, 2] + 1)
+    if entries == 0:
+        return 0
+    size = 2 * entries + 1
+    start = np.zeros(size + 1, np.int64)
+    for a in range(kt_n):
+        if not live_t[a]:
+            continue
+        for t in range(m):
+            e = a * m + t
+            for ix in range(lo_c[e, 0], hi_c[e, 0] + 1):
+                for iy in range(lo_c[e, 1], hi_c[e, 1] + 1):
+                    for iz in range(lo_c[e, 2], hi_c[e, 2] + 1):
+                        start[_hash(ix, iy, iz, size) + 1] += 1
+    for h in range(size):
+        start[h + 1] += start[h]
+    fill = start[:-1].copy()
+    table = np.empty(entries, np.int64)
+    for a in range(kt_n):
+        if not live_t[a]:
+            continue
+        for t in range(m):
+            e = a * m + t
+            for ix in range(lo_c[e, 0], hi_c[e, 0] + 1):
+                for iy in range(lo_c[e, 1], hi_c[e, 1] + 1):
+                    for iz in range(lo_c[e, 2], hi_c[e, 2] + 1):
+                        h = _hash(ix, iy, iz, size)
+                        table[fill[h]] = e
+                        fill[h] += 1
+    seen = np.full(kt_n * m, -1, np.int64)  # the last point that took each triangle (a point looks in several cells)
+    found = 0
+    rows = out.shape[0]
+    for kp in range(kp_n):
+        if not live_p[kp]:
+            continue
+        gp = grow_p[kp]
+        for i in range(xp.shape[2]):
+            c = grid_p[i, 1]
+            if not ((c > 0 and hot_p[kp, c - 1]) or (c < sp_n and hot_p[kp, c])):
+                continue
+            me = kp * xp.shape[2] + i
+            px, py, pz = xp[kp, 0, i], xp[kp, 1, i], xp[kp, 2, i]
+            for ix in range(_cell(px - gp, inv), _cell(px + gp, inv) + 1):
+                for iy in range(_cell(py - gp, inv), _cell(py + gp, inv) + 1):
+                    for iz in range(_cell(pz - gp, inv), _cell(pz + gp, inv) + 1):
+                        h = _hash(ix, iy, iz, size)
+                        s = start[h]
+                        while s < start[h + 1]:
+                            e = table[s]
+                            s += 1
+                            if same and not folded[kp] and e // m == kp:
+                                # step over the rest of its own run: binary search for the first entry past it
+                                lo, hi = s, start[h + 1]
+                                while lo < hi:
+                                    mid = (lo + hi) // 2
+                                    if table[mid] < (kp + 1) * m:
+                                        lo = mid + 1
+                                    else:
+                                        hi = mid
+                                s = lo
+                                continue
+                            if seen[e] == me:
+                                continue
+                            seen[e] = me
+                            a, t = e // m, e % m
+                            i0, i1, i2 = tris[t, 0], tris[t, 1], tris[t, 2]
+                            if same and a == kp:
+                                r, c = grid_p[i, 0], grid_p[i, 1]
+                                near = False
+                                for j in (i0, i1, i2):
+                                    if (
+                                        abs(grid_t[j, 0] - r) <= NEIGHBOURHOOD
+                                        and abs(grid_t[j, 1] - c) <= NEIGHBOURHOOD
+                                    ):
+                                        near = True
+                                if near:
+                                    continue
+                            g = gp + grow_t[a]
+                            ax, ay, az = xt[a, 0, i0], xt[a, 1, i0], xt[a, 2, i0]
+                            bx, by, bz = xt[a, 0, i1], xt[a, 1, i1], xt[a, 2, i1]
+                            cx, cy, cz = xt[a, 0, i2], xt[a, 1, i2], xt[a, 2, i2]
+                            if (px < min(ax, bx, cx) - g or px > max(ax, bx, cx) + g
+                                    or py < min(ay, by, cy) - g or py > max(ay, by, cy) + g
+                                    or pz < min(az, bz, cz) - g or pz > max(az, bz, cz) + g):  # fmt: skip
+                                continue
+                            ux, uy, uz = bx - ax, by - ay, bz - az
+                            wx, wy, wz = cx - ax, cy - ay, cz - az
+                            nx, ny, nz = uy * wz - uz * wy, uz * wx - ux * wz, ux * wy - uy * wx
+                            side = 1 if (px - ax) * nx + (py - ay) * ny + (pz - az) * nz >= 0 else -1
+                            if found < rows:
+                                out[found, 0] = kp
+                                out[found, 1] = i
+                                out[found, 2] = a
+                                out[found, 3] = t
+                                out[found, 4] = side
+                            found += 1
+    return found
+
+
+@njit(cache=True, nogil=True)
+def _closest(px, py, pz, ax, ay, az, bx, by, bz, cx, cy, cz):
+    """The closest point of triangle abc to p as barycentric weights (u, v, w) of a, b, c, and
+    whether it is inside the face (not on an edge or corner): Ericson, Real-Time Collision
+    Detection, 5.1.5."""
+    abx, aby, abz = bx - ax, by - ay, bz - az
+    acx, acy, acz = cx - ax, cy - ay, cz - az
+    apx, apy, apz = px - ax, py - ay, pz - az
+    d1 = abx * apx + aby * apy + abz * apz
+    d2 = acx * apx + acy * apy + acz * apz
+    if d1 <= 0 and d2 <= 0:
+        return 1.0, 0.0, 0.0, False
+    bpx, bpy, bpz = px - bx, py - by, pz - bz
+    d3 = abx * bpx + aby * bpy + abz * bpz
+    d4 = acx * bpx + acy * bpy + acz * bpz
+    if d3 >= 0 and d4 <= d3:
+        return 0.0, 1.0, 0.0, False
+    vc = d1 * d4 - d3 * d2
+    if vc <= 0 and d1 >= 0 and d3 <= 0:
+        s = d1 / (d1 - d3)
+        return 1.0 - s, s, 0.0, False
+    cpx, cpy, cpz = px - cx, py - cy, pz - cz
+    d5 = abx * cpx + aby * cpy + abz * cpz
+    d6 = acx * cpx + acy * cpy + acz * cpz
+    if d6 >= 0 and d5 <= d6:
+        return 0.0, 0.0, 1.0, False
+    vb = d5 * d2 - d1 * d6
+    if vb <= 0 and d2 >= 0 and d6 <= 0:
+        s = d2 / (d2 - d6)
+        return 1.0 - s, 0.0, s, False
+    va = d3 * d6 - d5 * d4
+    if va <= 0 and (d4 - d3) >= 0 and (d5 - d6) >= 0:
+        s = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+        return 0.0, 1.0 - s, s, False
+    denom = 1.0 / (va + vb + vc)
+    v = vb * denom
+    w = vc * denom
+    return 1.0 - v - w, v, w, True
+
+
+@njit(cache=True, nogil=True)
+def _crossed(xp, xp0, xt, xt0, kp, i, a, i0, i1, i2):
+    """Whether point i of kite kp went through the face of triangle (i0, i1, i2) of kite a between
+    the reference positions (xp0, xt0) and now, everything moving in straight lines: at the moment
+    its signed distance to the plane is zero (interpolated), it lies inside the triangle."""
+    s = np.empty(2)
+    for m in range(2):
+        src_p = xp0 if m == 0 else xp
+        src_t = xt0 if m == 0 else xt
+        ax, ay, az = src_t[a, 0, i0], src_t[a, 1, i0], src_t[a, 2, i0]
+        ux, uy, uz = src_t[a, 0, i1] - ax, src_t[a, 1, i1] - ay, src_t[a, 2, i1] - az
+        vx, vy, vz = src_t[a, 0, i2] - ax, src_t[a, 1, i2] - ay, src_t[a, 2, i2] - az
+        nx, ny, nz = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
+        s[m] = (src_p[kp, 0, i] - ax) * nx + (src_p[kp, 1, i] - ay) * ny + (src_p[kp, 2, i] - az) * nz
+    if (s[0] > 0) == (s[1] > 0):
+        return False
+    tau = s[0] / (s[0] - s[1])
+    q = np.empty((4, 3))
+    for d in range(3):
+        q[0, d] = xp0[kp, d, i] + tau * (xp[kp, d, i] - xp0[kp, d, i])
+        for c, j in ((1, i0), (2, i1), (3, i2)):
+            q[c, d] = xt0[a, d, j] + tau * (xt[a, d, j] - xt0[a, d, j])
+    u, v, w, face = _closest(q[0, 0], q[0, 1], q[0, 2], q[1, 0], q[1, 1], q[1, 2], q[2, 0], q[2, 1], q[2, 2],
+                             q[3, 0], q[3, 1], q[3, 2])  # fmt: skip
+    return face
+
+
+@njit(cache=True, nogil=True)
+def resolve(
+    xp,
+    vp,
+    wp,
+    xt,
+    vt,
+    wt,
+    xp0,
+    xt0,
+    tris,
+    cand,
+    rows,
+    n_rows,
+    thickness,
+    interval,
+    recover,
+    iterations,
+    friction,
+    moved_p,
+    moved_t,
+):
+    """The narrow phase: every candidate (find_candidates' rows) closer than ``thickness``, or that
+    went through its triangle's face since the reference positions (xp0, xt0: the last narrow
+    phase's), put back at the thickness on its side (see the module docstring), in place. A point
+    that is on the other side of the plane without having gone through the face (around an edge)
+    takes that side as its own (cand's side is updated). wp, wt: (N,) inverse masses (0: not
+    moved by a contact); moved_p (Kp,), moved_t (Kt,) uint8 set for every kite a contact moved.
+    Returns the number of contacts resolved in the last sweep."""
+    contacts = 0
+    for sweep in range(iterations):
+        contacts = 0
+        for r in range(n_rows):
+            q = rows[r]
+            kp, i, a, t = cand[q, 0], cand[q, 1], cand[q, 2], cand[q, 3]
+            i0, i1, i2 = tris[t, 0], tris[t, 1], tris[t, 2]
+            px, py, pz = xp[kp, 0, i], xp[kp, 1, i], xp[kp, 2, i]
+            ax, ay, az = xt[a, 0, i0], xt[a, 1, i0], xt[a, 2, i0]
+            bx, by, bz = xt[a, 0, i1], xt[a, 1, i1], xt[a, 2, i1]
+            cx, cy, cz = xt[a, 0, i2], xt[a, 1, i2], xt[a, 2, i2]
+            u, v, w, face = _closest(px, py, pz, ax, ay, az, bx, by, bz, cx, cy, cz)
+            ux, uy, uz = bx - ax, by - ay, bz - az
+            vx, vy, vz = cx - ax, cy - ay, cz - az
+            nx, ny, nz = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
+            norm = math.sqrt(nx * nx + ny * ny + nz * nz)
+            if norm == 0.0:
+                continue
+            nx, ny, nz = nx / norm, ny / norm, nz / norm
+            signed = (px - ax) * nx + (py - ay) * ny + (pz - az) * nz
+            if (signed >= 0) != (cand[q, 4] > 0):
+                if sweep == 0 and not _crossed(xp, xp0, xt, xt0, kp, i, a, i0, i1, i2):
+                    cand[q, 4] = 1 if signed >= 0 else -1  # around an edge: that side is its own now
+            side = cand[q, 4]
+            if face:
+                nx, ny, nz = side * nx, side * ny, side * nz
+                dist = side * signed
+                if dist >= thickness:
+                    continue
+            else:
+                qx = u * ax + v * bx + w * cx
+                qy = u * ay + v * by + w * cy
+                qz = u * az + v * bz + w * cz
+                ex, ey, ez = px - qx, py - qy, pz - qz
+                dist = math.sqrt(ex * ex + ey * ey + ez * ez)
+                if dist < thickness and dist > 0.0:
+                    nx, ny, nz = ex / dist, ey / dist, ez / dist  # beside an edge or a corner, close
+                else:
+                    # Beside the face now: does the pair's relative motion carry the point over the face
+                    # before the next look? Then it is the face's contact already (speculative).
+                    rx = vp[kp, 0, i] - (u * vt[a, 0, i0] + v * vt[a, 0, i1] + w * vt[a, 0, i2])
+                    ry = vp[kp, 1, i] - (u * vt[a, 1, i0] + v * vt[a, 1, i1] + w * vt[a, 1, i2])
+                    rz = vp[kp, 2, i] - (u * vt[a, 2, i0] + v * vt[a, 2, i1] + w * vt[a, 2, i2])
+                    sx, sy, sz = side * nx, side * ny, side * nz
+                    above = side * signed
+                    closing = -(rx * sx + ry * sy + rz * sz)
+                    if above <= 0.0 or closing <= 0.0:
+                        continue
+                    tau = min(interval, above / closing)
+                    qx, qy, qz = px + rx * tau, py + ry * tau, pz + rz * tau
+                    u, v, w, face = _closest(qx, qy, qz, ax, ay, az, bx, by, bz, cx, cy, cz)
+                    if not face:
+                        continue
+                    nx, ny, nz = sx, sy, sz
+                    dist = above
+            w_p, w0, w1, w2 = wp[i], wt[i0], wt[i1], wt[i2]
+            denom = w_p + u * u * w0 + v * v * w1 + w * w * w2
+            if denom <= 0.0:
+                continue
+            # The pair may close by its gap over the interval, and no more; inside the thickness it
+            # must part at a share of the depth a interval (a projection of positions would shock the
+            # springs: 1 cm on a 1 g point held by 1000 N/m is 10 m/s).
+            gap = dist - thickness
+            least = -gap / interval if gap >= 0.0 else -recover * gap / interval
+            rx = vp[kp, 0, i] - (u * vt[a, 0, i0] + v * vt[a, 0, i1] + w * vt[a, 0, i2])
+            ry = vp[kp, 1, i] - (u * vt[a, 1, i0] + v * vt[a, 1, i1] + w * vt[a, 1, i2])
+            rz = vp[kp, 2, i] - (u * vt[a, 2, i0] + v * vt[a, 2, i1] + w * vt[a, 2, i2])
+            vn = rx * nx + ry * ny + rz * nz
+            if vn >= least:
+                continue
+            contacts += 1
+            dvn = least - vn
+            tx, ty, tz = rx - vn * nx, ry - vn * ny, rz - vn * nz
+            vt_len = math.sqrt(tx * tx + ty * ty + tz * tz)
+            cut = min(1.0, friction * dvn / vt_len) if vt_len > 0.0 else 0.0
+            jx = (dvn * nx - cut * tx) / denom
+            jy = (dvn * ny - cut * ty) / denom
+            jz = (dvn * nz - cut * tz) / denom
+            vp[kp, 0, i] += jx * w_p
+            vp[kp, 1, i] += jy * w_p
+            vp[kp, 2, i] += jz * w_p
+            for j, b, wj in ((i0, u, w0), (i1, v, w1), (i2, w, w2)):
+                s = b * wj
+                vt[a, 0, j] -= jx * s
+                vt[a, 1, j] -= jy * s
+                vt[a, 2, j] -= jz * s
+            moved_p[kp] = _TOUCHED
+            moved_t[a] = _TOUCHED
+    return contacts
+
+
+@njit(cache=True, nogil=True)
+def _where(xp, xt, kp, i, a, i0, i1, i2):
+    """Point i of kite kp against triangle (i0, i1, i2) of kite a: the squared distance to its
+    closest point, whether that is inside the face, and the signed distance to its plane."""
+    px, py, pz = xp[kp, 0, i], xp[kp, 1, i], xp[kp, 2, i]
+    ax, ay, az = xt[a, 0, i0], xt[a, 1, i0], xt[a, 2, i0]
+    bx, by, bz = xt[a, 0, i1], xt[a, 1, i1], xt[a, 2, i1]
+    cx, cy, cz = xt[a, 0, i2], xt[a, 1, i2], xt[a, 2, i2]
+    u, v, w, face = _closest(px, py, pz, ax, ay, az, bx, by, bz, cx, cy, cz)
+    dx = px - (u * ax + v * bx + w * cx)
+    dy = py - (u * ay + v * by + w * cy)
+    dz = pz - (u * az + v * bz + w * cz)
+    ux, uy, uz = bx - ax, by - ay, bz - az
+    vx, vy, vz = cx - ax, cy - ay, cz - az
+    nx, ny, nz = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
+    norm = math.sqrt(nx * nx + ny * ny + nz * nz)
+    signed = ((px - ax) * nx + (py - ay) * ny + (pz - az) * nz) / norm if norm > 0.0 else 0.0
+    return dx * dx + dy * dy + dz * dz, face, signed
+
+
+@njit(cache=True, nogil=True)
+def select(xp, xt, tris, cand, n_cand, thickness, speed_p, speed_t, span, rows):
+    """rows[:n] = the candidates whose point is within the thickness plus what the pair can close
+    in ``span`` s at their kites' top speeds (speed_p, speed_t: (K,), m/s) of its triangle now (the
+    ones the next few narrow phases can find in contact); returns n."""
+    n = 0
+    for q in range(n_cand):
+        kp, i, a, t = cand[q, 0], cand[q, 1], cand[q, 2], cand[q, 3]
+        reach = thickness + (speed_p[kp] + speed_t[a]) * span
+        d2, _, _ = _where(xp, xt, kp, i, a, tris[t, 0], tris[t, 1], tris[t, 2])
+        if d2 < reach * reach:
+            rows[n] = q
+            n += 1
+    return n
+
+
+@njit(cache=True, nogil=True)
+def penetrating(xp, x0p, xt, x0t, tris, cand, n_cand, half, depth, out):
+    """The measure (not the response): out[q] = 1 for every candidate whose point is within
+    ``half`` (half the thickness) of its triangle now, or crossed its face between x0 (the last
+    frame) and x: its side of the plane changed while its projection lay inside the face at both,
+    within ``depth`` of it. Returns how many distinct points penetrate (candidates of one point
+    counted once, by their order: find_candidates writes a point's candidates together)."""
+    count = 0
+    last_kp, last_i = -1, -1
+    for q in range(n_cand):
+        kp, i, a, t = cand[q, 0], cand[q, 1], cand[q, 2], cand[q, 3]
+        i0, i1, i2 = tris[t, 0], tris[t, 1], tris[t, 2]
+        d2, face, s_now = _where(xp, xt, kp, i, a, i0, i1, i2)
+        hit = d2 < half * half
+        if not hit and face and abs(s_now) <= depth:
+            _, face_then, s_then = _where(x0p, x0t, kp, i, a, i0, i1, i2)
+            hit = face_then and abs(s_then) <= depth and (s_then > 0) != (s_now > 0)
+        out[q] = hit
+        if hit and (kp != last_kp or i != last_i):
+            count += 1
+            last_kp, last_i = kp, i
+    return count
+
+
+# -- a frame's contacts ----------------------------------------------------------------------
+
+
+@dataclass
+class Pair:
+    """Two sets (or one set and itself), their candidates for this frame, and the ones in reach now."""
+
+    points: Bodies
+    tris: Bodies
+    a: int  # the points' set, in Contacts.sets
+    b: int  # the triangles'
+    thickness: float
+    cand: np.ndarray
+    wp: np.ndarray  # the inverse masses the contacts move them by (0 where not movable)
+    wt: np.ndarray
+    rows: np.ndarray  # (C,) the candidates in reach, the first n_rows of them
+    n_rows: int = 0
+
+
+def _boxes(b: Bodies) -> np.ndarray:
+    out = np.empty((b.x.shape[0], 6))
+    kite_boxes(b.x, out)
+    return out
+
+
+def folds(b: Bodies) -> np.ndarray:
+    """(K,) bool: the kites that may touch themselves (kite_folds)."""
+    out = np.zeros(b.x.shape[0], np.bool_)
+    rows, cols = int(b.grid[-1, 0]) + 1, int(b.grid[-1, 1]) + 1
+    kite_folds(b.x, rows, cols, out)
+    return out
+
+
+def candidates(points: Bodies, tris: Bodies, same: bool, grow_p, grow_t, boxes_p=None, boxes_t=None):
+    """(C, 5) candidates of ``points`` against ``tris`` (find_candidates), grown until all fit;
+    grow_p, grow_t: each kite's growth, m, a number for all or (K,)."""
+    boxes_p = _boxes(points) if boxes_p is None else boxes_p
+    boxes_t = boxes_p if same else (_boxes(tris) if boxes_t is None else boxes_t)
+    grow_p = np.broadcast_to(np.asarray(grow_p, np.float64), (points.x.shape[0],)).copy()
+    grow_t = np.broadcast_to(np.asarray(grow_t, np.float64), (tris.x.shape[0],)).copy()
+    folded = folds(points) if same else np.zeros(points.x.shape[0], np.bool_)
+    out = np.empty((max(1024, 8 * points.x.shape[0] * points.x.shape[2]), 5), np.int64)
+    while True:
+        n = find_candidates(points.x, boxes_p, points.grid, grow_p, tris.x, boxes_t, tris.triangles, tris.grid,
+                            grow_t, same, folded, out)  # fmt: skip
+        if n <= len(out):
+            return out[:n]
+        out = np.empty((2 * n, 5), np.int64)
+
+
+def speeds(b: Bodies, common=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """(K,) each kite's fastest point's speed relative to ``common``, m/s."""
+    out = np.empty(b.x.shape[0])
+    kite_speeds(b.v, np.asarray(common, np.float64), out)
+    return out
+
+
+class Contacts:
+    """One frame's contacts among ``sets`` (Bodies): the broad phase at construction, the narrow
+    phase at each ``resolve``. ``frame_s``: the frame's length, s, over which the points travel.
+    Owner 0 is this worker's: its sets touch each other and themselves when ``within``, and touch
+    every other owner's (other workers' kites, sim.contacts); two other owners' sets do not touch
+    here (their workers see to it).
+
+    The narrow phase runs after every step (a contact resolved less often lets the stiff springs
+    undo it: docs/bench/notes.md, "Collisions"), over the candidates in reach: every
+    ``SELECT_EVERY`` steps (``select``), the ones whose point is within the thickness plus what the
+    pair can close in that many steps are picked out of the frame's; with none in reach, those
+    steps need no narrow phase and go in one call (sim.fleet).
+
+    ``seconds`` sums the time spent in the broad and narrow phases, for the benchmarks and status."""
+
+    def __init__(self, sets: list[Bodies], frame_s: float, within: bool = True, iterations: int = ITERATIONS):
+        t0 = time.perf_counter()
+        self.sets = sets
+        self.iterations = iterations
+        # (K,) each kite's top speed at the frame's start, with room to speed up in the frame, m/s
+        # relative to the sets' mean velocity (a crowd carried by one wind closes slowly)
+        moving = [s.v for s in sets if s.v.size]
+        common = np.mean([v.mean(axis=(0, 2)) for v in moving], axis=0) if moving else np.zeros(3)
+        self.speeds = [SPEED_ROOM * speeds(s, common) + SPEED_FLOOR for s in sets]
+        self.speed = max((float(v.max()) for v in self.speeds if len(v)), default=0.0)
+        self.travel = 2.0 * self.speed * frame_s  # m: how far two points can close in the frame, at most
+        boxes = [_boxes(s) for s in sets]
+        self.pairs: list[Pair] = []
+        for a, sa in enumerate(sets):
+            for b, sb in enumerate(sets):
+                if b < a or (sa.owner != 0 and sb.owner != 0) or not (sa.movable or sb.movable):
+                    continue
+                if sa.owner == sb.owner and not within:
+                    continue
+                thick = 0.5 * (sa.thickness + sb.thickness)
+                for pa, pb in ((a, b), (b, a)):
+                    pts, tri = sets[pa], sets[pb]
+                    cand = candidates(pts, tri, a == b, self.speeds[pa] * frame_s, thick + self.speeds[pb] * frame_s,
+                                      boxes[pa], boxes[pb])  # fmt: skip
+                    if len(cand):
+                        wp = pts.inv_mass if pts.movable else np.zeros_like(pts.inv_mass)
+                        wt = tri.inv_mass if tri.movable else np.zeros_like(tri.inv_mass)
+                        self.pairs.append(Pair(pts, tri, pa, pb, thick, cand, wp, wt, np.empty(len(cand), np.int64)))
+                    if a == b:
+                        break
+        self.moved = [np.zeros(s.x.shape[0], np.uint8) for s in sets]
+        self.ref = [s.x.copy() for s in sets]  # the positions at the last selection (or the frame's start)
+        self.contacts = 0  # resolved, summed over this frame's narrow phases
+        self.seconds = time.perf_counter() - t0
+
+    @property
+    def n_candidates(self) -> int:
+        return sum(len(p.cand) for p in self.pairs)
+
+    @property
+    def n_active(self) -> int:
+        return sum(p.n_rows for p in self.pairs)
+
+    def carry(self, seconds: float) -> None:
+        """Move the other workers' kites (sets of no flock) on by their velocities, as they were
+        received: what this worker knows of where they are while it steps its own."""
+        for s in self.sets:
+            if s.flock is None and s.x.size:
+                s.x += (seconds * s.v).astype(s.x.dtype)
+
+    def select(self, interval: float) -> int:
+        """Pick the candidates in reach of the next SELECT_EVERY narrow phases, ``interval`` s apart,
+        out of the frame's; the positions now become the reference a crossing is told by. Returns
+        how many are in reach (none: the next SELECT_EVERY steps need no narrow phase)."""
+        t0 = time.perf_counter()
+        for p in self.pairs:
+            p.n_rows = select(p.points.x, p.tris.x, p.tris.triangles, p.cand, len(p.cand), p.thickness,
+                              self.speeds[p.a], self.speeds[p.b], interval * SELECT_EVERY, p.rows)  # fmt: skip
+        for ref, s in zip(self.ref, self.sets, strict=True):
+            np.copyto(ref, s.x)
+        self.seconds += time.perf_counter() - t0
+        return self.n_active
+
+    def resolve(self, interval: float) -> int:
+        """The narrow phase over the candidates in reach (``select``) at the sets' current positions,
+        ``interval`` s before the next; wakes every sleeping kite of a flock a contact moved. Returns
+        the contacts resolved."""
+        t0 = time.perf_counter()
+        total = 0
+        for p in self.pairs:
+            if p.n_rows:
+                total += resolve(p.points.x, p.points.v, p.wp, p.tris.x, p.tris.v, p.wt, self.ref[p.a], self.ref[p.b],
+                                 p.tris.triangles, p.cand, p.rows, p.n_rows, p.thickness, interval, RECOVER,
+                                 self.iterations, FRICTION, self.moved[p.a], self.moved[p.b])  # fmt: skip
+        if total:
+            for s, m in zip(self.sets, self.moved, strict=True):
+                if s.flock is not None and m.any():
+                    touched = np.flatnonzero(m)
+                    s.flock.wake(touched[s.flock._asleep[touched]])
+                    m[:] = 0
+        self.contacts += total
+        self.seconds += time.perf_counter() - t0
+        return total
+
+
+def count_penetrating(sets_now: list[Bodies], sets_then: list[np.ndarray], cross_only: bool = True) -> int:
+    """The benchmarks' measure: how many points of one kite are within half the pair's thickness of
+    another kite's surface in ``sets_now``, or crossed a face of it since ``sets_then`` (each set's
+    x at the last frame, (K, 3, N)). Between kites only (a kite against itself is not counted);
+    ``cross_only``: only between sets of different owners, else also between kites of one set."""
+    travel = 2.0 * max((float(np.abs(s.x - then).max()) for s, then in zip(sets_now, sets_then, strict=True)
+                        if s.x.size), default=0.0)  # fmt: skip
+    total = 0
+    for a, sa in enumerate(sets_now):
+        for b, sb in enumerate(sets_now):
+            if cross_only and sa.owner == sb.owner:
+                continue
+            if a == b and sa.x.shape[0] < 2:
+                continue
+            thick = 0.5 * (sa.thickness + sb.thickness)
+            cand = candidates(sa, sb, a == b, 0.0, thick + travel)
+            if a == b:  # another kite of the same set only
+                cand = cand[cand[:, 0] != cand[:, 2]]
+            if not len(cand):
+                continue
+            out = np.zeros(len(cand), np.uint8)
+            total += penetrating(sa.x, sets_then[a], sb.x, sets_then[b], sb.triangles, cand, len(cand), 0.5 * thick,
+                                 thick + travel, out)  # fmt: skip
+    return total
+
+
+def compile_kernels(flock_type, dtype=np.float32) -> None:
+    """Compile (or load from numba's cache) every contact kernel for flocks of ``dtype``: two tiny
+    kites, one just over the other, through a frame's phases and the measure. ``flock_type``:
+    kite.flock.Flock (passed in: this module does not import the flocks)."""
+    from kite.spec import KiteSpec
+
+    flock = flock_type(KiteSpec(rows=2, cols=3, width_m=0.2, length_m=0.2, pinned="none"),
+                       heads=[(0.0, 0.0, 1.0), (0.02, 0.01, 1.004)], dtype=dtype, sleep=False)  # fmt: skip
+    flock._v[1, 2] = -0.1
+    flock._v[0, 2, 0] = 1.0  # a fold of the first: its self-check path too
+    sets = [Bodies.of_flock(flock)]
+    remote = Bodies(flock._x.copy(), flock._v.copy(), sets[0].inv_mass, sets[0].triangles, sets[0].grid, 0.01,
+                    False, 1, None)  # fmt: skip
+    for group in (sets, [*sets, remote]):
+        contacts = Contacts(group, 1.0 / 60)
+        contacts.select(1e-3)
+        contacts.resolve(1e-3)
+        contacts.carry(1e-3)
+        count_penetrating(group, [s.x.copy() for s in group], cross_only=False)

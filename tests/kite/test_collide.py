@@ -1,0 +1,192 @@
+"""Kites that touch (kite/collide.py): a sheet dropped on another rests on it, a kite's own far part
+meets it, a crossing is measured, a contact wakes a sleeping kite; flown as a worker flies them
+(sim.fleet.Fleet), with and without a scene's [collisions]."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from kite.collide import Bodies, Contacts, count_penetrating
+from kite.flock import Flock
+from kite.scene import SceneError, parse_scene
+from kite.spec import KiteSpec, SpecError
+from sim.fleet import Fleet
+
+FPS = 60
+# Two small free sheets (1 m x 0.6 m, 4 x 6 points), one on the floor and one released 15 cm over
+# it, shifted by less than a cell: the upper one falls onto the lower one.
+STACK = """[scene]
+name = "stack"
+
+[kite]
+rows = 4
+cols = 6
+width_m = 0.6
+length_m = 1.0
+pinned = "none"
+
+[[planes]]
+point = [0.0, 0.0, 0.0]
+normal = [0.0, 0.0, 1.0]
+{collisions}
+[[kites]]
+name = "lower"
+head = [0.0, 0.0, 0.005]
+
+[[kites]]
+name = "upper"
+head = [0.04, 0.03, 0.15]
+"""
+
+
+def fly(text: str, seconds: float):
+    """Fly a scene as a worker does; the fleet, its one flock, and the most penetrating points of any frame."""
+    fleet = Fleet(parse_scene(text, "test.toml"))
+    flock = fleet.batches[0].flock
+    before = flock._x.copy()
+    worst = 0
+    for _ in range(round(seconds * FPS)):
+        fleet.sim_time += 1.0 / FPS
+        fleet.step()
+        worst = max(worst, count_penetrating([Bodies.of_flock(flock)], [before], cross_only=False))
+        np.copyto(before, flock._x)
+    return fleet, flock, worst
+
+
+def test_a_sheet_dropped_on_another_rests_on_it_at_the_thickness():
+    fleet, flock, worst = fly(STACK.format(collisions="[collisions]\n"), 2.0)
+    assert worst == 0, "a frame had a point of one sheet within half the thickness of the other"
+    upper, lower = flock.x[1], flock.x[0]
+    thickness = flock.spec.thickness
+    over = upper[:, 2] - lower[:, 2].max()
+    # Where it lies over the lower sheet it is held at about the thickness; nowhere does it go through.
+    inside = (upper[:, 0] < 0.99) & (np.abs(upper[:, 1]) < 0.29)
+    assert inside.sum() >= 12
+    assert over[inside].min() >= 0.5 * thickness
+    assert over[inside].max() <= 2.0 * thickness, "it should rest on it, not float"
+    assert fleet.contacts > 0 and fleet.guard_events == 0
+
+
+def test_without_collisions_the_sheet_falls_through_to_the_floor():
+    fleet, flock, worst = fly(STACK.format(collisions=""), 2.0)
+    assert worst > 0
+    assert flock.x[1][:, 2].max() < 0.005  # on the floor, through the lower sheet
+    assert fleet.contacts == 0 and fleet.last_contacts is None
+
+
+def _sheet(rows: int, cols: int, spacing: float) -> np.ndarray:
+    """(3, N) a flat grid at z = 0, point (r, c) at (c spacing, r spacing)."""
+    r, c = np.meshgrid(np.arange(rows), np.arange(cols), indexing="ij")
+    return np.stack([c.ravel() * spacing, r.ravel() * spacing, np.zeros(rows * cols)])
+
+
+def test_a_kite_meets_its_own_far_part_but_not_its_neighbours():
+    spec = KiteSpec(rows=3, cols=12, width_m=0.4, length_m=2.2, pinned="none")
+    flock = Flock(spec, heads=[(0.0, 0.0, 1.0)], dtype=np.float64, sleep=False)
+    x = _sheet(3, 12, 0.2)
+    far, near = 1 * 12 + 10, 1 * 12 + 3  # (1, 10) and (1, 3)
+    x[:, far] = (0.3, 0.2, 0.004)  # folded over the cell of columns 1 and 2, 4 mm above it
+    x[:, near] = (0.3, 0.2, 0.004)  # a neighbour of that cell, at the same place
+    flock._x[0] = x + np.array([[0.0], [0.0], [1.0]])
+    flock._v[0] = 0.0
+    flock._v[0, 2, far] = flock._v[0, 2, near] = -1.0  # falling onto it
+    contacts = Contacts([Bodies.of_flock(flock)], 1.0 / FPS)
+    assert contacts.select(1e-3) > 0
+    contacts.resolve(1e-3)
+    assert flock._v[0, 2, far] > -1.0 + 0.5, "the far part is stopped by the cell it falls onto"
+    assert flock._v[0, 2, near] == -1.0, "a point two columns from the cell is its neighbourhood: no contact"
+
+
+def test_the_measure_counts_a_close_point_and_a_crossing_and_not_a_far_one():
+    spec = KiteSpec(rows=2, cols=3, width_m=0.2, length_m=0.2, pinned="none")
+    flock = Flock(spec, heads=[(0.0, 0.0, 1.0), (0.0, 0.0, 2.0)], dtype=np.float64)
+    base = _sheet(2, 3, 0.1) + np.array([[0.0], [-0.05], [1.0]])
+    flock._x[0] = base
+    flock._x[1] = base + np.array([[0.0], [0.0], [0.5]])  # far above
+    before = flock._x.copy()
+    assert count_penetrating([Bodies.of_flock(flock)], [before], cross_only=False) == 0
+    flock._x[1, 2, 0] = 1.0 + 0.003  # 3 mm over the lower sheet: within half of 1 cm
+    flock._x[1, 0, 0], flock._x[1, 1, 0] = 0.05, -0.02
+    assert count_penetrating([Bodies.of_flock(flock)], [before], cross_only=False) == 1
+    flock._x[1, 2, 0] = 1.0 + 0.02  # 2 cm over: not a penetration
+    assert count_penetrating([Bodies.of_flock(flock)], [before], cross_only=False) == 0
+    before = flock._x.copy()
+    flock._x[1, 2, 0] = 1.0 - 0.02  # through the face since the frame before
+    assert count_penetrating([Bodies.of_flock(flock)], [before], cross_only=False) == 1
+
+
+def test_a_contact_wakes_a_sleeping_kite():
+    spec = KiteSpec(rows=2, cols=3, width_m=0.2, length_m=0.2, pinned="none")
+    flock = Flock(spec, heads=[(0.0, 0.0, 1.0), (0.0, 0.0, 2.0)], dtype=np.float64)
+    base = _sheet(2, 3, 0.1) + np.array([[0.0], [-0.05], [1.0]])
+    flock._x[0] = base
+    flock._x[1] = base + np.array([[0.02], [0.02], [0.006]])
+    flock._v[:] = 0.0
+    flock._v[1, 2] = -0.5
+    flock._asleep[0] = True
+    contacts = Contacts([Bodies.of_flock(flock)], 1.0 / FPS)
+    assert contacts.select(1e-3) > 0 and contacts.resolve(1e-3) > 0
+    assert not flock.asleep[0]
+    assert flock._v[0, 2].min() < 0.0  # pushed down by the one falling on it
+
+
+def test_a_grab_in_a_frame_stepped_in_parts_ends_on_its_anchor():
+    text = STACK.format(collisions="[collisions]\n").replace('pinned = "none"', 'pinned = "head_corners"')
+    fleet = Fleet(parse_scene(text, "grab.toml"))
+    flock = fleet.batches[0].flock
+    for _ in range(3):
+        fleet.sim_time += 1.0 / FPS
+        fleet.step()
+    flock.move_head(1, (0.04, 0.03, 0.4))
+    fleet.sim_time += 1.0 / FPS
+    fleet.step()
+    pinned = flock.x[1][flock.topology.pinned]
+    np.testing.assert_allclose(pinned, flock.anchors[1], atol=1e-6)
+
+
+def test_a_turning_wind_turns_with_the_clock():
+    text = STACK.format(collisions="").replace(
+        "[[planes]]", "[wind]\nvelocity = [2.0, 0.0, 0.5]\nturn_period = 8.0\n\n[[planes]]"
+    )
+    fleet = Fleet(parse_scene(text, "turn.toml"))
+    fleet.wave_epoch = 0.0
+    fleet.sim_time = 2.0  # a quarter turn
+    fleet.step()
+    np.testing.assert_allclose(fleet.batches[0].flock.wind, (0.0, 2.0, 0.5), atol=1e-12)
+    assert fleet.wind == (2.0, 0.0, 0.5)  # the wind as set (the wand's) is kept
+
+
+@pytest.mark.parametrize(
+    ("table", "key"),
+    [
+        ('[collisions]\nmode = "lockstep"', "collisions.mode"),
+        ("[collisions]\nwithin = 1", "collisions.within"),
+        ("[collisions]\nradius = 1.0", "collisions.radius"),
+        ("[wind]\nvelocity = [1.0, 0.0, 0.0]\nturn_period = 0.5", "wind.turn_period"),
+        ('[wind]\nvelocity = [1.0, 0.0, 0.0]\nturn_period = "fast"', "wind.turn_period"),
+        ("[kite]\nthickness = 0.0", "kite.thickness"),
+        ("[kite]\nthickness = 2.0", "kite.thickness"),
+    ],
+)
+def test_a_bad_collisions_table_turn_or_thickness_is_one_error_naming_it(table, key):
+    text = f'{table}\n\n[[kites]]\nname = "a"\nhead = [0.0, 0.0, 2.0]\n'
+    with pytest.raises(SceneError) as e:
+        parse_scene(text, "bad.toml")
+    assert e.value.key == key, str(e.value)
+    assert str(e.value).startswith(f"bad.toml: {key}")
+
+
+def test_the_collisions_table_and_the_thickness_are_read():
+    text = (
+        '[collisions]\nmode = "off"\nwithin = false\n\n[kite]\nthickness = 0.02\n\n'
+        '[[kites]]\nname = "a"\nhead = [0, 0, 2]\n'
+    )
+    scene = parse_scene(text)
+    assert scene.collisions.mode == "off" and scene.collisions.within is False
+    assert scene.kites[0].spec.thickness == 0.02
+    assert parse_scene('[[kites]]\nname = "a"\nhead = [0, 0, 2]\n').collisions is None
+    with pytest.raises(SpecError):
+        KiteSpec(thickness=math.nan)
