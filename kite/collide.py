@@ -4,34 +4,39 @@ A kite is a coarse sheet (the default 5 x 50 tail has cells of 15 x 19 cm) and i
 (``KiteSpec.thickness``, 1 cm) is a tenth of that, so points alone cannot keep two sheets apart
 (particle-particle contacts, Mueller's "Ten Minute Physics" cloth, need points closer than the
 thickness): a contact here is a **point against a triangle** of another kite, or of its own kite
-away from the point's own neighbourhood (grid distance above 1).
+beyond the point's grid neighbourhood (``NEIGHBOURHOOD``, 2: the bend springs' span).
 
     sets = [Bodies.of_flock(flock) for flock in flocks]
-    contacts = Contacts(sets, frame_s)     # once a frame: the broad phase over every pair of sets
-    flock.step(n / passes); contacts.resolve()   # after each part of the frame: the narrow phase
+    contacts = Contacts(sets, frame_s)         # once a frame: the broad phase over every pair of sets
+    if contacts.select(h):                     # every SELECT_EVERY steps: the candidates in reach
+        flock.step(1); contacts.resolve(h)     # then after every step: the narrow phase
 
-The method (measured against the alternatives in docs/bench/notes.md, "Collisions"):
+sim.fleet.Fleet.step drives it. The method (measured against the alternatives in
+docs/bench/notes.md, "Collisions"):
 
-- **Broad phase, once a frame** (Mueller's: the hash is built once and reused across the frame's
-  steps). Each triangle's box, grown by the frame's margin (the pair's thickness plus twice the
-  farthest any point travels in the frame at its speed at the frame's start), goes into a hashed
-  grid; each point looks in its own cell and keeps the triangles whose grown box holds it. With
-  each candidate goes the side of the triangle the point is on at the frame's start: a point
-  that the frame's steps carry through a triangle is still known to belong on that side.
-- **Narrow phase, after each part of the frame** (positions, Gauss-Seidel, as a plane's contact
-  is, kite/planes.py): a point closer to the triangle than the thickness, or through it from
-  its side, is put back at the thickness from it, the correction shared between the point and
-  the triangle's three corners by their inverse masses and the closest point's barycentric
-  weights (a pinned point's inverse mass is 0: it does not move), and the pair's velocity into
-  each other is taken away, with Coulomb friction (``FRICTION``) on the sliding part. A
-  projection adds no stiffness, so ``dt = "auto"`` is unchanged.
+- **Broad phase, once a frame** (Mueller's: built once, reused across the frame's steps). Each
+  kite's travel in the frame is bounded by its top speed relative to the sets' mean velocity
+  (``SPEED_ROOM`` times it plus ``SPEED_FLOOR``); kites whose grown boxes meet go on, then strips
+  of two columns whose boxes meet (sweep and prune), then the hot strips' triangles, grown, into a
+  hashed grid that the hot strips' points look up. A kite that nowhere turns back on itself by
+  more than ``FOLD_DEG`` is not looked at against itself. Each candidate keeps the side of its
+  triangle the point is on.
+- **Narrow phase, by velocity, after every step while candidates are in reach**: for the
+  triangle's closest point (Ericson's regions), a pair may close by its gap over the next step
+  and no more, and inside the thickness it parts at ``RECOVER`` of the depth a step, by an
+  impulse shared between the point and the triangle's corners by inverse mass (0 pinned) and
+  barycentric weight, with Coulomb friction (``FRICTION``) on the sliding part. A point that went
+  through a face since the last pick is known by its side and sent back. Velocities and not
+  positions: a projection of 1 cm on a 1 g point held by 1000 N/m springs is a 10 m/s kick. Every
+  step and not a few times a frame: the stiff springs undo a contact between two looks. Nothing
+  is added to the forces, so ``dt = "auto"`` is unchanged.
 - Edge-edge crossings (two sheets whose edges pass through each other with no point through a
   face) are not contacts; at 1 cm on 15 cm cells they are what is left (the README says so).
 
-The same kernels take kites of other workers (sim.contacts): their positions as received, not
-moved (``Bodies.movable`` False: inverse mass 0, a one-sided contact) in ``async``, moved in the
-computation but not written back in ``sync``, where each worker resolves the group's contacts
-from the same states.
+The same kernels take kites of other workers (sim.contacts): as received, carried on by their
+velocities (``carry``), not moved by a contact (``Bodies.movable`` False: inverse mass 0,
+one-sided) in ``async``; moved in the computation but not written back in ``sync``, where both
+workers resolve their contacts with both kites' masses.
 
 Everything is float64 inside the kernels, whatever the flocks' dtype.
 """
@@ -49,10 +54,8 @@ COLLISION_MODES = ("off", "async", "sync")  # between workers: none, one-sided o
 FRICTION = 0.3  # Coulomb's coefficient between two kites' sheets
 RECOVER = 0.5  # the share of a depth inside the thickness a pair parts by over the next interval
 ITERATIONS = 1  # Gauss-Seidel sweeps over the candidates in each narrow phase
-SPEED_ROOM, SPEED_FLOOR = (
-    1.5,
-    0.3,
-)  # a kite's speed in a frame: at most this times its speed at the start, plus this, m/s
+# A kite's speed in a frame: at most SPEED_ROOM times its speed at the start, plus SPEED_FLOOR (m/s).
+SPEED_ROOM, SPEED_FLOOR = 1.5, 0.3
 SELECT_EVERY = 8  # narrow phases between two picks of the candidates in reach
 MAX_PASSES = 64  # narrow phases a frame at most
 FOLD_DEG = 120.0  # a kite turning back on itself by more than this may touch itself (kite_folds)
@@ -94,7 +97,6 @@ class Bodies:
 
 
 _GRIDS: dict[tuple[int, int], np.ndarray] = {}
-_MASSES: dict[int, np.ndarray] = {}
 
 
 def grid_of(rows: int, cols: int) -> np.ndarray:
@@ -107,11 +109,8 @@ def grid_of(rows: int, cols: int) -> np.ndarray:
 
 
 def grid_inverse_mass(topo) -> np.ndarray:
-    """(N,) float64: 1 / mass, 0 for pinned points (the topology's, cached per topology)."""
-    w = _MASSES.get(id(topo))
-    if w is None:
-        w = _MASSES[id(topo)] = np.ascontiguousarray(topo.inv_mass, np.float64)
-    return w
+    """(N,) float64: 1 / mass, 0 for pinned points (the topology's own array)."""
+    return np.ascontiguousarray(topo.inv_mass, np.float64)
 
 
 # -- the kernels ---------------------------------------------------------------------------

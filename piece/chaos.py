@@ -37,8 +37,8 @@ The faults, what is done, and when the piece counts as recovered:
 - ``sync-worker-killed``: a second `kites up` of ``scenes/crossing.toml`` without a viewer, whose
   two workers step in lockstep while their kites are near (``[collisions] mode = "sync"``);
   once both report the other in their group, SIGKILL one. The other flies on: its frames stall
-  at most 1 s (sim.contacts' GONE_S, then it leaves the group), and its status soon says it waits
-  for nobody and has forgotten the peer.
+  at most 1 s (it forgets a peer whose liveliness token goes at once, one silent for 1 s then:
+  sim.contacts), and its status says it has forgotten the peer and waits for nobody.
 
 ``--quick`` runs each fault once (under two minutes of faults, for CI); without it, each is run
 ``--trials`` times (default 3) and the worst recovery is reported.

@@ -101,6 +101,10 @@ class Fleet:
         start = min((f.time for f in live), default=self.sim_time)
         frame_s = max(self.sim_time - start, 0.0)
         contacts = Contacts([Bodies.of_flock(f) for f in live] + list(remote), frame_s, within=self.collides)
+        if not contacts.pairs:  # nothing can touch in this frame: one call, as without contacts
+            self.collision_s += contacts.seconds
+            self.last_contacts = contacts
+            return self._step_to(self.sim_time, 1.0)
         passes = max(1, min(MAX_PASSES, round(frame_s / min((f.dt for f in live), default=frame_s or 1.0))))
         interval = frame_s / passes
         steps = kite_steps = 0

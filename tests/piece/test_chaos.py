@@ -21,14 +21,14 @@ import pytest
 from tests import rig
 
 CHAOS = [sys.executable, "-m", "piece.cli", "chaos"]
-FAULTS = ["worker-sigkill", "router-restart", "link-cut", "browser-frozen", "tab-unfocused"]
+FAULTS = ["worker-sigkill", "router-restart", "link-cut", "browser-frozen", "tab-unfocused", "sync-worker-killed"]
 
 
 @pytest.fixture(scope="module")
 def faults(tmp_path_factory) -> dict[str, dict]:
     out = tmp_path_factory.mktemp("chaos") / "chaos.json"
     done = subprocess.run([*CHAOS, "--quick", "--kites", "6", "--json", str(out)], cwd=rig.ROOT,
-                          capture_output=True, text=True, timeout=420)  # fmt: skip
+                          capture_output=True, text=True, timeout=600)  # fmt: skip
     assert done.returncode == 0, done.stdout[-4000:] + done.stderr[-4000:]
     report = json.loads(out.read_text())
     assert [f["fault"] for f in report["faults"]] == FAULTS
@@ -77,3 +77,11 @@ def test_an_unfocused_tab_comes_back_after_a_viewer_restart(faults):
     # page's script stalls for up to 30 s when the machine is loaded), which ``recovered`` says.
     assert f["page_connected_again_s"] is not None, f
     assert f["recovered"] == (f["page_connected_again_s"] <= 30.0)
+
+
+def test_a_killed_sync_worker_leaves_its_group_and_the_other_flies_on(faults):
+    f = faults["sync-worker-killed"]  # on a piece of its own: scenes/crossing.toml, mode "sync"
+    assert {f["killed"], f["survivor"]} == {"east", "west"}
+    assert f["survivor_left_group_s"] is not None, f  # it forgot the killed worker and waits for nobody
+    assert f["recovery_s"] == f["longest_stall_s"] < 3.0  # its frames went on
+    assert f["recovered"] == (f["longest_stall_s"] <= 1.1)
