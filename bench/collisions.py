@@ -170,8 +170,7 @@ def _between_row(mode: str, kites: int, delay_ms: float, seen: dict, wall: float
 
 
 def _watch(endpoint: str, seconds: float, progress, task) -> dict:
-    import zenoh
-
+    """Every worker's statuses over ``seconds``, through a client of the router at ``endpoint``."""
     from bench.network import Statuses
     from fabric import open_session
 
@@ -183,7 +182,6 @@ def _watch(endpoint: str, seconds: float, progress, task) -> dict:
             progress.update(task, completed=min(seconds, time.monotonic() - t0))
             time.sleep(0.1)
         statuses.poll()
-        del zenoh
         return {w: list(ss) for w, ss in statuses.seen.items()}
 
 
