@@ -16,6 +16,7 @@ in its own docstring why it is built the way it is:
 | ``sim.link``               | the session: opened with retries, the worker's declarations, the router there |
 | ``sim.status``             | the status report and the window its rates are over                           |
 | ``sim.heartbeat``          | a line every few seconds while the kernels compile                            |
+| ``sim.contacts``           | other workers' kites near its own: async as received, sync in lockstep        |
 
 On the network (keys from kite.keys, payloads from kite.codec):
 
@@ -32,6 +33,10 @@ On the network (keys from kite.keys, payloads from kite.codec):
 | ``kites/sim/<worker>/control``          | queryable             | add or remove a kite              | sim.control    |
 | ``kites/display/*/camera``              | subscribes            | what the displays see (Skipping)  | sim.view       |
 | ``kites/alive/display/*``               | liveliness subscriber | which displays are alive          | sim.view       |
+| ``kites/contact/<worker>``              | puts                  | every frame ([collisions] async   | sim.contacts   |
+|                                         |                       | or sync): its kites' boxes        |                |
+| ``kites/contact/<worker>/<peer>``       | puts                  | every frame, to near peers        | sim.contacts   |
+| ``kites/contact/*``, ``.../*/<worker>`` | subscribes            | the others' boxes and states      | sim.contacts   |
 | ``kites/alive/sim/<worker>``            | liveliness token      | from ready to stop                | sim.link       |
 
 Decisions:
