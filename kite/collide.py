@@ -222,6 +222,16 @@ def _strip_boxes(x, grid, grow, boxes):
                         boxes[k, st, 3 + d] = max(boxes[k, st, 3 + d], x[k, d, i] + g)
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _strip_of(q, n_points_strips, sp_n, st_n):
+    """(set, kite, strip) of entry ``q`` of the sweep: the points' strips first (set 0), then the
+    triangles' (set 1)."""
+    if q < n_points_strips:
+        return 0, q // sp_n, q % sp_n
+    r = q - n_points_strips
+    return 1, r // st_n, r % st_n
+
+
 @njit(cache=True, nogil=True)
 def hot_strips(bp, bt, same, folded, hot_p, hot_t):
     """Sweep and prune over the strips' boxes of the points' set (bp: (Kp, S, 6)) and the triangles'
@@ -244,23 +254,11 @@ def hot_strips(bp, bt, same, folded, hot_p, hot_t):
             lo[kp_n * sp_n + q] = bt[q // st_n, q % st_n, ax]
     order = np.argsort(lo)
     for oi in range(n):
-        q = order[oi]
-        if q < kp_n * sp_n:
-            qa, qk, qs = 0, q // sp_n, q % sp_n
-            box_q = bp[qk, qs]
-        else:
-            r = q - kp_n * sp_n
-            qa, qk, qs = 1, r // st_n, r % st_n
-            box_q = bt[qk, qs]
+        qa, qk, qs = _strip_of(order[oi], kp_n * sp_n, sp_n, st_n)
+        box_q = bp[qk, qs] if qa == 0 else bt[qk, qs]
         for oj in range(oi + 1, n):
-            w = order[oj]
-            if w < kp_n * sp_n:
-                wa, wk, ws = 0, w // sp_n, w % sp_n
-                box_w = bp[wk, ws]
-            else:
-                r = w - kp_n * sp_n
-                wa, wk, ws = 1, r // st_n, r % st_n
-                box_w = bt[wk, ws]
+            wa, wk, ws = _strip_of(order[oj], kp_n * sp_n, sp_n, st_n)
+            box_w = bp[wk, ws] if wa == 0 else bt[wk, ws]
             if box_w[ax] > box_q[3 + ax]:
                 break
             if not same and qa == wa:
@@ -780,8 +778,6 @@ class Contacts:
         moving = [s.v for s in sets if s.v.size]
         common = np.mean([v.mean(axis=(0, 2)) for v in moving], axis=0) if moving else np.zeros(3)
         self.speeds = [SPEED_ROOM * speeds(s, common) + SPEED_FLOOR for s in sets]
-        self.speed = max((float(v.max()) for v in self.speeds if len(v)), default=0.0)
-        self.travel = 2.0 * self.speed * frame_s  # m: how far two points can close in the frame, at most
         boxes = [_boxes(s) for s in sets]
         self.pairs: list[Pair] = []
         for a, sa in enumerate(sets):

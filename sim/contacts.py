@@ -214,11 +214,12 @@ class Neighbours:
         for sample in drain(self._states):
             self._guarded(keys.contact_states_to(self.worker), self._on_states, sample, now)
         for sample in drain(self._alive):
-            if sample.kind == zenoh.SampleKind.DELETE:
-                try:
-                    self._forget(keys.parse_alive_sim(str(sample.key_expr)), "its token went")
-                except keys.BadKey:
-                    pass
+            self._guarded(keys.ALIVE_SIMS, self._on_alive, sample, now)
+
+    def _on_alive(self, sample: zenoh.Sample, _now: float) -> None:
+        if sample.kind != zenoh.SampleKind.DELETE:
+            return
+        self._forget(_key_names(sample, keys.parse_alive_sim), "its token went")
 
     def _forget(self, name: str, why: str) -> None:
         if self.peers.pop(name, None) is not None:
@@ -234,10 +235,7 @@ class Neighbours:
     def _on_header(self, sample: zenoh.Sample, now: float) -> None:
         if sample.kind != zenoh.SampleKind.PUT:
             return
-        try:
-            sender = keys.parse_contact(str(sample.key_expr))
-        except keys.BadKey as e:
-            raise Rejected("key", str(e)) from None
+        sender = _key_names(sample, keys.parse_contact)
         if sender == self.worker:
             return
         header = codec.decode_contact_header(sample.payload.to_bytes())
@@ -252,10 +250,7 @@ class Neighbours:
     def _on_states(self, sample: zenoh.Sample, now: float) -> None:
         if sample.kind != zenoh.SampleKind.PUT:
             return
-        try:
-            sender, _ = keys.parse_contact_states(str(sample.key_expr))
-        except keys.BadKey as e:
-            raise Rejected("key", str(e)) from None
+        sender, _ = _key_names(sample, keys.parse_contact_states)
         states = codec.decode_contact_states(sample.payload.to_bytes())
         peer = self.peers.get(sender)
         if peer is None:  # states before its first header: it is heard
@@ -288,6 +283,14 @@ class Neighbours:
             boxes.append(b)
             groups.append((batch, len(names) - len(batch.names)))
         return names, (np.concatenate(boxes) if boxes else np.zeros((0, 6))), groups
+
+
+def _key_names(sample: zenoh.Sample, parse):
+    """The names ``parse`` (a kite.keys parser) reads from the sample's key; Rejected("key") if it cannot."""
+    try:
+        return parse(str(sample.key_expr))
+    except keys.BadKey as e:
+        raise Rejected("key", str(e)) from None
 
 
 def _near(ours: np.ndarray, theirs: np.ndarray, grow: float) -> np.ndarray:

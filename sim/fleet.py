@@ -110,7 +110,7 @@ class Fleet:
         steps = kite_steps = 0
         j = 0
         while j < passes:
-            active = contacts.select(interval) if contacts.pairs else 0
+            active = contacts.select(interval)
             chunk = min(passes - j, 1 if active else SELECT_EVERY)
             for _ in range(SELECT_EVERY if active else 1):
                 if j >= passes:
