@@ -270,13 +270,16 @@ def measure(plan: Plan, progress) -> dict:
             ),
         }
     floors = result.setdefault("floors", {})
+    # Every crowd size that ran: a floor holds only if it holds in each.
+    def measured(mode: str, delay: float) -> list[dict]:
+        return [r for (m, d, _), r in between.items() if (m, d) == (mode, delay)
+                and r["penetrating_frames"] is not None]
+
     for delay in (0.0, 50.0):
-        r = between.get(("sync", delay, 2)) or between.get(("sync", delay, 64))
-        if r is not None and r["penetrating_frames"] is not None:
-            floors[f"sync: 0 penetrating frames over {delay:g} ms"] = r["penetrating_frames"] == 0
-    r = between.get(("async", 0.0, 64)) or between.get(("async", 0.0, 2))
-    if r is not None and r["penetrating_frames"] is not None:
-        floors["async on loopback: under 5 % penetrating frames"] = r["penetrating_frames"] < 0.05
+        if rs := measured("sync", delay):
+            floors[f"sync: 0 penetrating frames over {delay:g} ms"] = all(r["penetrating_frames"] == 0 for r in rs)
+    if rs := measured("async", 0.0):
+        floors["async on loopback: under 5 % penetrating frames"] = all(r["penetrating_frames"] < 0.05 for r in rs)
     return result
 
 

@@ -4,7 +4,10 @@ A kite is a coarse sheet (the default 5 x 50 tail has cells of 15 x 19 cm) and i
 (``KiteSpec.thickness``, 1 cm) is a tenth of that, so points alone cannot keep two sheets apart
 (particle-particle contacts, Mueller's "Ten Minute Physics" cloth, need points closer than the
 thickness): a contact here is a **point against a triangle** of another kite, or of its own kite
-beyond the point's grid neighbourhood (``NEIGHBOURHOOD``, 2: the bend springs' span).
+beyond the point's grid neighbourhood (``NEIGHBOURHOOD``, 2: the bend springs' span), and an
+**edge of a kite's rim against an edge** of another kite (or of its own, beyond the neighbourhood):
+two sheets can pass through each other with no point through a face, one's rim through the
+other's rim, as a tail swung over a neighbour's head does.
 
     sets = [Bodies.of_flock(flock) for flock in flocks]
     contacts = Contacts(sets, frame_s)         # once a frame: the broad phase over every pair of sets
@@ -20,7 +23,8 @@ docs/bench/notes.md, "Collisions"):
   of two columns whose boxes meet (sweep and prune), then the hot strips' triangles, grown, into a
   hashed grid that the hot strips' points look up. A kite that nowhere turns back on itself by
   more than ``FOLD_DEG`` is not looked at against itself. Each candidate keeps the side of its
-  triangle the point is on.
+  triangle the point is on. The rims' edges look in the same grid: the triangles their grown boxes
+  reach give the edges they meet, each pair keeping the sign of its triple product (``edge_side``).
 - **Narrow phase, by velocity, after every step while candidates are in reach**: for the
   triangle's closest point (Ericson's regions), a pair may close by its gap over the next step
   and no more, and inside the thickness it parts at ``RECOVER`` of the depth a step, by an
@@ -30,8 +34,12 @@ docs/bench/notes.md, "Collisions"):
   positions: a projection of 1 cm on a 1 g point held by 1000 N/m springs is a 10 m/s kick. Every
   step and not a few times a frame: the stiff springs undo a contact between two looks. Nothing
   is added to the forces, so ``dt = "auto"`` is unchanged.
-- Edge-edge crossings (two sheets whose edges pass through each other with no point through a
-  face) are not contacts; at 1 cm on 15 cm cells they are what is left (the README says so).
+- **Edges, the same way** (``resolve_edges``): where a rim edge's and an edge's closest points lie
+  inside both (at an end, a point's contact has it), along the normal of both on the side they
+  were on; a pair whose triple product changed sign through each other (``_edges_crossed``) is
+  sent back, one that went round an end takes its new side. Only rims: for two sheets to pass
+  through each other, a rim must go through the other first (or a point through a face); two
+  interior edges crossing (two folds' ridges) are not contacts.
 
 The same kernels take kites of other workers (sim.contacts): as received, carried on by their
 velocities (``carry``), not moved by a contact (``Bodies.movable`` False: inverse mass 0,
@@ -89,6 +97,11 @@ class Bodies:
     owner: int = 0  # whose: 0 this worker's, from 1 other workers' (Contacts)
     flock: object = None  # the Flock they belong to, to wake the kites a contact moves
 
+    @property
+    def edges(self) -> Edges:
+        """Its topology's edges (edge_tables)."""
+        return edge_tables(self.triangles, self.grid)
+
     @classmethod
     def of_flock(cls, flock, owner: int = 0) -> Bodies:
         topo = flock.topology
@@ -106,6 +119,43 @@ def grid_of(rows: int, cols: int) -> np.ndarray:
         r, c = np.meshgrid(np.arange(rows), np.arange(cols), indexing="ij")
         g = _GRIDS[(rows, cols)] = np.stack([r.ravel(), c.ravel()], 1).astype(np.int32)
     return g
+
+
+@dataclass(frozen=True)
+class Edges:
+    """A topology's edges: ``ends`` (E, 2) int64 the points of each, ``of_triangle`` (M, 3) int64 each
+    triangle's three, ``boundary`` (B,) int64 the ones on the sheet's rim (along its first or last row
+    or column): an edge-edge contact is a rim edge against any edge of another kite (two sheets that
+    pass through each other with no point through a face: one's rim goes through the other's)."""
+
+    ends: np.ndarray
+    of_triangle: np.ndarray
+    boundary: np.ndarray
+
+
+_EDGES: dict[bytes, Edges] = {}
+NO_EDGES = np.zeros(0, np.int64)
+
+
+def edge_tables(triangles: np.ndarray, grid: np.ndarray) -> Edges:
+    """The Edges of the triangles (M, 3) over the grid (N, 2) of each point's (row, col); cached."""
+    key = triangles.tobytes() + grid.tobytes()
+    found = _EDGES.get(key)
+    if found is not None:
+        return found
+    index: dict[tuple[int, int], int] = {}
+    of_triangle = np.empty((len(triangles), 3), np.int64)
+    for t, (a, b, c) in enumerate(triangles.tolist()):
+        for k, (i, j) in enumerate(((a, b), (b, c), (c, a))):
+            of_triangle[t, k] = index.setdefault((min(i, j), max(i, j)), len(index))
+    ends = np.array(list(index), np.int64).reshape(-1, 2)
+    rows, cols = int(grid[:, 0].max()) + 1, int(grid[:, 1].max()) + 1
+    r, c = grid[ends, 0], grid[ends, 1]
+    along = (r[:, 0] == r[:, 1]) & np.isin(r[:, 0], (0, rows - 1))  # on the first or last row
+    across = (c[:, 0] == c[:, 1]) & np.isin(c[:, 0], (0, cols - 1))  # on the first or last column
+    rim = along | across
+    found = _EDGES[key] = Edges(ends, of_triangle, np.flatnonzero(rim).astype(np.int64))
+    return found
 
 
 def grid_inverse_mass(topo) -> np.ndarray:
@@ -279,16 +329,73 @@ def hot_strips(bp, bt, same, folded, hot_p, hot_t):
                 hot_p[wk, ws] = 1
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _past_run(table, lo, hi, bound):
+    """The first index in [lo, hi) whose entry of the sorted run table[lo:hi] is at least ``bound``
+    (a cell's entries are in kite order: the end of a kite's run, by binary search)."""
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if table[mid] < bound:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
 @njit(cache=True, nogil=True)
-def find_candidates(xp, boxes_p, grid_p, grow_p, xt, boxes_t, tris, grid_t, grow_t, same, folded, out):
+def _triangles_in(table, start, inv, lox, loy, loz, hix, hiy, hiz, skip, m, seen, me, found):
+    """The hashed grid's entries (kite * m + triangle) in the cells the box lo..hi reaches, each once
+    for ``me`` (seen[e] = me), a run of kite ``skip``'s own stepped over (-1: none), written to
+    found; returns how many."""
+    size = start.shape[0] - 1
+    n = 0
+    for ix in range(_cell(lox, inv), _cell(hix, inv) + 1):
+        for iy in range(_cell(loy, inv), _cell(hiy, inv) + 1):
+            for iz in range(_cell(loz, inv), _cell(hiz, inv) + 1):
+                h = _hash(ix, iy, iz, size)
+                s = start[h]
+                while s < start[h + 1]:
+                    e = table[s]
+                    s += 1
+                    if e // m == skip:
+                        s = _past_run(table, s, start[h + 1], (skip + 1) * m)  # the rest of its own run
+                        continue
+                    if seen[e] == me:
+                        continue
+                    seen[e] = me
+                    found[n] = e
+                    n += 1
+    return n
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _neighbours(grid, i, j):
+    """Whether points i and j of one kite are within NEIGHBOURHOOD of each other on its grid."""
+    return abs(grid[i, 0] - grid[j, 0]) <= NEIGHBOURHOOD and abs(grid[i, 1] - grid[j, 1]) <= NEIGHBOURHOOD
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _segment_meets(x, a, i, j, lox, loy, loz, hix, hiy, hiz):
+    """Whether the box of kite a's segment from point i to j meets the box lo..hi."""
+    return not (lox > max(x[a, 0, i], x[a, 0, j]) or hix < min(x[a, 0, i], x[a, 0, j])
+                or loy > max(x[a, 1, i], x[a, 1, j]) or hiy < min(x[a, 1, i], x[a, 1, j])
+                or loz > max(x[a, 2, i], x[a, 2, j]) or hiz < min(x[a, 2, i], x[a, 2, j]))  # fmt: skip
+
+
+@njit(cache=True, nogil=True)
+def find_candidates(xp, boxes_p, grid_p, grow_p, xt, boxes_t, tris, grid_t, grow_t, same, folded, out,
+                    rim, edges_p, tri_edges, edges_t, out_e):  # fmt: skip
     """The broad phase between a set of points (xp: (Kp, 3, Np)) and a set of triangles (xt:
     (Kt, 3, Nt), tris (M, 3)), the same set when ``same`` (then a kite's points skip its own
     triangles within NEIGHBOURHOOD of them). A candidate is a point of kite kp inside a triangle's
     box (of kite a) grown by grow_p[kp] + grow_t[a] (each kite's travel in the frame, the
     triangles' with the thickness); out (C, 5) int64 rows (point kite, point, triangle kite,
-    triangle, side), side +1 or -1 the side of the triangle's plane the point is on now. Returns
-    the number found; if it is more than out's rows, only those that fit were written: call again
-    with a larger out.
+    triangle, side), side +1 or -1 the side of the triangle's plane the point is on now. The same
+    for the rim's edges (``rim``: edge ids into edges_p (E, 2), the points' kites' edges) against
+    the triangles' kites' edges (edges_t, each triangle's in tri_edges (M, 3)): out_e rows (kite,
+    rim edge, kite, edge, side), side the sign of the two edges' triple product (edge_side). Returns
+    the numbers found (points, edges); where one is more than its out's rows, only those that fit
+    were written: call again with a larger out.
 
     The triangles' grown boxes go into a hashed grid of cells about a triangle's size; each point
     looks in the cells its own travel reaches (one, for a kite at rest). With ``same``, a kite not
@@ -296,7 +403,7 @@ def find_candidates(xp, boxes_p, grid_p, grow_p, xt, boxes_t, tris, grid_t, grow
     together, the table is filled in kite order) are stepped over."""
     kp_n, kt_n, m = xp.shape[0], xt.shape[0], tris.shape[0]
     if kp_n == 0 or kt_n == 0 or m == 0:
-        return 0
+        return 0, 0
     # The kites whose grown boxes meet: the others cannot touch.
     live_t = np.zeros(kt_n, np.bool_)
     live_p = np.zeros(kp_n, np.bool_)
@@ -330,7 +437,7 @@ def find_candidates(xp, boxes_p, grid_p, grow_p, xt, boxes_t, tris, grid_t, grow
             grown += grow_t[a]
             n_live += 1
     if n_live == 0:
-        return 0
+        return 0, 0
     cell = max(extent / m + 2.0 * grown / n_live, 1e-3)
     inv = 1.0 / cell
     # Count the entries, then fill the table by counting sort on the cells' hashes.
@@ -353,7 +460,7 @@ def find_candidates(xp, boxes_p, grid_p, grow_p, xt, boxes_t, tris, grid_t, grow
                 hi_c[e, d] = _cell(max(p0, p1, p2) + g, inv)
             entries += (hi_c[e, 0] - lo_c[e, 0] + 1) * (hi_c[e, 1] - lo_c[e, 1] + 1) * (hi_c[e, 2] - lo_c[e, 2] + 1)
     if entries == 0:
-        return 0
+        return 0, 0
     size = 2 * entries + 1
     start = np.zeros(size + 1, np.int64)
     for a in range(kt_n):
@@ -381,6 +488,7 @@ def find_candidates(xp, boxes_p, grid_p, grow_p, xt, boxes_t, tris, grid_t, grow
                         table[fill[h]] = e
                         fill[h] += 1
     seen = np.full(kt_n * m, -1, np.int64)  # the last point that took each triangle (a point looks in several cells)
+    inside = np.empty(kt_n * m, np.int64)  # the triangles one point or edge finds (_triangles_in)
     found = 0
     rows = out.shape[0]
     for kp in range(kp_n):
@@ -393,61 +501,103 @@ def find_candidates(xp, boxes_p, grid_p, grow_p, xt, boxes_t, tris, grid_t, grow
                 continue
             me = kp * xp.shape[2] + i
             px, py, pz = xp[kp, 0, i], xp[kp, 1, i], xp[kp, 2, i]
-            for ix in range(_cell(px - gp, inv), _cell(px + gp, inv) + 1):
-                for iy in range(_cell(py - gp, inv), _cell(py + gp, inv) + 1):
-                    for iz in range(_cell(pz - gp, inv), _cell(pz + gp, inv) + 1):
-                        h = _hash(ix, iy, iz, size)
-                        s = start[h]
-                        while s < start[h + 1]:
-                            e = table[s]
-                            s += 1
-                            if same and not folded[kp] and e // m == kp:
-                                # step over the rest of its own run: binary search for the first entry past it
-                                lo, hi = s, start[h + 1]
-                                while lo < hi:
-                                    mid = (lo + hi) // 2
-                                    if table[mid] < (kp + 1) * m:
-                                        lo = mid + 1
-                                    else:
-                                        hi = mid
-                                s = lo
-                                continue
-                            if seen[e] == me:
-                                continue
-                            seen[e] = me
-                            a, t = e // m, e % m
-                            i0, i1, i2 = tris[t, 0], tris[t, 1], tris[t, 2]
-                            if same and a == kp:
-                                r, c = grid_p[i, 0], grid_p[i, 1]
-                                near = False
-                                for j in (i0, i1, i2):
-                                    if (
-                                        abs(grid_t[j, 0] - r) <= NEIGHBOURHOOD
-                                        and abs(grid_t[j, 1] - c) <= NEIGHBOURHOOD
-                                    ):
-                                        near = True
-                                if near:
-                                    continue
-                            g = gp + grow_t[a]
-                            ax, ay, az = xt[a, 0, i0], xt[a, 1, i0], xt[a, 2, i0]
-                            bx, by, bz = xt[a, 0, i1], xt[a, 1, i1], xt[a, 2, i1]
-                            cx, cy, cz = xt[a, 0, i2], xt[a, 1, i2], xt[a, 2, i2]
-                            if (px < min(ax, bx, cx) - g or px > max(ax, bx, cx) + g
-                                    or py < min(ay, by, cy) - g or py > max(ay, by, cy) + g
-                                    or pz < min(az, bz, cz) - g or pz > max(az, bz, cz) + g):  # fmt: skip
-                                continue
-                            ux, uy, uz = bx - ax, by - ay, bz - az
-                            wx, wy, wz = cx - ax, cy - ay, cz - az
-                            nx, ny, nz = uy * wz - uz * wy, uz * wx - ux * wz, ux * wy - uy * wx
-                            side = 1 if (px - ax) * nx + (py - ay) * ny + (pz - az) * nz >= 0 else -1
-                            if found < rows:
-                                out[found, 0] = kp
-                                out[found, 1] = i
-                                out[found, 2] = a
-                                out[found, 3] = t
-                                out[found, 4] = side
-                            found += 1
-    return found
+            skip = kp if same and not folded[kp] else -1
+            n_in = _triangles_in(table, start, inv, px - gp, py - gp, pz - gp, px + gp, py + gp, pz + gp, skip, m,
+                                 seen, me, inside)  # fmt: skip
+            for q in range(n_in):
+                e = inside[q]
+                a, t = e // m, e % m
+                i0, i1, i2 = tris[t, 0], tris[t, 1], tris[t, 2]
+                if same and a == kp:
+                    r, c = grid_p[i, 0], grid_p[i, 1]
+                    near = False
+                    for j in (i0, i1, i2):
+                        if (
+                            abs(grid_t[j, 0] - r) <= NEIGHBOURHOOD
+                            and abs(grid_t[j, 1] - c) <= NEIGHBOURHOOD
+                        ):
+                            near = True
+                    if near:
+                        continue
+                g = gp + grow_t[a]
+                ax, ay, az = xt[a, 0, i0], xt[a, 1, i0], xt[a, 2, i0]
+                bx, by, bz = xt[a, 0, i1], xt[a, 1, i1], xt[a, 2, i1]
+                cx, cy, cz = xt[a, 0, i2], xt[a, 1, i2], xt[a, 2, i2]
+                if (px < min(ax, bx, cx) - g or px > max(ax, bx, cx) + g
+                        or py < min(ay, by, cy) - g or py > max(ay, by, cy) + g
+                        or pz < min(az, bz, cz) - g or pz > max(az, bz, cz) + g):  # fmt: skip
+                    continue
+                ux, uy, uz = bx - ax, by - ay, bz - az
+                wx, wy, wz = cx - ax, cy - ay, cz - az
+                nx, ny, nz = uy * wz - uz * wy, uz * wx - ux * wz, ux * wy - uy * wx
+                side = 1 if (px - ax) * nx + (py - ay) * ny + (pz - az) * nz >= 0 else -1
+                if found < rows:
+                    out[found, 0] = kp
+                    out[found, 1] = i
+                    out[found, 2] = a
+                    out[found, 3] = t
+                    out[found, 4] = side
+                found += 1
+    # The rim's edges against the triangles' edges: the triangles in the cells an edge's grown box
+    # reaches, then each of their edges once.
+    n_edges_t = edges_t.shape[0]
+    seen_t = np.full(kt_n * m, -1, np.int64)
+    seen_e = np.full(kt_n * n_edges_t, -1, np.int64)
+    found_e = 0
+    rows_e = out_e.shape[0]
+    nb = rim.shape[0]
+    for kp in range(kp_n):
+        if not live_p[kp]:
+            continue
+        gp = grow_p[kp]
+        for b in range(nb):
+            eid = rim[b]
+            j0, j1 = edges_p[eid, 0], edges_p[eid, 1]
+            c0, c1 = grid_p[j0, 1], grid_p[j1, 1]
+            if not ((c0 > 0 and hot_p[kp, c0 - 1]) or (c0 < sp_n and hot_p[kp, c0])
+                    or (c1 > 0 and hot_p[kp, c1 - 1]) or (c1 < sp_n and hot_p[kp, c1])):  # fmt: skip
+                continue
+            me = kp * nb + b
+            lox = min(xp[kp, 0, j0], xp[kp, 0, j1]) - gp
+            loy = min(xp[kp, 1, j0], xp[kp, 1, j1]) - gp
+            loz = min(xp[kp, 2, j0], xp[kp, 2, j1]) - gp
+            hix = max(xp[kp, 0, j0], xp[kp, 0, j1]) + gp
+            hiy = max(xp[kp, 1, j0], xp[kp, 1, j1]) + gp
+            hiz = max(xp[kp, 2, j0], xp[kp, 2, j1]) + gp
+            skip = kp if same and not folded[kp] else -1
+            n_in = _triangles_in(table, start, inv, lox, loy, loz, hix, hiy, hiz, skip, m, seen_t, me, inside)
+            for q in range(n_in):
+                e = inside[q]
+                a, t = e // m, e % m
+                g = grow_t[a]
+                i0, i1, i2 = tris[t, 0], tris[t, 1], tris[t, 2]
+                if (lox - g > max(xt[a, 0, i0], xt[a, 0, i1], xt[a, 0, i2])
+                        or hix + g < min(xt[a, 0, i0], xt[a, 0, i1], xt[a, 0, i2])
+                        or loy - g > max(xt[a, 1, i0], xt[a, 1, i1], xt[a, 1, i2])
+                        or hiy + g < min(xt[a, 1, i0], xt[a, 1, i1], xt[a, 1, i2])
+                        or loz - g > max(xt[a, 2, i0], xt[a, 2, i1], xt[a, 2, i2])
+                        or hiz + g < min(xt[a, 2, i0], xt[a, 2, i1], xt[a, 2, i2])):  # fmt: skip
+                    continue
+                for k in range(3):
+                    f = tri_edges[t, k]
+                    if seen_e[a * n_edges_t + f] == me:
+                        continue
+                    seen_e[a * n_edges_t + f] = me
+                    q0, q1 = edges_t[f, 0], edges_t[f, 1]
+                    if same and a == kp and (_neighbours(grid_p, j0, q0) or _neighbours(grid_p, j0, q1)
+                                             or _neighbours(grid_p, j1, q0) or _neighbours(grid_p, j1, q1)):
+                        continue  # fmt: skip
+                    if not _segment_meets(xt, a, q0, q1, lox - g, loy - g, loz - g, hix + g, hiy + g,
+                                          hiz + g):  # fmt: skip
+                        continue
+                    if found_e < rows_e:
+                        out_e[found_e, 0] = kp
+                        out_e[found_e, 1] = eid
+                        out_e[found_e, 2] = a
+                        out_e[found_e, 3] = f
+                        out_e[found_e, 4] = 1 if edge_side(xp, xt, kp, j0, j1, a, q0, q1) >= 0.0 else -1
+                    found_e += 1
+    return found, found_e
 
 
 @njit(cache=True, nogil=True)
@@ -515,6 +665,167 @@ def _crossed(xp, xp0, xt, xt0, kp, i, a, i0, i1, i2):
     u, v, w, face = _closest(q[0, 0], q[0, 1], q[0, 2], q[1, 0], q[1, 1], q[1, 2], q[2, 0], q[2, 1], q[2, 2],
                              q[3, 0], q[3, 1], q[3, 2])  # fmt: skip
     return face
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _impulse(rx, ry, rz, nx, ny, nz, vn, least, denom, friction):
+    """A contact's impulse (over the pair's inverse masses, ``denom``): the relative velocity r's
+    normal part vn along n raised to ``least``, and Coulomb's friction on the sliding part, at most
+    all of it."""
+    dvn = least - vn
+    tx, ty, tz = rx - vn * nx, ry - vn * ny, rz - vn * nz
+    vt_len = math.sqrt(tx * tx + ty * ty + tz * tz)
+    cut = min(1.0, friction * dvn / vt_len) if vt_len > 0.0 else 0.0
+    return (dvn * nx - cut * tx) / denom, (dvn * ny - cut * ty) / denom, (dvn * nz - cut * tz) / denom
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _segments(px, py, pz, ux, uy, uz, qx, qy, qz, wx, wy, wz):
+    """The closest points of segments p + s u and q + t w (s, t in [0, 1]): (s, t). Ericson, Real-Time
+    Collision Detection, 5.1.9."""
+    rx, ry, rz = px - qx, py - qy, pz - qz
+    a = ux * ux + uy * uy + uz * uz
+    e = wx * wx + wy * wy + wz * wz
+    f = wx * rx + wy * ry + wz * rz
+    if a <= 1e-18 and e <= 1e-18:
+        return 0.0, 0.0
+    if a <= 1e-18:
+        return 0.0, min(max(f / e, 0.0), 1.0)
+    c = ux * rx + uy * ry + uz * rz
+    if e <= 1e-18:
+        return min(max(-c / a, 0.0), 1.0), 0.0
+    b = ux * wx + uy * wy + uz * wz
+    denom = a * e - b * b
+    s = min(max((b * f - c * e) / denom, 0.0), 1.0) if denom > 0.0 else 0.0
+    t = (b * s + f) / e
+    if t < 0.0:
+        return min(max(-c / a, 0.0), 1.0), 0.0
+    if t > 1.0:
+        return min(max((b - c) / a, 0.0), 1.0), 1.0
+    return s, t
+
+
+@njit(cache=True, nogil=True)
+def edge_side(xp, xt, kp, i0, i1, a, j0, j1):
+    """The triple product (p0 - q0) . (u x w) of edge p0 p1 (points i0, i1 of kite kp) and edge
+    q0 q1 (j0, j1 of kite a), u = p1 - p0, w = q1 - q0: six times the volume of their tetrahedron,
+    whose sign changes when the edges pass through each other."""
+    ux, uy, uz = xp[kp, 0, i1] - xp[kp, 0, i0], xp[kp, 1, i1] - xp[kp, 1, i0], xp[kp, 2, i1] - xp[kp, 2, i0]
+    wx, wy, wz = xt[a, 0, j1] - xt[a, 0, j0], xt[a, 1, j1] - xt[a, 1, j0], xt[a, 2, j1] - xt[a, 2, j0]
+    nx, ny, nz = uy * wz - uz * wy, uz * wx - ux * wz, ux * wy - uy * wx
+    return ((xp[kp, 0, i0] - xt[a, 0, j0]) * nx + (xp[kp, 1, i0] - xt[a, 1, j0]) * ny
+            + (xp[kp, 2, i0] - xt[a, 2, j0]) * nz)  # fmt: skip
+
+
+@njit(cache=True, nogil=True)
+def _edges_apart(xp, xt, kp, i0, i1, a, j0, j1):
+    """Edge i0 i1 of kite kp against edge j0 j1 of kite a: the closest points' parameters (s, t) and
+    their squared distance."""
+    px, py, pz = xp[kp, 0, i0], xp[kp, 1, i0], xp[kp, 2, i0]
+    ux, uy, uz = xp[kp, 0, i1] - px, xp[kp, 1, i1] - py, xp[kp, 2, i1] - pz
+    qx, qy, qz = xt[a, 0, j0], xt[a, 1, j0], xt[a, 2, j0]
+    wx, wy, wz = xt[a, 0, j1] - qx, xt[a, 1, j1] - qy, xt[a, 2, j1] - qz
+    s, t = _segments(px, py, pz, ux, uy, uz, qx, qy, qz, wx, wy, wz)
+    dx = px + s * ux - qx - t * wx
+    dy = py + s * uy - qy - t * wy
+    dz = pz + s * uz - qz - t * wz
+    return s, t, dx * dx + dy * dy + dz * dz
+
+
+@njit(cache=True, nogil=True)
+def _edges_crossed(xp, xp0, xt, xt0, kp, i0, i1, a, j0, j1):
+    """Whether edge i0 i1 of kite kp went through edge j0 j1 of kite a between the reference positions
+    (xp0, xt0) and now, everything moving in straight lines: at the moment their triple product is
+    zero (interpolated), the segments' closest points lie inside both."""
+    s0 = edge_side(xp0, xt0, kp, i0, i1, a, j0, j1)
+    s1 = edge_side(xp, xt, kp, i0, i1, a, j0, j1)
+    if (s0 > 0) == (s1 > 0):
+        return False
+    tau = s0 / (s0 - s1)
+    q = np.empty((4, 3))
+    for d in range(3):
+        q[0, d] = xp0[kp, d, i0] + tau * (xp[kp, d, i0] - xp0[kp, d, i0])
+        q[1, d] = xp0[kp, d, i1] + tau * (xp[kp, d, i1] - xp0[kp, d, i1])
+        q[2, d] = xt0[a, d, j0] + tau * (xt[a, d, j0] - xt0[a, d, j0])
+        q[3, d] = xt0[a, d, j1] + tau * (xt[a, d, j1] - xt0[a, d, j1])
+    s, t = _segments(q[0, 0], q[0, 1], q[0, 2], q[1, 0] - q[0, 0], q[1, 1] - q[0, 1], q[1, 2] - q[0, 2],
+                     q[2, 0], q[2, 1], q[2, 2], q[3, 0] - q[2, 0], q[3, 1] - q[2, 1], q[3, 2] - q[2, 2])  # fmt: skip
+    return 0.0 < s < 1.0 and 0.0 < t < 1.0
+
+
+@njit(cache=True, nogil=True)
+def select_edges(xp, xt, edges_p, edges_t, cand, n_cand, thickness, speed_p, speed_t, span, rows):
+    """``select`` for the edge-edge candidates: rows[:n] the ones whose edges are within the thickness
+    plus what the pair can close in ``span`` s; returns n."""
+    n = 0
+    for q in range(n_cand):
+        kp, e, a, f = cand[q, 0], cand[q, 1], cand[q, 2], cand[q, 3]
+        reach = thickness + (speed_p[kp] + speed_t[a]) * span
+        _, _, d2 = _edges_apart(xp, xt, kp, edges_p[e, 0], edges_p[e, 1], a, edges_t[f, 0], edges_t[f, 1])
+        if d2 < reach * reach:
+            rows[n] = q
+            n += 1
+    return n
+
+
+@njit(cache=True, nogil=True)
+def resolve_edges(xp, vp, wp, xt, vt, wt, xp0, xt0, edges_p, edges_t, cand, rows, n_rows, thickness, interval,
+                  recover, friction, moved_p, moved_t):  # fmt: skip
+    """The narrow phase of the edge-edge candidates (find_candidates' out_e rows), as ``resolve`` does
+    for a point and a triangle: where the two edges' closest points lie inside both (at an end, a
+    point's contact has it), the pair may close by its gap over the interval and no more, along the
+    normal of both edges on the side they were on (cand's side; a pair that went round each other's
+    ends takes its new side), and inside the thickness it parts at ``recover`` of the depth.
+    Returns the contacts resolved."""
+    contacts = 0
+    for r in range(n_rows):
+        q = rows[r]
+        kp, e, a, f = cand[q, 0], cand[q, 1], cand[q, 2], cand[q, 3]
+        i0, i1, j0, j1 = edges_p[e, 0], edges_p[e, 1], edges_t[f, 0], edges_t[f, 1]
+        s, t, _ = _edges_apart(xp, xt, kp, i0, i1, a, j0, j1)
+        if not (0.0 < s < 1.0 and 0.0 < t < 1.0):
+            continue
+        ux, uy, uz = xp[kp, 0, i1] - xp[kp, 0, i0], xp[kp, 1, i1] - xp[kp, 1, i0], xp[kp, 2, i1] - xp[kp, 2, i0]
+        wx, wy, wz = xt[a, 0, j1] - xt[a, 0, j0], xt[a, 1, j1] - xt[a, 1, j0], xt[a, 2, j1] - xt[a, 2, j0]
+        nx, ny, nz = uy * wz - uz * wy, uz * wx - ux * wz, ux * wy - uy * wx
+        norm = math.sqrt(nx * nx + ny * ny + nz * nz)
+        if norm <= 1e-6 * math.sqrt((ux * ux + uy * uy + uz * uz) * (wx * wx + wy * wy + wz * wz)):
+            continue  # parallel: the points' contacts hold them
+        nx, ny, nz = nx / norm, ny / norm, nz / norm
+        dx = xp[kp, 0, i0] + s * ux - xt[a, 0, j0] - t * wx
+        dy = xp[kp, 1, i0] + s * uy - xt[a, 1, j0] - t * wy
+        dz = xp[kp, 2, i0] + s * uz - xt[a, 2, j0] - t * wz
+        signed = dx * nx + dy * ny + dz * nz
+        if (signed >= 0) != (cand[q, 4] > 0) and not _edges_crossed(xp, xp0, xt, xt0, kp, i0, i1, a, j0, j1):
+            cand[q, 4] = 1 if signed >= 0 else -1  # round an end: that side is its own now
+        side = cand[q, 4]
+        nx, ny, nz = side * nx, side * ny, side * nz
+        dist = side * signed
+        gap = dist - thickness
+        least = -gap / interval if gap >= 0.0 else -recover * gap / interval
+        rx = ((1.0 - s) * vp[kp, 0, i0] + s * vp[kp, 0, i1]) - ((1.0 - t) * vt[a, 0, j0] + t * vt[a, 0, j1])
+        ry = ((1.0 - s) * vp[kp, 1, i0] + s * vp[kp, 1, i1]) - ((1.0 - t) * vt[a, 1, j0] + t * vt[a, 1, j1])
+        rz = ((1.0 - s) * vp[kp, 2, i0] + s * vp[kp, 2, i1]) - ((1.0 - t) * vt[a, 2, j0] + t * vt[a, 2, j1])
+        vn = rx * nx + ry * ny + rz * nz
+        if vn >= least:
+            continue
+        w0, w1, w2, w3 = wp[i0], wp[i1], wt[j0], wt[j1]
+        denom = (1.0 - s) ** 2 * w0 + s * s * w1 + (1.0 - t) ** 2 * w2 + t * t * w3
+        if denom <= 0.0:
+            continue
+        contacts += 1
+        jx, jy, jz = _impulse(rx, ry, rz, nx, ny, nz, vn, least, denom, friction)
+        for j, b, wj in ((i0, 1.0 - s, w0), (i1, s, w1)):
+            vp[kp, 0, j] += jx * b * wj
+            vp[kp, 1, j] += jy * b * wj
+            vp[kp, 2, j] += jz * b * wj
+        for j, b, wj in ((j0, 1.0 - t, w2), (j1, t, w3)):
+            vt[a, 0, j] -= jx * b * wj
+            vt[a, 1, j] -= jy * b * wj
+            vt[a, 2, j] -= jz * b * wj
+        moved_p[kp] = _TOUCHED
+        moved_t[a] = _TOUCHED
+    return contacts
 
 
 @njit(cache=True, nogil=True)
@@ -617,13 +928,7 @@ def resolve(
             if vn >= least:
                 continue
             contacts += 1
-            dvn = least - vn
-            tx, ty, tz = rx - vn * nx, ry - vn * ny, rz - vn * nz
-            vt_len = math.sqrt(tx * tx + ty * ty + tz * tz)
-            cut = min(1.0, friction * dvn / vt_len) if vt_len > 0.0 else 0.0
-            jx = (dvn * nx - cut * tx) / denom
-            jy = (dvn * ny - cut * ty) / denom
-            jz = (dvn * nz - cut * tz) / denom
+            jx, jy, jz = _impulse(rx, ry, rz, nx, ny, nz, vn, least, denom, friction)
             vp[kp, 0, i] += jx * w_p
             vp[kp, 1, i] += jy * w_p
             vp[kp, 2, i] += jz * w_p
@@ -713,7 +1018,10 @@ class Pair:
     wp: np.ndarray  # the inverse masses the contacts move them by (0 where not movable)
     wt: np.ndarray
     rows: np.ndarray  # (C,) the candidates in reach, the first n_rows of them
+    cand_e: np.ndarray  # the rims' edges against the other's edges (find_candidates' out_e)
+    rows_e: np.ndarray
     n_rows: int = 0
+    n_rows_e: int = 0
 
 
 def _boxes(b: Bodies) -> np.ndarray:
@@ -730,21 +1038,29 @@ def folds(b: Bodies) -> np.ndarray:
     return out
 
 
-def candidates(points: Bodies, tris: Bodies, same: bool, grow_p, grow_t, boxes_p=None, boxes_t=None):
+def candidates(points: Bodies, tris: Bodies, same: bool, grow_p, grow_t, boxes_p=None, boxes_t=None,
+               edges: bool = False):  # fmt: skip
     """(C, 5) candidates of ``points`` against ``tris`` (find_candidates), grown until all fit;
-    grow_p, grow_t: each kite's growth, m, a number for all or (K,)."""
+    grow_p, grow_t: each kite's growth, m, a number for all or (K,). With ``edges``, also the (Ce, 5)
+    candidates of the points' kites' rims against the triangles' kites' edges: (cand, cand_e)."""
     boxes_p = _boxes(points) if boxes_p is None else boxes_p
     boxes_t = boxes_p if same else (_boxes(tris) if boxes_t is None else boxes_t)
     grow_p = np.broadcast_to(np.asarray(grow_p, np.float64), (points.x.shape[0],)).copy()
     grow_t = np.broadcast_to(np.asarray(grow_t, np.float64), (tris.x.shape[0],)).copy()
     folded = folds(points) if same else np.zeros(points.x.shape[0], np.bool_)
+    ep, et = points.edges, tris.edges
+    rim = ep.boundary if edges else NO_EDGES
     out = np.empty((max(1024, 8 * points.x.shape[0] * points.x.shape[2]), 5), np.int64)
+    out_e = np.empty((max(1024, 8 * points.x.shape[0] * len(rim)), 5), np.int64)
     while True:
-        n = find_candidates(points.x, boxes_p, points.grid, grow_p, tris.x, boxes_t, tris.triangles, tris.grid,
-                            grow_t, same, folded, out)  # fmt: skip
-        if n <= len(out):
-            return out[:n]
-        out = np.empty((2 * n, 5), np.int64)
+        n, n_e = find_candidates(points.x, boxes_p, points.grid, grow_p, tris.x, boxes_t, tris.triangles, tris.grid,
+                                 grow_t, same, folded, out, rim, ep.ends, et.of_triangle, et.ends, out_e)  # fmt: skip
+        if n <= len(out) and n_e <= len(out_e):
+            return (out[:n], out_e[:n_e]) if edges else out[:n]
+        if n > len(out):
+            out = np.empty((2 * n, 5), np.int64)
+        if n_e > len(out_e):
+            out_e = np.empty((2 * n_e, 5), np.int64)
 
 
 def speeds(b: Bodies, common=(0.0, 0.0, 0.0)) -> np.ndarray:
@@ -789,12 +1105,13 @@ class Contacts:
                 thick = 0.5 * (sa.thickness + sb.thickness)
                 for pa, pb in ((a, b), (b, a)):
                     pts, tri = sets[pa], sets[pb]
-                    cand = candidates(pts, tri, a == b, self.speeds[pa] * frame_s, thick + self.speeds[pb] * frame_s,
-                                      boxes[pa], boxes[pb])  # fmt: skip
-                    if len(cand):
+                    grow_p, grow_t = self.speeds[pa] * frame_s, thick + self.speeds[pb] * frame_s
+                    cand, cand_e = candidates(pts, tri, a == b, grow_p, grow_t, boxes[pa], boxes[pb], edges=True)
+                    if len(cand) or len(cand_e):
                         wp = pts.inv_mass if pts.movable else np.zeros_like(pts.inv_mass)
                         wt = tri.inv_mass if tri.movable else np.zeros_like(tri.inv_mass)
-                        self.pairs.append(Pair(pts, tri, pa, pb, thick, cand, wp, wt, np.empty(len(cand), np.int64)))
+                        self.pairs.append(Pair(pts, tri, pa, pb, thick, cand, wp, wt, np.empty(len(cand), np.int64),
+                                               cand_e, np.empty(len(cand_e), np.int64)))  # fmt: skip
                     if a == b:
                         break
         self.moved = [np.zeros(s.x.shape[0], np.uint8) for s in sets]
@@ -804,11 +1121,11 @@ class Contacts:
 
     @property
     def n_candidates(self) -> int:
-        return sum(len(p.cand) for p in self.pairs)
+        return sum(len(p.cand) + len(p.cand_e) for p in self.pairs)
 
     @property
     def n_active(self) -> int:
-        return sum(p.n_rows for p in self.pairs)
+        return sum(p.n_rows + p.n_rows_e for p in self.pairs)
 
     def carry(self, seconds: float) -> None:
         """Move the other workers' kites (sets of no flock) on by their velocities, as they were
@@ -825,6 +1142,10 @@ class Contacts:
         for p in self.pairs:
             p.n_rows = select(p.points.x, p.tris.x, p.tris.triangles, p.cand, len(p.cand), p.thickness,
                               self.speeds[p.a], self.speeds[p.b], interval * SELECT_EVERY, p.rows)  # fmt: skip
+            if len(p.cand_e):
+                p.n_rows_e = select_edges(p.points.x, p.tris.x, p.points.edges.ends, p.tris.edges.ends, p.cand_e,
+                                          len(p.cand_e), p.thickness, self.speeds[p.a], self.speeds[p.b],
+                                          interval * SELECT_EVERY, p.rows_e)  # fmt: skip
         for ref, s in zip(self.ref, self.sets, strict=True):
             np.copyto(ref, s.x)
         self.seconds += time.perf_counter() - t0
@@ -841,6 +1162,11 @@ class Contacts:
                 total += resolve(p.points.x, p.points.v, p.wp, p.tris.x, p.tris.v, p.wt, self.ref[p.a], self.ref[p.b],
                                  p.tris.triangles, p.cand, p.rows, p.n_rows, p.thickness, interval, RECOVER,
                                  self.iterations, FRICTION, self.moved[p.a], self.moved[p.b])  # fmt: skip
+            if p.n_rows_e:
+                total += resolve_edges(p.points.x, p.points.v, p.wp, p.tris.x, p.tris.v, p.wt, self.ref[p.a],
+                                       self.ref[p.b], p.points.edges.ends, p.tris.edges.ends, p.cand_e, p.rows_e,
+                                       p.n_rows_e, p.thickness, interval, RECOVER, FRICTION, self.moved[p.a],
+                                       self.moved[p.b])  # fmt: skip
         if total:
             for s, m in zip(self.sets, self.moved, strict=True):
                 if s.flock is not None and m.any():

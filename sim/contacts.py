@@ -101,6 +101,7 @@ class Neighbours:
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._before: list[np.ndarray] = []  # our sets' positions at the last frame, to tell a crossing
         self._remote: list[Bodies] = []  # the other workers' kites this frame touched
+        self._remote_start: list[np.ndarray] = []  # their positions at the frame's start (Fleet.step carries them on)
 
     # -- the session -------------------------------------------------------------------------
 
@@ -161,6 +162,7 @@ class Neighbours:
                                      owner, None))  # fmt: skip
         self.tally.remote_kites = sum(b.x.shape[0] for b in remote)
         self._remote = remote
+        self._remote_start = [b.x.copy() for b in remote]
         return remote
 
     def after_frame(self) -> None:
@@ -171,7 +173,9 @@ class Neighbours:
             self.tally.frames += 1
             same = len(self._before) == len(own)
             if same and all(a.shape == b.x.shape for a, b in zip(self._before, own, strict=True)):
-                then = self._before + [r.x for r in self._remote]
+                # Theirs at the frame's start, not as carried to its end: a crossing is told by both
+                # sides' motion through the frame (held still, a sheet moving with ours seems crossed).
+                then = self._before + self._remote_start
                 if count_penetrating(own + self._remote, then, cross_only=True):
                     self.tally.penetrating += 1
         self._before = [b.x.copy() for b in own]

@@ -100,6 +100,46 @@ def test_a_kite_meets_its_own_far_part_but_not_its_neighbours():
     assert flock._v[0, 2, near] == -1.0, "a point two columns from the cell is its neighbourhood: no contact"
 
 
+def _crossed_edges():
+    """Two sheets of 2 x 3 points whose rims cross with no point over the other's face: the lower
+    (kite 0) lies flat over x in [0, 0.1], y in [-0.07, 0.13]; the upper (kite 1) stands in the plane
+    y = 0, its first column's rim 4 mm over the lower one's rims from x = -0.15 to 0.15 (its corners
+    beside the lower sheet), falling at 1 m/s."""
+    spec = KiteSpec(rows=2, cols=3, width_m=0.2, length_m=0.2, pinned="none")
+    flock = Flock(spec, heads=[(0.0, 0.0, 1.0), (0.0, 0.0, 2.0)], dtype=np.float64, sleep=False)
+    r, c = np.repeat([0, 1], 3), np.tile([0, 1, 2], 2)
+    flock._x[0] = np.stack([0.1 * r, -0.07 + 0.1 * c, np.full(6, 1.0)])
+    flock._x[1] = np.stack([-0.15 + 0.3 * r, np.zeros(6), 1.004 + 0.1 * c])
+    flock._v[:] = 0.0
+    flock._v[1, 2] = -1.0
+    return flock
+
+
+RIM = [0, 3]  # the upper sheet's first column: points (0, 0) and (1, 0)
+
+
+def test_a_rim_falling_across_another_kites_rim_is_stopped_by_the_edges():
+    flock = _crossed_edges()
+    contacts = Contacts([Bodies.of_flock(flock)], 1.0 / FPS)
+    assert contacts.select(1e-3) > 0
+    assert contacts.resolve(1e-3) > 0
+    # The rim's middle (over x = 0 and 0.1) no longer closes on the lower sheet's rims: it parts.
+    upper = flock._v[1, 2, RIM].mean()
+    lower = flock._v[0, 2].mean()
+    assert upper - lower >= 0.0, f"still closing at {upper - lower:.3f} m/s"
+    assert lower < 0.0, "the lower sheet is pushed down: both kites' masses take the contact"
+
+
+def test_a_rim_that_went_through_another_kites_rim_is_sent_back():
+    flock = _crossed_edges()
+    flock._v[1, 2] = 0.0
+    contacts = Contacts([Bodies.of_flock(flock)], 1.0 / FPS)
+    contacts.select(1e-3)  # the side the rims are on: the upper one over
+    flock._x[1, 2] -= 0.007  # now 3 mm under the lower sheet's rims: gone through them
+    assert contacts.resolve(1e-3) > 0
+    assert flock._v[1, 2, RIM].min() > 1.0, "sent back up, to the side it came from"
+
+
 def test_the_measure_counts_a_close_point_and_a_crossing_and_not_a_far_one():
     spec = KiteSpec(rows=2, cols=3, width_m=0.2, length_m=0.2, pinned="none")
     flock = Flock(spec, heads=[(0.0, 0.0, 1.0), (0.0, 0.0, 2.0)], dtype=np.float64)

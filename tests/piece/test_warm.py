@@ -20,14 +20,15 @@ def test_warm_compiles_every_path_of_a_float32_flock_in_one_process():
     code = (
         "import numpy as np; from kite import collide, kernels; from piece.warm import warm; warm(('float32',), print);"
         "sig = lambda f: [str(s[0]) for s in f.signatures];"
-        "print('CONTACTS', len(collide.resolve.signatures), len(collide.find_candidates.signatures));"
+        "print('CONTACTS', len(collide.resolve.signatures), len(collide.find_candidates.signatures),"
+        " len(collide.resolve_edges.signatures));"
         "print('SIGS', sig(kernels.advance_serial), sig(kernels.advance), sig(kernels.advance_blocks))"
     )
     done = subprocess.run([sys.executable, "-c", code], cwd=rig.ROOT, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
     assert "the physics kernels (float32: one kite, kites in parallel, a block, contacts)" in done.stdout
-    resolve, find = map(int, done.stdout.split("CONTACTS ", 1)[1].split()[:2])
-    assert resolve >= 1 and find >= 1  # the contact kernels too (kite/collide.py)
+    resolve, find, edges = map(int, done.stdout.split("CONTACTS ", 1)[1].split()[:3])
+    assert resolve >= 1 and find >= 1 and edges >= 1  # the contact kernels too (kite/collide.py), edges' as well
     serial, parallel, blocks = done.stdout.split("SIGS ", 1)[1].split("] [")
     assert "float32" in serial and "float32" in parallel  # the flock's state arrays
     assert blocks.strip("[]'\n")  # the C step's dispatcher was compiled
