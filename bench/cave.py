@@ -15,10 +15,12 @@ measurements:
   wall, fitted on each page near that edge and carried to it: where it meets the edge on the front
   page against where it meets it on the left page. Floor: within 3 px, at every head.
 - **head to redraw**: head poses put at ``pose_hz`` (stamped with the time of the put) along a
-  small circle while one wall page is in front; the page notes when each pose's crop arrived and the
-  animation frames after it. A pose is drawn in the first frame after it, unless its canvas had to
-  be resized (the picture's size goes in steps, viewer/walls.py's ``STEP``), which the page draws a
-  frame later. Latency: that frame's time minus the pose's stamp (one clock: the same machine).
+  small circle while one wall page is in front, once it has settled (drawn its first pose, compiled
+  its shaders, lit its scene: the page's start, a second or more in software); the page notes when
+  each pose's screen edges arrived and the animation frames after it. viser's page applies a message
+  batch in an animation frame and draws in the same frame, so a pose is drawn once the next frame
+  starts; unless its canvas had to be resized (only a window resized does that), which the page
+  draws a frame later. Latency: that frame's time minus the pose's stamp (one clock: the same machine).
   Floor: p99 <= 50 ms on loopback. Headless chromium draws WebGL in software here, with SwiftShader
   (what the browser tests use) and with Mesa's llvmpipe; both are reported, and the table says
   what arrived at the page (the system's part) apart from the drawing (the renderer's).
@@ -233,6 +235,23 @@ class WallPages:
             page.bring_to_front()
             page.wait_for_function(f"window.kitesWall.log.some(e => e[0] >= {stamp - 1e-6})", timeout=timeout * 1e3)
 
+    def settle(self, name: str, quiet_s: float = 1.0, timeout: float = 60.0) -> None:
+        """Wait until ``name``'s page has had animation frames for ``quiet_s`` with none more than 100 ms after
+        the one before: a page just opened compiles its shaders and lights its scene from the environment map
+        once it draws its first pose (in software, a second or more here), which is its start, not its latency."""
+        page = self.pages[name]
+        page.bring_to_front()
+        page.evaluate(
+            """([quiet, timeout]) => new Promise((done, fail) => {
+            const start = performance.now(); let calm = start, last = start;
+            const tick = (t) => { if (t - last > 100) calm = t; last = t;
+                if (t - calm >= quiet) done();
+                else if (t - start > timeout) fail(new Error("the wall page never settled"));
+                else requestAnimationFrame(tick); };
+            requestAnimationFrame(tick); })""",
+            [quiet_s * 1e3, timeout * 1e3],
+        )
+
     def shot(self, name: str) -> np.ndarray:
         from io import BytesIO
 
@@ -354,6 +373,7 @@ def latency(stack: Stack, plan: Plan, progress, gl: str) -> dict:
     pages = WallPages(stack.url, stack.session, ["front"], gl=gl)
     try:
         pages.aim(HEADS[0][1])
+        pages.settle("front")
         task = progress.add_task(f"head to redraw, {plan.poses} poses, {gl}", total=plan.poses)
         stamps = []
         next_at = time.monotonic()

@@ -1,20 +1,76 @@
 /* kites: a CAVE wall, the scene drawn off-axis from the tracked head (viewer/walls.py) */
 (() => {
   // The viewer sets this page's camera at the head, looking straight at the screen (along its
-  // normal), with a vertical field of view that holds the whole screen; then it stores the
-  // screen's edges as seen from the head under KEY (viser's localStorage message, which viser's
-  // page writes with its own prefix). Here the canvas is made larger than the window and moved so
-  // that the screen's part of the camera's picture fills the window exactly: the generalized
-  // perspective projection (cave/projection.py, Crop: the same arithmetic, tested against it).
+  // normal, its up up); then it stores the screen's edges as seen from the head under KEY
+  // (viser's localStorage message, in the same batch, which viser's page writes with its own
+  // prefix). Here three.js's renderer (viser's page is react-three-fiber's) draws that camera
+  // through Kooima's frustum instead of its symmetric one: the screen's edges at the near plane
+  // (cave/projection.py's off_axis_matrix, in the camera's own axes). The canvas is the window,
+  // of the screen's shape (a window of another shape stretches it across), so it is never
+  // resized for a pose and draws no pixel that is not shown.
   const KEY = "viser-user:kites-wall";
   const wall = (window.kitesWall = Object.assign(window.kitesWall || {}, {
-    extents: null, // {left, right, bottom, top, distance, half_width, half_height} m, in the screen's plane; fov rad
+    extents: null, // {left, right, bottom, top, distance} m, in the screen's plane from the eye's foot; fov rad
     // [the pose's time at its source, the first frame after it, the next frame, its arrival (unix s), and
     // whether the canvas was resized for it (then it is drawn in the next frame, else in the first)]
     log: [],
     applied: 0, // how many poses were applied
   }));
   const nowS = () => Date.now() / 1000; // the system clock, as the pose's source stamps it (same machine: the same clock)
+
+  // A wall draws in software on a machine without a GPU: its canvas has no multisampling (four
+  // samples a pixel took half of each frame's time in Mesa's llvmpipe), and its drawing buffer is
+  // not kept between frames (the page redraws it whole every frame it changes).
+  const getContext = HTMLCanvasElement.prototype.getContext;
+  HTMLCanvasElement.prototype.getContext = function (kind, attributes) {
+    if (kind === "webgl2" || kind === "webgl") {
+      attributes = Object.assign({}, attributes, { antialias: false, preserveDrawingBuffer: false });
+    }
+    return getContext.call(this, kind, attributes);
+  };
+
+  // three.js announces each renderer it makes to its developer tools' hook, if one is there.
+  const hook = (window.__THREE_DEVTOOLS__ = window.__THREE_DEVTOOLS__ || new EventTarget());
+  hook.addEventListener("observe", (event) => {
+    const renderer = event.detail;
+    if (!renderer || !renderer.isWebGLRenderer || renderer.kitesWall) return;
+    renderer.kitesWall = true;
+    const render = renderer.render;
+    renderer.render = function (scene, camera) {
+      // the page's own picture (not a render target's: an environment map's faces, a shadow)
+      if (camera.isPerspectiveCamera && this.getRenderTarget() === null) adopt(camera);
+      return render.call(this, scene, camera);
+    };
+    // viser lowers the pixel ratio when frames are slow: each change is a drawing buffer resized
+    // and a picture blurred, and a wall's frame is cheap enough at the window's own ratio.
+    const setPixelRatio = renderer.setPixelRatio;
+    renderer.setPixelRatio = function () {
+      return setPixelRatio.call(this, window.devicePixelRatio);
+    };
+  });
+
+  // The page's camera keeps Kooima's frustum whenever anything updates its projection (viser does at
+  // every field of view it is sent, react-three-fiber at every resize), so that whatever reads it
+  // before the frame is drawn reads the frustum that is drawn.
+  let adopted = null; // three.js's camera of the page's picture
+  function adopt(camera) {
+    if (adopted === camera) return;
+    adopted = camera;
+    const update = camera.updateProjectionMatrix;
+    camera.updateProjectionMatrix = function () {
+      update.call(this);
+      if (wall.extents) offAxis(this, wall.extents);
+    };
+    camera.updateProjectionMatrix();
+  }
+
+  function offAxis(camera, e) {
+    const k = camera.near / e.distance;
+    // in the renderer's depth convention, as three.js's own update writes it (a reversed depth buffer)
+    camera.projectionMatrix.makePerspective(e.left * k, e.right * k, e.top * k, e.bottom * k, camera.near, camera.far,
+                                            camera.coordinateSystem, camera.reversedDepth);
+    camera.projectionMatrixInverse.copy(camera.projectionMatrix).invert();
+  }
 
   // viser's scene canvas (the largest) and the box react-three-fiber measures to size it: its nearest
   // ancestor placed absolutely, found once (then it is placed fixed, here) while the canvas stays
@@ -53,24 +109,21 @@
     box.style.transition = "none"; // viser eases this box's left and right: a wall moves at once
     const w = window.innerWidth;
     const h = window.innerHeight;
-    const sx = w / (e.right - e.left); // px a metre across the screen
-    const sy = h / (e.top - e.bottom);
-    // the camera's picture, in the screen's plane: the screen and a margin past it (cave.projection.picture)
-    const halfW = e.half_width;
-    const halfH = e.half_height;
-    const stretch = sx / sy; // 1 when the window has the screen's aspect
-    const size = `${2 * halfW * sy}px x ${2 * halfH * sy}px`;
+    // the window's height, and as wide as the screen is at that scale; stretched across to the window
+    const width = (h * (e.right - e.left)) / (e.top - e.bottom);
+    const size = `${width}px x ${h}px`;
     wall.resized = size !== wall.size;
     wall.size = size;
     Object.assign(box.style, {
       position: "fixed",
       inset: "auto",
-      left: `${-(e.left + halfW) * sx}px`,
-      top: `${-(halfH - e.top) * sy}px`,
-      width: `${2 * halfW * sy}px`,
-      height: `${2 * halfH * sy}px`,
+      left: "0px",
+      top: "0px",
+      width: `${width}px`,
+      height: `${h}px`,
     });
     for (let el = canvas.parentElement; el && el !== box; el = el.parentElement) el.style.overflow = "visible";
+    const stretch = w / width; // 1 when the window has the screen's aspect
     wall.transform = Math.abs(stretch - 1) < 1e-6 ? "" : `scaleX(${stretch})`;
     if (canvas.style.transformOrigin !== "0px 0px") canvas.style.transformOrigin = "0 0";
     if (canvas.style.transform !== wall.transform) canvas.style.transform = wall.transform;
@@ -84,6 +137,7 @@
         const pose = JSON.parse(value);
         wall.extents = pose;
         wall.applied += 1;
+        if (adopted) adopted.updateProjectionMatrix(); // for this frame (viser applies messages before it draws)
         const arrived = nowS();
         apply();
         const resized = wall.resized;
@@ -95,18 +149,18 @@
           });
         });
       } catch (error) {
-        console.warn("kites wall: a crop it cannot read", error);
+        console.warn("kites wall: screen edges it cannot read", error);
       }
     }
     return out;
   };
   window.addEventListener("resize", apply);
-  // A wall shows the scene only: everything of viser's page but the canvas's box is hidden (its
-  // panel, notices and buttons, and whatever it adds later), and nothing scrolls.
+  // A wall shows the scene only: everything of viser's page but the canvases is hidden (its panel,
+  // notices, buttons and logo, and whatever it adds later), and nothing scrolls.
   const style = document.createElement("style");
   style.textContent =
     "html, body { overflow: hidden !important; }" +
     "body * { visibility: hidden !important; }" +
-    ".kites-wall-box, .kites-wall-box * { visibility: visible !important; }";
+    ".kites-wall-box canvas { visibility: visible !important; }"; // not viser's logo in the box's corner
   document.head.appendChild(style);
 })();

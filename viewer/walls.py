@@ -6,15 +6,17 @@ generalized perspective projection, cave/projection.py). Here each screen of the
 a page of viser's client at ``/wall/<screen>``, opened full screen by the browser of the projector
 that shows it; pages on several machines, each at its own viewer, make one room.
 
-viser's camera is a symmetric frustum, so a wall is drawn in two halves that meet in the page:
+viser's camera is a symmetric frustum, and viser has no message for a projection matrix, so a wall is
+drawn in two halves that meet in the page:
 
 - here, at every head pose (``kites/display/<cave>/head``): the page's camera goes to the eye,
-  looking straight at the screen's plane (along its ``-normal``, its ``up`` up), with a vertical
-  field of view that holds the whole screen and a margin (``PAD``); then the screen's edges as seen from
-  the eye, and that field of view, go to the page (viser's localStorage message, in the same batch as
-  the camera's, so in the same frame);
-- in the page (``viewer/wall.js``): the canvas is made larger than the window and moved, so that
-  the screen's rectangle of the camera's picture fills the window (``projection.Crop``).
+  looking straight at the screen's plane (along its ``-normal``, its ``up`` up), with the vertical
+  field of view of a symmetric camera as far from the screen as the eye and as high as it (so that
+  what viser sizes by it, points, is sized as on the screen); then the screen's edges as seen from
+  the eye go to the page (viser's localStorage message, in the same batch as the camera's, so in the
+  same frame);
+- in the page (``viewer/wall.js``): three.js draws that camera through the frustum those edges make
+  (Kooima's, ``projection.off_axis_matrix``) on a canvas of the window's size and the screen's shape.
 
 For a 3D projector, ``/wall/<screen>/stereo`` holds the screen's left eye's page and its right
 eye's side by side, each half the window's width (squeezed, as side-by-side 3D is sent); an eye's page
@@ -41,7 +43,7 @@ import viser.transforms as tf
 import zenoh
 
 from cave.installation import Installation
-from cave.projection import Screen, extents, picture, symmetric_fov
+from cave.projection import Screen, extents, screen_fov
 from kite import codec, keys
 from kite.codec import Rejected
 from viewer import viser_seam
@@ -52,12 +54,6 @@ log = logging.getLogger("kites.viewer.walls")
 WALL_PATH = "/wall/"  # + the screen's name
 HEAD_PATH = "/head"
 STORE_KEY = "kites-wall"  # viewer/wall.js reads it (with viser's prefix)
-# The camera's picture reaches this much (of its half height, and as much across) past the screen on every
-# side: viser draws its orientation gizmo in the canvas's lower left corner, which must stay off the wall.
-PAD = 0.25
-# ... and its size goes in steps of this much of the screen's height: each new size is a canvas resized,
-# which the page draws a frame later, so a head moving a little keeps the size and is drawn in one frame.
-STEP = 0.05
 HEAD_RATE_HZ = 60.0  # a head page's poses, at most
 REDRAW_WAIT_S = 0.5  # a wall page not heard from this long after a pose is sent the next one anyway
 ORIGIN = "head-page"
@@ -214,11 +210,9 @@ class Walls:
             return
         self._behind.discard(screen.name)
         _, vu, vn = screen.axes()
-        fov = symmetric_fov(e, PAD, STEP)
-        half_w, half_h = picture(e, PAD, STEP)
-        crop = {"left": e.left, "right": e.right, "bottom": e.bottom, "top": e.top, "distance": e.distance,
-                "half_width": half_w, "half_height": half_h, "fov": fov, "time": pose.time,
-                "screen": screen.name}  # fmt: skip
+        fov = screen_fov(e)
+        edges = {"left": e.left, "right": e.right, "bottom": e.bottom, "top": e.top, "distance": e.distance,
+                "fov": fov, "time": pose.time, "screen": screen.name}  # fmt: skip
         with self._lock:
             wall.sent_eye, wall.sent_at, wall.drawn = eye, now, False
         try:
@@ -227,7 +221,7 @@ class Walls:
                 client.camera.look_at = eye - vn
                 client.camera.up_direction = vu
                 client.camera.fov = fov
-                client.local_storage.set_item(STORE_KEY, json.dumps(crop))
+                client.local_storage.set_item(STORE_KEY, json.dumps(edges))
             client.flush()  # now, not at the end of viser's 1/60 s window
         except (ValueError, RuntimeError) as error:  # a client gone meanwhile, or a degenerate pose
             log.debug("walls: could not aim client %s: %s", client.client_id, error)

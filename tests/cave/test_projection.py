@@ -1,6 +1,6 @@
 """The off-axis projection of a CAVE's screens (cave/projection.py) and the installation file that gives
-them (cave/installation.py): Kooima's matrix against the ray through the screen, the cropped symmetric
-camera against Kooima's, and the seams between walls."""
+them (cave/installation.py): Kooima's matrix against the ray through the screen, the wall page's camera
+and frustum (viewer/walls.py, viewer/wall.js) against Kooima's, and the seams between walls."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import pytest
 
 from cave import installation
 from cave.installation import DEFAULT, BadInstallation, parse
-from cave.projection import crop, crop_pixel, extents, screen_pixel
+from cave.projection import extents, off_axis_matrix, screen_fov, screen_pixel
 
 PIXELS = (1280, 800)
 HEADS = {"centred": (0.0, 0.0, 1.7), "to one side": (1.1, -0.4, 1.7), "crouching": (-0.3, 0.5, 0.9)}
@@ -42,32 +42,47 @@ def test_kooimas_matrix_draws_each_point_where_its_ray_meets_the_screen(screen, 
         assert screen_pixel(screen, eye, p, PIXELS) == pytest.approx(ray_pixel(screen, eye, p, PIXELS), abs=1e-6)
 
 
-@pytest.mark.parametrize(("pad", "step"), [(0.0, 0.0), (0.25, 0.0), (0.25, 0.05)],
-                         ids=["no margin", "the walls' margin", "and its steps"])  # fmt: skip
+def look_at(eye, target, up) -> np.ndarray:
+    """(4, 4) the view matrix of a camera at ``eye`` looking at ``target`` with ``up`` up, as three.js's
+    ``lookAt`` makes it (the camera looks along its -z, +y up): what a wall page's camera is given."""
+    z = np.asarray(eye, float) - np.asarray(target, float)
+    z /= np.linalg.norm(z)
+    x = np.cross(up, z)
+    x /= np.linalg.norm(x)
+    view = np.eye(4)
+    view[0, :3], view[1, :3], view[2, :3] = x, np.cross(z, x), z
+    view[:3, 3] = -view[:3, :3] @ np.asarray(eye, float)
+    return view
+
+
+def frustum(e, near: float = 0.05, far: float = 200.0) -> np.ndarray:
+    """(4, 4) three.js's ``makePerspective`` of the screen's edges scaled to the near plane: viewer/wall.js's."""
+    k = near / e.distance
+    left, right, top, bottom = e.left * k, e.right * k, e.top * k, e.bottom * k
+    return np.array([[2 * near / (right - left), 0, (right + left) / (right - left), 0],
+                     [0, 2 * near / (top - bottom), (top + bottom) / (top - bottom), 0],
+                     [0, 0, -(far + near) / (far - near), -2 * far * near / (far - near)], [0, 0, -1, 0]])  # fmt: skip
+
+
 @pytest.mark.parametrize("head", HEADS, ids=list(HEADS))
 @pytest.mark.parametrize("screen", DEFAULT.screens, ids=[s.name for s in DEFAULT.screens])
-def test_a_symmetric_camera_cropped_is_the_off_axis_projection(screen, head, pad, step):
-    eye = HEADS[head]
-    c = crop(screen, eye, PIXELS, pad, step)
-    for p in points_behind(screen, eye, seed=1):
-        assert crop_pixel(c, p, PIXELS) == pytest.approx(screen_pixel(screen, eye, p, PIXELS), abs=1e-6)
-    # the screen's corners are the window's
-    assert crop_pixel(c, screen.lower_left, PIXELS) == pytest.approx((0, PIXELS[1]), abs=1e-6)
-    assert crop_pixel(c, screen.upper_left, PIXELS) == pytest.approx((0, 0), abs=1e-6)
-    assert crop_pixel(c, screen.lower_right, PIXELS) == pytest.approx((PIXELS[0], PIXELS[1]), abs=1e-6)
-    # the picture holds the window and, with a margin, reaches past it on every side by at least
-    # pad of half the window (viser's gizmo in the canvas's corner stays off the wall)
-    margin = pad * PIXELS[1] / 2 * min(1.0, c.stretch) - 1e-6
-    assert margin <= c.offset[0] and c.offset[0] + PIXELS[0] + margin <= c.canvas[0] * c.stretch + 1e-6
-    assert margin <= c.offset[1] and c.offset[1] + PIXELS[1] + margin <= c.canvas[1] + 1e-6
+def test_the_wall_pages_camera_through_the_screens_edges_is_kooimas_projection(screen, head):
+    eye = np.asarray(HEADS[head])
+    _, vu, vn = screen.axes()
+    e = extents(screen, eye)
+    page = frustum(e) @ look_at(eye, eye - vn, vu)  # the camera viewer/walls.py puts at the eye, wall.js's frustum
+    assert page == pytest.approx(off_axis_matrix(screen, eye), abs=1e-9)
 
 
-def test_a_head_moving_a_little_keeps_the_pictures_size_in_steps():
-    front = DEFAULT.screen("front")
-    sizes = [crop(front, (0.01 * i, 0.0, 1.6), PIXELS, 0.25, 0.05).canvas for i in range(11)]  # 10 cm across
-    assert len({(round(w, 6), round(h, 6)) for w, h in sizes}) <= 2  # one step crossed at most
-    assert len({round(w, 6) for w, _ in (crop(front, (0.01 * i, 0.0, 1.6), PIXELS, 0.25).canvas
-                                         for i in range(11))}) == 11  # without steps, every move resizes
+@pytest.mark.parametrize("head", HEADS, ids=list(HEADS))
+@pytest.mark.parametrize("screen", DEFAULT.screens, ids=[s.name for s in DEFAULT.screens])
+def test_the_pages_field_of_view_gives_kooimas_focal_length(screen, head):
+    """viser sizes points by its camera's field of view and the canvas's height: with ``screen_fov`` that is
+    the off-axis frustum's px a metre, so a marker is drawn as large as the rest of the picture is."""
+    e = extents(screen, HEADS[head])
+    height = PIXELS[1]
+    symmetric = height / 2 / np.tan(screen_fov(e) / 2)  # px at 1 m, a symmetric camera on the canvas
+    assert symmetric == pytest.approx(height / (e.top - e.bottom) * e.distance, rel=1e-12)
 
 
 @pytest.mark.parametrize("head", HEADS, ids=list(HEADS))
@@ -96,7 +111,7 @@ def test_a_line_from_the_front_wall_to_the_left_wall_meets_itself_at_the_seam(he
 
 def test_an_eye_behind_a_screen_is_refused_by_name():
     with pytest.raises(ValueError, match="behind screen 'front'"):
-        crop(DEFAULT.screen("front"), (0.0, 3.0, 1.7), PIXELS)
+        off_axis_matrix(DEFAULT.screen("front"), (0.0, 3.0, 1.7))
     assert extents(DEFAULT.screen("floor"), (0, 0, 1.7)).distance == pytest.approx(1.7)
 
 
