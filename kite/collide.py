@@ -61,6 +61,7 @@ from numba import njit
 COLLISION_MODES = ("off", "async", "sync")  # between workers: none, one-sided on what arrived, in lockstep
 FRICTION = 0.3  # Coulomb's coefficient between two kites' sheets
 RECOVER = 0.5  # the share of a depth inside the thickness a pair parts by over the next interval
+HOLD = 0.7  # a pair pressed closer than this share of the thickness is put back to it (positions, a few mm)
 ITERATIONS = 1  # Gauss-Seidel sweeps over the candidates in each narrow phase
 # A kite's speed in a frame: at most SPEED_ROOM times its speed at the start, plus SPEED_FLOOR (m/s).
 SPEED_ROOM, SPEED_FLOOR = 1.5, 0.3
@@ -770,7 +771,7 @@ def select_edges(xp, xt, edges_p, edges_t, cand, n_cand, thickness, speed_p, spe
 
 @njit(cache=True, nogil=True)
 def resolve_edges(xp, vp, wp, xt, vt, wt, xp0, xt0, edges_p, edges_t, cand, rows, n_rows, thickness, interval,
-                  recover, friction, moved_p, moved_t):  # fmt: skip
+                  recover, hold, friction, moved_p, moved_t):  # fmt: skip
     """The narrow phase of the edge-edge candidates (find_candidates' out_e rows), as ``resolve`` does
     for a point and a triangle: where the two edges' closest points lie inside both (at an end, a
     point's contact has it), the pair may close by its gap over the interval and no more, along the
@@ -801,6 +802,21 @@ def resolve_edges(xp, vp, wp, xt, vt, wt, xp0, xt0, edges_p, edges_t, cand, rows
         side = cand[q, 4]
         nx, ny, nz = side * nx, side * ny, side * nz
         dist = side * signed
+        w0, w1, w2, w3 = wp[i0], wp[i1], wt[j0], wt[j1]
+        denom = (1.0 - s) ** 2 * w0 + s * s * w1 + (1.0 - t) ** 2 * w2 + t * t * w3
+        if denom <= 0.0:
+            continue
+        if 0.0 <= dist < hold * thickness:  # pressed deeper than ``hold``: put back to it (as resolve)
+            lam = (hold * thickness - dist) / denom
+            for j, b, wj in ((i0, 1.0 - s, w0), (i1, s, w1)):
+                xp[kp, 0, j] += lam * b * wj * nx
+                xp[kp, 1, j] += lam * b * wj * ny
+                xp[kp, 2, j] += lam * b * wj * nz
+            for j, b, wj in ((j0, 1.0 - t, w2), (j1, t, w3)):
+                xt[a, 0, j] -= lam * b * wj * nx
+                xt[a, 1, j] -= lam * b * wj * ny
+                xt[a, 2, j] -= lam * b * wj * nz
+            dist = hold * thickness
         gap = dist - thickness
         least = -gap / interval if gap >= 0.0 else -recover * gap / interval
         rx = ((1.0 - s) * vp[kp, 0, i0] + s * vp[kp, 0, i1]) - ((1.0 - t) * vt[a, 0, j0] + t * vt[a, 0, j1])
@@ -808,10 +824,6 @@ def resolve_edges(xp, vp, wp, xt, vt, wt, xp0, xt0, edges_p, edges_t, cand, rows
         rz = ((1.0 - s) * vp[kp, 2, i0] + s * vp[kp, 2, i1]) - ((1.0 - t) * vt[a, 2, j0] + t * vt[a, 2, j1])
         vn = rx * nx + ry * ny + rz * nz
         if vn >= least:
-            continue
-        w0, w1, w2, w3 = wp[i0], wp[i1], wt[j0], wt[j1]
-        denom = (1.0 - s) ** 2 * w0 + s * s * w1 + (1.0 - t) ** 2 * w2 + t * t * w3
-        if denom <= 0.0:
             continue
         contacts += 1
         jx, jy, jz = _impulse(rx, ry, rz, nx, ny, nz, vn, least, denom, friction)
@@ -845,6 +857,7 @@ def resolve(
     thickness,
     interval,
     recover,
+    hold,
     iterations,
     friction,
     moved_p,
@@ -881,6 +894,7 @@ def resolve(
                 if sweep == 0 and not _crossed(xp, xp0, xt, xt0, kp, i, a, i0, i1, i2):
                     cand[q, 4] = 1 if signed >= 0 else -1  # around an edge: that side is its own now
             side = cand[q, 4]
+            held = True  # in contact now (not one the motion would bring)
             if face:
                 nx, ny, nz = side * nx, side * ny, side * nz
                 dist = side * signed
@@ -895,6 +909,7 @@ def resolve(
                 if dist < thickness and dist > 0.0:
                     nx, ny, nz = ex / dist, ey / dist, ez / dist  # beside an edge or a corner, close
                 else:
+                    held = False
                     # Beside the face now: does the pair's relative motion carry the point over the face
                     # before the next look? Then it is the face's contact already (speculative).
                     rx = vp[kp, 0, i] - (u * vt[a, 0, i0] + v * vt[a, 0, i1] + w * vt[a, 0, i2])
@@ -916,6 +931,18 @@ def resolve(
             denom = w_p + u * u * w0 + v * v * w1 + w * w * w2
             if denom <= 0.0:
                 continue
+            if held and 0.0 <= dist < hold * thickness:
+                # Pressed deeper than ``hold`` of the thickness (the springs pushing harder than the
+                # parting undoes a step): put back to it, a step's push at most (a few mm).
+                lam = (hold * thickness - dist) / denom
+                xp[kp, 0, i] += lam * w_p * nx
+                xp[kp, 1, i] += lam * w_p * ny
+                xp[kp, 2, i] += lam * w_p * nz
+                for j, b, wj in ((i0, u, w0), (i1, v, w1), (i2, w, w2)):
+                    xt[a, 0, j] -= lam * b * wj * nx
+                    xt[a, 1, j] -= lam * b * wj * ny
+                    xt[a, 2, j] -= lam * b * wj * nz
+                dist = hold * thickness
             # The pair may close by its gap over the interval, and no more; inside the thickness it
             # must part at a share of the depth a interval (a projection of positions would shock the
             # springs: 1 cm on a 1 g point held by 1000 N/m is 10 m/s).
@@ -1160,13 +1187,13 @@ class Contacts:
         for p in self.pairs:
             if p.n_rows:
                 total += resolve(p.points.x, p.points.v, p.wp, p.tris.x, p.tris.v, p.wt, self.ref[p.a], self.ref[p.b],
-                                 p.tris.triangles, p.cand, p.rows, p.n_rows, p.thickness, interval, RECOVER,
+                                 p.tris.triangles, p.cand, p.rows, p.n_rows, p.thickness, interval, RECOVER, HOLD,
                                  self.iterations, FRICTION, self.moved[p.a], self.moved[p.b])  # fmt: skip
             if p.n_rows_e:
                 total += resolve_edges(p.points.x, p.points.v, p.wp, p.tris.x, p.tris.v, p.wt, self.ref[p.a],
                                        self.ref[p.b], p.points.edges.ends, p.tris.edges.ends, p.cand_e, p.rows_e,
-                                       p.n_rows_e, p.thickness, interval, RECOVER, FRICTION, self.moved[p.a],
-                                       self.moved[p.b])  # fmt: skip
+                                       p.n_rows_e, p.thickness, interval, RECOVER, HOLD, FRICTION,
+                                       self.moved[p.a], self.moved[p.b])  # fmt: skip
         if total:
             for s, m in zip(self.sets, self.moved, strict=True):
                 if s.flock is not None and m.any():

@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from kite.collide import Bodies, Contacts, count_penetrating
+from kite.collide import HOLD, Bodies, Contacts, count_penetrating
 from kite.flock import Flock
 from kite.scene import SceneError, parse_scene
 from kite.spec import KiteSpec, SpecError
@@ -88,8 +88,8 @@ def test_a_kite_meets_its_own_far_part_but_not_its_neighbours():
     flock = Flock(spec, heads=[(0.0, 0.0, 1.0)], dtype=np.float64, sleep=False)
     x = _sheet(3, 12, 0.2)
     far, near = 1 * 12 + 10, 1 * 12 + 3  # (1, 10) and (1, 3)
-    x[:, far] = (0.3, 0.2, 0.004)  # folded over the cell of columns 1 and 2, 4 mm above it
-    x[:, near] = (0.3, 0.2, 0.004)  # a neighbour of that cell, at the same place
+    x[:, far] = (0.3, 0.25, 0.004)  # folded over the cell of columns 1 and 2, 4 mm above it
+    x[:, near] = (0.3, 0.35, 0.004)  # a neighbour of that cell, as close to it (10 cm from the far one)
     flock._x[0] = x + np.array([[0.0], [0.0], [1.0]])
     flock._v[0] = 0.0
     flock._v[0, 2, far] = flock._v[0, 2, near] = -1.0  # falling onto it
@@ -138,6 +138,23 @@ def test_a_rim_that_went_through_another_kites_rim_is_sent_back():
     flock._x[1, 2] -= 0.007  # now 3 mm under the lower sheet's rims: gone through them
     assert contacts.resolve(1e-3) > 0
     assert flock._v[1, 2, RIM].min() > 1.0, "sent back up, to the side it came from"
+
+
+def test_a_point_pressed_deep_into_a_face_is_put_back_to_the_hold():
+    spec = KiteSpec(rows=2, cols=3, width_m=0.2, length_m=0.2, pinned="none")
+    flock = Flock(spec, heads=[(0.0, 0.0, 1.0), (0.0, 0.0, 2.0)], dtype=np.float64, sleep=False)
+    base = _sheet(2, 3, 0.1) + np.array([[0.0], [-0.05], [1.0]])
+    flock._x[0] = base
+    flock._x[1] = base + np.array([[0.5], [0.0], [0.0]])  # beside it
+    flock._x[1, :, 0] = (0.05, 0.0, 1.002)  # but one point 2 mm over its face: pressed in by the springs
+    flock._v[:] = 0.0
+    contacts = Contacts([Bodies.of_flock(flock)], 1.0 / FPS)
+    assert contacts.select(1e-3) > 0
+    contacts.resolve(1e-3)
+    lower = flock._x[0, 2].max()
+    assert flock._x[1, 2, 0] - flock._x[0, 2].min() >= HOLD * spec.thickness - 1e-9
+    assert flock._x[0, 2].min() < 1.0 and lower <= 1.0, "the face gives way too, by its share of the masses"
+    assert flock._v[1, 2, 0] > 0.0, "and the pair parts from there"
 
 
 def test_the_measure_counts_a_close_point_and_a_crossing_and_not_a_far_one():
