@@ -47,6 +47,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from rich.markup import escape
 
 from bench import release
 from bench.release import fmt
@@ -311,7 +312,8 @@ def print_tables(result: dict) -> None:
                   str(r["remote_kites"]), str(r["guard_events"]))  # fmt: skip
     release.console.print(t)
     if result.get("netlab") != "ran":
-        release.console.print(f"the 50 and 130 ms links were not measured: kites netlab {result.get('netlab')}")
+        why = escape(str(result.get("netlab")))  # its "kites[netlab]" is not rich's markup
+        release.console.print(f"the 50 and 130 ms links were not measured: kites netlab {why}")
     if "floors" in result:
         release.print_floors(result["floors"])
 

@@ -59,6 +59,7 @@ log = logging.getLogger("kites.sim")
 NEAR_M = 0.5  # m: boxes grown by this on each side meet: the kites are near (their states are sent)
 GONE_S = 1.0  # s without a header from a peer: it has gone (and leaves any group)
 WAIT_POLL_S = 0.0005  # s between looks while a sync frame waits for its group
+STALE_S = 0.1  # s: sync states older than our frame are carried forward by at most this
 
 
 @dataclass
@@ -151,8 +152,13 @@ class Neighbours:
             if st is None or now - peer.received > GONE_S:
                 continue
             owner += 1
-            # async: carried forward over the time since they were sent; sync: the same frame as ours
-            lead = max(0.0, time.time() - st.time) if self.mode == "async" else 0.0
+            # async: carried forward over the time since they were sent; sync: over the frames theirs
+            # is behind ours (none in lockstep; a frame the wait gave up on, or one before the group
+            # formed, is not taken for ours), at most STALE_S (a straight line is no kite's path)
+            if self.mode == "async":
+                lead = max(0.0, time.time() - st.time)
+            else:
+                lead = min(max(0.0, (self.frame() - st.n) / self.fps), STALE_S)
             for g in st.groups:
                 inv = np.full(g.rows * g.cols, g.inv_mass)
                 inv[list(g.pinned)] = 0.0
