@@ -39,6 +39,10 @@
     renderer.render = function (scene, camera) {
       // the page's own picture (not a render target's: an environment map's faces, a shadow)
       if (camera.isPerspectiveCamera && this.getRenderTarget() === null) adopt(camera);
+      // viser's grids (the room's floor and the ground: a shader over every pixel they cover) took half
+      // of a wall's frame in software rendering, and the 50 ms from head to redraw needs it: a wall
+      // draws the kites, the room's edges and the world, not the grids.
+      scene.traverse(hideGrid);
       return render.call(this, scene, camera);
     };
     // viser lowers the pixel ratio when frames are slow: each change is a drawing buffer resized
@@ -48,6 +52,10 @@
       return setPixelRatio.call(this, window.devicePixelRatio);
     };
   });
+
+  function hideGrid(o) {
+    if (o.isMesh && o.visible && o.material && o.material.type === "ShaderMaterial") o.visible = false;
+  }
 
   // The page's camera keeps Kooima's frustum whenever anything updates its projection (viser does at
   // every field of view it is sent, react-three-fiber at every resize), so that whatever reads it
