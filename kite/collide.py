@@ -669,6 +669,14 @@ def _crossed(xp, xp0, xt, xt0, kp, i, a, i0, i1, i2):
 
 
 @njit(cache=True, nogil=True, inline="always")
+def _add(x, k, i, f, dx, dy, dz):
+    """Point i of kite k in x (K, 3, N), a position or a velocity, moved by f times (dx, dy, dz)."""
+    x[k, 0, i] += f * dx
+    x[k, 1, i] += f * dy
+    x[k, 2, i] += f * dz
+
+
+@njit(cache=True, nogil=True, inline="always")
 def _impulse(rx, ry, rz, nx, ny, nz, vn, least, denom, friction):
     """A contact's impulse (over the pair's inverse masses, ``denom``): the relative velocity r's
     normal part vn along n raised to ``least``, and Coulomb's friction on the sliding part, at most
@@ -809,13 +817,9 @@ def resolve_edges(xp, vp, wp, xt, vt, wt, xp0, xt0, edges_p, edges_t, cand, rows
         if 0.0 <= dist < hold * thickness:  # pressed deeper than ``hold``: put back to it (as resolve)
             lam = (hold * thickness - dist) / denom
             for j, b, wj in ((i0, 1.0 - s, w0), (i1, s, w1)):
-                xp[kp, 0, j] += lam * b * wj * nx
-                xp[kp, 1, j] += lam * b * wj * ny
-                xp[kp, 2, j] += lam * b * wj * nz
+                _add(xp, kp, j, lam * b * wj, nx, ny, nz)
             for j, b, wj in ((j0, 1.0 - t, w2), (j1, t, w3)):
-                xt[a, 0, j] -= lam * b * wj * nx
-                xt[a, 1, j] -= lam * b * wj * ny
-                xt[a, 2, j] -= lam * b * wj * nz
+                _add(xt, a, j, -lam * b * wj, nx, ny, nz)
             dist = hold * thickness
         gap = dist - thickness
         least = -gap / interval if gap >= 0.0 else -recover * gap / interval
@@ -828,13 +832,9 @@ def resolve_edges(xp, vp, wp, xt, vt, wt, xp0, xt0, edges_p, edges_t, cand, rows
         contacts += 1
         jx, jy, jz = _impulse(rx, ry, rz, nx, ny, nz, vn, least, denom, friction)
         for j, b, wj in ((i0, 1.0 - s, w0), (i1, s, w1)):
-            vp[kp, 0, j] += jx * b * wj
-            vp[kp, 1, j] += jy * b * wj
-            vp[kp, 2, j] += jz * b * wj
+            _add(vp, kp, j, b * wj, jx, jy, jz)
         for j, b, wj in ((j0, 1.0 - t, w2), (j1, t, w3)):
-            vt[a, 0, j] -= jx * b * wj
-            vt[a, 1, j] -= jy * b * wj
-            vt[a, 2, j] -= jz * b * wj
+            _add(vt, a, j, -b * wj, jx, jy, jz)
         moved_p[kp] = _TOUCHED
         moved_t[a] = _TOUCHED
     return contacts
@@ -935,13 +935,9 @@ def resolve(
                 # Pressed deeper than ``hold`` of the thickness (the springs pushing harder than the
                 # parting undoes a step): put back to it, a step's push at most (a few mm).
                 lam = (hold * thickness - dist) / denom
-                xp[kp, 0, i] += lam * w_p * nx
-                xp[kp, 1, i] += lam * w_p * ny
-                xp[kp, 2, i] += lam * w_p * nz
+                _add(xp, kp, i, lam * w_p, nx, ny, nz)
                 for j, b, wj in ((i0, u, w0), (i1, v, w1), (i2, w, w2)):
-                    xt[a, 0, j] -= lam * b * wj * nx
-                    xt[a, 1, j] -= lam * b * wj * ny
-                    xt[a, 2, j] -= lam * b * wj * nz
+                    _add(xt, a, j, -lam * b * wj, nx, ny, nz)
                 dist = hold * thickness
             # The pair may close by its gap over the interval, and no more; inside the thickness it
             # must part at a share of the depth a interval (a projection of positions would shock the
@@ -956,14 +952,9 @@ def resolve(
                 continue
             contacts += 1
             jx, jy, jz = _impulse(rx, ry, rz, nx, ny, nz, vn, least, denom, friction)
-            vp[kp, 0, i] += jx * w_p
-            vp[kp, 1, i] += jy * w_p
-            vp[kp, 2, i] += jz * w_p
+            _add(vp, kp, i, w_p, jx, jy, jz)
             for j, b, wj in ((i0, u, w0), (i1, v, w1), (i2, w, w2)):
-                s = b * wj
-                vt[a, 0, j] -= jx * s
-                vt[a, 1, j] -= jy * s
-                vt[a, 2, j] -= jz * s
+                _add(vt, a, j, -b * wj, jx, jy, jz)
             moved_p[kp] = _TOUCHED
             moved_t[a] = _TOUCHED
     return contacts
