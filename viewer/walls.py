@@ -56,6 +56,7 @@ HEAD_PATH = "/head"
 STORE_KEY = "kites-wall"  # viewer/wall.js reads it (with viser's prefix)
 HEAD_RATE_HZ = 60.0  # a head page's poses, at most
 REDRAW_WAIT_S = 0.5  # a wall page not heard from this long after a pose is sent the next one anyway
+PLACED_M = 1e-3  # a head page's camera this close to the viewer's initial camera was put there by viser's page
 ORIGIN = "head-page"
 IDENTITY = (1.0, 0.0, 0.0, 0.0)
 # The head's axes (right, forward, up: +x, +y, +z at identity) in a viser camera's (+x right, +y down, +z forward).
@@ -158,6 +159,23 @@ class Walls:
         self._session.put(self._key, codec.encode_head(camera.position, head_of_camera(camera.wxyz), ORIGIN,
                                                        time=time.time()))  # fmt: skip
 
+    def _at_initial(self, position) -> bool:
+        """Whether a page's camera is at the viewer's initial one: where viser's page puts it as its controls
+        mount, which can come after this aimed it (under load: flaky tests found it, a head page walking from
+        there and a wall page drawing from there)."""
+        return bool(np.linalg.norm(np.asarray(position, float) - self.server.initial_camera.position) < PLACED_M)
+
+    @staticmethod
+    def _place(client, pose: codec.HeadPose) -> None:
+        forward = tf.SO3(np.asarray(pose.wxyz, float)).as_matrix()
+        try:
+            with client.atomic():
+                client.camera.position = pose.position
+                client.camera.look_at = np.asarray(pose.position) + forward[:, 1]
+                client.camera.up_direction = forward[:, 2]
+        except (ValueError, RuntimeError) as error:  # a client gone meanwhile
+            log.debug("walls: could not place head client %s: %s", client.client_id, error)
+
     # -- the pages --------------------------------------------------------------------------------
 
     def _connect(self, client) -> None:
@@ -170,15 +188,18 @@ class Walls:
             self._wake.set()
         elif path == HEAD_PATH:
             throttle = Throttle(HEAD_RATE_HZ, self._put_head)
-            pose = self.pose
-            forward = tf.SO3(np.asarray(pose.wxyz, float)).as_matrix()
-            with client.atomic():
-                client.camera.position = pose.position
-                client.camera.look_at = np.asarray(pose.position) + forward[:, 1]
-                client.camera.up_direction = forward[:, 2]
+            self._place(client, self.pose)
             with self._lock:
                 self._heads[client.client_id] = (client, throttle)
-            client.camera.on_update(lambda camera: throttle.offer(camera, time.monotonic()))
+
+            def moved(camera) -> None:
+                # a camera at the viewer's initial one is not a head: it is put back at the head, unpublished
+                if self._at_initial(camera.position):
+                    self._place(client, self.pose)
+                else:
+                    throttle.offer(camera, time.monotonic())
+
+            client.camera.on_update(moved)
 
     def _disconnect(self, client) -> None:
         with self._lock:
@@ -188,10 +209,13 @@ class Walls:
     def _drawn(self, wall: _Wall, camera) -> None:
         """A wall's page reported its camera: if it is where the last pose put it, the page has drawn that pose."""
         position = np.asarray(camera.position, float)
+        reset = self._at_initial(position)
         with self._lock:
             drawn = wall.sent_eye is not None and np.linalg.norm(position - wall.sent_eye) < 1e-4
             wall.drawn = wall.drawn or drawn
-        if drawn:
+            if reset and not drawn and wall.sent_eye is not None:  # its page put the camera back (see _connect)
+                wall.pose, wall.drawn = None, True  # aimed again at the next turn of the loop
+        if drawn or reset:
             self._wake.set()
 
     def _aim(self, wall: _Wall, pose: codec.HeadPose, now: float) -> None:
