@@ -18,13 +18,17 @@ sim.fleet.Fleet.step drives it. The method (measured against the alternatives in
 docs/bench/notes.md, "Collisions"):
 
 - **Broad phase, once a frame** (Mueller's: built once, reused across the frame's steps). Each
-  kite's travel in the frame is bounded by its top speed relative to the sets' mean velocity
-  (``SPEED_ROOM`` times it plus ``SPEED_FLOOR``); kites whose grown boxes meet go on, then strips
-  of two columns whose boxes meet (sweep and prune), then the hot strips' triangles, grown, into a
-  hashed grid that the hot strips' points look up. A kite that nowhere turns back on itself by
-  more than ``FOLD_DEG`` is not looked at against itself. Each candidate keeps the side of its
-  triangle the point is on. The rims' edges look in the same grid: the triangles their grown boxes
-  reach give the edges they meet, each pair keeping the sign of its triple product (``edge_side``).
+  strip's travel in the frame (two columns of a kite, ``Edges``' strips) is bounded by its top
+  speed relative to the sets' mean velocity (``SPEED_ROOM`` times it plus ``SPEED_FLOOR``; a tail's
+  head moves with the crowd, its tip whips). Kites whose grown boxes meet go on; of each such pair,
+  the strips whose grown boxes meet the other kite's box; of those, the pairs of strips whose boxes
+  meet; and of each of those, every point and rim edge of one strip against every triangle of the
+  other. Contacts are few and local, so this looks at tens of pairs where they are and none
+  elsewhere: the hashed grid of every triangle grown by each kite's fastest point, this module's
+  first broad phase, cost 2.3 to 9 times as much on the same frames (docs/bench/notes.md,
+  "Collisions"). A kite that nowhere turns back on itself by more than ``FOLD_DEG`` is not looked
+  at against itself. Each candidate keeps the side of its triangle the point is on; each rim
+  edge's, the sign of its triple product with the edge (``edge_side``).
 - **Narrow phase, by velocity, after every step while candidates are in reach**: for the
   triangle's closest point (Ericson's regions), a pair may close by its gap over the next step
   and no more, and inside the thickness it parts at ``RECOVER`` of the depth a step, by an
@@ -127,11 +131,32 @@ class Edges:
     """A topology's edges: ``ends`` (E, 2) int64 the points of each, ``of_triangle`` (M, 3) int64 each
     triangle's three, ``boundary`` (B,) int64 the ones on the sheet's rim (along its first or last row
     or column): an edge-edge contact is a rim edge against any edge of another kite (two sheets that
-    pass through each other with no point through a face: one's rim goes through the other's)."""
+    pass through each other with no point through a face: one's rim goes through the other's).
+
+    And its strips, for the broad phase (find_candidates): strip s is the cells between columns s and
+    s + 1 (S = cols - 1 of them). Each lists, as (S + 1,) starts into its items: its points
+    (``strip_points``: column s, and the last column in the last strip: every point once), its
+    triangles (``strip_triangles``: those whose lowest column is s) and its rim edges (``strip_rim``:
+    those whose lowest end's column is s, the last column's in the last strip). And each point's,
+    triangle's and edge's strip (``point_strip`` (N,), ``triangle_strip`` (M,), ``edge_strip`` (E,)):
+    the one whose columns hold all its points, whose speed (Contacts) bounds theirs."""
 
     ends: np.ndarray
     of_triangle: np.ndarray
     boundary: np.ndarray
+    strip_points: tuple[np.ndarray, np.ndarray]
+    strip_triangles: tuple[np.ndarray, np.ndarray]
+    strip_rim: tuple[np.ndarray, np.ndarray]
+    point_strip: np.ndarray
+    triangle_strip: np.ndarray
+    edge_strip: np.ndarray
+
+
+def _lists(strip_of: np.ndarray, n_strips: int) -> tuple[np.ndarray, np.ndarray]:
+    """(starts (S + 1,), items): the ids of each strip in ``strip_of`` (one strip per id), in order."""
+    items = np.argsort(strip_of, kind="stable").astype(np.int64)
+    starts = np.searchsorted(strip_of[items], np.arange(n_strips + 1)).astype(np.int64)
+    return starts, items
 
 
 _EDGES: dict[bytes, Edges] = {}
@@ -154,8 +179,13 @@ def edge_tables(triangles: np.ndarray, grid: np.ndarray) -> Edges:
     r, c = grid[ends, 0], grid[ends, 1]
     along = (r[:, 0] == r[:, 1]) & np.isin(r[:, 0], (0, rows - 1))  # on the first or last row
     across = (c[:, 0] == c[:, 1]) & np.isin(c[:, 0], (0, cols - 1))  # on the first or last column
-    rim = along | across
-    found = _EDGES[key] = Edges(ends, of_triangle, np.flatnonzero(rim).astype(np.int64))
+    rim = np.flatnonzero(along | across).astype(np.int64)
+    n_strips = max(cols - 1, 1)
+    strip = np.minimum(grid[:, 1].astype(np.int64), n_strips - 1)  # a point's: its column's, the last's the one before
+    of_triangles, of_edges = strip[triangles].min(axis=1), strip[ends].min(axis=1)
+    by_rim = _lists(of_edges[rim], n_strips)
+    found = _EDGES[key] = Edges(ends, of_triangle, rim, _lists(strip, n_strips), _lists(of_triangles, n_strips),
+                                (by_rim[0], rim[by_rim[1]]), strip, of_triangles, of_edges)  # fmt: skip
     return found
 
 
@@ -181,17 +211,6 @@ def kite_boxes(x, out):
             out[k, 3 + d] = hi
 
 
-@njit(cache=True, nogil=True, inline="always")
-def _cell(value, inv_cell):
-    return np.int64(math.floor(value * inv_cell))
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _hash(ix, iy, iz, size):
-    h = (ix * 92837111) ^ (iy * 689287499) ^ (iz * 283923481)
-    return abs(h) % size
-
-
 @njit(cache=True, nogil=True)
 def _overlaps(box, lo, hi, grow):
     return not (box[0] - grow > hi[0] or box[1] - grow > hi[1] or box[2] - grow > hi[2]
@@ -199,15 +218,22 @@ def _overlaps(box, lo, hi, grow):
 
 
 @njit(cache=True, nogil=True)
-def kite_speeds(v, c, out):
-    """out (K,): each kite's fastest point's speed relative to the velocity c (3,), m/s: two points'
-    speeds relative to one velocity bound how fast they close."""
+def strip_speeds(v, c, grid, out):
+    """out (K, S): each strip's fastest point's speed (the points of columns s and s + 1) relative to
+    the velocity c (3,), m/s: two points' speeds relative to one velocity bound how fast they close.
+    A tail's strips differ: the head's move with the crowd, the tip's whip."""
+    n_strips = out.shape[1]
     for k in range(v.shape[0]):
-        top = 0.0
+        for st in range(n_strips):
+            out[k, st] = 0.0
         for i in range(v.shape[2]):
             dx, dy, dz = v[k, 0, i] - c[0], v[k, 1, i] - c[1], v[k, 2, i] - c[2]
-            top = max(top, dx * dx + dy * dy + dz * dz)
-        out[k] = math.sqrt(top)
+            top = dx * dx + dy * dy + dz * dz
+            col = np.int64(grid[i, 1])
+            for st in range(max(col - 1, 0), min(col, n_strips - 1) + 1):
+                out[k, st] = max(out[k, st], top)
+        for st in range(n_strips):
+            out[k, st] = math.sqrt(out[k, st])
 
 
 @njit(cache=True, nogil=True)
@@ -256,117 +282,24 @@ def kite_folds(x, rows, cols, out):
 @njit(cache=True, nogil=True)
 def _strip_boxes(x, grid, grow, boxes):
     """boxes (K, S, 6): each kite's strips (the points of columns s and s + 1; S = cols - 1),
-    grown by grow[k]."""
-    cols = boxes.shape[1] + 1
+    each grown by its grow[k, s]."""
+    n_strips = boxes.shape[1]
     for k in range(x.shape[0]):
-        g = grow[k]
-        for st in range(cols - 1):
+        for st in range(n_strips):
             for d in range(3):
                 boxes[k, st, d] = np.inf
                 boxes[k, st, 3 + d] = -np.inf
         for i in range(x.shape[2]):
             c = np.int64(grid[i, 1])
-            for st in range(max(c - 1, 0), min(c, cols - 2) + 1):
-                if True:
-                    for d in range(3):
-                        boxes[k, st, d] = min(boxes[k, st, d], x[k, d, i] - g)
-                        boxes[k, st, 3 + d] = max(boxes[k, st, 3 + d], x[k, d, i] + g)
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _strip_of(q, n_points_strips, sp_n, st_n):
-    """(set, kite, strip) of entry ``q`` of the sweep: the points' strips first (set 0), then the
-    triangles' (set 1)."""
-    if q < n_points_strips:
-        return 0, q // sp_n, q % sp_n
-    r = q - n_points_strips
-    return 1, r // st_n, r % st_n
-
-
-@njit(cache=True, nogil=True)
-def hot_strips(bp, bt, same, folded, hot_p, hot_t):
-    """Sweep and prune over the strips' boxes of the points' set (bp: (Kp, S, 6)) and the triangles'
-    (bt): hot_p[k, s], hot_t[k, s] = 1 where a strip's box meets one of the other set's (with
-    ``same``: of another kite, or of the same folded kite beyond the neighbourhood). Only hot
-    strips' points and triangles go on to the grid."""
-    kp_n, sp_n = bp.shape[0], bp.shape[1]
-    kt_n, st_n = bt.shape[0], bt.shape[1]
-    n = kp_n * sp_n + (0 if same else kt_n * st_n)
-    # Swept along the axis the boxes spread the most over (tails side by side: across them).
-    spread = np.zeros(3)
-    for d in range(3):
-        spread[d] = max(bp[:, :, d].max(), bt[:, :, d].max()) - min(bp[:, :, d].min(), bt[:, :, d].min())
-    ax = np.int64(np.argmax(spread))
-    lo = np.empty(n)
-    for q in range(kp_n * sp_n):
-        lo[q] = bp[q // sp_n, q % sp_n, ax]
-    if not same:
-        for q in range(kt_n * st_n):
-            lo[kp_n * sp_n + q] = bt[q // st_n, q % st_n, ax]
-    order = np.argsort(lo)
-    for oi in range(n):
-        qa, qk, qs = _strip_of(order[oi], kp_n * sp_n, sp_n, st_n)
-        box_q = bp[qk, qs] if qa == 0 else bt[qk, qs]
-        for oj in range(oi + 1, n):
-            wa, wk, ws = _strip_of(order[oj], kp_n * sp_n, sp_n, st_n)
-            box_w = bp[wk, ws] if wa == 0 else bt[wk, ws]
-            if box_w[ax] > box_q[3 + ax]:
-                break
-            if not same and qa == wa:
-                continue
-            if same and qk == wk and (not folded[qk] or abs(qs - ws) <= NEIGHBOURHOOD + 1):
-                continue
-            if (box_w[0] > box_q[3] or box_q[0] > box_w[3] or box_w[1] > box_q[4] or box_q[1] > box_w[4]
-                    or box_w[2] > box_q[5] or box_q[2] > box_w[5]):  # fmt: skip
-                continue
-            if same:
-                hot_p[qk, qs] = hot_p[wk, ws] = 1
-                hot_t[qk, qs] = hot_t[wk, ws] = 1
-            elif qa == 0:
-                hot_p[qk, qs] = 1
-                hot_t[wk, ws] = 1
-            else:
-                hot_t[qk, qs] = 1
-                hot_p[wk, ws] = 1
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _past_run(table, lo, hi, bound):
-    """The first index in [lo, hi) whose entry of the sorted run table[lo:hi] is at least ``bound``
-    (a cell's entries are in kite order: the end of a kite's run, by binary search)."""
-    while lo < hi:
-        mid = (lo + hi) // 2
-        if table[mid] < bound:
-            lo = mid + 1
-        else:
-            hi = mid
-    return lo
-
-
-@njit(cache=True, nogil=True)
-def _triangles_in(table, start, inv, lox, loy, loz, hix, hiy, hiz, skip, m, seen, me, found):
-    """The hashed grid's entries (kite * m + triangle) in the cells the box lo..hi reaches, each once
-    for ``me`` (seen[e] = me), a run of kite ``skip``'s own stepped over (-1: none), written to
-    found; returns how many."""
-    size = start.shape[0] - 1
-    n = 0
-    for ix in range(_cell(lox, inv), _cell(hix, inv) + 1):
-        for iy in range(_cell(loy, inv), _cell(hiy, inv) + 1):
-            for iz in range(_cell(loz, inv), _cell(hiz, inv) + 1):
-                h = _hash(ix, iy, iz, size)
-                s = start[h]
-                while s < start[h + 1]:
-                    e = table[s]
-                    s += 1
-                    if e // m == skip:
-                        s = _past_run(table, s, start[h + 1], (skip + 1) * m)  # the rest of its own run
-                        continue
-                    if seen[e] == me:
-                        continue
-                    seen[e] = me
-                    found[n] = e
-                    n += 1
-    return n
+            for st in range(max(c - 1, 0), min(c, n_strips - 1) + 1):
+                for d in range(3):
+                    boxes[k, st, d] = min(boxes[k, st, d], x[k, d, i])
+                    boxes[k, st, 3 + d] = max(boxes[k, st, 3 + d], x[k, d, i])
+        for st in range(n_strips):
+            g = grow[k, st]
+            for d in range(3):
+                boxes[k, st, d] -= g
+                boxes[k, st, 3 + d] += g
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -383,221 +316,198 @@ def _segment_meets(x, a, i, j, lox, loy, loz, hix, hiy, hiz):
                 or loz > max(x[a, 2, i], x[a, 2, j]) or hiz < min(x[a, 2, i], x[a, 2, j]))  # fmt: skip
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _boxes_meet(p, q):
+    """Whether boxes p and q (min x y z, max x y z) meet."""
+    return not (p[0] > q[3] or q[0] > p[3] or p[1] > q[4] or q[1] > p[4] or p[2] > q[5] or q[2] > p[5])
+
+
 @njit(cache=True, nogil=True)
-def find_candidates(xp, boxes_p, grid_p, grow_p, xt, boxes_t, tris, grid_t, grow_t, same, folded, out,
-                    rim, edges_p, tri_edges, edges_t, out_e):  # fmt: skip
+def _strips_near(strips, box, grow, out):
+    """out[:n] = the strips (S, 6) whose boxes meet ``box`` grown by ``grow``; returns n."""
+    n = 0
+    for s in range(strips.shape[0]):
+        b = strips[s]
+        if not (b[0] > box[3] + grow or box[0] - grow > b[3] or b[1] > box[4] + grow or box[1] - grow > b[4]
+                or b[2] > box[5] + grow or box[2] - grow > b[5]):  # fmt: skip
+            out[n] = s
+            n += 1
+    return n
+
+
+@njit(cache=True, nogil=True)
+def find_candidates(xp, boxes_p, grid_p, grow_p, points_of, rim_of, edges_p, xt, boxes_t, tris, grid_t, grow_t,
+                    triangles_of, tri_edges, edges_t, same, folded, out, out_e):  # fmt: skip
     """The broad phase between a set of points (xp: (Kp, 3, Np)) and a set of triangles (xt:
     (Kt, 3, Nt), tris (M, 3)), the same set when ``same`` (then a kite's points skip its own
     triangles within NEIGHBOURHOOD of them). A candidate is a point of kite kp inside a triangle's
-    box (of kite a) grown by grow_p[kp] + grow_t[a] (each kite's travel in the frame, the
-    triangles' with the thickness); out (C, 5) int64 rows (point kite, point, triangle kite,
-    triangle, side), side +1 or -1 the side of the triangle's plane the point is on now. The same
-    for the rim's edges (``rim``: edge ids into edges_p (E, 2), the points' kites' edges) against
-    the triangles' kites' edges (edges_t, each triangle's in tri_edges (M, 3)): out_e rows (kite,
-    rim edge, kite, edge, side), side the sign of the two edges' triple product (edge_side). Returns
-    the numbers found (points, edges); where one is more than its out's rows, only those that fit
-    were written: call again with a larger out.
+    box (of kite a) grown by grow_p[kp, s] + grow_t[a, t] (each strip's travel in the frame, the
+    triangles' with the thickness: (K, S), s the point's strip, t the triangle's); out (C, 5) int64
+    rows (point kite, point, triangle kite, triangle, side), side +1 or -1 the side of the
+    triangle's plane the point is on now. The same for the rims' edges (edges_p (E, 2), the points'
+    kites' edges) against the triangles' kites' edges (edges_t, each triangle's in tri_edges
+    (M, 3)), an edge near a rim edge through either of its triangles (grown by that triangle's
+    strip's growth): out_e rows (kite, rim edge, kite, edge, side), side the sign of the two
+    edges' triple product (edge_side). Returns the numbers found
+    (points, edges); where one is more than its out's rows, only those that fit were written: call
+    again with a larger out.
 
-    The triangles' grown boxes go into a hashed grid of cells about a triangle's size; each point
-    looks in the cells its own travel reaches (one, for a kite at rest). With ``same``, a kite not
-    ``folded`` (K,) is not looked at against itself: its own triangles in a cell (they come
-    together, the table is filled in kite order) are stepped over."""
-    kp_n, kt_n, m = xp.shape[0], xt.shape[0], tris.shape[0]
-    if kp_n == 0 or kt_n == 0 or m == 0:
+    By strips (Edges: points_of, rim_of the points' topology's strips' points and rim edges,
+    triangles_of the triangles' topology's strips' triangles, each (starts, items)): the kites
+    whose grown boxes meet; of each such pair, the strips whose grown boxes meet the other kite's;
+    of those, the pairs of strips whose boxes meet; and of each such pair, every point and rim
+    edge of the one against every triangle of the other. Contacts are few and local (a crowd of 64
+    kites has hundreds of candidates in thousands of points), and a strip's points against a
+    strip's triangles are tens of box tests. With ``same``, a kite not ``folded`` (K,) is not looked
+    at against itself, and a folded one's strips within NEIGHBOURHOOD + 1 of each other are not."""
+    kp_n, kt_n = xp.shape[0], xt.shape[0]
+    pt_start, pt_items = points_of
+    rm_start, rm_items = rim_of
+    tr_start, tr_items = triangles_of
+    sp_n, st_n = pt_start.shape[0] - 1, tr_start.shape[0] - 1
+    if kp_n == 0 or kt_n == 0 or tris.shape[0] == 0 or sp_n < 1 or st_n < 1:
         return 0, 0
-    # The kites whose grown boxes meet: the others cannot touch.
-    live_t = np.zeros(kt_n, np.bool_)
-    live_p = np.zeros(kp_n, np.bool_)
-    for a in range(kt_n):
-        for b in range(kp_n):
-            if _overlaps(boxes_t[a], boxes_p[b, :3], boxes_p[b, 3:], grow_t[a] + grow_p[b]):
-                live_t[a] = True
-                live_p[b] = True
-    # The strips (two columns' points) whose boxes meet: only their points and triangles go on.
-    sp_n, st_n = np.int64(grid_p[-1, 1]), np.int64(grid_t[-1, 1])  # cols - 1 of each set
     bp = np.empty((kp_n, sp_n, 6))
-    _strip_boxes(xp, grid_p, np.maximum(grow_p, grow_t) if same else grow_p, bp)
-    bt = bp
-    if not same:
-        bt = np.empty((kt_n, st_n, 6))
-        _strip_boxes(xt, grid_t, grow_t, bt)
-    hot_p = np.zeros((kp_n, sp_n), np.uint8)
-    hot_t = np.zeros((kt_n, st_n), np.uint8) if not same else hot_p
-    hot_strips(bp, bt, same, folded, hot_p, hot_t)
-    # The cell: a triangle's mean extent (of the first kite) and a live kite's mean growth.
-    extent = 0.0
-    for t in range(m):
-        e = 0.0
-        for d in range(3):
-            p0, p1, p2 = xt[0, d, tris[t, 0]], xt[0, d, tris[t, 1]], xt[0, d, tris[t, 2]]
-            e = max(e, max(p0, p1, p2) - min(p0, p1, p2))
-        extent += e
-    grown, n_live = 0.0, 0
-    for a in range(kt_n):
-        if live_t[a]:
-            grown += grow_t[a]
-            n_live += 1
-    if n_live == 0:
-        return 0, 0
-    cell = max(extent / m + 2.0 * grown / n_live, 1e-3)
-    inv = 1.0 / cell
-    # Count the entries, then fill the table by counting sort on the cells' hashes.
-    lo_c = np.empty((kt_n * m, 3), np.int64)
-    hi_c = np.empty((kt_n * m, 3), np.int64)
-    entries = 0
-    for a in range(kt_n):
-        if not live_t[a]:
-            continue
-        g = grow_t[a]
-        for t in range(m):
-            e = a * m + t
-            if not hot_t[a, min(grid_t[tris[t, 0], 1], grid_t[tris[t, 1], 1], grid_t[tris[t, 2], 1])]:
-                lo_c[e, 0], hi_c[e, 0] = 1, 0  # no cells
-                lo_c[e, 1] = hi_c[e, 1] = lo_c[e, 2] = hi_c[e, 2] = 0
-                continue
-            for d in range(3):
-                p0, p1, p2 = xt[a, d, tris[t, 0]], xt[a, d, tris[t, 1]], xt[a, d, tris[t, 2]]
-                lo_c[e, d] = _cell(min(p0, p1, p2) - g, inv)
-                hi_c[e, d] = _cell(max(p0, p1, p2) + g, inv)
-            entries += (hi_c[e, 0] - lo_c[e, 0] + 1) * (hi_c[e, 1] - lo_c[e, 1] + 1) * (hi_c[e, 2] - lo_c[e, 2] + 1)
-    if entries == 0:
-        return 0, 0
-    size = 2 * entries + 1
-    start = np.zeros(size + 1, np.int64)
-    for a in range(kt_n):
-        if not live_t[a]:
-            continue
-        for t in range(m):
-            e = a * m + t
-            for ix in range(lo_c[e, 0], hi_c[e, 0] + 1):
-                for iy in range(lo_c[e, 1], hi_c[e, 1] + 1):
-                    for iz in range(lo_c[e, 2], hi_c[e, 2] + 1):
-                        start[_hash(ix, iy, iz, size) + 1] += 1
-    for h in range(size):
-        start[h + 1] += start[h]
-    fill = start[:-1].copy()
-    table = np.empty(entries, np.int64)
-    for a in range(kt_n):
-        if not live_t[a]:
-            continue
-        for t in range(m):
-            e = a * m + t
-            for ix in range(lo_c[e, 0], hi_c[e, 0] + 1):
-                for iy in range(lo_c[e, 1], hi_c[e, 1] + 1):
-                    for iz in range(lo_c[e, 2], hi_c[e, 2] + 1):
-                        h = _hash(ix, iy, iz, size)
-                        table[fill[h]] = e
-                        fill[h] += 1
-    seen = np.full(kt_n * m, -1, np.int64)  # the last point that took each triangle (a point looks in several cells)
-    inside = np.empty(kt_n * m, np.int64)  # the triangles one point or edge finds (_triangles_in)
-    found = 0
-    rows = out.shape[0]
-    for kp in range(kp_n):
-        if not live_p[kp]:
-            continue
-        gp = grow_p[kp]
-        for i in range(xp.shape[2]):
-            c = grid_p[i, 1]
-            if not ((c > 0 and hot_p[kp, c - 1]) or (c < sp_n and hot_p[kp, c])):
-                continue
-            me = kp * xp.shape[2] + i
-            px, py, pz = xp[kp, 0, i], xp[kp, 1, i], xp[kp, 2, i]
-            skip = kp if same and not folded[kp] else -1
-            n_in = _triangles_in(table, start, inv, px - gp, py - gp, pz - gp, px + gp, py + gp, pz + gp, skip, m,
-                                 seen, me, inside)  # fmt: skip
-            for q in range(n_in):
-                e = inside[q]
-                a, t = e // m, e % m
-                i0, i1, i2 = tris[t, 0], tris[t, 1], tris[t, 2]
-                if same and a == kp:
-                    r, c = grid_p[i, 0], grid_p[i, 1]
-                    near = False
-                    for j in (i0, i1, i2):
-                        if (
-                            abs(grid_t[j, 0] - r) <= NEIGHBOURHOOD
-                            and abs(grid_t[j, 1] - c) <= NEIGHBOURHOOD
-                        ):
-                            near = True
-                    if near:
-                        continue
-                g = gp + grow_t[a]
-                ax, ay, az = xt[a, 0, i0], xt[a, 1, i0], xt[a, 2, i0]
-                bx, by, bz = xt[a, 0, i1], xt[a, 1, i1], xt[a, 2, i1]
-                cx, cy, cz = xt[a, 0, i2], xt[a, 1, i2], xt[a, 2, i2]
-                if (px < min(ax, bx, cx) - g or px > max(ax, bx, cx) + g
-                        or py < min(ay, by, cy) - g or py > max(ay, by, cy) + g
-                        or pz < min(az, bz, cz) - g or pz > max(az, bz, cz) + g):  # fmt: skip
-                    continue
-                ux, uy, uz = bx - ax, by - ay, bz - az
-                wx, wy, wz = cx - ax, cy - ay, cz - az
-                nx, ny, nz = uy * wz - uz * wy, uz * wx - ux * wz, ux * wy - uy * wx
-                side = 1 if (px - ax) * nx + (py - ay) * ny + (pz - az) * nz >= 0 else -1
-                if found < rows:
-                    out[found, 0] = kp
-                    out[found, 1] = i
-                    out[found, 2] = a
-                    out[found, 3] = t
-                    out[found, 4] = side
-                found += 1
-    # The rim's edges against the triangles' edges: the triangles in the cells an edge's grown box
-    # reaches, then each of their edges once.
+    _strip_boxes(xp, grid_p, grow_p, bp)
+    bt = np.empty((kt_n, st_n, 6))
+    _strip_boxes(xt, grid_t, grow_t, bt)
+    top_p, top_t = np.empty(kp_n), np.empty(kt_n)  # each kite's most grown strip: its box's growth
+    for k in range(kp_n):
+        top_p[k] = grow_p[k].max()
+    for k in range(kt_n):
+        top_t[k] = grow_t[k].max()
+    near_p = np.empty(sp_n, np.int64)  # the points' kite's strips near the other kite
+    near_t = np.empty(st_n, np.int64)
+    hot = np.empty(st_n, np.int64)  # the other kite's strips whose boxes meet one strip's
+    key_t, sorted_key, sorted_t = np.empty(st_n), np.empty(st_n), np.empty(st_n, np.int64)
     n_edges_t = edges_t.shape[0]
-    seen_t = np.full(kt_n * m, -1, np.int64)
-    seen_e = np.full(kt_n * n_edges_t, -1, np.int64)
-    found_e = 0
-    rows_e = out_e.shape[0]
-    nb = rim.shape[0]
+    seen_e = np.full(kt_n * n_edges_t, -1, np.int64)  # the last rim edge that took each edge (via another triangle)
+    rows, rows_e = out.shape[0], out_e.shape[0]
+    found = found_e = 0
     for kp in range(kp_n):
-        if not live_p[kp]:
-            continue
-        gp = grow_p[kp]
-        for b in range(nb):
-            eid = rim[b]
-            j0, j1 = edges_p[eid, 0], edges_p[eid, 1]
-            c0, c1 = grid_p[j0, 1], grid_p[j1, 1]
-            if not ((c0 > 0 and hot_p[kp, c0 - 1]) or (c0 < sp_n and hot_p[kp, c0])
-                    or (c1 > 0 and hot_p[kp, c1 - 1]) or (c1 < sp_n and hot_p[kp, c1])):  # fmt: skip
+        for a in range(kt_n):
+            own = same and a == kp
+            if own and not folded[kp]:
                 continue
-            me = kp * nb + b
-            lox = min(xp[kp, 0, j0], xp[kp, 0, j1]) - gp
-            loy = min(xp[kp, 1, j0], xp[kp, 1, j1]) - gp
-            loz = min(xp[kp, 2, j0], xp[kp, 2, j1]) - gp
-            hix = max(xp[kp, 0, j0], xp[kp, 0, j1]) + gp
-            hiy = max(xp[kp, 1, j0], xp[kp, 1, j1]) + gp
-            hiz = max(xp[kp, 2, j0], xp[kp, 2, j1]) + gp
-            skip = kp if same and not folded[kp] else -1
-            n_in = _triangles_in(table, start, inv, lox, loy, loz, hix, hiy, hiz, skip, m, seen_t, me, inside)
-            for q in range(n_in):
-                e = inside[q]
-                a, t = e // m, e % m
-                g = grow_t[a]
-                i0, i1, i2 = tris[t, 0], tris[t, 1], tris[t, 2]
-                if (lox - g > max(xt[a, 0, i0], xt[a, 0, i1], xt[a, 0, i2])
-                        or hix + g < min(xt[a, 0, i0], xt[a, 0, i1], xt[a, 0, i2])
-                        or loy - g > max(xt[a, 1, i0], xt[a, 1, i1], xt[a, 1, i2])
-                        or hiy + g < min(xt[a, 1, i0], xt[a, 1, i1], xt[a, 1, i2])
-                        or loz - g > max(xt[a, 2, i0], xt[a, 2, i1], xt[a, 2, i2])
-                        or hiz + g < min(xt[a, 2, i0], xt[a, 2, i1], xt[a, 2, i2])):  # fmt: skip
+            if not _overlaps(boxes_t[a], boxes_p[kp, :3], boxes_p[kp, 3:], top_t[a] + top_p[kp]):
+                continue
+            n_p = _strips_near(bp[kp], boxes_t[a], top_t[a], near_p)
+            if n_p == 0:
+                continue
+            n_t = _strips_near(bt[a], boxes_p[kp], top_p[kp], near_t)
+            # the other kite's near strips in order along the axis its box is longest on: each strip
+            # of this one looks at the run of them that can reach it (a tail's strips are in a row)
+            axis = np.int64(np.argmax(boxes_t[a, 3:] - boxes_t[a, :3]))
+            reach = 0.0
+            for qt in range(n_t):
+                t = near_t[qt]
+                key_t[qt] = bt[a, t, axis]
+                reach = max(reach, bt[a, t, 3 + axis] - bt[a, t, axis])
+            order = np.argsort(key_t[:n_t])
+            for qt in range(n_t):
+                sorted_t[qt] = near_t[order[qt]]
+                sorted_key[qt] = key_t[order[qt]]
+            for qs in range(n_p):
+                s = near_p[qs]
+                box_s = bp[kp, s]
+                gp = grow_p[kp, s]
+                n_hot = 0
+                w = np.int64(np.searchsorted(sorted_key[:n_t], box_s[axis] - reach))
+                while w < n_t and sorted_key[w] <= box_s[3 + axis]:
+                    t = sorted_t[w]
+                    w += 1
+                    if own and abs(s - t) <= NEIGHBOURHOOD + 1:
+                        continue
+                    if _boxes_meet(box_s, bt[a, t]):
+                        hot[n_hot] = t
+                        n_hot += 1
+                if n_hot == 0:
                     continue
-                for k in range(3):
-                    f = tri_edges[t, k]
-                    if seen_e[a * n_edges_t + f] == me:
-                        continue
-                    seen_e[a * n_edges_t + f] = me
-                    q0, q1 = edges_t[f, 0], edges_t[f, 1]
-                    if same and a == kp and (_neighbours(grid_p, j0, q0) or _neighbours(grid_p, j0, q1)
-                                             or _neighbours(grid_p, j1, q0) or _neighbours(grid_p, j1, q1)):
-                        continue  # fmt: skip
-                    if not _segment_meets(xt, a, q0, q1, lox - g, loy - g, loz - g, hix + g, hiy + g,
-                                          hiz + g):  # fmt: skip
-                        continue
-                    if found_e < rows_e:
-                        out_e[found_e, 0] = kp
-                        out_e[found_e, 1] = eid
-                        out_e[found_e, 2] = a
-                        out_e[found_e, 3] = f
-                        out_e[found_e, 4] = 1 if edge_side(xp, xt, kp, j0, j1, a, q0, q1) >= 0.0 else -1
-                    found_e += 1
+                # the strip's points against the hot strips' triangles
+                for qi in range(pt_start[s], pt_start[s + 1]):
+                    i = pt_items[qi]
+                    px, py, pz = xp[kp, 0, i], xp[kp, 1, i], xp[kp, 2, i]
+                    r, c = grid_p[i, 0], grid_p[i, 1]
+                    for h in range(n_hot):
+                        t = hot[h]
+                        bx_t = bt[a, t]  # the strip's box, grown by its growth: the point grown by its own first
+                        if (px + gp < bx_t[0] or px - gp > bx_t[3] or py + gp < bx_t[1] or py - gp > bx_t[4]
+                                or pz + gp < bx_t[2] or pz - gp > bx_t[5]):  # fmt: skip
+                            continue
+                        g = gp + grow_t[a, t]
+                        for qq in range(tr_start[t], tr_start[t + 1]):
+                            tri = tr_items[qq]
+                            i0, i1, i2 = tris[tri, 0], tris[tri, 1], tris[tri, 2]
+                            ax, ay, az = xt[a, 0, i0], xt[a, 1, i0], xt[a, 2, i0]
+                            bx, by, bz = xt[a, 0, i1], xt[a, 1, i1], xt[a, 2, i1]
+                            cx, cy, cz = xt[a, 0, i2], xt[a, 1, i2], xt[a, 2, i2]
+                            if (px < min(ax, bx, cx) - g or px > max(ax, bx, cx) + g
+                                    or py < min(ay, by, cy) - g or py > max(ay, by, cy) + g
+                                    or pz < min(az, bz, cz) - g or pz > max(az, bz, cz) + g):  # fmt: skip
+                                continue
+                            if own:
+                                near = False
+                                for j in (i0, i1, i2):
+                                    near = near or (abs(grid_t[j, 0] - r) <= NEIGHBOURHOOD
+                                                    and abs(grid_t[j, 1] - c) <= NEIGHBOURHOOD)  # fmt: skip
+                                if near:
+                                    continue
+                            ux, uy, uz = bx - ax, by - ay, bz - az
+                            wx, wy, wz = cx - ax, cy - ay, cz - az
+                            nx, ny, nz = uy * wz - uz * wy, uz * wx - ux * wz, ux * wy - uy * wx
+                            if found < rows:
+                                out[found, 0] = kp
+                                out[found, 1] = i
+                                out[found, 2] = a
+                                out[found, 3] = tri
+                                out[found, 4] = 1 if (px - ax) * nx + (py - ay) * ny + (pz - az) * nz >= 0 else -1
+                            found += 1
+                # the strip's rim edges against the hot strips' triangles' edges, each edge once
+                for qe in range(rm_start[s], rm_start[s + 1]):
+                    eid = rm_items[qe]
+                    me = kp * edges_p.shape[0] + eid
+                    j0, j1 = edges_p[eid, 0], edges_p[eid, 1]
+                    for h in range(n_hot):
+                        t = hot[h]
+                        g = gp + grow_t[a, t]
+                        lox = min(xp[kp, 0, j0], xp[kp, 0, j1]) - g
+                        loy = min(xp[kp, 1, j0], xp[kp, 1, j1]) - g
+                        loz = min(xp[kp, 2, j0], xp[kp, 2, j1]) - g
+                        hix = max(xp[kp, 0, j0], xp[kp, 0, j1]) + g
+                        hiy = max(xp[kp, 1, j0], xp[kp, 1, j1]) + g
+                        hiz = max(xp[kp, 2, j0], xp[kp, 2, j1]) + g
+                        bx_t, d = bt[a, t], g - gp  # the edge's box grown by its own strip's growth against the strip's
+                        if (hix - d < bx_t[0] or lox + d > bx_t[3] or hiy - d < bx_t[1] or loy + d > bx_t[4]
+                                or hiz - d < bx_t[2] or loz + d > bx_t[5]):  # fmt: skip
+                            continue
+                        for qq in range(tr_start[t], tr_start[t + 1]):
+                            tri = tr_items[qq]
+                            i0, i1, i2 = tris[tri, 0], tris[tri, 1], tris[tri, 2]
+                            if (lox > max(xt[a, 0, i0], xt[a, 0, i1], xt[a, 0, i2])
+                                    or hix < min(xt[a, 0, i0], xt[a, 0, i1], xt[a, 0, i2])
+                                    or loy > max(xt[a, 1, i0], xt[a, 1, i1], xt[a, 1, i2])
+                                    or hiy < min(xt[a, 1, i0], xt[a, 1, i1], xt[a, 1, i2])
+                                    or loz > max(xt[a, 2, i0], xt[a, 2, i1], xt[a, 2, i2])
+                                    or hiz < min(xt[a, 2, i0], xt[a, 2, i1], xt[a, 2, i2])):  # fmt: skip
+                                continue
+                            for k in range(3):
+                                f = tri_edges[tri, k]
+                                if seen_e[a * n_edges_t + f] == me:  # found through its other triangle
+                                    continue
+                                q0, q1 = edges_t[f, 0], edges_t[f, 1]
+                                if own and (_neighbours(grid_p, j0, q0) or _neighbours(grid_p, j0, q1)
+                                            or _neighbours(grid_p, j1, q0) or _neighbours(grid_p, j1, q1)):  # fmt: skip
+                                    continue
+                                if not _segment_meets(xt, a, q0, q1, lox, loy, loz, hix, hiy, hiz):
+                                    continue  # (its other triangle, of another strip, may grow it more)
+                                seen_e[a * n_edges_t + f] = me
+                                if found_e < rows_e:
+                                    out_e[found_e, 0] = kp
+                                    out_e[found_e, 1] = eid
+                                    out_e[found_e, 2] = a
+                                    out_e[found_e, 3] = f
+                                    out_e[found_e, 4] = 1 if edge_side(xp, xt, kp, j0, j1, a, q0, q1) >= 0.0 else -1
+                                found_e += 1
     return found, found_e
 
 
@@ -762,15 +672,34 @@ def _edges_crossed(xp, xp0, xt, xt0, kp, i0, i1, a, j0, j1):
     return 0.0 < s < 1.0 and 0.0 < t < 1.0
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _near_box(lox, loy, loz, hix, hiy, hiz, xt, a, i0, i1, i2, reach):
+    """Whether the box lo..hi meets the box of kite a's points i0, i1, i2 grown by ``reach``: nothing
+    farther apart than that is within it, and this is a dozen comparisons where a closest point is
+    a few dozen operations (the select kernels' first test)."""
+    return not (lox - reach > max(xt[a, 0, i0], xt[a, 0, i1], xt[a, 0, i2])
+                or hix + reach < min(xt[a, 0, i0], xt[a, 0, i1], xt[a, 0, i2])
+                or loy - reach > max(xt[a, 1, i0], xt[a, 1, i1], xt[a, 1, i2])
+                or hiy + reach < min(xt[a, 1, i0], xt[a, 1, i1], xt[a, 1, i2])
+                or loz - reach > max(xt[a, 2, i0], xt[a, 2, i1], xt[a, 2, i2])
+                or hiz + reach < min(xt[a, 2, i0], xt[a, 2, i1], xt[a, 2, i2]))  # fmt: skip
+
+
 @njit(cache=True, nogil=True)
-def select_edges(xp, xt, edges_p, edges_t, cand, n_cand, thickness, speed_p, speed_t, span, rows):
+def select_edges(xp, xt, edges_p, edges_t, cand, n_cand, thickness, speed_p, strip_p, speed_t, strip_t, span, rows):
     """``select`` for the edge-edge candidates: rows[:n] the ones whose edges are within the thickness
-    plus what the pair can close in ``span`` s; returns n."""
+    plus what the pair can close in ``span`` s (strip_p, strip_t: each edge's strip); returns n."""
     n = 0
     for q in range(n_cand):
         kp, e, a, f = cand[q, 0], cand[q, 1], cand[q, 2], cand[q, 3]
-        reach = thickness + (speed_p[kp] + speed_t[a]) * span
-        _, _, d2 = _edges_apart(xp, xt, kp, edges_p[e, 0], edges_p[e, 1], a, edges_t[f, 0], edges_t[f, 1])
+        reach = thickness + (speed_p[kp, strip_p[e]] + speed_t[a, strip_t[f]]) * span
+        i0, i1, j0, j1 = edges_p[e, 0], edges_p[e, 1], edges_t[f, 0], edges_t[f, 1]
+        if not _near_box(min(xp[kp, 0, i0], xp[kp, 0, i1]), min(xp[kp, 1, i0], xp[kp, 1, i1]),
+                         min(xp[kp, 2, i0], xp[kp, 2, i1]), max(xp[kp, 0, i0], xp[kp, 0, i1]),
+                         max(xp[kp, 1, i0], xp[kp, 1, i1]), max(xp[kp, 2, i0], xp[kp, 2, i1]), xt, a, j0, j1, j1,
+                         reach):  # fmt: skip
+            continue
+        _, _, d2 = _edges_apart(xp, xt, kp, i0, i1, a, j0, j1)
         if d2 < reach * reach:
             rows[n] = q
             n += 1
@@ -981,15 +910,20 @@ def _where(xp, xt, kp, i, a, i0, i1, i2):
 
 
 @njit(cache=True, nogil=True)
-def select(xp, xt, tris, cand, n_cand, thickness, speed_p, speed_t, span, rows):
+def select(xp, xt, tris, cand, n_cand, thickness, speed_p, strip_p, speed_t, strip_t, span, rows):
     """rows[:n] = the candidates whose point is within the thickness plus what the pair can close
-    in ``span`` s at their kites' top speeds (speed_p, speed_t: (K,), m/s) of its triangle now (the
-    ones the next few narrow phases can find in contact); returns n."""
+    in ``span`` s at their strips' top speeds (speed_p, speed_t: (K, S), m/s; strip_p (N,) each
+    point's strip, strip_t (M,) each triangle's) of its triangle now (the ones the next few narrow
+    phases can find in contact); returns n."""
     n = 0
     for q in range(n_cand):
         kp, i, a, t = cand[q, 0], cand[q, 1], cand[q, 2], cand[q, 3]
-        reach = thickness + (speed_p[kp] + speed_t[a]) * span
-        d2, _, _ = _where(xp, xt, kp, i, a, tris[t, 0], tris[t, 1], tris[t, 2])
+        reach = thickness + (speed_p[kp, strip_p[i]] + speed_t[a, strip_t[t]]) * span
+        i0, i1, i2 = tris[t, 0], tris[t, 1], tris[t, 2]
+        if not _near_box(xp[kp, 0, i], xp[kp, 1, i], xp[kp, 2, i], xp[kp, 0, i], xp[kp, 1, i], xp[kp, 2, i],
+                         xt, a, i0, i1, i2, reach):  # fmt: skip
+            continue  # out of the triangle's box grown by the reach: out of reach, without its closest point
+        d2, _, _ = _where(xp, xt, kp, i, a, i0, i1, i2)
         if d2 < reach * reach:
             rows[n] = q
             n += 1
@@ -1059,20 +993,24 @@ def folds(b: Bodies) -> np.ndarray:
 def candidates(points: Bodies, tris: Bodies, same: bool, grow_p, grow_t, boxes_p=None, boxes_t=None,
                edges: bool = False):  # fmt: skip
     """(C, 5) candidates of ``points`` against ``tris`` (find_candidates), grown until all fit;
-    grow_p, grow_t: each kite's growth, m, a number for all or (K,). With ``edges``, also the (Ce, 5)
-    candidates of the points' kites' rims against the triangles' kites' edges: (cand, cand_e)."""
+    grow_p, grow_t: each strip's growth, m, a number for all, (K,) one per kite or (K, S). With
+    ``edges``, also the (Ce, 5) candidates of the points' kites' rims against the triangles' kites'
+    edges: (cand, cand_e)."""
     boxes_p = _boxes(points) if boxes_p is None else boxes_p
     boxes_t = boxes_p if same else (_boxes(tris) if boxes_t is None else boxes_t)
-    grow_p = np.broadcast_to(np.asarray(grow_p, np.float64), (points.x.shape[0],)).copy()
-    grow_t = np.broadcast_to(np.asarray(grow_t, np.float64), (tris.x.shape[0],)).copy()
+    grow_p, grow_t = _per_strip(points, grow_p), _per_strip(tris, grow_t)
     folded = folds(points) if same else np.zeros(points.x.shape[0], np.bool_)
     ep, et = points.edges, tris.edges
-    rim = ep.boundary if edges else NO_EDGES
-    out = np.empty((max(1024, 8 * points.x.shape[0] * points.x.shape[2]), 5), np.int64)
-    out_e = np.empty((max(1024, 8 * points.x.shape[0] * len(rim)), 5), np.int64)
+    rim = ep.strip_rim if edges else (np.zeros(len(ep.strip_rim[0]), np.int64), NO_EDGES)
+    key = (points.x.shape, tris.x.shape, same)
+    hint_n, hint_e = _FOUND.get(key, (0, 0))  # what the last call found: room for it and more, one call
+    out = np.empty((max(1024, 2 * hint_n), 5), np.int64)
+    out_e = np.empty((max(1024, 2 * hint_e), 5), np.int64)
     while True:
-        n, n_e = find_candidates(points.x, boxes_p, points.grid, grow_p, tris.x, boxes_t, tris.triangles, tris.grid,
-                                 grow_t, same, folded, out, rim, ep.ends, et.of_triangle, et.ends, out_e)  # fmt: skip
+        n, n_e = find_candidates(points.x, boxes_p, points.grid, grow_p, ep.strip_points, rim, ep.ends, tris.x,
+                                 boxes_t, tris.triangles, tris.grid, grow_t, et.strip_triangles, et.of_triangle,
+                                 et.ends, same, folded, out, out_e)  # fmt: skip
+        _FOUND[key] = (n, n_e)
         if n <= len(out) and n_e <= len(out_e):
             return (out[:n], out_e[:n_e]) if edges else out[:n]
         if n > len(out):
@@ -1081,10 +1019,26 @@ def candidates(points: Bodies, tris: Bodies, same: bool, grow_p, grow_t, boxes_p
             out_e = np.empty((2 * n_e, 5), np.int64)
 
 
+_FOUND: dict[tuple, tuple[int, int]] = {}  # (shapes, same) -> the candidates the last broad phase found
+
+
+def _n_strips(b: Bodies) -> int:
+    return len(b.edges.strip_points[0]) - 1
+
+
+def _per_strip(b: Bodies, value) -> np.ndarray:
+    """(K, S) float64 from a number, (K,) a number per kite, or (K, S)."""
+    value = np.asarray(value, np.float64)
+    shape = (b.x.shape[0], _n_strips(b))
+    if value.ndim == 1:
+        value = value[:, None]
+    return np.ascontiguousarray(np.broadcast_to(value, shape))
+
+
 def speeds(b: Bodies, common=(0.0, 0.0, 0.0)) -> np.ndarray:
-    """(K,) each kite's fastest point's speed relative to ``common``, m/s."""
-    out = np.empty(b.x.shape[0])
-    kite_speeds(b.v, np.asarray(common, np.float64), out)
+    """(K, S) each strip's fastest point's speed relative to ``common``, m/s (strip_speeds)."""
+    out = np.empty((b.x.shape[0], _n_strips(b)))
+    strip_speeds(b.v, np.asarray(common, np.float64), b.grid, out)
     return out
 
 
@@ -1107,7 +1061,7 @@ class Contacts:
         t0 = time.perf_counter()
         self.sets = sets
         self.iterations = iterations
-        # (K,) each kite's top speed at the frame's start, with room to speed up in the frame, m/s
+        # (K, S) each strip's top speed at the frame's start, with room to speed up in the frame, m/s
         # relative to the sets' mean velocity (a crowd carried by one wind closes slowly)
         moving = [s.v for s in sets if s.v.size]
         common = np.mean([v.mean(axis=(0, 2)) for v in moving], axis=0) if moving else np.zeros(3)
@@ -1158,11 +1112,13 @@ class Contacts:
         how many are in reach (none: the next SELECT_EVERY steps need no narrow phase)."""
         t0 = time.perf_counter()
         for p in self.pairs:
+            ep, et = p.points.edges, p.tris.edges
             p.n_rows = select(p.points.x, p.tris.x, p.tris.triangles, p.cand, len(p.cand), p.thickness,
-                              self.speeds[p.a], self.speeds[p.b], interval * SELECT_EVERY, p.rows)  # fmt: skip
+                              self.speeds[p.a], ep.point_strip, self.speeds[p.b], et.triangle_strip,
+                              interval * SELECT_EVERY, p.rows)  # fmt: skip
             if len(p.cand_e):
-                p.n_rows_e = select_edges(p.points.x, p.tris.x, p.points.edges.ends, p.tris.edges.ends, p.cand_e,
-                                          len(p.cand_e), p.thickness, self.speeds[p.a], self.speeds[p.b],
+                p.n_rows_e = select_edges(p.points.x, p.tris.x, ep.ends, et.ends, p.cand_e, len(p.cand_e), p.thickness,
+                                          self.speeds[p.a], ep.edge_strip, self.speeds[p.b], et.edge_strip,
                                           interval * SELECT_EVERY, p.rows_e)  # fmt: skip
         for ref, s in zip(self.ref, self.sets, strict=True):
             np.copyto(ref, s.x)

@@ -100,6 +100,89 @@ def test_a_kite_meets_its_own_far_part_but_not_its_neighbours():
     assert flock._v[0, 2, near] == -1.0, "a point two columns from the cell is its neighbourhood: no contact"
 
 
+def _brute_candidates(b: Bodies, grow_p: np.ndarray, grow_t: np.ndarray, folded: np.ndarray):
+    """What the broad phase must find in one set against itself, by testing every pair: each point
+    inside another kite's triangle's box grown by both their strips' growths (grow_p, grow_t:
+    (K, S)) (or its own kite's, if it folds, beyond its neighbourhood and its strips'), and each rim
+    edge whose box so grown meets such a triangle and one of its edges; as sets of (kite, point or
+    rim edge, kite, triangle or edge)."""
+    from kite.collide import NEIGHBOURHOOD, edge_tables
+
+    x, tris, grid = b.x, b.triangles, b.grid
+    edges = edge_tables(tris, grid)
+    n_strips = int(grid[:, 1].max())
+    strip_p = np.minimum(grid[:, 1], n_strips - 1)
+    strip_t = strip_p[tris].min(axis=1)
+    strip_e = strip_p[edges.ends].min(axis=1)
+    lo, hi = x[:, :, tris].min(axis=3), x[:, :, tris].max(axis=3)  # (K, 3, M)
+    near = (np.abs(grid[:, None, 0] - grid[None, :, 0]) <= NEIGHBOURHOOD) & (
+        np.abs(grid[:, None, 1] - grid[None, :, 1]) <= NEIGHBOURHOOD)  # fmt: skip
+    points, rims = set(), set()
+    for kp in range(len(x)):
+        for a in range(len(x)):
+            if a == kp and not folded[kp]:
+                continue
+            for i in range(x.shape[2]):
+                p = x[kp, :, i, None]
+                g = grow_p[kp, strip_p[i]] + grow_t[a, strip_t]  # (M,)
+                inside = np.all((p >= lo[a] - g) & (p <= hi[a] + g), axis=0)
+                for t in np.flatnonzero(inside):
+                    if a == kp and (near[i, tris[t]].any() or abs(strip_p[i] - strip_t[t]) <= NEIGHBOURHOOD + 1):
+                        continue
+                    points.add((kp, i, a, t))
+            for e in edges.boundary:
+                j = edges.ends[e]
+                for t in range(len(tris)):
+                    g = grow_p[kp, strip_e[e]] + grow_t[a, strip_t[t]]
+                    elo, ehi = x[kp][:, j].min(axis=1) - g, x[kp][:, j].max(axis=1) + g
+                    if np.any(elo > hi[a, :, t]) or np.any(ehi < lo[a, :, t]):
+                        continue
+                    if a == kp and abs(strip_p[j].min() - strip_t[t]) <= NEIGHBOURHOOD + 1:
+                        continue
+                    for f in edges.of_triangle[t]:
+                        q = edges.ends[f]
+                        if a == kp and near[np.ix_(j, q)].any():
+                            continue
+                        if np.any(elo > x[a][:, q].max(axis=1)) or np.any(ehi < x[a][:, q].min(axis=1)):
+                            continue
+                        rims.add((kp, e, a, f))
+    return points, rims
+
+
+def test_the_broad_phase_finds_every_pair_that_a_test_of_every_pair_finds():
+    from kite.collide import candidates, folds, speeds
+
+    rng = np.random.default_rng(7)
+    spec = KiteSpec(rows=4, cols=14, width_m=0.45, length_m=2.6, pinned="none")
+    flock = Flock(spec, heads=[(0.0, 0.0, 1.0)] * 5, dtype=np.float64, sleep=False)
+    base = _sheet(4, 14, 0.2)
+    for k in range(5):  # five sheets crossing one another at angles and heights, crumpled by a few cm
+        turn = 0.7 * k
+        c, s = math.cos(turn), math.sin(turn)
+        x = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.3 * (k % 2), 1.0]]) @ base
+        flock._x[k] = x + rng.normal(0.0, 0.03, x.shape) + np.array([[0.2 * k], [0.1 * k], [1.0 + 0.02 * k]])
+    cols = np.tile(np.arange(14), 4)  # the last one folded back over itself, 2 cm above: it may touch itself
+    flock._x[4] = np.stack([0.2 * np.where(cols <= 6, cols, 13 - cols), np.repeat(np.arange(4) * 0.15, 14),
+                            np.where(cols <= 6, 1.5, 1.52)])  # fmt: skip
+    b = Bodies.of_flock(flock)
+    folded = folds(b)
+    assert folded[4] and not folded[:4].any()
+    grow_p, grow_t = rng.uniform(0.0, 0.05, (5, 13)), rng.uniform(0.01, 0.06, (5, 13))  # each strip's
+    cand, cand_e = candidates(b, b, True, grow_p, grow_t, edges=True)
+    points, rims = _brute_candidates(b, grow_p, grow_t, folded)
+    found = {tuple(r) for r in cand[:, :4].tolist()}
+    found_e = {tuple(r) for r in cand_e[:, :4].tolist()}
+    assert len(points) > 200 and len(rims) > 50 and any(r[0] == r[2] == 4 for r in points)
+    assert found == points and len(found) == len(cand), "each pair once, and every one"
+    assert found_e == rims and len(found_e) == len(cand_e)
+    flock._v[:] = rng.normal(0.0, 1.0, flock._v.shape)  # and a strip's speed is its two columns' fastest point's
+    speed = np.linalg.norm(flock._v - np.array([0.1, 0.0, 0.0])[:, None], axis=1).reshape(5, 4, 14).max(axis=1)
+    assert speeds(b, (0.1, 0.0, 0.0)) == pytest.approx(np.maximum(speed[:, :-1], speed[:, 1:]))
+    for kp, i, a, t, side in cand.tolist():  # and each keeps the side of the plane its point is on
+        p0, p1, p2 = b.x[a][:, b.triangles[t]].T
+        assert side == (1 if np.dot(b.x[kp][:, i] - p0, np.cross(p1 - p0, p2 - p0)) >= 0 else -1)
+
+
 def _crossed_edges():
     """Two sheets of 2 x 3 points whose rims cross with no point over the other's face: the lower
     (kite 0) lies flat over x in [0, 0.1], y in [-0.07, 0.13]; the upper (kite 1) stands in the plane
