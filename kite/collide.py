@@ -317,9 +317,29 @@ def _segment_meets(x, a, i, j, lox, loy, loz, hix, hiy, hiz):
 
 
 @njit(cache=True, nogil=True, inline="always")
+def _near_box(lox, loy, loz, hix, hiy, hiz, xt, a, i0, i1, i2, reach):
+    """Whether the box lo..hi meets the box of kite a's points i0, i1, i2 grown by ``reach``: nothing
+    farther apart than that is within it, and this is a dozen comparisons where a closest point is
+    a few dozen operations (the select kernels' first test)."""
+    return not (lox - reach > max(xt[a, 0, i0], xt[a, 0, i1], xt[a, 0, i2])
+                or hix + reach < min(xt[a, 0, i0], xt[a, 0, i1], xt[a, 0, i2])
+                or loy - reach > max(xt[a, 1, i0], xt[a, 1, i1], xt[a, 1, i2])
+                or hiy + reach < min(xt[a, 1, i0], xt[a, 1, i1], xt[a, 1, i2])
+                or loz - reach > max(xt[a, 2, i0], xt[a, 2, i1], xt[a, 2, i2])
+                or hiz + reach < min(xt[a, 2, i0], xt[a, 2, i1], xt[a, 2, i2]))  # fmt: skip
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _box_reaches(b, lox, loy, loz, hix, hiy, hiz, grow):
+    """Whether box b (min x y z, max x y z) meets the box lo..hi grown by ``grow``."""
+    return not (b[0] > hix + grow or lox - grow > b[3] or b[1] > hiy + grow or loy - grow > b[4]
+                or b[2] > hiz + grow or loz - grow > b[5])  # fmt: skip
+
+
+@njit(cache=True, nogil=True, inline="always")
 def _boxes_meet(p, q):
     """Whether boxes p and q (min x y z, max x y z) meet."""
-    return not (p[0] > q[3] or q[0] > p[3] or p[1] > q[4] or q[1] > p[4] or p[2] > q[5] or q[2] > p[5])
+    return _box_reaches(p, q[0], q[1], q[2], q[3], q[4], q[5], 0.0)
 
 
 @njit(cache=True, nogil=True)
@@ -327,9 +347,7 @@ def _strips_near(strips, box, grow, out):
     """out[:n] = the strips (S, 6) whose boxes meet ``box`` grown by ``grow``; returns n."""
     n = 0
     for s in range(strips.shape[0]):
-        b = strips[s]
-        if not (b[0] > box[3] + grow or box[0] - grow > b[3] or b[1] > box[4] + grow or box[1] - grow > b[4]
-                or b[2] > box[5] + grow or box[2] - grow > b[5]):  # fmt: skip
+        if _box_reaches(strips[s], box[0], box[1], box[2], box[3], box[4], box[5], grow):
             out[n] = s
             n += 1
     return n
@@ -430,21 +448,18 @@ def find_candidates(xp, boxes_p, grid_p, grow_p, points_of, rim_of, edges_p, xt,
                     r, c = grid_p[i, 0], grid_p[i, 1]
                     for h in range(n_hot):
                         t = hot[h]
-                        bx_t = bt[a, t]  # the strip's box, grown by its growth: the point grown by its own first
-                        if (px + gp < bx_t[0] or px - gp > bx_t[3] or py + gp < bx_t[1] or py - gp > bx_t[4]
-                                or pz + gp < bx_t[2] or pz - gp > bx_t[5]):  # fmt: skip
+                        # the strip's box (grown by its growth) against the point grown by its own, first
+                        if not _box_reaches(bt[a, t], px, py, pz, px, py, pz, gp):
                             continue
                         g = gp + grow_t[a, t]
                         for qq in range(tr_start[t], tr_start[t + 1]):
                             tri = tr_items[qq]
                             i0, i1, i2 = tris[tri, 0], tris[tri, 1], tris[tri, 2]
+                            if not _near_box(px, py, pz, px, py, pz, xt, a, i0, i1, i2, g):
+                                continue
                             ax, ay, az = xt[a, 0, i0], xt[a, 1, i0], xt[a, 2, i0]
                             bx, by, bz = xt[a, 0, i1], xt[a, 1, i1], xt[a, 2, i1]
                             cx, cy, cz = xt[a, 0, i2], xt[a, 1, i2], xt[a, 2, i2]
-                            if (px < min(ax, bx, cx) - g or px > max(ax, bx, cx) + g
-                                    or py < min(ay, by, cy) - g or py > max(ay, by, cy) + g
-                                    or pz < min(az, bz, cz) - g or pz > max(az, bz, cz) + g):  # fmt: skip
-                                continue
                             if own:
                                 near = False
                                 for j in (i0, i1, i2):
@@ -467,28 +482,18 @@ def find_candidates(xp, boxes_p, grid_p, grow_p, points_of, rim_of, edges_p, xt,
                     eid = rm_items[qe]
                     me = kp * edges_p.shape[0] + eid
                     j0, j1 = edges_p[eid, 0], edges_p[eid, 1]
+                    lox, hix = min(xp[kp, 0, j0], xp[kp, 0, j1]), max(xp[kp, 0, j0], xp[kp, 0, j1])
+                    loy, hiy = min(xp[kp, 1, j0], xp[kp, 1, j1]), max(xp[kp, 1, j0], xp[kp, 1, j1])
+                    loz, hiz = min(xp[kp, 2, j0], xp[kp, 2, j1]), max(xp[kp, 2, j0], xp[kp, 2, j1])
                     for h in range(n_hot):
                         t = hot[h]
-                        g = gp + grow_t[a, t]
-                        lox = min(xp[kp, 0, j0], xp[kp, 0, j1]) - g
-                        loy = min(xp[kp, 1, j0], xp[kp, 1, j1]) - g
-                        loz = min(xp[kp, 2, j0], xp[kp, 2, j1]) - g
-                        hix = max(xp[kp, 0, j0], xp[kp, 0, j1]) + g
-                        hiy = max(xp[kp, 1, j0], xp[kp, 1, j1]) + g
-                        hiz = max(xp[kp, 2, j0], xp[kp, 2, j1]) + g
-                        bx_t, d = bt[a, t], g - gp  # the edge's box grown by its own strip's growth against the strip's
-                        if (hix - d < bx_t[0] or lox + d > bx_t[3] or hiy - d < bx_t[1] or loy + d > bx_t[4]
-                                or hiz - d < bx_t[2] or loz + d > bx_t[5]):  # fmt: skip
+                        if not _box_reaches(bt[a, t], lox, loy, loz, hix, hiy, hiz, gp):  # as the points
                             continue
+                        g = gp + grow_t[a, t]
                         for qq in range(tr_start[t], tr_start[t + 1]):
                             tri = tr_items[qq]
-                            i0, i1, i2 = tris[tri, 0], tris[tri, 1], tris[tri, 2]
-                            if (lox > max(xt[a, 0, i0], xt[a, 0, i1], xt[a, 0, i2])
-                                    or hix < min(xt[a, 0, i0], xt[a, 0, i1], xt[a, 0, i2])
-                                    or loy > max(xt[a, 1, i0], xt[a, 1, i1], xt[a, 1, i2])
-                                    or hiy < min(xt[a, 1, i0], xt[a, 1, i1], xt[a, 1, i2])
-                                    or loz > max(xt[a, 2, i0], xt[a, 2, i1], xt[a, 2, i2])
-                                    or hiz < min(xt[a, 2, i0], xt[a, 2, i1], xt[a, 2, i2])):  # fmt: skip
+                            if not _near_box(lox, loy, loz, hix, hiy, hiz, xt, a, tris[tri, 0], tris[tri, 1],
+                                             tris[tri, 2], g):  # fmt: skip
                                 continue
                             for k in range(3):
                                 f = tri_edges[tri, k]
@@ -498,7 +503,8 @@ def find_candidates(xp, boxes_p, grid_p, grow_p, points_of, rim_of, edges_p, xt,
                                 if own and (_neighbours(grid_p, j0, q0) or _neighbours(grid_p, j0, q1)
                                             or _neighbours(grid_p, j1, q0) or _neighbours(grid_p, j1, q1)):  # fmt: skip
                                     continue
-                                if not _segment_meets(xt, a, q0, q1, lox, loy, loz, hix, hiy, hiz):
+                                if not _segment_meets(xt, a, q0, q1, lox - g, loy - g, loz - g, hix + g, hiy + g,
+                                                      hiz + g):  # fmt: skip
                                     continue  # (its other triangle, of another strip, may grow it more)
                                 seen_e[a * n_edges_t + f] = me
                                 if found_e < rows_e:
@@ -670,19 +676,6 @@ def _edges_crossed(xp, xp0, xt, xt0, kp, i0, i1, a, j0, j1):
     s, t = _segments(q[0, 0], q[0, 1], q[0, 2], q[1, 0] - q[0, 0], q[1, 1] - q[0, 1], q[1, 2] - q[0, 2],
                      q[2, 0], q[2, 1], q[2, 2], q[3, 0] - q[2, 0], q[3, 1] - q[2, 1], q[3, 2] - q[2, 2])  # fmt: skip
     return 0.0 < s < 1.0 and 0.0 < t < 1.0
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _near_box(lox, loy, loz, hix, hiy, hiz, xt, a, i0, i1, i2, reach):
-    """Whether the box lo..hi meets the box of kite a's points i0, i1, i2 grown by ``reach``: nothing
-    farther apart than that is within it, and this is a dozen comparisons where a closest point is
-    a few dozen operations (the select kernels' first test)."""
-    return not (lox - reach > max(xt[a, 0, i0], xt[a, 0, i1], xt[a, 0, i2])
-                or hix + reach < min(xt[a, 0, i0], xt[a, 0, i1], xt[a, 0, i2])
-                or loy - reach > max(xt[a, 1, i0], xt[a, 1, i1], xt[a, 1, i2])
-                or hiy + reach < min(xt[a, 1, i0], xt[a, 1, i1], xt[a, 1, i2])
-                or loz - reach > max(xt[a, 2, i0], xt[a, 2, i1], xt[a, 2, i2])
-                or hiz + reach < min(xt[a, 2, i0], xt[a, 2, i1], xt[a, 2, i2]))  # fmt: skip
 
 
 @njit(cache=True, nogil=True)

@@ -56,7 +56,7 @@ HEAD_PATH = "/head"
 STORE_KEY = "kites-wall"  # viewer/wall.js reads it (with viser's prefix)
 HEAD_RATE_HZ = 60.0  # a head page's poses, at most
 REDRAW_WAIT_S = 0.5  # a wall page not heard from this long after a pose is sent the next one anyway
-PLACED_M = 1e-3  # a head page's camera this close to the viewer's initial camera was put there by viser's page
+PLACED_M = 1e-3  # a page's camera this close to the viewer's initial camera was put there by viser's page
 ORIGIN = "head-page"
 IDENTITY = (1.0, 0.0, 0.0, 0.0)
 # The head's axes (right, forward, up: +x, +y, +z at identity) in a viser camera's (+x right, +y down, +z forward).
