@@ -23,8 +23,10 @@ is the uncollided step.
   worker's kites also touching each other), over one router on loopback (``delay_ms`` 0) and,
   as root with `kites netlab`, over a link of 50 ms and of 130 ms (one site behind the delay, the
   other beside the router: a message between the workers takes the delay one way). Measured from
-  the workers' status: ``remote_penetrating`` (of the frames with the other's kites near, the
-  share with a kite inside one of theirs), the frames a second the kites reach (60 times the
+  the workers' status, watched until both have flown the row's sim seconds (a number of frames,
+  at most ``Plan.wall_max`` of wall time): ``remote_penetrating`` (of the frames with the other's
+  kites near, the share with a kite inside one of theirs; in sync taken at each frame's start,
+  where both workers have the same states), the frames a second the kites reach (60 times the
   real-time factor), the collision work per kite step, and in sync how long a frame waited for
   the other (beside what lockstep allows: a frame per one-way delay, 1/RTT if it waited a round
   trip).
@@ -68,13 +70,17 @@ BETWEEN = ("async", "sync")
 @dataclass(frozen=True)
 class Plan:
     seconds: dict[int, float]  # sim seconds per crowd size, one worker
-    between: dict[int, float]  # wall seconds watched per crowd size (kites per worker), two workers
+    # sim seconds watched per crowd size (kites per worker), two workers: a number of frames, not a
+    # wall time (a faster build, or a shorter link, would otherwise see more of the flight), at most
+    # ``wall_max`` s of wall time (a sync row over a 130 ms link flies at a twentieth of real time)
+    between: dict[int, float]
     delays_ms: tuple[float, ...]  # links between the workers (0: loopback; others need root and netlab)
+    wall_max: float = 300.0
 
 
 FULL = Plan({2: 60.0, 64: 60.0, 256: 20.0}, {2: 30.0, 64: 30.0, 256: 20.0}, (0.0, 50.0, 130.0))
-QUICK = Plan({2: 12.0, 64: 12.0, 256: 4.0}, {2: 12.0, 64: 12.0}, (0.0, 50.0, 130.0))
-SMOKE = Plan({2: 0.5, 8: 0.5}, {2: 4.0}, (0.0,))
+QUICK = Plan({2: 12.0, 64: 12.0, 256: 4.0}, {2: 12.0, 64: 12.0}, (0.0, 50.0, 130.0), 150.0)
+SMOKE = Plan({2: 0.5, 8: 0.5}, {2: 4.0}, (0.0,), 30.0)
 
 
 def crowd_scene(kites: int, mode: str, sites: int = 1) -> str:
@@ -144,8 +150,10 @@ def fly(kites: int, mode: str, seconds: float, progress=None, task=None) -> dict
 
 
 def _between_row(mode: str, kites: int, delay_ms: float, seen: dict, wall: float) -> dict:
-    """A row of ``mode`` between two workers from their statuses ``seen`` (worker -> list)."""
+    """A row of ``mode`` between two workers from their statuses ``seen`` (worker -> list), watched
+    for ``wall`` s."""
     last = {w: ss[-1] for w, ss in seen.items() if ss}
+    flown = [ss[-1].t - ss[0].t for ss in seen.values() if ss]
     window = {w: ss[len(ss) // 3 :] for w, ss in seen.items() if ss}  # past the start
     rf = [s.realtime_factor for ss in window.values() for s in ss]
     kite_steps = [s.kite_steps_per_s for ss in window.values() for s in ss]
@@ -157,7 +165,8 @@ def _between_row(mode: str, kites: int, delay_ms: float, seen: dict, wall: float
         "mode": mode,
         "delay_ms": delay_ms,
         "kites": kites,
-        "seconds": wall,
+        "seconds": min(flown) if flown else 0.0,  # of sim time, the slower worker's
+        "wall_seconds": wall,
         "penetrating_frames": statistics.mean(s.remote_penetrating for s in last.values()) if last else None,
         "fps": fps,
         "collision_us_per_kite_step": 1e3 * statistics.mean(cost) / per_frame if cost and per_frame else None,
@@ -170,25 +179,33 @@ def _between_row(mode: str, kites: int, delay_ms: float, seen: dict, wall: float
     }
 
 
-def _watch(endpoint: str, seconds: float, progress, task) -> dict:
-    """Every worker's statuses over ``seconds``, through a client of the router at ``endpoint``."""
+def _watch(endpoint: str, seconds: float, wall_max: float, progress, task) -> tuple[dict, float]:
+    """Every worker's statuses, through a client of the router at ``endpoint``, until both workers
+    have flown ``seconds`` of sim time since they were first heard (or ``wall_max`` s have gone);
+    and the wall time that took."""
     from bench.network import Statuses
     from fabric import open_session
 
     with open_session("client", endpoint) as session:
         statuses = Statuses(session)
         t0 = time.monotonic()
-        while time.monotonic() - t0 < seconds:
+        while time.monotonic() - t0 < wall_max:
             statuses.poll()
-            progress.update(task, completed=min(seconds, time.monotonic() - t0))
+            seen = [ss for ss in statuses.seen.values() if ss]
+            flown = min((ss[-1].t - ss[0].t for ss in seen), default=0.0) if len(seen) >= 2 else 0.0
+            progress.update(task, completed=min(seconds, flown))
+            if flown >= seconds:
+                break
             time.sleep(0.1)
         statuses.poll()
-        return {w: list(ss) for w, ss in statuses.seen.items()}
+        return {w: list(ss) for w, ss in statuses.seen.items()}, time.monotonic() - t0
 
 
-def fly_between(mode: str, kites: int, delay_ms: float, seconds: float, folder: Path, progress) -> dict:
+def fly_between(mode: str, kites: int, delay_ms: float, seconds: float, folder: Path, progress,
+                wall_max: float = 300.0) -> dict:  # fmt: skip
     """A row of the crowd of ``kites`` per worker on two workers in ``mode``, on loopback (delay 0) or
-    over a `kites netlab` link of ``delay_ms``; watched for ``seconds`` once both fly."""
+    over a `kites netlab` link of ``delay_ms``; watched for ``seconds`` of sim time once both fly
+    (at most ``wall_max`` s)."""
     from bench.network import Processes
 
     scene = folder / f"crowd-{mode}-{kites}.toml"
@@ -201,12 +218,12 @@ def fly_between(mode: str, kites: int, delay_ms: float, seconds: float, folder: 
                 procs.start_worker(site.lower(), endpoint, scene, "--site", site, "--kites-of", site)
             for site in "AB":
                 procs.ready(site.lower())
-            seen = _watch(endpoint, seconds, progress, task)
-        return _between_row(mode, kites, delay_ms, seen, seconds)
+            seen, wall = _watch(endpoint, seconds, wall_max, progress, task)
+        return _between_row(mode, kites, delay_ms, seen, wall)
     out = folder / f"netlab-{mode}-{kites}-{delay_ms:g}.out"
     argv = [sys.executable, "-m", "piece.cli", "netlab", "--link", f"A:delay={delay_ms:g}ms", "--link", "B:delay=0ms",
             "--scene", str(scene), "--no-viewer", "--transport", "tcp", "--state-dir", str(folder / "netlab"),
-            "--exit-after", str(seconds + 60)]  # fmt: skip
+            "--exit-after", str(wall_max + 60)]  # fmt: skip
     with open(out, "w") as log:
         proc = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     try:
@@ -215,14 +232,14 @@ def fly_between(mode: str, kites: int, delay_ms: float, seconds: float, folder: 
             if proc.poll() is not None or time.monotonic() > deadline:
                 return {**_between_row(mode, kites, delay_ms, {}, 0.0), "error": out.read_text()[-400:]}
             time.sleep(0.2)
-        seen = _watch("tcp/10.77.0.2:7447", seconds, progress, task)
+        seen, wall = _watch("tcp/10.77.0.2:7447", seconds, wall_max, progress, task)
     finally:
         proc.terminate()
         try:
             proc.wait(60)
         except subprocess.TimeoutExpired:
             proc.kill()
-    return _between_row(mode, kites, delay_ms, seen, seconds)
+    return _between_row(mode, kites, delay_ms, seen, wall)
 
 
 def netlab_missing() -> str | None:
@@ -251,7 +268,7 @@ def measure(plan: Plan, progress) -> dict:
                 continue
             for kites, seconds in plan.between.items():
                 for mode in BETWEEN:
-                    rows.append(fly_between(mode, kites, delay, seconds, Path(tmp), progress))
+                    rows.append(fly_between(mode, kites, delay, seconds, Path(tmp), progress, plan.wall_max))
     by = {(r["mode"], r["kites"]): r for r in rows}
     for r in rows:  # what contacts cost against the uncollided step of the same crowd
         off = by.get(("off", r["kites"]))
@@ -271,10 +288,12 @@ def measure(plan: Plan, progress) -> dict:
             ),
         }
     floors = result.setdefault("floors", {})
+
     # Every crowd size that ran: a floor holds only if it holds in each.
     def measured(mode: str, delay: float) -> list[dict]:
-        return [r for (m, d, _), r in between.items() if (m, d) == (mode, delay)
-                and r["penetrating_frames"] is not None]
+        return [
+            r for (m, d, _), r in between.items() if (m, d) == (mode, delay) and r["penetrating_frames"] is not None
+        ]
 
     for delay in (0.0, 50.0):
         if rs := measured("sync", delay):
@@ -298,16 +317,17 @@ def print_tables(result: dict) -> None:
                   fmt(r["step_us_per_kite_step"], 3), fmt(r["work_over_uncollided_step"], 3), str(r["contacts"]),
                   str(r["guard_events"]), fmt(r["fast_tier"]))  # fmt: skip
     release.console.print(t)
-    t = release.table("Between two workers (every other kite on each)", "mode", "delay ms", "kites each",
-                      "penetrating", "fps", "contacts us", "waits ms", "lockstep bound fps", "near kites",
+    t = release.table("Between two workers (every other kite on each)", "mode", "delay ms", "kites each", "sim s",
+                      "wall s", "penetrating", "fps", "contacts us", "waits ms", "lockstep bound fps", "near kites",
                       "guard", caption="penetrating: of the frames with the other's kites near; "
                       "lockstep bound: a frame per one-way delay (per RTT)")  # fmt: skip
     for r in result["rows"]:
         if r["mode"] not in BETWEEN:
             continue
         bound = f"{r['lockstep_fps_one_way']:.3g} ({r['lockstep_fps_rtt']:.3g})" if r["lockstep_fps_one_way"] else "-"
-        t.add_row(r["mode"], f"{r['delay_ms']:g}", str(r["kites"]),
-                  "-" if r["penetrating_frames"] is None else f"{r['penetrating_frames']:.1%}", fmt(r["fps"], 3),
+        pen = "-" if r["penetrating_frames"] is None else f"{r['penetrating_frames']:.1%}"
+        t.add_row(r["mode"], f"{r['delay_ms']:g}", str(r["kites"]), f"{r['seconds']:.3g}",
+                  f"{r.get('wall_seconds', 0.0):.3g}", pen, fmt(r["fps"], 3),
                   fmt(r["collision_us_per_kite_step"], 3), fmt(r["lockstep_wait_ms"], 3), bound,
                   str(r["remote_kites"]), str(r["guard_events"]))  # fmt: skip
     release.console.print(t)

@@ -45,10 +45,17 @@ docs/bench/notes.md, "Collisions"):
   through each other, a rim must go through the other first (or a point through a face); two
   interior edges crossing (two folds' ridges) are not contacts.
 
-The same kernels take kites of other workers (sim.contacts): as received, carried on by their
-velocities (``carry``), not moved by a contact (``Bodies.movable`` False: inverse mass 0,
-one-sided) in ``async``; moved in the computation but not written back in ``sync``, where both
-workers resolve their contacts with both kites' masses.
+Kites of other workers (sim.contacts) come as received, carried on by their velocities
+(``carry``), and are never moved here (``Bodies.movable`` False). In ``async`` the same kernels
+touch them one-sided (inverse mass 0). In ``sync`` (``Bodies.shared``) both workers start the
+frame from the same states but neither knows how the other's kites move in it: two computations
+of one contact part within a frame, and a pair that starts a frame crossed stays so (two fleets
+in lockstep, each touching the other's kites both ways, penetrated in 46 % of frames of the
+crowd). So each pair in reach gets a plane between its two sides at the frame's start, that both
+workers compute alike (``resolve_halves``, ``_plane``): shared by the sides' masses, moving along
+its normal as little as it can, and each worker keeps its own side behind it by its share of
+the thickness. One plane, two sides: they cannot cross however the other's kites move (the same
+lockstep: 0 frames penetrating; docs/bench/notes.md, "Sync by planes").
 
 Everything is float64 inside the kernels, whatever the flocks' dtype.
 """
@@ -73,6 +80,20 @@ SELECT_EVERY = 8  # narrow phases between two picks of the candidates in reach
 MAX_PASSES = 64  # narrow phases a frame at most
 FOLD_DEG = 120.0  # a kite turning back on itself by more than this may touch itself (kite_folds)
 FOLD_COS = math.cos(math.radians(FOLD_DEG))
+# m/s a pair in lockstep parts at, at most, once past its plane: one side alone pushes the other's
+# share too, and its points near a pinned one swing by many times the push (resolve_halves)
+PART_MAX = 1.0
+# A side whose share of a lockstep pair's plane is under SHARE_MIN (its point near a pinned one)
+# gives the whole gap and thickness to the other (measured in the crowd: better than keeping it at
+# SHARE_MIN, or keeping it from crossing the plane); a contact point whose weighted inverse mass is
+# under LEVER_MIN of its lightest point's is not pushed on that side (its free points would swing
+# round the pinned one by many times the push).
+SHARE_MIN, LEVER_MIN = 0.25, 0.25
+# A lockstep pair pressed closer than its share of the thickness is put back to all of it: its
+# other side cannot be pushed from here (0.7 of it, as within a worker, left a tail draped over a
+# neighbour's head 3 mm from its pinned point, the springs pulling it back each step)
+HOLD_HALVES = 1.0
+SWEEPS_HALVES = 3  # Gauss-Seidel sweeps over the lockstep pairs each narrow phase
 NEIGHBOURHOOD = 2  # a point never touches its own kite's triangles within this grid distance (the bend springs' span)
 _TOUCHED = 1
 
@@ -101,6 +122,9 @@ class Bodies:
     movable: bool = True
     owner: int = 0  # whose: 0 this worker's, from 1 other workers' (Contacts)
     flock: object = None  # the Flock they belong to, to wake the kites a contact moves
+    # Another worker's in lockstep (sync): both workers start the frame from these states, and a
+    # contact with them keeps to the pair's half-way plane (resolve_halves).
+    shared: bool = False
 
     @property
     def edges(self) -> Edges:
@@ -699,6 +723,16 @@ def select_edges(xp, xt, edges_p, edges_t, cand, n_cand, thickness, speed_p, str
     return n
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _edge_pair(xp, xt, edges_p, edges_t, cand, q):
+    """Edge-edge candidate q: its kites and points (kp, a, i0, i1, j0, j1), the closest points'
+    parameters now (s, t), and whether they lie inside both edges."""
+    kp, e, a, f = cand[q, 0], cand[q, 1], cand[q, 2], cand[q, 3]
+    i0, i1, j0, j1 = edges_p[e, 0], edges_p[e, 1], edges_t[f, 0], edges_t[f, 1]
+    s, t, _ = _edges_apart(xp, xt, kp, i0, i1, a, j0, j1)
+    return kp, a, i0, i1, j0, j1, s, t, 0.0 < s < 1.0 and 0.0 < t < 1.0
+
+
 @njit(cache=True, nogil=True)
 def resolve_edges(xp, vp, wp, xt, vt, wt, xp0, xt0, edges_p, edges_t, cand, rows, n_rows, thickness, interval,
                   recover, hold, friction, moved_p, moved_t):  # fmt: skip
@@ -711,10 +745,8 @@ def resolve_edges(xp, vp, wp, xt, vt, wt, xp0, xt0, edges_p, edges_t, cand, rows
     contacts = 0
     for r in range(n_rows):
         q = rows[r]
-        kp, e, a, f = cand[q, 0], cand[q, 1], cand[q, 2], cand[q, 3]
-        i0, i1, j0, j1 = edges_p[e, 0], edges_p[e, 1], edges_t[f, 0], edges_t[f, 1]
-        s, t, _ = _edges_apart(xp, xt, kp, i0, i1, a, j0, j1)
-        if not (0.0 < s < 1.0 and 0.0 < t < 1.0):
+        kp, a, i0, i1, j0, j1, s, t, inside = _edge_pair(xp, xt, edges_p, edges_t, cand, q)
+        if not inside:
             continue
         ux, uy, uz = xp[kp, 0, i1] - xp[kp, 0, i0], xp[kp, 1, i1] - xp[kp, 1, i0], xp[kp, 2, i1] - xp[kp, 2, i0]
         wx, wy, wz = xt[a, 0, j1] - xt[a, 0, j0], xt[a, 1, j1] - xt[a, 1, j0], xt[a, 2, j1] - xt[a, 2, j0]
@@ -882,6 +914,231 @@ def resolve(
     return contacts
 
 
+# -- between workers in lockstep: each pair's half-way plane ----------------------------------
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _toward(ex, ey, ez, fx, fy, fz):
+    """(e / |e|, |e|), or (f, 0) where e is too short to have a direction."""
+    d = math.sqrt(ex * ex + ey * ey + ez * ez)
+    if d > 1e-9:
+        return ex / d, ey / d, ez / d, d
+    return fx, fy, fz, 0.0
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _keep_behind(x, v, k, js, bs, ws, dist, rx, ry, rz, nx, ny, nz, need, interval, recover, hold, friction):
+    """Points js (weights bs, inverse masses ws) of kite k, whose weighted point c is ``dist`` =
+    (m - c) . n behind a moving plane m (n from c toward it; r the plane's velocity relative to c),
+    kept at least ``need`` behind it: a step's push back to ``hold`` of it, then the velocity that
+    closes no more than the gap over the interval (inside it, parts at ``recover`` of the depth),
+    with friction. True if it acted."""
+    denom = heaviest = 0.0
+    for q in range(len(js)):
+        denom += bs[q] * bs[q] * ws[q]
+        heaviest = max(heaviest, ws[q])
+    if need <= 0.0 or denom <= LEVER_MIN * heaviest:
+        # Nearer a pinned point than the free ones: the free ones would swing round it by many times
+        # the push (an edge's point at s of its way to a pinned end takes 1 / (1 - s) of it)
+        return False
+    if 0.0 <= dist < hold * need:
+        lam = (hold * need - dist) / denom
+        for q in range(len(js)):
+            _add(x, k, js[q], -lam * bs[q] * ws[q], nx, ny, nz)
+        dist = hold * need
+    gap = dist - need
+    least = -gap / interval if gap >= 0.0 else min(-recover * gap / interval, PART_MAX)
+    vn = rx * nx + ry * ny + rz * nz
+    if vn >= least:
+        return False
+    jx, jy, jz = _impulse(rx, ry, rz, nx, ny, nz, vn, least, denom, friction)
+    for q in range(len(js)):
+        _add(v, k, js[q], -bs[q] * ws[q], jx, jy, jz)
+    return True
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _plane(p, vp_, q, vq, n, w_p, w_q, elapsed, out):
+    """The plane between a pair's two sides at the frame's start (points p, q, velocities vp_, vq,
+    n from q toward p), shared by their inverse masses (effective, at the contact: w_p, w_q): the
+    lighter side takes the larger share of the gap and of the thickness. Along n it moves as little
+    as it can and still part them (its speed is the one of the two sides' speeds along n nearest
+    0: a side held by its pinned head is never pushed by the other's momentum, which would drive
+    it into its anchor for the whole frame); across n, with their centre of mass (the friction's
+    reference). out[:3] where it is ``elapsed`` s on, out[3:] its velocity; returns the points'
+    side's share of the thickness (the other's is 1 minus it), or -1 if neither side can move."""
+    if w_p + w_q <= 0.0:
+        return -1.0
+    share = w_p / (w_p + w_q)
+    if share < SHARE_MIN:  # the points' side is all but held (by a pinned point): the gap is the other's
+        share = 0.0
+    elif share > 1.0 - SHARE_MIN:
+        share = 1.0
+    mean = 0.0
+    for d in range(3):
+        out[3 + d] = (1.0 - share) * vp_[d] + share * vq[d]
+        mean += out[3 + d] * n[d]
+    sp = vp_[0] * n[0] + vp_[1] * n[1] + vp_[2] * n[2]
+    sq = vq[0] * n[0] + vq[1] * n[1] + vq[2] * n[2]
+    along = min(max(0.0, min(sp, sq)), max(sp, sq))
+    for d in range(3):
+        out[3 + d] += (along - mean) * n[d]
+        out[d] = p[d] - share * (p[d] - q[d]) + elapsed * out[3 + d]
+    return share
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _scratch(n):
+    """The lockstep kernels' scratch: n points' indices, weights and inverse masses; two points,
+    their velocities and a normal (3); a plane (6: where, how fast)."""
+    return (np.empty(n, np.int64), np.empty(n), np.empty(n), np.empty(3), np.empty(3), np.empty(3), np.empty(3),
+            np.empty(3), np.empty(6))  # fmt: skip
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _face_at(xp, xt, kp, i, a, i0, i1, i2):
+    """Point i of kite kp against triangle (i0, i1, i2) of kite a: its closest point's weights
+    (u, v, w), and the triangle's unit normal and its length before (0: no normal)."""
+    ax, ay, az = xt[a, 0, i0], xt[a, 1, i0], xt[a, 2, i0]
+    bx, by, bz = xt[a, 0, i1], xt[a, 1, i1], xt[a, 2, i1]
+    cx, cy, cz = xt[a, 0, i2], xt[a, 1, i2], xt[a, 2, i2]
+    u, v, w, _ = _closest(xp[kp, 0, i], xp[kp, 1, i], xp[kp, 2, i], ax, ay, az, bx, by, bz, cx, cy, cz)
+    ux, uy, uz = bx - ax, by - ay, bz - az
+    wx, wy, wz = cx - ax, cy - ay, cz - az
+    nx, ny, nz, norm = _toward(uy * wz - uz * wy, uz * wx - ux * wz, ux * wy - uy * wx, 0.0, 0.0, 0.0)
+    return u, v, w, nx, ny, nz, norm
+
+
+@njit(cache=True, nogil=True)
+def resolve_halves(xp, vp, wp, xt, vt, wt, xp0, vp0, xt0, vt0, tris, cand, rows, n_rows, thickness, elapsed,
+                   interval, recover, hold, friction, ours_p, moved_p, moved_t):  # fmt: skip
+    """The narrow phase between this worker's kites and another's in lockstep (sync): both workers
+    start the frame from the same states (xp0, vp0, xt0, vt0) and neither knows how the other's
+    kites move in it, so each pair gets a plane between its point and the triangle's closest point
+    at the frame's start (``_plane``: shared by their masses, moving with their centre of mass),
+    and each worker keeps its own side behind it by that side's share of the thickness (``ours_p``:
+    the points are ours, else the triangles). The two sides keep to one plane that both workers
+    compute alike, so they cannot cross however the other's kites move. wp, wt: both sides' inverse
+    masses (N,); ``elapsed``: s since the frame's start. The other's kites are not moved (their
+    worker does that). Returns the contacts resolved."""
+    contacts = 0
+    js, bs, ws, p0, q0, pv, qv, nrm, m = _scratch(3)
+    for r in range(n_rows):
+        q = rows[r]
+        kp, i, a, t = cand[q, 0], cand[q, 1], cand[q, 2], cand[q, 3]
+        i0, i1, i2 = tris[t, 0], tris[t, 1], tris[t, 2]
+        # the plane, from the frame's start
+        u, v, w, nx, ny, nz, norm = _face_at(xp0, xt0, kp, i, a, i0, i1, i2)
+        if norm == 0.0:
+            continue
+        px, py, pz = xp0[kp, 0, i], xp0[kp, 1, i], xp0[kp, 2, i]
+        side = cand[q, 4]
+        nx, ny, nz = side * nx, side * ny, side * nz
+        for d in range(3):
+            p0[d], pv[d] = xp0[kp, d, i], vp0[kp, d, i]
+            q0[d] = u * xt0[a, d, i0] + v * xt0[a, d, i1] + w * xt0[a, d, i2]
+            qv[d] = u * vt0[a, d, i0] + v * vt0[a, d, i1] + w * vt0[a, d, i2]
+        # apart along the line between them (beside an edge or a corner, the face's normal is not it)
+        nx, ny, nz, _ = _toward(px - q0[0], py - q0[1], pz - q0[2], nx, ny, nz)
+        nrm[0], nrm[1], nrm[2] = nx, ny, nz
+        share = _plane(p0, pv, q0, qv, nrm, wp[i], u * u * wt[i0] + v * v * wt[i1] + w * w * wt[i2], elapsed, m)
+        if share < 0.0:
+            continue
+        if ours_p:  # our point ahead of the plane: behind it along -n
+            js[0], bs[0], ws[0] = i, 1.0, wp[i]
+            dist = (xp[kp, 0, i] - m[0]) * nx + (xp[kp, 1, i] - m[1]) * ny + (xp[kp, 2, i] - m[2]) * nz
+            rx, ry, rz = m[3] - vp[kp, 0, i], m[4] - vp[kp, 1, i], m[5] - vp[kp, 2, i]
+            if _keep_behind(xp, vp, kp, js[:1], bs[:1], ws[:1], dist, rx, ry, rz, -nx, -ny, -nz, share * thickness,
+                            interval, recover, hold, friction):  # fmt: skip
+                contacts += 1
+                moved_p[kp] = _TOUCHED
+        else:  # our triangle, where it is nearest their point now, behind the plane
+            u, v, w, _ = _closest(xp[kp, 0, i], xp[kp, 1, i], xp[kp, 2, i], xt[a, 0, i0], xt[a, 1, i0], xt[a, 2, i0],
+                                  xt[a, 0, i1], xt[a, 1, i1], xt[a, 2, i1], xt[a, 0, i2], xt[a, 1, i2],
+                                  xt[a, 2, i2])  # fmt: skip
+            js[0], js[1], js[2] = i0, i1, i2
+            bs[0], bs[1], bs[2] = u, v, w
+            ws[0], ws[1], ws[2] = wt[i0], wt[i1], wt[i2]
+            cx = u * xt[a, 0, i0] + v * xt[a, 0, i1] + w * xt[a, 0, i2]
+            cy = u * xt[a, 1, i0] + v * xt[a, 1, i1] + w * xt[a, 1, i2]
+            cz = u * xt[a, 2, i0] + v * xt[a, 2, i1] + w * xt[a, 2, i2]
+            dist = (m[0] - cx) * nx + (m[1] - cy) * ny + (m[2] - cz) * nz
+            rx = m[3] - (u * vt[a, 0, i0] + v * vt[a, 0, i1] + w * vt[a, 0, i2])
+            ry = m[4] - (u * vt[a, 1, i0] + v * vt[a, 1, i1] + w * vt[a, 1, i2])
+            rz = m[5] - (u * vt[a, 2, i0] + v * vt[a, 2, i1] + w * vt[a, 2, i2])
+            if _keep_behind(xt, vt, a, js, bs, ws, dist, rx, ry, rz, nx, ny, nz, (1.0 - share) * thickness,
+                            interval, recover, hold, friction):  # fmt: skip
+                contacts += 1
+                moved_t[a] = _TOUCHED
+    return contacts
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _edge_behind(x, v, k, js, bs, ws, m, nx, ny, nz, need, interval, recover, hold, friction):
+    """Our edge's point (points js, weights bs) kept ``need`` behind the plane through m[:3] moving
+    at m[3:] (n from the edge toward it): _keep_behind."""
+    cx = bs[0] * x[k, 0, js[0]] + bs[1] * x[k, 0, js[1]]
+    cy = bs[0] * x[k, 1, js[0]] + bs[1] * x[k, 1, js[1]]
+    cz = bs[0] * x[k, 2, js[0]] + bs[1] * x[k, 2, js[1]]
+    dist = (m[0] - cx) * nx + (m[1] - cy) * ny + (m[2] - cz) * nz
+    rx = m[3] - (bs[0] * v[k, 0, js[0]] + bs[1] * v[k, 0, js[1]])
+    ry = m[4] - (bs[0] * v[k, 1, js[0]] + bs[1] * v[k, 1, js[1]])
+    rz = m[5] - (bs[0] * v[k, 2, js[0]] + bs[1] * v[k, 2, js[1]])
+    return _keep_behind(x, v, k, js, bs, ws, dist, rx, ry, rz, nx, ny, nz, need, interval, recover, hold, friction)
+
+
+@njit(cache=True, nogil=True)
+def resolve_halves_edges(xp, vp, wp, xt, vt, wt, xp0, vp0, xt0, vt0, edges_p, edges_t, cand, rows, n_rows,
+                         thickness, elapsed, interval, recover, hold, friction, ours_p, moved_p, moved_t):  # fmt: skip
+    """``resolve_halves`` for a rim edge against an edge: the plane between the two edges' closest
+    points at the frame's start, along the normal of both on the side they were on, and each
+    worker keeps its own edge behind it where the closest points lie inside both, then and now."""
+    contacts = 0
+    js, bs, ws, p0, q0, pv, qv, nrm, m = _scratch(2)
+    for r in range(n_rows):
+        q = rows[r]
+        kp, a, i0, i1, j0, j1, s, t, inside = _edge_pair(xp, xt, edges_p, edges_t, cand, q)
+        if not inside:
+            continue
+        s0, t0, _ = _edges_apart(xp0, xt0, kp, i0, i1, a, j0, j1)
+        if not (0.0 < s0 < 1.0 and 0.0 < t0 < 1.0):
+            continue  # apart at an end at the frame's start: no normal of both (the points' contacts hold them)
+        ux, uy, uz = xp0[kp, 0, i1] - xp0[kp, 0, i0], xp0[kp, 1, i1] - xp0[kp, 1, i0], xp0[kp, 2, i1] - xp0[kp, 2, i0]
+        wx, wy, wz = xt0[a, 0, j1] - xt0[a, 0, j0], xt0[a, 1, j1] - xt0[a, 1, j0], xt0[a, 2, j1] - xt0[a, 2, j0]
+        nx, ny, nz, norm = _toward(uy * wz - uz * wy, uz * wx - ux * wz, ux * wy - uy * wx, 0.0, 0.0, 0.0)
+        if norm <= 1e-6 * math.sqrt((ux * ux + uy * uy + uz * uz) * (wx * wx + wy * wy + wz * wz)):
+            continue  # parallel: the points' contacts hold them
+        side = cand[q, 4]
+        nx, ny, nz = side * nx, side * ny, side * nz
+        for d in range(3):
+            p0[d] = (1.0 - s0) * xp0[kp, d, i0] + s0 * xp0[kp, d, i1]
+            pv[d] = (1.0 - s0) * vp0[kp, d, i0] + s0 * vp0[kp, d, i1]
+            q0[d] = (1.0 - t0) * xt0[a, d, j0] + t0 * xt0[a, d, j1]
+            qv[d] = (1.0 - t0) * vt0[a, d, j0] + t0 * vt0[a, d, j1]
+        # apart along the line between their closest points: near an end of either, the normal of
+        # both is not the way they part (two edges of a corner would push one edge up and down)
+        nx, ny, nz, _ = _toward(p0[0] - q0[0], p0[1] - q0[1], p0[2] - q0[2], nx, ny, nz)
+        w_p = (1.0 - s0) ** 2 * wp[i0] + s0 * s0 * wp[i1]
+        w_q = (1.0 - t0) ** 2 * wt[j0] + t0 * t0 * wt[j1]
+        nrm[0], nrm[1], nrm[2] = nx, ny, nz
+        share = _plane(p0, pv, q0, qv, nrm, w_p, w_q, elapsed, m)
+        if share < 0.0:
+            continue
+        if ours_p:
+            js[0], js[1], bs[0], bs[1], ws[0], ws[1] = i0, i1, 1.0 - s, s, wp[i0], wp[i1]
+            if _edge_behind(xp, vp, kp, js, bs, ws, m, -nx, -ny, -nz, share * thickness, interval, recover, hold,
+                            friction):  # fmt: skip
+                contacts += 1
+                moved_p[kp] = _TOUCHED
+        else:
+            js[0], js[1], bs[0], bs[1], ws[0], ws[1] = j0, j1, 1.0 - t, t, wt[j0], wt[j1]
+            if _edge_behind(xt, vt, a, js, bs, ws, m, nx, ny, nz, (1.0 - share) * thickness, interval, recover,
+                            hold, friction):  # fmt: skip
+                contacts += 1
+                moved_t[a] = _TOUCHED
+    return contacts
+
+
 @njit(cache=True, nogil=True)
 def _where(xp, xt, kp, i, a, i0, i1, i2):
     """Point i of kite kp against triangle (i0, i1, i2) of kite a: the squared distance to its
@@ -967,6 +1224,7 @@ class Pair:
     rows_e: np.ndarray
     n_rows: int = 0
     n_rows_e: int = 0
+    halves: bool = False  # one set is ``shared`` (lockstep): each side keeps behind the half-way plane
 
 
 def _boxes(b: Bodies) -> np.ndarray:
@@ -1075,12 +1333,18 @@ class Contacts:
                     if len(cand) or len(cand_e):
                         wp = pts.inv_mass if pts.movable else np.zeros_like(pts.inv_mass)
                         wt = tri.inv_mass if tri.movable else np.zeros_like(tri.inv_mass)
-                        self.pairs.append(Pair(pts, tri, pa, pb, thick, cand, wp, wt, np.empty(len(cand), np.int64),
-                                               cand_e, np.empty(len(cand_e), np.int64)))  # fmt: skip
+                        rows, rows_e = np.empty(len(cand), np.int64), np.empty(len(cand_e), np.int64)
+                        self.pairs.append(Pair(pts, tri, pa, pb, thick, cand, wp, wt, rows, cand_e, rows_e,
+                                               halves=pts.shared or tri.shared))  # fmt: skip
                     if a == b:
                         break
         self.moved = [np.zeros(s.x.shape[0], np.uint8) for s in sets]
         self.ref = [s.x.copy() for s in sets]  # the positions at the last selection (or the frame's start)
+        # With a set in lockstep: every set's states at the frame's start (the half-way planes'), and
+        # the time since it (``carry``)
+        halves = any(p.halves for p in self.pairs)
+        self.start = [(s.x.copy(), s.v.copy()) for s in sets] if halves else []
+        self.elapsed = 0.0
         self.contacts = 0  # resolved, summed over this frame's narrow phases
         self.seconds = time.perf_counter() - t0
 
@@ -1098,6 +1362,7 @@ class Contacts:
         for s in self.sets:
             if s.flock is None and s.x.size:
                 s.x += (seconds * s.v).astype(s.x.dtype)
+        self.elapsed += seconds
 
     def select(self, interval: float) -> int:
         """Pick the candidates in reach of the next SELECT_EVERY narrow phases, ``interval`` s apart,
@@ -1125,6 +1390,8 @@ class Contacts:
         t0 = time.perf_counter()
         total = 0
         for p in self.pairs:
+            if p.halves:
+                continue
             if p.n_rows:
                 total += resolve(p.points.x, p.points.v, p.wp, p.tris.x, p.tris.v, p.wt, self.ref[p.a], self.ref[p.b],
                                  p.tris.triangles, p.cand, p.rows, p.n_rows, p.thickness, interval, RECOVER, HOLD,
@@ -1134,6 +1401,12 @@ class Contacts:
                                        self.ref[p.b], p.points.edges.ends, p.tris.edges.ends, p.cand_e, p.rows_e,
                                        p.n_rows_e, p.thickness, interval, RECOVER, HOLD, FRICTION,
                                        self.moved[p.a], self.moved[p.b])  # fmt: skip
+        halves = [p for p in self.pairs if p.halves]
+        for sweep in range(SWEEPS_HALVES if halves else 0):
+            # Gauss-Seidel over every pair in lockstep: a sheet draped over a kite's head is kept
+            # from the pinned point by one pair and from the triangles beside it by others
+            last = sum(self._resolve_halves(p, interval) for p in halves)
+            total += last if sweep == SWEEPS_HALVES - 1 else 0
         if total:
             for s, m in zip(self.sets, self.moved, strict=True):
                 if s.flock is not None and m.any():
@@ -1142,6 +1415,23 @@ class Contacts:
                     m[:] = 0
         self.contacts += total
         self.seconds += time.perf_counter() - t0
+        return total
+
+    def _resolve_halves(self, p: Pair, interval: float) -> int:
+        (xp0, vp0), (xt0, vt0) = self.start[p.a], self.start[p.b]
+        ours_p = p.points.owner == 0  # else the triangles are ours: each side moves only its own
+        wp, wt = p.points.inv_mass, p.tris.inv_mass  # both sides' masses share the plane
+        total = 0
+        if p.n_rows:
+            total += resolve_halves(p.points.x, p.points.v, wp, p.tris.x, p.tris.v, wt, xp0, vp0, xt0, vt0,
+                                    p.tris.triangles, p.cand, p.rows, p.n_rows, p.thickness, self.elapsed, interval,
+                                    RECOVER, HOLD_HALVES, FRICTION, ours_p, self.moved[p.a],
+                                    self.moved[p.b])  # fmt: skip
+        if p.n_rows_e:
+            total += resolve_halves_edges(p.points.x, p.points.v, wp, p.tris.x, p.tris.v, wt, xp0, vp0, xt0, vt0,
+                                          p.points.edges.ends, p.tris.edges.ends, p.cand_e, p.rows_e, p.n_rows_e,
+                                          p.thickness, self.elapsed, interval, RECOVER, HOLD_HALVES, FRICTION, ours_p,
+                                          self.moved[p.a], self.moved[p.b])  # fmt: skip
         return total
 
 

@@ -31,9 +31,13 @@ silent for ``GONE_S`` (its link cut) then.
 - **sync** (the paper's synchronous mode): two workers that each send the other states form a
   group; a worker starts frame n + 1 only once every peer of its group has sent its frame n
   (frames counted on the shared clock: the wall clock's frame at the sim clock's start, plus the
-  frames flown, so a worker that started later or fell behind is waited for), and
-  both resolve their contacts from the same states with both kites' masses (each writes back only
-  its own), so a contact pushes both. The group flies at the pace of its slowest link: the status'
+  frames flown, so a worker that started later or fell behind is waited for). Both start the
+  frame from the same states, and neither knows how the other's kites move in it, so every pair
+  in reach gets a plane between its two sides at the frame's start that both workers compute
+  alike (kite.collide.resolve_halves: shared by the sides' masses, moving as little as it can
+  along its normal), and each keeps its own side behind it: the two cannot cross, however the
+  other's kites move. Measured where the states are the same on both workers, at the frame's
+  start (``remote_penetrating``). The group flies at the pace of its slowest link: the status'
   ``lockstep_wait_ms`` and the HUD say how long each frame waited. A peer that sends nothing for
   ``GONE_S`` leaves the group (a deadlock is impossible: the wait ends there) and the others fly on.
 """
@@ -103,6 +107,8 @@ class Neighbours:
         self._before: list[np.ndarray] = []  # our sets' positions at the last frame, to tell a crossing
         self._remote: list[Bodies] = []  # the other workers' kites this frame touched
         self._remote_start: list[np.ndarray] = []  # their positions at the frame's start (Fleet.step carries them on)
+        self._sync_own: list[np.ndarray] = []  # sync: our sets' positions at the last frame's start
+        self._sync_remote: dict[tuple[str, str], np.ndarray] = {}  # sync: theirs then, by (worker, kite)
 
     # -- the session -------------------------------------------------------------------------
 
@@ -145,7 +151,7 @@ class Neighbours:
                 now = time.perf_counter()
                 self.tally.wait_s += now - t0
                 self.tally.waited_frames += 1
-        remote = []
+        remote, names = [], []
         owner = 0
         for peer in self.peers.values():
             st = peer.states
@@ -164,18 +170,46 @@ class Neighbours:
                 inv[list(g.pinned)] = 0.0
                 x = g.x.astype(np.float32) + np.float32(lead) * g.v
                 tris, grid = _triangles(g.rows, g.cols), grid_of(g.rows, g.cols)
-                remote.append(Bodies(x, g.v.astype(np.float32), inv, tris, grid, g.thickness, self.mode == "sync",
-                                     owner, None))  # fmt: skip
+                # never moved here (async: one-sided; sync: their worker keeps its side of each
+                # pair's plane, kite.collide.resolve_halves)
+                remote.append(Bodies(x, g.v.astype(np.float32), inv, tris, grid, g.thickness, False, owner, None,
+                                     shared=self.mode == "sync"))  # fmt: skip
+                names.append((peer.header.worker, g.kites))
         self.tally.remote_kites = sum(b.x.shape[0] for b in remote)
+        if self.mode == "sync":
+            self._measure_sync(remote, names)
         self._remote = remote
         self._remote_start = [b.x.copy() for b in remote]
         return remote
+
+    def _measure_sync(self, remote: list[Bodies], names: list) -> None:
+        """sync's measure, at the frame's start: our kites and theirs as both workers have them now
+        (the states the lockstep waited for), and whether a point went through a face since the
+        last frame's start. A kite of theirs not sent then is only looked at now."""
+        own = [Bodies.of_flock(b.flock) for b in self.fleet.batches if b.flock.n_kites]
+        then_own = self._sync_own
+        self._sync_own = [b.x.copy() for b in own]
+        before = self._sync_remote
+        self._sync_remote = {}
+        for body, (worker, kites) in zip(remote, names, strict=True):
+            for k, name in enumerate(kites):
+                self._sync_remote[(worker, name)] = body.x[k].copy()
+        if not remote:
+            return
+        self.tally.frames += 1
+        if len(then_own) != len(own) or any(a.shape != b.x.shape for a, b in zip(then_own, own, strict=True)):
+            then_own = [b.x for b in own]  # a kite came or went: no crossing told on ours this frame
+        then_remote = []
+        for body, (worker, kites) in zip(remote, names, strict=True):
+            then_remote.append(np.stack([before.get((worker, name), body.x[k]) for k, name in enumerate(kites)]))
+        if count_penetrating(own + remote, then_own + then_remote, cross_only=True):
+            self.tally.penetrating += 1
 
     def after_frame(self) -> None:
         """Measure (our kites inside theirs?), then say where our kites are, and send the states of
         those near each peer to it."""
         own = [Bodies.of_flock(b.flock) for b in self.fleet.batches if b.flock.n_kites]
-        if self._remote:
+        if self._remote and self.mode == "async":  # sync measures at the frame's start (_measure_sync)
             self.tally.frames += 1
             same = len(self._before) == len(own)
             if same and all(a.shape == b.x.shape for a, b in zip(self._before, own, strict=True)):

@@ -25,5 +25,7 @@ def test_bench_collisions_reports_a_row_per_mode_and_size_with_the_named_fields(
         r = by[(mode, 2)]
         assert r["workers_reporting"] == 2 and r["remote_kites"] >= 1, r  # the two workers' kites are near
         assert 0 < r["fps"] <= 61 and r["penetrating_frames"] is not None
+        # watched for a number of frames (the smoke plan's 4 s of sim time), not for a wall time
+        assert r["seconds"] >= 4.0 and r["wall_seconds"] < 30.0, r
     assert by[("sync", 2)]["lockstep_wait_ms"] is not None
     assert png.stat().st_size > 10_000
