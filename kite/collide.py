@@ -62,6 +62,7 @@ Everything is float64 inside the kernels, whatever the flocks' dtype.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -1474,7 +1475,10 @@ def compile_kernels(flock_type, dtype=np.float32) -> None:
     sets = [Bodies.of_flock(flock)]
     remote = Bodies(flock._x.copy(), flock._v.copy(), sets[0].inv_mass, sets[0].triangles, sets[0].grid, 0.01,
                     False, 1, None)  # fmt: skip
-    for group in (sets, [*sets, remote]):
+    # sync's kernels too: compiled at a worker's first contact in lockstep, they stalled it for 40 s
+    # (its peer forgot it 21 times)
+    shared = dataclasses.replace(remote, x=remote.x.copy(), shared=True)
+    for group in (sets, [*sets, remote], [*sets, shared]):
         contacts = Contacts(group, 1.0 / 60)
         contacts.select(1e-3)
         contacts.resolve(1e-3)
