@@ -40,6 +40,7 @@ JSON: ``{"rows": [{"mode", "delay_ms", "kites", "penetrating_frames", "fps",
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import statistics
 import subprocess
 import sys
@@ -381,13 +382,39 @@ def plot(result: dict, path: str) -> None:
     release.save_figure(fig, path)
 
 
+def _numbers(kind):
+    def parse(text: str) -> tuple:
+        try:
+            values = tuple(kind(v) for v in text.split(","))
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected numbers separated by commas, got {text!r}") from None
+        if not values or min(values) < 0:
+            raise argparse.ArgumentTypeError(f"expected numbers of at least 0, got {text!r}")
+        return values
+
+    return parse
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     release.add_common_arguments(parser, "shorter flights (12 s; 4 s at 256 kites)")
     parser.add_argument("--plot", metavar="PNG", help="save the three panels to PNG")
+    parser.add_argument("--between-only", action="store_true",
+                        help="only the rows between two workers (not the one-worker crowds)")  # fmt: skip
+    parser.add_argument("--delays", type=_numbers(float), metavar="MS,...",
+                        help="the links between workers to measure, ms (0: loopback; default 0,50,130)")  # fmt: skip
+    parser.add_argument("--sizes", type=_numbers(int), metavar="N,...",
+                        help="kites per worker in the rows between workers (default 2,64,256)")  # fmt: skip
 
 
 def run(args) -> int:
     plan = SMOKE if args.smoke else QUICK if args.quick else FULL
+    if args.between_only:
+        plan = dataclasses.replace(plan, seconds={})
+    if args.delays is not None:
+        plan = dataclasses.replace(plan, delays_ms=args.delays)
+    if args.sizes is not None:
+        between = {k: plan.between.get(k, max(plan.between.values())) for k in args.sizes}
+        plan = dataclasses.replace(plan, between=between)
     result = release.run_benchmark(args, KiteSpec(), lambda progress: measure(plan, progress), print_tables,
                                    "; a crowd in a turning wind")  # fmt: skip
     if args.plot:

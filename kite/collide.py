@@ -124,7 +124,7 @@ class Bodies:
     owner: int = 0  # whose: 0 this worker's, from 1 other workers' (Contacts)
     flock: object = None  # the Flock they belong to, to wake the kites a contact moves
     # Another worker's in lockstep (sync): both workers start the frame from these states, and a
-    # contact with them keeps to the pair's half-way plane (resolve_halves).
+    # contact with them keeps to the pair's plane (resolve_halves).
     shared: bool = False
 
     @property
@@ -915,7 +915,7 @@ def resolve(
     return contacts
 
 
-# -- between workers in lockstep: each pair's half-way plane ----------------------------------
+# -- between workers in lockstep: each pair's plane ------------------------------------------
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -1016,7 +1016,8 @@ def resolve_halves(xp, vp, wp, xt, vt, wt, xp0, vp0, xt0, vt0, tris, cand, rows,
     """The narrow phase between this worker's kites and another's in lockstep (sync): both workers
     start the frame from the same states (xp0, vp0, xt0, vt0) and neither knows how the other's
     kites move in it, so each pair gets a plane between its point and the triangle's closest point
-    at the frame's start (``_plane``: shared by their masses, moving with their centre of mass),
+    at the frame's start (``_plane``: shared by their masses, moving along its normal as little as
+    it can),
     and each worker keeps its own side behind it by that side's share of the thickness (``ours_p``:
     the points are ours, else the triangles). The two sides keep to one plane that both workers
     compute alike, so they cannot cross however the other's kites move. wp, wt: both sides' inverse
@@ -1225,7 +1226,7 @@ class Pair:
     rows_e: np.ndarray
     n_rows: int = 0
     n_rows_e: int = 0
-    halves: bool = False  # one set is ``shared`` (lockstep): each side keeps behind the half-way plane
+    halves: bool = False  # one set is ``shared`` (lockstep): each side keeps behind the pair's plane
 
 
 def _boxes(b: Bodies) -> np.ndarray:

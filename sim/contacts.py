@@ -64,6 +64,7 @@ NEAR_M = 0.5  # m: boxes grown by this on each side meet: the kites are near (th
 GONE_S = 1.0  # s without a header from a peer: it has gone (and leaves any group)
 WAIT_POLL_S = 0.0005  # s between looks while a sync frame waits for its group
 STALE_S = 0.1  # s: sync states older than our frame are carried forward by at most this
+KEEP_FRAMES = 4  # sync: a peer's states kept for this many frames back
 
 
 @dataclass
@@ -72,6 +73,9 @@ class Peer:
     heard: float  # perf_counter when its last header came
     states: codec.ContactStates | None = None  # the newest it sent us
     received: float = 0.0  # perf_counter when they came
+    # sync: its last few frames' states by frame, so that a frame starts from the peer's states of
+    # that very frame even when the peer is already one ahead (it waited for ours, not we for its)
+    by_frame: dict[int, codec.ContactStates] = field(default_factory=dict)
 
 
 @dataclass
@@ -153,10 +157,13 @@ class Neighbours:
                 self.tally.waited_frames += 1
         remote, names = [], []
         owner = 0
+        frame = self.frame()
         for peer in self.peers.values():
             st = peer.states
             if st is None or now - peer.received > GONE_S:
                 continue
+            if self.mode == "sync":
+                st = peer.by_frame.get(frame, st)  # the states of our frame, not a newer one
             owner += 1
             # async: carried forward over the time since they were sent; sync: over the frames theirs
             # is behind ours (none in lockstep; a frame the wait gave up on, or one before the group
@@ -301,6 +308,9 @@ class Neighbours:
             return
         if peer.states is None or states.n > peer.states.n:
             peer.states, peer.received = states, now
+        peer.by_frame[states.n] = states
+        for n in [n for n in peer.by_frame if n < states.n - KEEP_FRAMES]:
+            del peer.by_frame[n]
 
     def frame(self) -> int:
         """Our frame on the shared clock: the wall clock's frame when the sim clock started plus the

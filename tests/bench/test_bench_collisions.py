@@ -29,3 +29,13 @@ def test_bench_collisions_reports_a_row_per_mode_and_size_with_the_named_fields(
         assert r["seconds"] >= 4.0 and r["wall_seconds"] < 30.0, r
     assert by[("sync", 2)]["lockstep_wait_ms"] is not None
     assert png.stat().st_size > 10_000
+
+
+def test_bench_collisions_refuses_a_link_list_that_is_not_numbers(capsys):
+    import pytest
+
+    for bad in ("fifty", "-5", "0,,50"):
+        with pytest.raises(SystemExit) as e:
+            main(["bench", "collisions", "--between-only", "--delays", bad])
+        assert e.value.code == 2
+        assert "--delays" in capsys.readouterr().err
