@@ -339,14 +339,8 @@ def print_tables(result: dict) -> None:
         release.print_floors(result["floors"])
 
 
-def plot(result: dict, path: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 4, figsize=(18, 4.2), dpi=110)
-    rows = [r for r in result["rows"] if r["mode"] in MODES]
+def _plot_one_worker(result: dict, rows: list[dict], axes) -> None:
+    """The first three panels: penetration, fps and cost of the one-worker crowds."""
     sizes = sorted({r["kites"] for r in rows})
     x = np.arange(len(sizes))
     for j, mode in enumerate(MODES):
@@ -363,7 +357,21 @@ def plot(result: dict, path: str) -> None:
     for ax in axes[:3]:
         ax.set_xticks(x, [f"{s} kites" for s in sizes])
         ax.legend(fontsize=8)
-    ax = axes[3]
+
+
+def plot(result: dict, path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [r for r in result["rows"] if r["mode"] in MODES]
+    # --between-only: the panel of the rows between workers alone
+    fig, axes = plt.subplots(1, 4 if rows else 1, figsize=(18 if rows else 6, 4.2), dpi=110)
+    axes = np.atleast_1d(axes)
+    if rows:
+        _plot_one_worker(result, rows, axes)
+    ax = axes[-1]
     between = [r for r in result["rows"] if r["mode"] in BETWEEN and r["fps"] is not None]
     for mode, marker in zip(BETWEEN, "os", strict=True):
         for kites in sorted({r["kites"] for r in between}):
@@ -377,8 +385,8 @@ def plot(result: dict, path: str) -> None:
     ax.set_ylabel("frames/s the kites reach")
     ax.set_ylim(0, 65)
     ax.legend(fontsize=7)
-    fig.suptitle("kites bench collisions: a crowd in a turning wind, without and with contacts; two workers in "
-                 "async and sync", fontsize=10)  # fmt: skip
+    title = "a crowd in a turning wind, without and with contacts; two workers" if rows else "two workers"
+    fig.suptitle(f"kites bench collisions: {title} in async and sync", fontsize=10)
     release.save_figure(fig, path)
 
 
