@@ -1344,8 +1344,8 @@ class Contacts:
         self.ref = [s.x.copy() for s in sets]  # the positions at the last selection (or the frame's start)
         # With a set in lockstep: every set's states at the frame's start (the half-way planes'), and
         # the time since it (``carry``)
-        halves = any(p.halves for p in self.pairs)
-        self.start = [(s.x.copy(), s.v.copy()) for s in sets] if halves else []
+        self.halves = [p for p in self.pairs if p.halves]
+        self.start = [(s.x.copy(), s.v.copy()) for s in sets] if self.halves else []
         self.elapsed = 0.0
         self.contacts = 0  # resolved, summed over this frame's narrow phases
         self.seconds = time.perf_counter() - t0
@@ -1403,7 +1403,7 @@ class Contacts:
                                        self.ref[p.b], p.points.edges.ends, p.tris.edges.ends, p.cand_e, p.rows_e,
                                        p.n_rows_e, p.thickness, interval, RECOVER, HOLD, FRICTION,
                                        self.moved[p.a], self.moved[p.b])  # fmt: skip
-        halves = [p for p in self.pairs if p.halves]
+        halves = self.halves
         for sweep in range(SWEEPS_HALVES if halves else 0):
             # Gauss-Seidel over every pair in lockstep: a sheet draped over a kite's head is kept
             # from the pinned point by one pair and from the triangles beside it by others
